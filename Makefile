@@ -1,0 +1,32 @@
+# `make test` and `make train` work on a fresh machine: they create .venv when it is missing.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+# CPU build of torch: fast to install, and what CI runs. GPU users: see README "Installing for a GPU".
+TORCH_SPEC ?= torch==2.13.0
+CONFIG ?= configs/default.yaml
+OUT ?= runs/default
+
+.PHONY: install test lint train bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q "$(TORCH_SPEC)"
+	$(BIN)/python -m pip install -q -e ".[dev]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+lint: $(STAMP)
+	$(BIN)/ruff check sdeoc_torch tests benchmarks $(wildcard train.py)
+
+test: lint
+	$(BIN)/python -m pytest
+
+train: $(STAMP)
+	$(BIN)/python train.py --config $(CONFIG) --out $(OUT)
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache
