@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 lint: $(STAMP)
-	$(BIN)/ruff check sdeoc_torch tests benchmarks $(wildcard train.py)
+	$(BIN)/ruff check sdeoc_torch tests $(wildcard benchmarks train.py)
 
 test: lint
 	$(BIN)/python -m pytest
