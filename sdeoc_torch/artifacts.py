@@ -1,0 +1,416 @@
+"""Saving and loading controllers and value functions without pickle.
+
+An artifact is one ``torch.save`` file holding a plain dict of strings and tensors::
+
+    {"format": "sdeoc_torch.artifact", "version": 1,
+     "spec": "<JSON text>",            # class names + constructor arguments, recursively
+     "tensors": {"t0": Tensor, ...}}   # constructor tensors and the module's state_dict
+
+It is read back with ``torch.load(weights_only=True)``, whose restricted unpickler only builds
+tensors and containers: a file whose pickle would run code is refused (:class:`ArtifactError`).
+The classes to rebuild come from an allow-list (``sdeoc_torch`` submodules named in
+:data:`ALLOWED_PACKAGES`, plus classes a program registers with :func:`register_artifact_class`);
+an import path stored in the file is never imported unless it is on that list.
+
+How constructor arguments are found when saving, in order:
+
+1. the module's own ``artifact_config() -> dict`` (a hook a class may define);
+2. an extractor registered with :func:`register_artifact_class` (``to_config=``);
+3. the ``__init__`` signature, each argument read from the attribute of the same name
+   (or ``_name``). Tensors and nested modules are allowed anywhere in the arguments.
+
+After rebuilding, the saved ``state_dict`` is loaded with ``strict=True``, so parameters and
+buffers are restored exactly even when a class stores them transformed (e.g. softplus widths).
+``save_*(..., example_input=x)`` reloads the file and checks the outputs agree, so a class that
+cannot be rebuilt faithfully fails at save time, not at deployment.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import io
+import json
+import math
+import os
+import zipfile
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from .errors import ArtifactError, ValidationError
+
+__all__ = [
+    "ALLOWED_PACKAGES",
+    "FORMAT",
+    "VERSION",
+    "register_artifact_class",
+    "module_to_spec",
+    "module_from_spec",
+    "save_module",
+    "load_module",
+    "save_controller",
+    "load_controller",
+    "save_value",
+    "load_value",
+    "read_artifact_info",
+]
+
+FORMAT = "sdeoc_torch.artifact"
+VERSION = 1
+
+#: sdeoc_torch submodules whose nn.Module classes may be rebuilt from a file.
+ALLOWED_PACKAGES: tuple[str, ...] = (
+    "sdeoc_torch.bases",
+    "sdeoc_torch.systems",
+    "sdeoc_torch.operators",
+    "sdeoc_torch.control",
+    "sdeoc_torch.reference",
+    "sdeoc_torch.evaluation",
+    "sdeoc_torch.artifacts",
+    "sdeoc_torch.pipelines",
+)
+
+# qualified name -> (class, optional extractor returning the constructor kwargs)
+_REGISTRY: dict[str, tuple[type[nn.Module], Callable[[nn.Module], dict[str, Any]] | None]] = {}
+
+
+def _qualname(cls: type) -> str:
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+def register_artifact_class(
+    cls: type[nn.Module], to_config: Callable[[nn.Module], dict[str, Any]] | None = None
+) -> type[nn.Module]:
+    """Allow ``cls`` to be saved and rebuilt (usable as a decorator).
+
+    Args:
+        cls: an ``nn.Module`` subclass, e.g. a user's own controller class.
+        to_config: optional ``module -> dict`` of constructor keyword arguments (JSON values,
+            tensors, nested modules); default: read from the ``__init__`` signature.
+    """
+    if not (isinstance(cls, type) and issubclass(cls, nn.Module)):
+        raise ValidationError(f"cls must be an nn.Module subclass, got {cls!r}")
+    _REGISTRY[_qualname(cls)] = (cls, to_config)
+    return cls
+
+
+def _is_allowed_name(name: str) -> bool:
+    if name in _REGISTRY:
+        return True
+    mod, _, attr = name.rpartition(".")
+    return bool(attr) and attr.isidentifier() and any(mod == p or mod.startswith(p + ".") for p in ALLOWED_PACKAGES)
+
+
+def _resolve_class(name: str) -> type[nn.Module]:
+    """Class for a stored name, only from the allow-list (the name is checked before any import)."""
+    if not isinstance(name, str) or not _is_allowed_name(name):
+        raise ArtifactError(f"artifact names class {name!r}, which is not on the allow-list of rebuildable classes")
+    if name in _REGISTRY:
+        return _REGISTRY[name][0]
+    mod_name, _, attr = name.rpartition(".")
+    try:
+        mod = importlib.import_module(mod_name)
+    except ImportError as e:
+        raise ArtifactError(f"artifact class {name!r}: module {mod_name!r} is not available ({e})") from None
+    cls = getattr(mod, attr, None)
+    if not (isinstance(cls, type) and issubclass(cls, nn.Module)) or cls.__module__ != mod_name:
+        raise ArtifactError(f"artifact class {name!r} is not an nn.Module class defined in {mod_name}")
+    return cls
+
+
+# ---------------------------------------------------------------------------------------------
+# encoding of constructor arguments
+# ---------------------------------------------------------------------------------------------
+
+
+class _Encoder:
+    def __init__(self) -> None:
+        self.tensors: dict[str, torch.Tensor] = {}
+
+    def tensor(self, t: torch.Tensor) -> str:
+        key = f"t{len(self.tensors)}"
+        # detach + cpu + contiguous: the file is device independent; the loader moves it.
+        self.tensors[key] = t.detach().to("cpu").contiguous().clone()
+        return key
+
+    def value(self, v: Any, where: str) -> Any:
+        if isinstance(v, nn.Module):
+            return {"__module__": self.module(v, where)}
+        if isinstance(v, torch.Tensor):
+            return {"__tensor__": self.tensor(v)}
+        if isinstance(v, torch.dtype):
+            return {"__dtype__": str(v).removeprefix("torch.")}
+        if v is None or isinstance(v, (bool, int, str)):
+            return v
+        if isinstance(v, float):
+            if not math.isfinite(v):
+                return {"__float__": repr(v)}
+            return v
+        if isinstance(v, tuple):
+            return {"__tuple__": [self.value(x, f"{where}[{i}]") for i, x in enumerate(v)]}
+        if isinstance(v, list):
+            return [self.value(x, f"{where}[{i}]") for i, x in enumerate(v)]
+        if isinstance(v, Mapping):
+            out = {}
+            for k, x in v.items():
+                if not isinstance(k, str) or k.startswith("__"):
+                    raise ArtifactError(f"cannot save {where}: dict keys must be plain strings, got {k!r}")
+                out[k] = self.value(x, f"{where}.{k}")
+            return out
+        raise ArtifactError(
+            f"cannot save {where}: value of type {type(v).__name__} is not a tensor, module or JSON value"
+        )
+
+    def module(self, m: nn.Module, where: str = "module") -> dict[str, Any]:
+        cls = type(m)
+        name = _qualname(cls)
+        if not _is_allowed_name(name):
+            raise ArtifactError(
+                f"cannot save {where}: class {name} is not allowed; register it with register_artifact_class"
+            )
+        config = _module_config(m, where)
+        args = {k: self.value(v, f"{where}.{k}") for k, v in config.items()}
+        state = {k: self.tensor(v) for k, v in m.state_dict().items()}
+        return {"class": name, "args": args, "state": state}
+
+
+def _module_config(m: nn.Module, where: str) -> dict[str, Any]:
+    hook = getattr(m, "artifact_config", None)
+    if callable(hook):
+        cfg = hook()
+        if not isinstance(cfg, Mapping):
+            raise ArtifactError(f"{where}.artifact_config() must return a dict, got {type(cfg).__name__}")
+        return dict(cfg)
+    entry = _REGISTRY.get(_qualname(type(m)))
+    if entry is not None and entry[1] is not None:
+        return dict(entry[1](m))
+    sig = inspect.signature(type(m).__init__)
+    cfg: dict[str, Any] = {}
+    for i, (pname, p) in enumerate(sig.parameters.items()):
+        if i == 0:  # self
+            continue
+        if p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
+            continue
+        for attr in (pname, "_" + pname):
+            try:
+                val = getattr(m, attr)
+            except AttributeError:
+                continue
+            if callable(val) and not isinstance(val, nn.Module):
+                continue  # a method of the same name, not the stored argument
+            cfg[pname] = val
+            break
+        else:
+            if p.default is inspect.Parameter.empty:
+                raise ArtifactError(
+                    f"cannot save {where}: constructor argument {pname!r} of {type(m).__name__} is not stored as "
+                    f"an attribute; give the class an artifact_config() method or register a to_config extractor"
+                )
+    return cfg
+
+
+def module_to_spec(module: nn.Module) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """Encode ``module`` as ``(spec, tensors)``: a JSON-able dict and a flat dict of CPU tensors."""
+    if not isinstance(module, nn.Module):
+        raise ValidationError(f"module must be an nn.Module, got {type(module).__name__}")
+    enc = _Encoder()
+    spec = enc.module(module)
+    return spec, enc.tensors
+
+
+class _Decoder:
+    def __init__(self, tensors: Mapping[str, torch.Tensor], device: torch.device | str | None) -> None:
+        self.tensors = tensors
+        self.device = device
+
+    def tensor(self, key: Any) -> torch.Tensor:
+        if not isinstance(key, str) or key not in self.tensors:
+            raise ArtifactError(f"artifact refers to a missing tensor {key!r}")
+        t = self.tensors[key]
+        if not isinstance(t, torch.Tensor):
+            raise ArtifactError(f"artifact entry {key!r} is not a tensor")
+        return t.to(self.device) if self.device is not None else t.clone()
+
+    def value(self, v: Any) -> Any:
+        if isinstance(v, dict):
+            if "__module__" in v:
+                return self.module(v["__module__"])
+            if "__tensor__" in v:
+                return self.tensor(v["__tensor__"])
+            if "__dtype__" in v:
+                dt = getattr(torch, str(v["__dtype__"]), None)
+                if not isinstance(dt, torch.dtype):
+                    raise ArtifactError(f"artifact has an unknown dtype {v['__dtype__']!r}")
+                return dt
+            if "__float__" in v:
+                return float(v["__float__"])
+            if "__tuple__" in v:
+                return tuple(self.value(x) for x in v["__tuple__"])
+            return {k: self.value(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [self.value(x) for x in v]
+        return v
+
+    def module(self, spec: Any) -> nn.Module:
+        if not isinstance(spec, dict) or not {"class", "args", "state"} <= spec.keys():
+            raise ArtifactError("artifact module spec is malformed (needs class, args, state)")
+        cls = _resolve_class(spec["class"])
+        if not isinstance(spec["args"], dict) or not isinstance(spec["state"], dict):
+            raise ArtifactError(f"artifact spec of {spec['class']} is malformed")
+        kwargs = {k: self.value(v) for k, v in spec["args"].items()}
+        try:
+            m = cls(**kwargs)
+        except Exception as e:  # noqa: BLE001 -- any constructor failure means a bad/foreign file
+            raise ArtifactError(f"could not rebuild {spec['class']} from the artifact: {type(e).__name__}: {e}") from e
+        state = {k: self.tensor(key) for k, key in spec["state"].items()}
+        try:
+            m.load_state_dict(state, strict=True)
+        except Exception as e:  # noqa: BLE001
+            raise ArtifactError(f"state of {spec['class']} does not fit the rebuilt module: {e}") from e
+        return m
+
+
+def module_from_spec(
+    spec: Mapping[str, Any], tensors: Mapping[str, torch.Tensor], device: torch.device | str | None = None
+) -> nn.Module:
+    """Rebuild a module encoded by :func:`module_to_spec` (allow-listed classes only)."""
+    return _Decoder(tensors, device).module(dict(spec))
+
+
+# ---------------------------------------------------------------------------------------------
+# files
+# ---------------------------------------------------------------------------------------------
+
+
+def save_module(
+    module: nn.Module,
+    path: str | os.PathLike,
+    kind: str = "module",
+    metadata: Mapping[str, Any] | None = None,
+    example_input: torch.Tensor | None = None,
+    rtol: float = 1e-10,
+    atol: float = 1e-12,
+) -> Path:
+    """Save ``module`` to ``path`` (no pickle of code). Returns the path.
+
+    Args:
+        module: an allow-listed ``nn.Module``.
+        path: output file (``.pt`` by convention); parent folders are created.
+        kind: a label stored in the file ("controller", "value", ...), checked by the typed loaders.
+        metadata: JSON-able extra information (system name, n, m, config excerpt, metrics).
+        example_input: optional states ``(B, n)``; when given, the file is reloaded and the outputs
+            compared (``rtol``, ``atol``), raising :class:`ArtifactError` on disagreement.
+    """
+    spec, tensors = module_to_spec(module)
+    meta = dict(metadata or {})
+    try:
+        spec_text = json.dumps({"kind": kind, "module": spec, "metadata": meta}, allow_nan=False)
+    except (TypeError, ValueError) as e:
+        raise ArtifactError(f"metadata is not JSON-serialisable: {e}") from None
+    payload = {"format": FORMAT, "version": VERSION, "spec": spec_text, "tensors": tensors}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(buf.getvalue())
+    os.replace(tmp, path)  # atomic: a crash never leaves a half-written artifact under the final name
+    if example_input is not None:
+        again = load_module(path, kind=kind)
+        p = next(iter(module.parameters()), None)
+        if p is None:
+            p = next(iter(module.buffers()), None)
+        dev = p.device if p is not None else example_input.device
+        with torch.no_grad():
+            a = module(example_input.to(dev))
+            b = again.to(dev)(example_input.to(dev))
+        if a.shape != b.shape or not torch.allclose(a, b, rtol=rtol, atol=atol, equal_nan=True):
+            raise ArtifactError(
+                f"{type(module).__name__} does not round-trip through the artifact (max diff "
+                f"{(a - b).abs().max().item() if a.shape == b.shape else 'shape ' + str(tuple(b.shape))}); "
+                f"give it an artifact_config() method"
+            )
+    return path
+
+
+def _read_payload(path: str | os.PathLike) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise ArtifactError(f"artifact {str(path)!r} does not exist")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, AttributeError, ImportError) as e:
+        raise ArtifactError(f"{path} is not a readable sdeoc_torch artifact (corrupt, truncated or unsafe): {e}") from e
+    except Exception as e:  # noqa: BLE001 -- pickle.UnpicklingError and friends: refuse, never execute
+        raise ArtifactError(f"{path} was refused by the safe loader: {type(e).__name__}: {e}") from e
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise ArtifactError(f"{path} is not an sdeoc_torch artifact (format tag missing)")
+    if payload.get("version") != VERSION:
+        raise ArtifactError(f"{path} has artifact version {payload.get('version')!r}; this library reads {VERSION}")
+    if not isinstance(payload.get("spec"), str) or not isinstance(payload.get("tensors"), dict):
+        raise ArtifactError(f"{path} is malformed (spec/tensors)")
+    try:
+        payload["spec"] = json.loads(payload["spec"])
+    except json.JSONDecodeError as e:
+        raise ArtifactError(f"{path} has a corrupt spec: {e}") from None
+    if not isinstance(payload["spec"], dict) or "module" not in payload["spec"]:
+        raise ArtifactError(f"{path} has a malformed spec")
+    return payload
+
+
+def read_artifact_info(path: str | os.PathLike) -> dict[str, Any]:
+    """The JSON part of an artifact (kind, module spec, metadata) without rebuilding anything."""
+    return _read_payload(path)["spec"]
+
+
+def load_module(
+    path: str | os.PathLike, kind: str | None = None, device: torch.device | str | None = None
+) -> nn.Module:
+    """Rebuild a module saved by :func:`save_module`; ``kind`` (if given) must match. Returned in eval mode."""
+    payload = _read_payload(path)
+    spec = payload["spec"]
+    if kind is not None and spec.get("kind") != kind:
+        raise ArtifactError(f"{path} holds a {spec.get('kind')!r}, expected a {kind!r}")
+    m = module_from_spec(spec["module"], payload["tensors"], device=device)
+    m.eval()
+    m.artifact_metadata = spec.get("metadata", {})  # type: ignore[assignment]
+    return m
+
+
+def save_controller(
+    controller: nn.Module,
+    path: str | os.PathLike,
+    metadata: Mapping[str, Any] | None = None,
+    example_input: torch.Tensor | None = None,
+) -> Path:
+    """Save a feedback law ``u = k(x)``: an allow-listed module mapping ``(B, n) -> (B, m)``."""
+    return save_module(controller, path, kind="controller", metadata=metadata, example_input=example_input)
+
+
+def load_controller(path: str | os.PathLike, device: torch.device | str | None = None) -> nn.Module:
+    """Load a controller saved by :func:`save_controller`: an ``nn.Module`` mapping ``(B, n) -> (B, m)``.
+
+    Raises:
+        ArtifactError: missing, corrupt, truncated or foreign file, a class off the allow-list,
+            or a pickle that would run code (refused by ``torch.load(weights_only=True)``).
+    """
+    return load_module(path, kind="controller", device=device)
+
+
+def save_value(
+    value: nn.Module,
+    path: str | os.PathLike,
+    metadata: Mapping[str, Any] | None = None,
+    example_input: torch.Tensor | None = None,
+) -> Path:
+    """Save a value function ``V(x)``: an allow-listed module mapping ``(B, n) -> (B,)``."""
+    return save_module(value, path, kind="value", metadata=metadata, example_input=example_input)
+
+
+def load_value(path: str | os.PathLike, device: torch.device | str | None = None) -> nn.Module:
+    """Load a value function saved by :func:`save_value`: ``(B, n) -> (B,)``."""
+    return load_module(path, kind="value", device=device)
