@@ -1,0 +1,532 @@
+"""Independent reference solver: the stationary HJB equation on a grid (Markov chain approximation).
+
+Every controller in the project is judged against the optimum computed here (see
+:mod:`sdeoc_torch.evaluation`). The solver shares no code with the data-driven methods: it evaluates the
+true model ``f, g, sigma * noise, q, r`` at grid nodes and solves
+
+    0 = min_u [ q(x) + r |u|^2 + (f(x) + g(x) u) . grad V + 1/2 tr(a(x) hess V) ] - lambda V,
+    a(x) = sigma^2 noise(x) noise(x)',   V(0) = 0,
+
+with ``lambda = discount`` (0 by default: undiscounted, infinite horizon).
+
+Discretisation (Kushner-Dupuis Markov chain approximation). On a uniform grid with spacing ``h_d``
+the generator ``L^u`` of a continuous-time Markov chain replaces the diffusion:
+
+* drift ``b = f + g u`` upwinded by sign: rate ``b_d^+ / h_d`` to the ``+d`` neighbour, ``b_d^- / h_d`` to the
+  ``-d`` neighbour;
+* diffusion by central second differences: rate ``a_dd / (2 h_d^2)`` to both ``d`` neighbours;
+* cross terms ``a_de`` (d != e) by Kushner's diagonally-dominant scheme: rate ``|a_de| / (2 h_d h_e)`` to the two
+  diagonal neighbours along ``sign(a_de)``, the same amount taken off the four axis rates. The scheme is monotone
+  only where ``a_dd / h_d^2 >= sum_e |a_de| / (h_d h_e)``; where that fails :class:`ValidationError` is raised
+  (refine/stretch the grid or use another solver). The SPEC problems have noise on one coordinate only, so ``a`` is
+  diagonal and the restriction never binds there.
+
+All rates are non-negative, so ``lambda I - L^u`` is an M-matrix and the scheme is monotone, stable and
+convergent (first order in ``h`` where the drift dominates, second order where diffusion dominates).
+
+Boundary: *reflecting*. A jump that would leave the box is suppressed (the neighbour index is clamped to the
+node itself). The continuous analogue is a state reflected at the box edge for free; this biases the value
+*downwards* near the edge wherever the optimally controlled (or the noise-driven) motion points outwards: the
+wall does for nothing what the control would have to pay for, and the upwinded outward gradient at the edge is
+zero, so the computed policy there is too weak (it may even be 0: "let the wall push back"). The error decays
+into the interior over a layer of a few ``|b| / |control authority|`` widths; hence ``margin``: solve on a box
+larger than the domain ``D`` of interest (default: half-widths enlarged by 50%) and trust only ``D``.
+
+Origin: the grid is built to contain ``x = 0`` as a node, which is made *absorbing* with ``V(0) = 0``
+(Dirichlet). Why: the problem is undiscounted with ``q(0) = 0``. For the systems this project targets
+``f(0) = 0`` and ``noise(0) = 0`` (multiplicative noise), so the origin is an exact fixed point of the optimally
+controlled diffusion and ``V(0) = 0`` holds exactly; the absorbing node makes the undiscounted linear systems
+non-singular under every policy that reaches the origin, with an ``O(h^2)`` error only near it (the cost near 0 is
+``O(|x|^2)``). A vanishing-discount normalisation would be needed instead when the noise does not vanish at the
+origin (then the undiscounted cost is infinite, the meaningful quantity is the ergodic cost); the solver then
+warns, and the result is the cost until the chain first hits the origin node, not an ergodic relative value.
+
+Solution method: Howard policy iteration. Policy evaluation is one sparse linear solve
+(:func:`scipy.sparse.linalg.spsolve`); improvement minimises, node by node and *exactly*, the discrete
+Hamiltonian ``r|u|^2 + sum_d [b_d^+ D_d^+ V - b_d^- D_d^- V]`` with the upwinded one-sided differences (piecewise
+quadratic in each input: its minimum is a stationary point of one sign pattern, a kink or a bound; all
+candidates are evaluated), optionally under box input bounds. For ``m > 1`` inputs a few exact coordinate sweeps
+are made (improvement is still monotone). The unconstrained stationary point of a piece is the familiar
+``u = -(1/2r) g' grad V`` with the upwinded gradient. Because ``u = 0`` need not stabilise (e.g. ``x' = 0.01 x^3``),
+policy iteration starts from a discounted problem and walks the discount down (``continuation``) to ``discount``;
+each stage starts from the previous stage's policy.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+import torch
+from torch import Tensor, nn
+
+from ._validation import as_box, as_states, check_int, check_positive
+from .errors import ConvergenceWarning, DivergenceError, ValidationError
+
+__all__ = ["HJBSolution", "GridInterpolant", "solve_hjb_grid"]
+
+
+class GridInterpolant(nn.Module):
+    """Multilinear interpolation of node values on a uniform tensor grid, as an ``nn.Module``.
+
+    ``forward(x)``: ``(B, n) -> (B, C)``. Points outside the grid box are clamped to it (constant extension of
+    the edge values). Buffers follow ``.to(device)``; the output takes the dtype and device of ``x``.
+
+    Args:
+        lo: ``(n,)`` coordinates of the first node per dimension.
+        h: ``(n,)`` grid spacing per dimension.
+        shape: nodes per dimension ``(n_1, ..., n_n)``.
+        values: ``(n_1 * ... * n_n, C)`` node values in C (row-major) order.
+    """
+
+    def __init__(self, lo: Tensor, h: Tensor, shape: Sequence[int], values: Tensor) -> None:
+        super().__init__()
+        self.shape = tuple(int(s) for s in shape)
+        self.n = len(self.shape)
+        if values.dim() != 2 or values.shape[0] != math.prod(self.shape):
+            raise ValidationError(f"values must have shape ({math.prod(self.shape)}, C), got {tuple(values.shape)}")
+        strides = [1] * self.n
+        for d in range(self.n - 2, -1, -1):
+            strides[d] = strides[d + 1] * self.shape[d + 1]
+        self.register_buffer("lo", torch.as_tensor(lo, dtype=torch.float64).reshape(self.n).clone())
+        self.register_buffer("h", torch.as_tensor(h, dtype=torch.float64).reshape(self.n).clone())
+        self.register_buffer("values", values.detach().to(torch.float64).clone())
+        self.register_buffer("strides", torch.tensor(strides, dtype=torch.long))
+        self.register_buffer("sizes", torch.tensor(self.shape, dtype=torch.long))
+
+    def forward(self, x: Tensor) -> Tensor:
+        """Interpolate at ``x``: ``(B, n) -> (B, C)``."""
+        x = as_states(x, self.n, "x", allow_empty=True)
+        dev = x.device
+        lo, h, vals = self.lo.to(dev), self.h.to(dev), self.values.to(dev)
+        strides, sizes = self.strides.to(dev), self.sizes.to(dev)
+        s = (x.to(torch.float64) - lo) / h
+        s = torch.minimum(torch.clamp(s, min=0.0), (sizes - 1).to(torch.float64))
+        i0 = torch.minimum(torch.floor(s).long(), torch.clamp(sizes - 2, min=0))
+        w = s - i0.to(torch.float64)  # (B, n) in [0, 1]
+        out = torch.zeros(x.shape[0], vals.shape[1], dtype=torch.float64, device=dev)
+        for corner in itertools.product((0, 1), repeat=self.n):
+            c = torch.tensor(corner, dtype=torch.long, device=dev)
+            idx = torch.minimum(i0 + c, sizes - 1)
+            weight = torch.prod(torch.where(c.bool(), w, 1.0 - w), dim=1)
+            out = out + weight[:, None] * vals[(idx * strides).sum(dim=1)]
+        return out.to(x.dtype)
+
+
+@dataclass
+class HJBSolution:
+    """Result of :func:`solve_hjb_grid`.
+
+    Attributes:
+        grid: tuple of ``n`` float64 tensors, the node coordinates per dimension ``(n_d,)``; ``0`` is a node.
+        V: ``(n_1, ..., n_n)`` value at the nodes.
+        U: ``(n_1, ..., n_n, m)`` policy at the nodes (``U = 0`` at the origin).
+        box: ``(n, 2)`` the grid box actually used (the domain widened by ``margin``, aligned to the origin).
+        iterations: total policy-iteration steps over all continuation stages.
+        policy_change: ``max |u_new - u_old|`` at the last step.
+        residual: max over nodes of ``|HJB residual|`` of the discrete equation at the final (V, U).
+        converged: whether the last stage met its tolerance.
+        stages: ``(discount, iterations)`` per continuation stage.
+        discount: the final discount (0 = undiscounted).
+        runtime_s: wall time of the solve.
+        system_name: ``system.name`` when present.
+    """
+
+    grid: tuple[Tensor, ...]
+    V: Tensor
+    U: Tensor
+    box: Tensor
+    iterations: int
+    policy_change: float
+    residual: float
+    converged: bool
+    stages: list[tuple[float, int]]
+    discount: float
+    runtime_s: float
+    system_name: str = ""
+    _value_interp: GridInterpolant | None = field(default=None, repr=False)
+    _policy_interp: GridInterpolant | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        lo = torch.stack([g[0] for g in self.grid])
+        h = torch.stack([g[1] - g[0] for g in self.grid])
+        shape = tuple(int(g.numel()) for g in self.grid)
+        self._value_interp = GridInterpolant(lo, h, shape, self.V.reshape(-1, 1))
+        self._policy_interp = GridInterpolant(lo, h, shape, self.U.reshape(-1, self.U.shape[-1]))
+
+    @property
+    def n(self) -> int:
+        return len(self.grid)
+
+    @property
+    def m(self) -> int:
+        return int(self.U.shape[-1])
+
+    def value(self, x: Tensor) -> Tensor:
+        """Interpolated value ``V(x)``: ``(B, n) -> (B,)`` (clamped to the grid box outside it)."""
+        assert self._value_interp is not None
+        return self._value_interp(x)[:, 0]
+
+    def policy(self, x: Tensor) -> Tensor:
+        """Interpolated optimal policy ``u(x)``: ``(B, n) -> (B, m)`` (clamped to the grid box outside it)."""
+        assert self._policy_interp is not None
+        return self._policy_interp(x)
+
+    def controller(self) -> GridInterpolant:
+        """The policy as an ``nn.Module`` ``(B, n) -> (B, m)``, usable wherever a controller is expected."""
+        assert self._policy_interp is not None
+        return self._policy_interp
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-friendly description of the solve (no arrays)."""
+        return {
+            "system": self.system_name,
+            "shape": [int(g.numel()) for g in self.grid],
+            "spacing": [float(g[1] - g[0]) for g in self.grid],
+            "box": self.box.tolist(),
+            "iterations": self.iterations,
+            "policy_change": self.policy_change,
+            "residual": self.residual,
+            "converged": self.converged,
+            "stages": [list(s) for s in self.stages],
+            "discount": self.discount,
+            "runtime_s": self.runtime_s,
+        }
+
+
+def _check_system(system: Any) -> tuple[int, int, float]:
+    for attr in ("n", "m", "r", "sigma", "box", "f", "g", "noise", "q"):
+        if not hasattr(system, attr):
+            raise ValidationError(f"system must provide '{attr}' (ControlAffineSDE contract); {type(system).__name__}")
+    n = check_int(system.n, "system.n")
+    m = check_int(system.m, "system.m")
+    r = check_positive(system.r, "system.r")
+    check_positive(system.sigma, "system.sigma", allow_zero=True)
+    return n, m, r
+
+
+def _build_grid(box: Tensor, num: Sequence[int]) -> list[np.ndarray]:
+    """Uniform nodes ``k h_d`` (integers k) inside ``box``, so that the origin is always a node."""
+    axes = []
+    for d in range(box.shape[0]):
+        lo, hi = float(box[d, 0]), float(box[d, 1])
+        h = (hi - lo) / (num[d] - 1)
+        k_lo = math.ceil(lo / h - 1e-9)
+        k_hi = math.floor(hi / h + 1e-9)
+        axes.append(h * np.arange(k_lo, k_hi + 1, dtype=np.float64))
+    return axes
+
+
+def _bounds(u_bounds: Any, m: int) -> tuple[np.ndarray, np.ndarray]:
+    if u_bounds is None:
+        return np.full(m, -np.inf), np.full(m, np.inf)
+    try:
+        lo_t, hi_t = u_bounds
+        lo = np.broadcast_to(np.asarray(lo_t, dtype=np.float64), (m,)).copy()
+        hi = np.broadcast_to(np.asarray(hi_t, dtype=np.float64), (m,)).copy()
+    except (TypeError, ValueError) as e:
+        raise ValidationError(f"u_bounds must be (low, high), scalars or (m,) = ({m},) arrays: {e}") from None
+    if np.isnan(lo).any() or np.isnan(hi).any() or not (lo < hi).all():
+        raise ValidationError(f"u_bounds must have low < high (no NaN) per input, got {lo.tolist()}, {hi.tolist()}")
+    if (lo > 0).any() or (hi < 0).any():
+        raise ValidationError("u_bounds must contain u = 0 (the origin is an equilibrium only with u = 0)")
+    return lo, hi
+
+
+def solve_hjb_grid(
+    system: Any,
+    num: int | Sequence[int] = 201,
+    box: Tensor | Sequence | None = None,
+    margin: float = 0.5,
+    u_bounds: tuple[Any, Any] | None = None,
+    discount: float = 0.0,
+    continuation: Sequence[float] = (1.0, 0.1, 0.01, 0.001),
+    max_iter: int = 200,
+    tol: float = 1e-9,
+    initial_policy: Callable[[Tensor], Tensor] | None = None,
+    max_nodes: int = 2_000_000,
+) -> HJBSolution:
+    """Solve the stationary HJB equation of ``system`` by policy iteration on a monotone upwind grid.
+
+    See the module docstring for the scheme, the reflecting boundary (and its downward bias of V near the box
+    edge) and the absorbing origin.
+
+    Args:
+        system: a control-affine SDE (``n, m, f, g, noise, sigma, q, r, box``); ``f, g, noise, q`` are called on
+            ``(N, n)`` float64 node batches.
+        num: nodes per dimension spanning the grid box (int or one per dimension, >= 5). The nodes are the
+            multiples ``k h_d`` of ``h_d = width_d / (num_d - 1)`` inside the box, so the origin is a node;
+            for a symmetric box and odd ``num`` exactly ``num`` nodes span it.
+        box: ``(n, 2)`` domain; default ``system.box``.
+        margin: each half-width of the box is enlarged by this fraction on both sides (0 = the box itself).
+        u_bounds: optional ``(low, high)`` input bounds (scalars or ``(m,)``); must contain 0.
+        discount: final discount rate ``lambda >= 0``.
+        continuation: discounts walked down (stages kept only while larger than ``discount``) before the final
+            stage, to start policy iteration from u = 0 even when u = 0 does not stabilise.
+        max_iter: policy-iteration steps per stage.
+        tol: the final stage stops when ``max |u_new - u_old| <= tol * (1 + max |u|)`` (intermediate stages use
+            ``max(tol, 1e-4)``).
+        initial_policy: optional ``(N, n) -> (N, m)`` starting policy (default u = 0).
+        max_nodes: refuse grids with more nodes than this (memory guard).
+
+    Returns:
+        :class:`HJBSolution` with ``value(x)`` ``(B, n) -> (B,)``, ``policy(x)`` ``(B, n) -> (B, m)``, the grid
+        arrays, ``V``, ``U`` and diagnostics.
+
+    Raises:
+        ValidationError: bad arguments, origin outside the box, or cross-diffusion too strong for the monotone
+            scheme on this grid.
+        DivergenceError: the final (undiscounted) policy evaluation is singular or not finite, i.e. the policy
+            found does not drive the chain to the origin from every node.
+    """
+    t_start = time.perf_counter()
+    n, m, r = _check_system(system)
+    nums = [num] * n if isinstance(num, (int, float)) and not isinstance(num, bool) else list(num)
+    if len(nums) != n:
+        raise ValidationError(f"num must be an int or have n = {n} entries, got {num!r}")
+    nums = [check_int(k, "num", minimum=5) for k in nums]
+    margin = check_positive(margin, "margin", allow_zero=True)
+    lam_final = check_positive(discount, "discount", allow_zero=True)
+    max_iter = check_int(max_iter, "max_iter")
+    tol = check_positive(tol, "tol")
+    b = as_box(system.box if box is None else box, n, "box").clone()
+    half = 0.5 * (b[:, 1] - b[:, 0])
+    b[:, 0] -= margin * half
+    b[:, 1] += margin * half
+    if not bool(((b[:, 0] < 0) & (b[:, 1] > 0)).all()):
+        raise ValidationError(f"box must contain the origin strictly inside (it is the target), got {b.tolist()}")
+    stages = sorted({check_positive(c, "continuation") for c in continuation if float(c) > lam_final}, reverse=True)
+    stages.append(lam_final)
+    ulo, uhi = _bounds(u_bounds, m)
+
+    axes = _build_grid(b, nums)
+    shape = tuple(len(a) for a in axes)
+    N = math.prod(shape)
+    if N > check_int(max_nodes, "max_nodes"):
+        raise ValidationError(f"num gives {N} nodes > max_nodes = {max_nodes}")
+    hs = np.array([a[1] - a[0] for a in axes])
+    mesh = np.meshgrid(*axes, indexing="ij")
+    X = np.stack([mm.reshape(-1) for mm in mesh], axis=1)  # (N, n)
+    origin = int(np.ravel_multi_index(tuple(int(np.argmin(np.abs(a))) for a in axes), shape))
+
+    # --- model at the nodes (float64, the system's own torch code) ---
+    with torch.no_grad():
+        Xt = torch.as_tensor(X, dtype=torch.float64)
+        F = system.f(Xt).detach().cpu().numpy().reshape(N, n)
+        G = system.g(Xt).detach().cpu().numpy().reshape(N, n, m)
+        S = (float(system.sigma) * system.noise(Xt)).detach().cpu().numpy().reshape(N, n, -1)
+        Qc = system.q(Xt).detach().cpu().numpy().reshape(N)
+    for name, arr in (("f", F), ("g", G), ("noise", S), ("q", Qc)):
+        if not np.isfinite(arr).all():
+            raise ValidationError(f"system.{name} is not finite on the grid box {b.tolist()}")
+    a = np.einsum("nip,njp->nij", S, S)
+    if np.abs(F[origin]).max() > 1e-12 or np.abs(a[origin]).max() > 1e-12:
+        warnings.warn(
+            "f(0) != 0 or noise(0) != 0: the origin is not a fixed point; the absorbing origin node gives the cost "
+            "until the chain first reaches it, not an ergodic relative value",
+            ConvergenceWarning,
+            stacklevel=2,
+        )
+
+    # --- neighbour structure with reflecting (clamped) indices ---
+    idx = np.stack(np.unravel_index(np.arange(N), shape), axis=1)  # (N, n)
+
+    def flat(offset: Sequence[int]) -> np.ndarray:
+        j = idx + np.asarray(offset)[None, :]
+        j = np.clip(j, 0, np.asarray(shape) - 1)
+        return np.ravel_multi_index(tuple(j.T), shape)
+
+    plus, minus = [], []
+    for d in range(n):
+        e = [0] * n
+        e[d] = 1
+        plus.append(flat(e))
+        e[d] = -1
+        minus.append(flat(e))
+    # policy-independent diffusion rates: list of (target index array, rate array)
+    diff_targets: list[np.ndarray] = []
+    diff_rates: list[np.ndarray] = []
+    axis_rate = [a[:, d, d] / (2 * hs[d] ** 2) for d in range(n)]
+    axis_rate = [ar.copy() for ar in axis_rate]
+    axis_rate_m = [ar.copy() for ar in axis_rate]
+    for d, e in itertools.combinations(range(n), 2):
+        ade = a[:, d, e]
+        if not np.any(ade != 0):
+            continue
+        c = np.abs(ade) / (2 * hs[d] * hs[e])
+        pos, neg = np.where(ade > 0, c, 0.0), np.where(ade < 0, c, 0.0)
+        for sd, se, rate in ((1, 1, pos), (-1, -1, pos), (1, -1, neg), (-1, 1, neg)):
+            off = [0] * n
+            off[d], off[e] = sd, se
+            diff_targets.append(flat(off))
+            diff_rates.append(rate)
+        for k in (d, e):
+            axis_rate[k] = axis_rate[k] - c
+            axis_rate_m[k] = axis_rate_m[k] - c
+    for d in range(n):
+        worst = min(float(axis_rate[d].min()), float(axis_rate_m[d].min()))
+        scale = float(np.abs(a[:, d, d]).max()) / (2 * hs[d] ** 2) + 1e-300
+        if worst < -1e-12 * scale:
+            raise ValidationError(
+                f"system: the diffusion's cross terms are too strong for the monotone scheme on this grid "
+                f"(a_dd/h_d^2 < sum |a_de|/(h_d h_e) in dimension {d}, worst axis rate {worst:.3g}); "
+                "rescale the grid spacings (num) or use a solver for non-diagonally-dominant diffusions"
+            )
+        diff_targets += [plus[d], minus[d]]
+        diff_rates += [np.maximum(axis_rate[d], 0.0), np.maximum(axis_rate_m[d], 0.0)]
+
+    rows_all = np.arange(N)
+    not_origin = rows_all != origin
+
+    def rates_for(U: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        B = F + np.einsum("nij,nj->ni", G, U)
+        targets = list(diff_targets)
+        rates = list(diff_rates)
+        for d in range(n):
+            targets += [plus[d], minus[d]]
+            rates += [np.maximum(B[:, d], 0.0) / hs[d], np.maximum(-B[:, d], 0.0) / hs[d]]
+        return targets, rates
+
+    def evaluate(U: np.ndarray, lam: float) -> np.ndarray:
+        targets, rates = rates_for(U)
+        T = np.concatenate(targets)
+        R = np.concatenate(rates)
+        rows = np.tile(rows_all, len(targets))
+        keep = (T != rows) & (R > 0) & np.tile(not_origin, len(targets))  # self-jumps cancel; origin absorbing
+        diag = lam + np.bincount(rows[keep], weights=R[keep], minlength=N)
+        diag[origin] = 1.0
+        ij = (np.concatenate([rows[keep], rows_all]), np.concatenate([T[keep], rows_all]))
+        M = sp.csr_matrix((np.concatenate([-R[keep], diag]), ij), shape=(N, N))
+        rhs = Qc + r * np.sum(U**2, axis=1)
+        rhs[origin] = 0.0
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", spla.MatrixRankWarning)
+            try:
+                V = spla.spsolve(M.tocsc(), rhs)
+            except (spla.MatrixRankWarning, RuntimeError) as err:
+                raise DivergenceError(
+                    f"policy evaluation is singular at discount {lam:g}: the policy does not reach the origin from "
+                    f"every node ({err}); raise the final discount or refine the continuation"
+                ) from None
+        V = np.asarray(V, dtype=np.float64)
+        if not np.isfinite(V).all() or V.min() < -1e-8 * max(1.0, float(np.abs(V).max())):
+            raise DivergenceError(
+                f"policy evaluation at discount {lam:g} gave a non-finite or negative value (min {np.nanmin(V):.3g}): "
+                "the policy does not reach the origin from every node"
+            )
+        return V
+
+    def hamiltonian(V: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """Drift part of L^u V plus r|u|^2 at the nodes, ``(N,)``."""
+        B = F + np.einsum("nij,nj->ni", G, U)
+        out = r * np.sum(U**2, axis=1)
+        for d in range(n):
+            dp = (V[plus[d]] - V) / hs[d]
+            dm = (V - V[minus[d]]) / hs[d]
+            out = out + np.maximum(B[:, d], 0.0) * dp - np.maximum(-B[:, d], 0.0) * dm
+        return out
+
+    def improve(V: np.ndarray, U: np.ndarray) -> np.ndarray:
+        U = U.copy()
+        Dp = np.stack([(V[plus[d]] - V) / hs[d] for d in range(n)], axis=1)  # (N, n)
+        Dm = np.stack([(V - V[minus[d]]) / hs[d] for d in range(n)], axis=1)
+        sweeps = 1 if m == 1 else 4
+        for _ in range(sweeps):
+            for j in range(m):
+                Gj = G[:, :, j]  # (N, n)
+                c = F + np.einsum("nij,nj->ni", G, U) - Gj * U[:, j : j + 1]  # drift without input j
+
+                def phi(t: np.ndarray, Gj: np.ndarray = Gj, c: np.ndarray = c, j: int = j) -> np.ndarray:
+                    bb = c + Gj * t[:, None]
+                    return (
+                        r * (t**2 + np.sum(U**2, axis=1) - U[:, j] ** 2)
+                        + np.sum(np.maximum(bb, 0.0) * Dp - np.maximum(-bb, 0.0) * Dm, axis=1)
+                    )
+
+                cands = []
+                for signs in itertools.product((True, False), repeat=n):
+                    Dsel = np.where(np.asarray(signs)[None, :], Dp, Dm)
+                    cands.append(-np.sum(Gj * Dsel, axis=1) / (2 * r))
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    for d in range(n):
+                        kink = np.where(Gj[:, d] != 0, -c[:, d] / Gj[:, d], 0.0)
+                        cands.append(kink)
+                if np.isfinite(ulo[j]):
+                    cands.append(np.full(N, ulo[j]))
+                if np.isfinite(uhi[j]):
+                    cands.append(np.full(N, uhi[j]))
+                cand = np.clip(np.stack(cands, axis=1), ulo[j], uhi[j])  # (N, C)
+                vals = np.stack([phi(cand[:, k]) for k in range(cand.shape[1])], axis=1)
+                U[:, j] = cand[np.arange(N), np.argmin(vals, axis=1)]
+        U[origin] = 0.0
+        return U
+
+    if initial_policy is None:
+        U = np.zeros((N, m))
+    else:
+        with torch.no_grad():
+            U = np.asarray(initial_policy(Xt).detach().cpu().numpy(), dtype=np.float64).reshape(N, m)
+        if not np.isfinite(U).all():
+            raise ValidationError("initial_policy returned NaN or inf on the grid")
+        U = np.clip(U, ulo, uhi)
+        U[origin] = 0.0
+
+    total_iter = 0
+    stage_log: list[tuple[float, int]] = []
+    change = float("inf")
+    converged = False
+    V = np.zeros(N)
+    for k, lam in enumerate(stages):
+        converged = False
+        # intermediate stages only have to hand a good policy to the next one: a loose tolerance suffices
+        stage_tol = tol if k == len(stages) - 1 else max(tol, 1e-4)
+        it = 0
+        while it < max_iter:
+            it += 1
+            V = evaluate(U, lam)
+            U_new = improve(V, U)
+            change = float(np.abs(U_new - U).max())
+            U = U_new
+            total_iter += 1
+            if change <= stage_tol * (1.0 + float(np.abs(U).max())):
+                converged = True
+                break
+        stage_log.append((float(lam), it))
+    if not converged:
+        warnings.warn(
+            f"policy iteration stopped after {max_iter} steps at discount {lam_final:g} with policy change "
+            f"{change:.3g}",
+            ConvergenceWarning,
+            stacklevel=2,
+        )
+    # Final evaluation so that V belongs to the returned U; residual of the discrete HJB at (V, U).
+    V = evaluate(U, lam_final)
+    diffusion_part = np.zeros(N)
+    for tgt, rate in zip(diff_targets, diff_rates, strict=True):
+        diffusion_part += rate * (V[tgt] - V)
+    res = Qc + hamiltonian(V, improve(V, U)) + diffusion_part - lam_final * V
+    residual = float(np.abs(res[not_origin]).max())
+
+    grid = tuple(torch.as_tensor(ax) for ax in axes)
+    return HJBSolution(
+        grid=grid,
+        V=torch.as_tensor(V.reshape(shape)),
+        U=torch.as_tensor(U.reshape(*shape, m)),
+        box=torch.tensor([[ax[0], ax[-1]] for ax in axes], dtype=torch.float64),
+        iterations=total_iter,
+        policy_change=change,
+        residual=residual,
+        converged=converged,
+        stages=stage_log,
+        discount=lam_final,
+        runtime_s=time.perf_counter() - t_start,
+        system_name=str(getattr(system, "name", type(system).__name__)),
+    )
