@@ -71,7 +71,7 @@ from torch import Tensor, nn
 from ._validation import as_box, as_states, check_int, check_positive
 from .errors import ConvergenceWarning, DivergenceError, ValidationError
 
-__all__ = ["HJBSolution", "GridInterpolant", "solve_hjb_grid"]
+__all__ = ["HJBSolution", "GridInterpolant", "solve_hjb_grid", "grid_generator"]
 
 
 class GridInterpolant(nn.Module):
@@ -241,6 +241,227 @@ def _bounds(u_bounds: Any, m: int) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+class _Chain:
+    """The Markov chain approximation on a grid: model at the nodes, reflecting neighbour indices, rates."""
+
+    def __init__(self, system: Any, nums: Sequence[int], box: Tensor, max_nodes: int) -> None:
+        n, m, r = _check_system(system)
+        self.n, self.m, self.r = n, m, r
+        axes = _build_grid(box, nums)
+        self.axes = axes
+        self.shape = tuple(len(a) for a in axes)
+        N = math.prod(self.shape)
+        if N > max_nodes:
+            raise ValidationError(f"num gives {N} nodes > max_nodes = {max_nodes}")
+        self.N = N
+        self.hs = hs = np.array([a[1] - a[0] for a in axes])
+        mesh = np.meshgrid(*axes, indexing="ij")
+        self.X = np.stack([mm.reshape(-1) for mm in mesh], axis=1)  # (N, n)
+        self.Xt = torch.as_tensor(self.X, dtype=torch.float64)
+        self.origin = int(np.ravel_multi_index(tuple(int(np.argmin(np.abs(a))) for a in axes), self.shape))
+        # model at the nodes (float64, the system's own torch code)
+        with torch.no_grad():
+            self.F = system.f(self.Xt).detach().cpu().numpy().reshape(N, n)
+            self.G = system.g(self.Xt).detach().cpu().numpy().reshape(N, n, m)
+            S = (float(system.sigma) * system.noise(self.Xt)).detach().cpu().numpy().reshape(N, n, -1)
+            self.Qc = system.q(self.Xt).detach().cpu().numpy().reshape(N)
+        for name, arr in (("f", self.F), ("g", self.G), ("noise", S), ("q", self.Qc)):
+            if not np.isfinite(arr).all():
+                raise ValidationError(f"system.{name} is not finite on the grid box {box.tolist()}")
+        self.a = a = np.einsum("nip,njp->nij", S, S)
+
+        # neighbour indices; reflecting boundary = clamp the index (a jump out of the box stays put)
+        idx = np.stack(np.unravel_index(np.arange(N), self.shape), axis=1)  # (N, n)
+        hi_idx = np.asarray(self.shape) - 1
+
+        def flat(offset: Sequence[int]) -> np.ndarray:
+            j = np.clip(idx + np.asarray(offset)[None, :], 0, hi_idx)
+            return np.ravel_multi_index(tuple(j.T), self.shape)
+
+        self.plus, self.minus = [], []
+        for d in range(n):
+            e = [0] * n
+            e[d] = 1
+            self.plus.append(flat(e))
+            e[d] = -1
+            self.minus.append(flat(e))
+        # policy-independent diffusion rates: (target index array, rate array) pairs
+        self.diff_targets: list[np.ndarray] = []
+        self.diff_rates: list[np.ndarray] = []
+        axis_rate = [a[:, d, d] / (2 * hs[d] ** 2) for d in range(n)]
+        for d, e in itertools.combinations(range(n), 2):
+            ade = a[:, d, e]
+            if not np.any(ade != 0):
+                continue
+            c = np.abs(ade) / (2 * hs[d] * hs[e])
+            pos, neg = np.where(ade > 0, c, 0.0), np.where(ade < 0, c, 0.0)
+            for sd, se, rate in ((1, 1, pos), (-1, -1, pos), (1, -1, neg), (-1, 1, neg)):
+                off = [0] * n
+                off[d], off[e] = sd, se
+                self.diff_targets.append(flat(off))
+                self.diff_rates.append(rate)
+            axis_rate[d] = axis_rate[d] - c
+            axis_rate[e] = axis_rate[e] - c
+        for d in range(n):
+            worst = float(axis_rate[d].min())
+            scale = float(np.abs(a[:, d, d]).max()) / (2 * hs[d] ** 2) + 1e-300
+            if worst < -1e-12 * scale:
+                raise ValidationError(
+                    f"system: the diffusion's cross terms are too strong for the monotone scheme on this grid "
+                    f"(a_dd/h_d^2 < sum |a_de|/(h_d h_e) in dimension {d}, worst axis rate {worst:.3g}); "
+                    "change the grid spacings (num) or use a solver for non-diagonally-dominant diffusions"
+                )
+            self.diff_targets += [self.plus[d], self.minus[d]]
+            self.diff_rates += [np.maximum(axis_rate[d], 0.0), np.maximum(axis_rate[d], 0.0)]
+        self.rows_all = np.arange(N)
+        self.not_origin = self.rows_all != self.origin
+
+    def drift(self, U: np.ndarray) -> np.ndarray:
+        return self.F + np.einsum("nij,nj->ni", self.G, U)
+
+    def rates_for(self, U: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        B = self.drift(U)
+        targets, rates = list(self.diff_targets), list(self.diff_rates)
+        for d in range(self.n):
+            targets += [self.plus[d], self.minus[d]]
+            rates += [np.maximum(B[:, d], 0.0) / self.hs[d], np.maximum(-B[:, d], 0.0) / self.hs[d]]
+        return targets, rates
+
+    def generator(self, U: np.ndarray, absorbing: bool) -> tuple[sp.csr_matrix, np.ndarray]:
+        """``(L, exit rates)``: off-diagonal part of the generator as a sparse matrix, and the total rates."""
+        targets, rates = self.rates_for(U)
+        T = np.concatenate(targets)
+        R = np.concatenate(rates)
+        rows = np.tile(self.rows_all, len(targets))
+        keep = (T != rows) & (R > 0)  # self-jumps (clamped at the edge) cancel
+        if absorbing:
+            keep &= np.tile(self.not_origin, len(targets))
+        off = sp.csr_matrix((R[keep], (rows[keep], T[keep])), shape=(self.N, self.N))
+        out = np.bincount(rows[keep], weights=R[keep], minlength=self.N)
+        return off, out
+
+    def evaluate(self, U: np.ndarray, lam: float) -> np.ndarray:
+        """Solve ``(lam I - L^u) V = q + r|u|^2`` with ``V(0) = 0`` (absorbing origin row)."""
+        off, out = self.generator(U, absorbing=True)
+        diag = lam + out
+        diag[self.origin] = 1.0
+        M = (sp.diags(diag) - off).tocsc()
+        rhs = self.Qc + self.r * np.sum(U**2, axis=1)
+        rhs[self.origin] = 0.0
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", spla.MatrixRankWarning)
+            try:
+                V = spla.spsolve(M, rhs)
+            except (spla.MatrixRankWarning, RuntimeError) as err:
+                raise DivergenceError(
+                    f"policy evaluation is singular at discount {lam:g}: the policy does not reach the origin from "
+                    f"every node ({err}); raise the final discount or refine the continuation"
+                ) from None
+        V = np.asarray(V, dtype=np.float64)
+        if not np.isfinite(V).all() or V.min() < -1e-8 * max(1.0, float(np.abs(V).max())):
+            raise DivergenceError(
+                f"policy evaluation at discount {lam:g} gave a non-finite or negative value (min {np.nanmin(V):.3g}): "
+                "the policy does not reach the origin from every node"
+            )
+        return V
+
+    def one_sided(self, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Upwind differences ``(D+ V, D- V)``, each ``(N, n)`` (0 across the reflecting edge)."""
+        Dp = np.stack([(V[self.plus[d]] - V) / self.hs[d] for d in range(self.n)], axis=1)
+        Dm = np.stack([(V - V[self.minus[d]]) / self.hs[d] for d in range(self.n)], axis=1)
+        return Dp, Dm
+
+    def hamiltonian(self, V: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """``q + r|u|^2 + L^u V`` at the nodes, ``(N,)`` (the discrete HJB residual for lam = 0)."""
+        Dp, Dm = self.one_sided(V)
+        B = self.drift(U)
+        out = self.Qc + self.r * np.sum(U**2, axis=1)
+        out = out + np.sum(np.maximum(B, 0.0) * Dp - np.maximum(-B, 0.0) * Dm, axis=1)
+        for tgt, rate in zip(self.diff_targets, self.diff_rates, strict=True):
+            out = out + rate * (V[tgt] - V)
+        return out
+
+    def improve(self, V: np.ndarray, U: np.ndarray, ulo: np.ndarray, uhi: np.ndarray) -> np.ndarray:
+        """Exact pointwise minimiser of the discrete Hamiltonian (coordinate sweeps for m > 1), ``(N, m)``."""
+        n, N, r, G = self.n, self.N, self.r, self.G
+        U = U.copy()
+        Dp, Dm = self.one_sided(V)
+        for _ in range(1 if self.m == 1 else 4):
+            for j in range(self.m):
+                Gj = G[:, :, j]  # (N, n)
+                c = self.drift(U) - Gj * U[:, j : j + 1]  # drift without input j
+
+                def phi(t: np.ndarray, Gj: np.ndarray = Gj, c: np.ndarray = c) -> np.ndarray:
+                    bb = c + Gj * t[:, None]
+                    return r * t**2 + np.sum(np.maximum(bb, 0.0) * Dp - np.maximum(-bb, 0.0) * Dm, axis=1)
+
+                # piecewise quadratic in t: the minimum is a piece's stationary point, a kink or a bound
+                cands = []
+                for signs in itertools.product((True, False), repeat=n):
+                    Dsel = np.where(np.asarray(signs)[None, :], Dp, Dm)
+                    cands.append(-np.sum(Gj * Dsel, axis=1) / (2 * r))
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    for d in range(n):
+                        cands.append(np.where(Gj[:, d] != 0, -c[:, d] / Gj[:, d], 0.0))
+                for bound in (ulo[j], uhi[j]):
+                    if np.isfinite(bound):
+                        cands.append(np.full(N, bound))
+                cand = np.clip(np.stack(cands, axis=1), ulo[j], uhi[j])  # (N, C)
+                vals = np.stack([phi(cand[:, k]) for k in range(cand.shape[1])], axis=1)
+                U[:, j] = cand[np.arange(N), np.argmin(vals, axis=1)]
+        U[self.origin] = 0.0
+        return U
+
+
+def _grid_box(system: Any, box: Any, margin: float) -> Tensor:
+    n = check_int(system.n, "system.n")
+    margin = check_positive(margin, "margin", allow_zero=True)
+    b = as_box(system.box if box is None else box, n, "box").clone()
+    half = 0.5 * (b[:, 1] - b[:, 0])
+    b[:, 0] -= margin * half
+    b[:, 1] += margin * half
+    if not bool(((b[:, 0] < 0) & (b[:, 1] > 0)).all()):
+        raise ValidationError(f"box must contain the origin strictly inside (it is the target), got {b.tolist()}")
+    return b
+
+
+def _nums(num: Any, n: int) -> list[int]:
+    nums = [num] * n if isinstance(num, (int, float)) and not isinstance(num, bool) else list(num)
+    if len(nums) != n:
+        raise ValidationError(f"num must be an int or have n = {n} entries, got {num!r}")
+    return [check_int(k, "num", minimum=5) for k in nums]
+
+
+def grid_generator(
+    system: Any,
+    num: int | Sequence[int] = 201,
+    box: Tensor | Sequence | None = None,
+    margin: float = 0.0,
+    policy: Callable[[Tensor], Tensor] | None = None,
+    max_nodes: int = 2_000_000,
+) -> tuple[Tensor, sp.csr_matrix]:
+    """The Markov-chain generator used by :func:`solve_hjb_grid`, for a fixed policy (no absorbing origin).
+
+    ``(L V)_i ~ b(x_i) . grad V + 1/2 tr(a(x_i) hess V)`` with ``b = f + g u``; rows sum to 0 (reflecting box).
+    For a quadratic ``V`` at nodes not on the box edge the diffusion part is exact and the upwind drift part errs
+    by exactly ``sum_d |b_d| h_d V_dd / 2`` (numerical diffusion), which makes a sharp test of the assembly.
+
+    Args: as :func:`solve_hjb_grid`; ``policy`` ``(N, n) -> (N, m)`` (default u = 0).
+    Returns: ``(X (N, n) float64 nodes in row-major order, L (N, N) scipy.sparse.csr_matrix)``.
+    """
+    b = _grid_box(system, box, margin)
+    chain = _Chain(system, _nums(num, int(system.n)), b, check_int(max_nodes, "max_nodes"))
+    if policy is None:
+        U = np.zeros((chain.N, chain.m))
+    else:
+        with torch.no_grad():
+            U = np.asarray(policy(chain.Xt).detach().cpu().numpy(), dtype=np.float64).reshape(chain.N, chain.m)
+        if not np.isfinite(U).all():
+            raise ValidationError("policy returned NaN or inf on the grid")
+    off, out = chain.generator(U, absorbing=False)
+    return chain.Xt.clone(), (off - sp.diags(out)).tocsr()
+
+
 def solve_hjb_grid(
     system: Any,
     num: int | Sequence[int] = 201,
@@ -289,46 +510,17 @@ def solve_hjb_grid(
     """
     t_start = time.perf_counter()
     n, m, r = _check_system(system)
-    nums = [num] * n if isinstance(num, (int, float)) and not isinstance(num, bool) else list(num)
-    if len(nums) != n:
-        raise ValidationError(f"num must be an int or have n = {n} entries, got {num!r}")
-    nums = [check_int(k, "num", minimum=5) for k in nums]
-    margin = check_positive(margin, "margin", allow_zero=True)
+    nums = _nums(num, n)
     lam_final = check_positive(discount, "discount", allow_zero=True)
     max_iter = check_int(max_iter, "max_iter")
     tol = check_positive(tol, "tol")
-    b = as_box(system.box if box is None else box, n, "box").clone()
-    half = 0.5 * (b[:, 1] - b[:, 0])
-    b[:, 0] -= margin * half
-    b[:, 1] += margin * half
-    if not bool(((b[:, 0] < 0) & (b[:, 1] > 0)).all()):
-        raise ValidationError(f"box must contain the origin strictly inside (it is the target), got {b.tolist()}")
+    b = _grid_box(system, box, margin)
     stages = sorted({check_positive(c, "continuation") for c in continuation if float(c) > lam_final}, reverse=True)
     stages.append(lam_final)
     ulo, uhi = _bounds(u_bounds, m)
-
-    axes = _build_grid(b, nums)
-    shape = tuple(len(a) for a in axes)
-    N = math.prod(shape)
-    if N > check_int(max_nodes, "max_nodes"):
-        raise ValidationError(f"num gives {N} nodes > max_nodes = {max_nodes}")
-    hs = np.array([a[1] - a[0] for a in axes])
-    mesh = np.meshgrid(*axes, indexing="ij")
-    X = np.stack([mm.reshape(-1) for mm in mesh], axis=1)  # (N, n)
-    origin = int(np.ravel_multi_index(tuple(int(np.argmin(np.abs(a))) for a in axes), shape))
-
-    # --- model at the nodes (float64, the system's own torch code) ---
-    with torch.no_grad():
-        Xt = torch.as_tensor(X, dtype=torch.float64)
-        F = system.f(Xt).detach().cpu().numpy().reshape(N, n)
-        G = system.g(Xt).detach().cpu().numpy().reshape(N, n, m)
-        S = (float(system.sigma) * system.noise(Xt)).detach().cpu().numpy().reshape(N, n, -1)
-        Qc = system.q(Xt).detach().cpu().numpy().reshape(N)
-    for name, arr in (("f", F), ("g", G), ("noise", S), ("q", Qc)):
-        if not np.isfinite(arr).all():
-            raise ValidationError(f"system.{name} is not finite on the grid box {b.tolist()}")
-    a = np.einsum("nip,njp->nij", S, S)
-    if np.abs(F[origin]).max() > 1e-12 or np.abs(a[origin]).max() > 1e-12:
+    chain = _Chain(system, nums, b, check_int(max_nodes, "max_nodes"))
+    N, origin = chain.N, chain.origin
+    if np.abs(chain.F[origin]).max() > 1e-12 or np.abs(chain.a[origin]).max() > 1e-12:
         warnings.warn(
             "f(0) != 0 or noise(0) != 0: the origin is not a fixed point; the absorbing origin node gives the cost "
             "until the chain first reaches it, not an ergodic relative value",
@@ -336,144 +528,11 @@ def solve_hjb_grid(
             stacklevel=2,
         )
 
-    # --- neighbour structure with reflecting (clamped) indices ---
-    idx = np.stack(np.unravel_index(np.arange(N), shape), axis=1)  # (N, n)
-
-    def flat(offset: Sequence[int]) -> np.ndarray:
-        j = idx + np.asarray(offset)[None, :]
-        j = np.clip(j, 0, np.asarray(shape) - 1)
-        return np.ravel_multi_index(tuple(j.T), shape)
-
-    plus, minus = [], []
-    for d in range(n):
-        e = [0] * n
-        e[d] = 1
-        plus.append(flat(e))
-        e[d] = -1
-        minus.append(flat(e))
-    # policy-independent diffusion rates: list of (target index array, rate array)
-    diff_targets: list[np.ndarray] = []
-    diff_rates: list[np.ndarray] = []
-    axis_rate = [a[:, d, d] / (2 * hs[d] ** 2) for d in range(n)]
-    axis_rate = [ar.copy() for ar in axis_rate]
-    axis_rate_m = [ar.copy() for ar in axis_rate]
-    for d, e in itertools.combinations(range(n), 2):
-        ade = a[:, d, e]
-        if not np.any(ade != 0):
-            continue
-        c = np.abs(ade) / (2 * hs[d] * hs[e])
-        pos, neg = np.where(ade > 0, c, 0.0), np.where(ade < 0, c, 0.0)
-        for sd, se, rate in ((1, 1, pos), (-1, -1, pos), (1, -1, neg), (-1, 1, neg)):
-            off = [0] * n
-            off[d], off[e] = sd, se
-            diff_targets.append(flat(off))
-            diff_rates.append(rate)
-        for k in (d, e):
-            axis_rate[k] = axis_rate[k] - c
-            axis_rate_m[k] = axis_rate_m[k] - c
-    for d in range(n):
-        worst = min(float(axis_rate[d].min()), float(axis_rate_m[d].min()))
-        scale = float(np.abs(a[:, d, d]).max()) / (2 * hs[d] ** 2) + 1e-300
-        if worst < -1e-12 * scale:
-            raise ValidationError(
-                f"system: the diffusion's cross terms are too strong for the monotone scheme on this grid "
-                f"(a_dd/h_d^2 < sum |a_de|/(h_d h_e) in dimension {d}, worst axis rate {worst:.3g}); "
-                "rescale the grid spacings (num) or use a solver for non-diagonally-dominant diffusions"
-            )
-        diff_targets += [plus[d], minus[d]]
-        diff_rates += [np.maximum(axis_rate[d], 0.0), np.maximum(axis_rate_m[d], 0.0)]
-
-    rows_all = np.arange(N)
-    not_origin = rows_all != origin
-
-    def rates_for(U: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        B = F + np.einsum("nij,nj->ni", G, U)
-        targets = list(diff_targets)
-        rates = list(diff_rates)
-        for d in range(n):
-            targets += [plus[d], minus[d]]
-            rates += [np.maximum(B[:, d], 0.0) / hs[d], np.maximum(-B[:, d], 0.0) / hs[d]]
-        return targets, rates
-
-    def evaluate(U: np.ndarray, lam: float) -> np.ndarray:
-        targets, rates = rates_for(U)
-        T = np.concatenate(targets)
-        R = np.concatenate(rates)
-        rows = np.tile(rows_all, len(targets))
-        keep = (T != rows) & (R > 0) & np.tile(not_origin, len(targets))  # self-jumps cancel; origin absorbing
-        diag = lam + np.bincount(rows[keep], weights=R[keep], minlength=N)
-        diag[origin] = 1.0
-        ij = (np.concatenate([rows[keep], rows_all]), np.concatenate([T[keep], rows_all]))
-        M = sp.csr_matrix((np.concatenate([-R[keep], diag]), ij), shape=(N, N))
-        rhs = Qc + r * np.sum(U**2, axis=1)
-        rhs[origin] = 0.0
-        with warnings.catch_warnings():
-            warnings.simplefilter("error", spla.MatrixRankWarning)
-            try:
-                V = spla.spsolve(M.tocsc(), rhs)
-            except (spla.MatrixRankWarning, RuntimeError) as err:
-                raise DivergenceError(
-                    f"policy evaluation is singular at discount {lam:g}: the policy does not reach the origin from "
-                    f"every node ({err}); raise the final discount or refine the continuation"
-                ) from None
-        V = np.asarray(V, dtype=np.float64)
-        if not np.isfinite(V).all() or V.min() < -1e-8 * max(1.0, float(np.abs(V).max())):
-            raise DivergenceError(
-                f"policy evaluation at discount {lam:g} gave a non-finite or negative value (min {np.nanmin(V):.3g}): "
-                "the policy does not reach the origin from every node"
-            )
-        return V
-
-    def hamiltonian(V: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """Drift part of L^u V plus r|u|^2 at the nodes, ``(N,)``."""
-        B = F + np.einsum("nij,nj->ni", G, U)
-        out = r * np.sum(U**2, axis=1)
-        for d in range(n):
-            dp = (V[plus[d]] - V) / hs[d]
-            dm = (V - V[minus[d]]) / hs[d]
-            out = out + np.maximum(B[:, d], 0.0) * dp - np.maximum(-B[:, d], 0.0) * dm
-        return out
-
-    def improve(V: np.ndarray, U: np.ndarray) -> np.ndarray:
-        U = U.copy()
-        Dp = np.stack([(V[plus[d]] - V) / hs[d] for d in range(n)], axis=1)  # (N, n)
-        Dm = np.stack([(V - V[minus[d]]) / hs[d] for d in range(n)], axis=1)
-        sweeps = 1 if m == 1 else 4
-        for _ in range(sweeps):
-            for j in range(m):
-                Gj = G[:, :, j]  # (N, n)
-                c = F + np.einsum("nij,nj->ni", G, U) - Gj * U[:, j : j + 1]  # drift without input j
-
-                def phi(t: np.ndarray, Gj: np.ndarray = Gj, c: np.ndarray = c, j: int = j) -> np.ndarray:
-                    bb = c + Gj * t[:, None]
-                    return (
-                        r * (t**2 + np.sum(U**2, axis=1) - U[:, j] ** 2)
-                        + np.sum(np.maximum(bb, 0.0) * Dp - np.maximum(-bb, 0.0) * Dm, axis=1)
-                    )
-
-                cands = []
-                for signs in itertools.product((True, False), repeat=n):
-                    Dsel = np.where(np.asarray(signs)[None, :], Dp, Dm)
-                    cands.append(-np.sum(Gj * Dsel, axis=1) / (2 * r))
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    for d in range(n):
-                        kink = np.where(Gj[:, d] != 0, -c[:, d] / Gj[:, d], 0.0)
-                        cands.append(kink)
-                if np.isfinite(ulo[j]):
-                    cands.append(np.full(N, ulo[j]))
-                if np.isfinite(uhi[j]):
-                    cands.append(np.full(N, uhi[j]))
-                cand = np.clip(np.stack(cands, axis=1), ulo[j], uhi[j])  # (N, C)
-                vals = np.stack([phi(cand[:, k]) for k in range(cand.shape[1])], axis=1)
-                U[:, j] = cand[np.arange(N), np.argmin(vals, axis=1)]
-        U[origin] = 0.0
-        return U
-
     if initial_policy is None:
         U = np.zeros((N, m))
     else:
         with torch.no_grad():
-            U = np.asarray(initial_policy(Xt).detach().cpu().numpy(), dtype=np.float64).reshape(N, m)
+            U = np.asarray(initial_policy(chain.Xt).detach().cpu().numpy(), dtype=np.float64).reshape(N, m)
         if not np.isfinite(U).all():
             raise ValidationError("initial_policy returned NaN or inf on the grid")
         U = np.clip(U, ulo, uhi)
@@ -483,7 +542,6 @@ def solve_hjb_grid(
     stage_log: list[tuple[float, int]] = []
     change = float("inf")
     converged = False
-    V = np.zeros(N)
     for k, lam in enumerate(stages):
         converged = False
         # intermediate stages only have to hand a good policy to the next one: a loose tolerance suffices
@@ -491,8 +549,8 @@ def solve_hjb_grid(
         it = 0
         while it < max_iter:
             it += 1
-            V = evaluate(U, lam)
-            U_new = improve(V, U)
+            V = chain.evaluate(U, lam)
+            U_new = chain.improve(V, U, ulo, uhi)
             change = float(np.abs(U_new - U).max())
             U = U_new
             total_iter += 1
@@ -507,20 +565,17 @@ def solve_hjb_grid(
             ConvergenceWarning,
             stacklevel=2,
         )
-    # Final evaluation so that V belongs to the returned U; residual of the discrete HJB at (V, U).
-    V = evaluate(U, lam_final)
-    diffusion_part = np.zeros(N)
-    for tgt, rate in zip(diff_targets, diff_rates, strict=True):
-        diffusion_part += rate * (V[tgt] - V)
-    res = Qc + hamiltonian(V, improve(V, U)) + diffusion_part - lam_final * V
-    residual = float(np.abs(res[not_origin]).max())
+    # Final evaluation so that V belongs to the returned U; residual of the discrete HJB at (V, improved U).
+    V = chain.evaluate(U, lam_final)
+    res = chain.hamiltonian(V, chain.improve(V, U, ulo, uhi)) - lam_final * V
+    residual = float(np.abs(res[chain.not_origin]).max())
 
-    grid = tuple(torch.as_tensor(ax) for ax in axes)
+    shape = chain.shape
     return HJBSolution(
-        grid=grid,
+        grid=tuple(torch.as_tensor(ax) for ax in chain.axes),
         V=torch.as_tensor(V.reshape(shape)),
         U=torch.as_tensor(U.reshape(*shape, m)),
-        box=torch.tensor([[ax[0], ax[-1]] for ax in axes], dtype=torch.float64),
+        box=torch.tensor([[ax[0], ax[-1]] for ax in chain.axes], dtype=torch.float64),
         iterations=total_iter,
         policy_change=change,
         residual=residual,
