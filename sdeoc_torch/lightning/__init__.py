@@ -1,0 +1,26 @@
+"""Lightning and TensorBoard layer: the only part of sdeoc_torch (with ``train.py``) that imports them.
+
+* :mod:`.datamodule` -- streaming one-step chunks (IterableDataset, batch size None) and step indices;
+* :mod:`.modules` -- Gram-accumulator estimation module (checkpointed accumulators) and the step module
+  (policy-iteration iterations, NSDMD segments, convex solves, evaluation);
+* :mod:`.callbacks` -- TensorBoard reporter (scalars, figures, hparams) and stage timing;
+* :mod:`.runner` -- :func:`run_with_trainer`: one Trainer fit per pipeline stage.
+"""
+
+from .callbacks import StageTimer, TensorBoardReporter
+from .datamodule import ChunkDataset, OneStepDataModule, StepDataModule, StepDataset
+from .modules import GramEstimationModule, StepModule
+from .runner import TrainerOptions, run_with_trainer
+
+__all__ = [
+    "ChunkDataset",
+    "OneStepDataModule",
+    "StepDataset",
+    "StepDataModule",
+    "GramEstimationModule",
+    "StepModule",
+    "TensorBoardReporter",
+    "StageTimer",
+    "TrainerOptions",
+    "run_with_trainer",
+]

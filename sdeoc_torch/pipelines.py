@@ -1,0 +1,614 @@
+"""Method orchestration: one class per method, run as a sequence of stages.
+
+A pipeline (:class:`PFControl`, :class:`KPIControl`, or a user's subclass of :class:`Pipeline`) turns a
+system into a controller. It does no numerics itself: it wires the library's estimators, programs and
+policy iteration together, and describes the work as **stages** that a runner drives:
+
+* :class:`StreamStage` -- a pass over chunked one-step data reduced into Gram accumulators (memory bounded);
+* :class:`StepStage` -- ``n_steps`` calls of a step function (an iteration, a solve, an evaluation).
+
+Two runners exist: :func:`run_pipeline` here (a plain loop, no extra dependency) and the Lightning runner in
+:mod:`sdeoc_torch.lightning` used by ``train.py`` (Trainer-managed devices, progress bars, checkpoints,
+TensorBoard). Stages are produced lazily (``Pipeline.stages`` is a generator), so a stage can depend on the
+results of the previous ones.
+
+Everything a pipeline wants to show goes through a :class:`Reporter` (scalars with a step, figures, text);
+the base class keeps scalars in memory and writes figures as PNG files; the Lightning layer's subclass also
+writes TensorBoard events. This module imports neither Lightning nor TensorBoard.
+
+Every ``__init__`` argument is type-hinted so that ``jsonargparse`` can build a pipeline from YAML
+(``class_path`` / ``init_args``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from ._validation import as_box, check_int, check_positive
+from .errors import ValidationError
+
+__all__ = [
+    "Reporter",
+    "StreamStage",
+    "StepStage",
+    "Stage",
+    "BasisFactory",
+    "RBFGrid",
+    "MonomialBasis",
+    "EvaluationConfig",
+    "LinearFeedback",
+    "Pipeline",
+    "KPIControl",
+    "PFControl",
+    "run_pipeline",
+]
+
+
+# ---------------------------------------------------------------------------------------------------- reporting
+class Reporter:
+    """Collects what a run shows: scalars ``tag -> [(step, value)]``, figures (PNG in ``out_dir/figures``),
+    hyper-parameters and final metrics. Subclasses forward to a logger (TensorBoard in the Lightning layer).
+
+    Args:
+        out_dir: folder for PNG figures (``out_dir/figures/<tag>.png``); None keeps nothing on disk.
+    """
+
+    def __init__(self, out_dir: str | Path | None = None) -> None:
+        self.out_dir = None if out_dir is None else Path(out_dir)
+        self.scalars: dict[str, list[tuple[int, float]]] = {}
+        self.figure_paths: dict[str, Path] = {}
+        self.texts: dict[str, str] = {}
+
+    def scalar(self, tag: str, value: float, step: int = 0) -> None:
+        """Record ``value`` under ``tag`` at ``step`` (non-finite values are kept in memory, not logged)."""
+        v = float(value)
+        self.scalars.setdefault(tag, []).append((int(step), v))
+        if math.isfinite(v):
+            self._log_scalar(tag, v, int(step))
+
+    def figure(self, tag: str, fig: Any, step: int = 0) -> None:
+        """Save a matplotlib figure as PNG (``figures/<tag>[_<step>].png``) and forward it."""
+        if self.out_dir is not None:
+            from .plotting import save_figure
+
+            name = re.sub(r"[^A-Za-z0-9_.-]+", "_", tag)
+            path = save_figure(fig, self.out_dir / "figures" / f"{name}.png")
+            self.figure_paths[tag] = path
+        self._log_figure(tag, fig, int(step))
+
+    def text(self, tag: str, text: str) -> None:
+        self.texts[tag] = text
+        self._log_text(tag, text)
+
+    def hparams(self, params: Mapping[str, Any], metrics: Mapping[str, float]) -> None:
+        """Record hyper-parameters with the final metrics (TensorBoard's HPARAMS tab in the Lightning layer)."""
+        self._log_hparams(dict(params), dict(metrics))
+
+    def flush(self) -> None:
+        """Write out anything buffered."""
+
+    # hooks for subclasses
+    def _log_scalar(self, tag: str, value: float, step: int) -> None:
+        pass
+
+    def _log_figure(self, tag: str, fig: Any, step: int) -> None:
+        pass
+
+    def _log_text(self, tag: str, text: str) -> None:
+        pass
+
+    def _log_hparams(self, params: dict[str, Any], metrics: dict[str, float]) -> None:
+        pass
+
+
+# ---------------------------------------------------------------------------------------------------- stages
+@dataclass
+class StreamStage:
+    """A pass over chunked one-step data, reduced into accumulators.
+
+    Attributes:
+        name: stage name (logs, checkpoints).
+        sampler: an :class:`~sdeoc_torch.data.OneStepSampler`; chunk ``i`` of each mode is ``sampler.chunk(i, ...)``.
+        modes: key -> input spec ("zero", ("step", j), a policy) for :meth:`OneStepSampler.chunk`.
+        accumulators: key -> accumulator with ``update(chunk)``, ``state_dict()``, ``load_state_dict()``.
+        common_noise: passed to the sampler (common random numbers across modes).
+        finish: called once all chunks are in; returns scalars for the log.
+    """
+
+    name: str
+    sampler: Any
+    modes: dict[str, Any]
+    accumulators: dict[str, Any]
+    finish: Callable[[], Mapping[str, float]]
+    common_noise: bool = True
+
+    def items(self) -> list[tuple[str, int]]:
+        """All ``(mode, chunk index)`` pairs, in processing order."""
+        n = self.sampler.n_chunks()
+        return [(k, i) for k in self.modes for i in range(n)]
+
+    def chunk(self, mode: str, index: int) -> Any:
+        return self.sampler.chunk(index, inputs=self.modes[mode], common_noise=self.common_noise)
+
+    def update(self, mode: str, chunk: Any) -> None:
+        self.accumulators[mode].update(chunk)
+
+
+@dataclass
+class StepStage:
+    """``n_steps`` calls of ``step(i) -> scalars``; a step returning ``{"done": 1}`` ends the stage early.
+
+    ``state``/``load_state`` (optional) let a checkpoint resume the stage mid-way.
+    """
+
+    name: str
+    n_steps: int
+    step: Callable[[int], Mapping[str, float]]
+    finish: Callable[[], Mapping[str, float]] = field(default=lambda: {})
+    state: Callable[[], dict[str, Any]] | None = None
+    load_state: Callable[[dict[str, Any]], None] | None = None
+
+
+Stage = StreamStage | StepStage
+
+
+# ---------------------------------------------------------------------------------------------------- bases
+class BasisFactory:
+    """Builds a basis for a system (YAML-friendly: the arguments are numbers, not tensors)."""
+
+    def build(self, system: Any) -> nn.Module:
+        raise NotImplementedError
+
+
+class RBFGrid(BasisFactory):
+    """Gaussian RBFs on a regular grid (:meth:`sdeoc_torch.bases.GaussianRBF.grid`).
+
+    Args:
+        num_per_dim: centres per dimension (int or one per dimension).
+        box: ``(n, 2)`` box of the centres; default the system's box.
+        scale: the box (default or given) is scaled by this factor about its centre (e.g. 1.4: a basis
+            box of +-14 around D = +-10).
+        width: standard deviation ``s`` of the Gaussians; default = the grid spacing (``GaussianRBF.grid``).
+        width_factor: if given, ``s = width_factor * spacing`` (ignored when ``width`` is given).
+        trainable: centres and widths are trainable parameters (see the learned-basis stage).
+    """
+
+    def __init__(
+        self,
+        num_per_dim: int | list[int] = 25,
+        box: list[list[float]] | None = None,
+        scale: float = 1.0,
+        width: float | None = None,
+        width_factor: float | None = None,
+        trainable: bool = False,
+    ) -> None:
+        self.num_per_dim = num_per_dim
+        self.box = box
+        self.scale = check_positive(scale, "scale")
+        self.width = None if width is None else check_positive(width, "width")
+        self.width_factor = None if width_factor is None else check_positive(width_factor, "width_factor")
+        self.trainable = bool(trainable)
+
+    def basis_box(self, system: Any) -> Tensor:
+        b = as_box(system.box if self.box is None else self.box, system.n, "basis.box")
+        mid, half = b.mean(1), 0.5 * (b[:, 1] - b[:, 0]) * self.scale
+        return torch.stack([mid - half, mid + half], dim=1)
+
+    def build(self, system: Any) -> nn.Module:
+        from .bases import GaussianRBF
+
+        box = self.basis_box(system)
+        nums = [self.num_per_dim] * system.n if isinstance(self.num_per_dim, int) else list(self.num_per_dim)
+        if len(nums) != system.n:
+            raise ValidationError(f"basis.num_per_dim must be an int or have {system.n} entries, got {nums}")
+        nums = [check_int(k, "basis.num_per_dim", minimum=2) for k in nums]
+        width = self.width
+        if width is None and self.width_factor is not None:
+            spacing = (box[:, 1] - box[:, 0]) / torch.tensor([k - 1 for k in nums], dtype=torch.float64)
+            width = spacing * self.width_factor  # per dimension
+            width = width.reshape(1, -1)
+        kw = {"trainable_centers": True, "trainable_widths": True} if self.trainable else {}
+        return GaussianRBF.grid(box, nums if system.n > 1 else nums[0], width=width, **kw)
+
+
+class MonomialBasis(BasisFactory):
+    """Monomials ``x^a`` with total degree in ``degree`` (:class:`sdeoc_torch.bases.Monomials`)."""
+
+    def __init__(self, degree: int | list[int] = (1, 4), include_constant: bool = False) -> None:  # type: ignore[assignment]
+        self.degree = tuple(degree) if isinstance(degree, (list, tuple)) else degree
+        self.include_constant = bool(include_constant)
+
+    def build(self, system: Any) -> nn.Module:
+        from .bases import Monomials
+
+        return Monomials(system.n, degree=self.degree, include_constant=self.include_constant)
+
+
+def _build_basis(spec: BasisFactory | nn.Module, system: Any, name: str) -> nn.Module:
+    basis = spec.build(system) if isinstance(spec, BasisFactory) else spec
+    if not isinstance(basis, nn.Module) or getattr(basis, "n", None) != system.n:
+        raise ValidationError(f"{name} must be a basis on R^{system.n}, got {basis!r}")
+    return basis
+
+
+# ---------------------------------------------------------------------------------------------------- evaluation
+class EvaluationConfig:
+    """How the controller is judged (SPEC): x0 ~ U(D), Monte Carlo on the true SDE with common random numbers,
+    J/J* against the grid-HJB optimum (n <= 2), next to the LQR and analytic baselines.
+
+    Args:
+        n_paths: Monte Carlo paths. T: horizon [s]. dt: Euler-Maruyama step [s]. seed: noise seed.
+        reference: solve the grid HJB for J* (only for n <= ``reference_max_dim``).
+        hjb_num: grid nodes per dimension for the reference.
+        baselines: which baselines to simulate next to the method ("lqr", "analytic", "hjb").
+        plot_paths: trajectories recorded (and drawn) per controller.
+    """
+
+    def __init__(
+        self,
+        n_paths: int = 1000,
+        T: float = 20.0,  # noqa: N803
+        dt: float = 0.005,
+        seed: int = 12345,
+        reference: bool = True,
+        reference_max_dim: int = 2,
+        hjb_num: int | list[int] = 201,
+        baselines: list[str] = ("lqr", "analytic", "hjb"),  # type: ignore[assignment]
+        plot_paths: int = 20,
+    ) -> None:
+        self.n_paths = check_int(n_paths, "evaluation.n_paths")
+        self.T = check_positive(T, "evaluation.T")
+        self.dt = check_positive(dt, "evaluation.dt")
+        self.seed = check_int(seed, "evaluation.seed", minimum=0)
+        self.reference = bool(reference)
+        self.reference_max_dim = check_int(reference_max_dim, "evaluation.reference_max_dim", minimum=0)
+        self.hjb_num = hjb_num
+        bad = [b for b in baselines if b not in ("lqr", "analytic", "hjb")]
+        if bad:
+            raise ValidationError(f"evaluation.baselines must be among 'lqr', 'analytic', 'hjb', got {bad}")
+        self.baselines = list(baselines)
+        self.plot_paths = check_int(plot_paths, "evaluation.plot_paths", minimum=0)
+
+
+class LinearFeedback(nn.Module):
+    """``u = -K x``: ``x (B, n) -> (B, m)`` with gain ``K`` ``(m, n)`` (the LQR baseline's form)."""
+
+    K: Tensor
+
+    def __init__(self, K: Tensor) -> None:  # noqa: N803
+        super().__init__()
+        K = torch.as_tensor(K, dtype=torch.float64)
+        if K.dim() != 2 or not bool(torch.isfinite(K).all()):
+            raise ValidationError(f"K must be a finite (m, n) matrix, got shape {tuple(K.shape)}")
+        self.register_buffer("K", K.clone())
+
+    def forward(self, x: Tensor) -> Tensor:
+        return -(x.to(self.K.dtype) @ self.K.T).to(x.dtype)
+
+
+# ---------------------------------------------------------------------------------------------------- pipelines
+class Pipeline:
+    """Base class of a method. Subclasses implement :meth:`method_stages`; the evaluation stage is common.
+
+    After a run: :attr:`controller` (``nn.Module`` ``(B, n) -> (B, m)``), :attr:`value` (``(B, n) -> (B,)``
+    or None), :attr:`metrics` (JSON-able dict), :attr:`timings` (wall seconds per stage).
+    """
+
+    name = "pipeline"
+
+    def __init__(self) -> None:
+        self.controller: nn.Module | None = None
+        self.value: nn.Module | None = None
+        self.metrics: dict[str, Any] = {}
+        self.timings: dict[str, float] = {}
+        self.reference: Any = None
+        self.system: Any = None
+        self.reporter: Reporter = Reporter()
+
+    # -- to implement
+    def method_stages(self, system: Any, reporter: Reporter) -> Iterator[Stage]:
+        raise NotImplementedError
+
+    def hparams(self) -> dict[str, Any]:
+        """Flat hyper-parameters for the HPARAMS view (numbers and strings)."""
+        return {}
+
+    # -- common
+    def stages(self, system: Any, reporter: Reporter, evaluation: EvaluationConfig | None = None) -> Iterator[Stage]:
+        """All stages: the method's, then (when ``evaluation`` is given) the closed-loop evaluation."""
+        self.system = system
+        self.reporter = reporter
+        yield from self.method_stages(system, reporter)
+        if self.controller is None:
+            raise ValidationError(f"{type(self).__name__} finished its stages without producing a controller")
+        if evaluation is not None:
+            yield from self._evaluation_stages(system, reporter, evaluation)
+
+    def baselines(self, system: Any, names: Sequence[str]) -> dict[str, Callable[[Tensor], Tensor]]:
+        out: dict[str, Callable[[Tensor], Tensor]] = {}
+        if "lqr" in names:
+            try:
+                K, _ = system.stochastic_lqr()  # noqa: N806
+                out["lqr"] = LinearFeedback(K)
+            except Exception as e:  # noqa: BLE001 -- a baseline that cannot be built is reported, not fatal
+                self.metrics.setdefault("notes", []).append(f"lqr baseline unavailable: {e}")
+        if "analytic" in names:
+            try:
+                system.analytic_policy(torch.zeros(1, system.n, dtype=torch.float64))
+                out["analytic"] = system.analytic_policy
+            except NotImplementedError:
+                pass
+        if "hjb" in names and self.reference is not None:
+            out["hjb"] = self.reference.controller()
+        return out
+
+    def _reference(self, system: Any, cfg: EvaluationConfig) -> Any:
+        if not cfg.reference or system.n > cfg.reference_max_dim:
+            return None
+        if self.reference is None:
+            from .reference import solve_hjb_grid
+
+            self.reference = solve_hjb_grid(system, num=cfg.hjb_num)
+        return self.reference
+
+    def _evaluation_stages(self, system: Any, reporter: Reporter, cfg: EvaluationConfig) -> Iterator[Stage]:
+        def solve_reference(_: int) -> dict[str, float]:
+            ref = self._reference(system, cfg)
+            if ref is None:
+                return {}
+            s = ref.summary()
+            self.metrics["reference"] = s
+            return {"reference/residual": float(s["residual"]), "reference/iterations": float(s["iterations"])}
+
+        if cfg.reference and system.n <= cfg.reference_max_dim:
+            yield StepStage("reference", 1, solve_reference)
+
+        def evaluate(_: int) -> dict[str, float]:
+            from .evaluation import evaluate_controllers
+
+            ctrls: dict[str, Callable[[Tensor], Tensor]] = {"method": self.controller}  # type: ignore[dict-item]
+            ctrls.update(self.baselines(system, cfg.baselines))
+            res = evaluate_controllers(
+                system, ctrls, n_paths=cfg.n_paths, T=cfg.T, dt=cfg.dt, seed=cfg.seed, reference=self.reference
+            )
+            self.metrics["evaluation"] = _jsonable(res)
+            out: dict[str, float] = {}
+            for label, r in res.get("controllers", res).items() if isinstance(res, Mapping) else []:
+                if isinstance(r, Mapping):
+                    for key in ("J", "J_ratio", "stabilised_share"):
+                        if key in r and isinstance(r[key], (int, float)):
+                            out[f"eval/{label}/{key}"] = float(r[key])
+            return out
+
+        yield StepStage("evaluate", 1, evaluate, finish=lambda: self._evaluation_figures(system, reporter, cfg))
+
+    def _evaluation_figures(self, system: Any, reporter: Reporter, cfg: EvaluationConfig) -> dict[str, float]:
+        from .data import simulate
+        from .plotting import plot_policy, plot_trajectories
+
+        ctrls: dict[str, Callable[[Tensor], Tensor]] = {"method": self.controller}  # type: ignore[dict-item]
+        ctrls.update(self.baselines(system, cfg.baselines))
+        reporter.figure("figures/controller", plot_policy(ctrls, system.box, title=f"{system.name}: feedback law u(x)"))
+        if cfg.plot_paths > 0:
+            gen = torch.Generator().manual_seed(cfg.seed + 1)
+            x0 = system.sample_box(cfg.plot_paths, generator=gen)
+            T = min(cfg.T, 10.0)  # noqa: N806 -- enough to see convergence, short enough to read
+            every = max(1, int(round(T / cfg.dt / 200)))
+            paths = {}
+            for label, c in ctrls.items():
+                sim = simulate(system, c, x0, T, cfg.dt, seed=cfg.seed + 1, record_every=every)
+                paths[label] = sim.paths
+            S = next(iter(paths.values())).shape[0]  # noqa: N806
+            t = torch.arange(S, dtype=torch.float64) * (T / max(S - 1, 1))
+            reporter.figure("figures/trajectories", plot_trajectories(t, paths, title=f"{system.name}: closed loop"))
+        return {}
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, Tensor):
+        return v.item() if v.numel() == 1 else v.tolist()
+    if isinstance(v, Mapping):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return str(v)
+    if isinstance(v, (int, float, str, bool)) or v is None:
+        return v
+    return repr(v)
+
+
+class KPIControl(Pipeline):
+    """Koopman policy iteration (:class:`sdeoc_torch.control.KoopmanPolicyIteration`) as a pipeline.
+
+    Args:
+        basis: value basis (default: monomials of degree 0..3 in 1-D, 1..4 otherwise with a constant).
+        policy_basis: basis of the policy (default: the value basis).
+        k0: initial policy: "zero", "lqr" (LQR of the linearisation with its noise) or "analytic".
+        dt, n_states, n_realizations: one-step data (SPEC: dt = 0.01).
+        closed_loop, evaluation, discount, lambda0, discount_decay, max_iter, tol, reg, common_noise,
+            series_terms, mc_paths: passed to :class:`KoopmanPolicyIteration`.
+        seed: data seed.
+    """
+
+    name = "kpi"
+
+    def __init__(
+        self,
+        basis: BasisFactory | nn.Module | None = None,
+        policy_basis: BasisFactory | nn.Module | None = None,
+        k0: str = "zero",
+        dt: float = 0.01,
+        n_states: int = 500,
+        n_realizations: int = 100,
+        closed_loop: str = "data",
+        evaluation: str = "solve",
+        discount: str = "auto",
+        lambda0: float | None = None,
+        discount_decay: float = 0.6,
+        max_iter: int = 30,
+        tol: float = 1e-4,
+        reg: float = 0.0,
+        common_noise: bool = True,
+        series_terms: int | None = None,
+        mc_paths: int = 0,
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        if k0 not in ("zero", "lqr", "analytic"):
+            raise ValidationError(f"k0 must be 'zero', 'lqr' or 'analytic', got {k0!r}")
+        self.basis_spec = basis
+        self.policy_basis_spec = policy_basis
+        self.k0 = k0
+        self.dt = check_positive(dt, "dt")
+        self.n_states = check_int(n_states, "n_states")
+        self.n_realizations = check_int(n_realizations, "n_realizations")
+        self.kpi_kwargs = {
+            "closed_loop": closed_loop,
+            "evaluation": evaluation,
+            "discount": discount,
+            "lambda0": lambda0,
+            "discount_decay": discount_decay,
+            "max_iter": max_iter,
+            "tol": tol,
+            "reg": reg,
+            "common_noise": common_noise,
+            "series_terms": series_terms,
+            "mc_paths": mc_paths,
+            "seed": seed,
+        }
+        self.result: Any = None
+
+    def hparams(self) -> dict[str, Any]:
+        h = {"method": "kpi", "k0": self.k0, "dt": self.dt, "n_states": self.n_states,
+             "n_realizations": self.n_realizations}
+        h.update({k: v for k, v in self.kpi_kwargs.items() if isinstance(v, (int, float, str, bool))})
+        return h
+
+    def _initial_policy(self, system: Any) -> Any:
+        if self.k0 == "zero":
+            return None
+        if self.k0 == "lqr":
+            K, _ = system.stochastic_lqr()  # noqa: N806
+            return LinearFeedback(K)
+        return system.analytic_policy
+
+    def method_stages(self, system: Any, reporter: Reporter) -> Iterator[Stage]:
+        from .control.kpi import KoopmanPolicyIteration
+
+        default = MonomialBasis(degree=(0, 3), include_constant=True) if system.n == 1 else MonomialBasis((1, 4))
+        basis = _build_basis(self.basis_spec if self.basis_spec is not None else default, system, "basis")
+        pbasis = None
+        if self.policy_basis_spec is not None:
+            pbasis = _build_basis(self.policy_basis_spec, system, "policy_basis")
+        kpi = KoopmanPolicyIteration(system, basis, self.dt, self.n_states, self.n_realizations,
+                                     policy_basis=pbasis, **self.kpi_kwargs)
+
+        def log_iteration(info: Mapping[str, Any]) -> None:
+            it = int(info["iteration"])
+            for key in ("change", "spectral_abscissa", "lambda", "residual"):
+                reporter.scalar(f"kpi/{key}", float(info[key]), it)
+            reporter.scalar("kpi/stabilising", float(bool(info["stabilising"])), it)
+            reporter.scalar("kpi/W_norm", float(torch.as_tensor(info["W"]).norm()), it)
+
+        def identify(_: int) -> dict[str, float]:
+            kpi.identify()
+            return {"kpi/K": float(basis.K)}
+
+        yield StepStage("identify", 1, identify)
+
+        def iterate(_: int) -> dict[str, float]:
+            self.result = kpi.fit(self._initial_policy(system), callback=log_iteration)
+            return {"kpi/iterations": float(self.result.iterations), "kpi/converged": float(self.result.converged)}
+
+        yield StepStage("policy_iteration", 1, iterate, finish=lambda: self._finish(system, reporter))
+
+    def _finish(self, system: Any, reporter: Reporter) -> dict[str, float]:
+        from .plotting import plot_history, plot_value_iterations
+
+        res = self.result
+        self.controller = res.policy()
+        self.value = res.value_function()
+        s = res.summary()
+        self.metrics["kpi"] = _jsonable(s)
+        ref = None
+        try:
+            system.analytic_value(torch.zeros(1, system.n, dtype=torch.float64))
+            if getattr(system, "analytic_exact", False):
+                ref = system.analytic_value
+        except NotImplementedError:
+            pass
+        iterates = [res.value_function(i) for i in range(res.iterations)]
+        reporter.figure(
+            "figures/value_iterations",
+            plot_value_iterations(iterates, system.box, reference=ref,
+                                  title=f"{system.name}: KPI value W_i per iteration"
+                                  + (" (red: analytic V*)" if ref is not None else "")),
+        )
+        ch = [c for c in s["changes"] if math.isfinite(c)]
+        if ch:
+            reporter.figure("figures/kpi_change", plot_history({"|W_i - W_i-1| / |W_i|": ch},
+                                                                 title="KPI: relative change of W"))
+        return {"kpi/final_spectral_abscissa": float(res.final_spectral_abscissa)}
+
+
+class PFControl(Pipeline):
+    """P-F convex method (dual, single shot) as a pipeline. Wired to the density program once available."""
+
+    name = "pf"
+
+    def __init__(self) -> None:
+        super().__init__()
+
+    def method_stages(self, system: Any, reporter: Reporter) -> Iterator[Stage]:
+        raise NotImplementedError("PFControl is not wired yet")
+
+
+# ---------------------------------------------------------------------------------------------------- runner
+def _run_stage(stage: Stage, reporter: Reporter) -> None:
+    if isinstance(stage, StreamStage):
+        for mode, i in stage.items():
+            stage.update(mode, stage.chunk(mode, i))
+    else:
+        for i in range(stage.n_steps):
+            out = dict(stage.step(i))
+            done = bool(out.pop("done", False))
+            for k, v in out.items():
+                reporter.scalar(k, v, i)
+            if done:
+                break
+    for k, v in dict(stage.finish()).items():
+        reporter.scalar(k, v, 0)
+
+
+def run_pipeline(
+    pipeline: Pipeline,
+    system: Any,
+    evaluation: EvaluationConfig | None = None,
+    reporter: Reporter | None = None,
+    out_dir: str | Path | None = None,
+) -> Pipeline:
+    """Run all stages in a plain loop (no Lightning). Returns the pipeline (controller, value, metrics, timings).
+
+    With ``out_dir``, figures are written there as PNG and ``metrics.json`` is written at the end.
+    """
+    reporter = reporter if reporter is not None else Reporter(out_dir)
+    for stage in pipeline.stages(system, reporter, evaluation):
+        t0 = time.perf_counter()
+        _run_stage(stage, reporter)
+        pipeline.timings[stage.name] = time.perf_counter() - t0
+    pipeline.metrics["wall_time_s"] = dict(pipeline.timings)
+    if out_dir is not None:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        (Path(out_dir) / "metrics.json").write_text(json.dumps(_jsonable(pipeline.metrics), indent=2))
+    return pipeline

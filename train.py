@@ -1,0 +1,147 @@
+#!/usr/bin/env python
+"""Train a controller from a YAML config and write it, its metrics and TensorBoard logs to a folder.
+
+    python train.py --config configs/default.yaml --out runs/default
+    python train.py --config configs/scalar_kpi.yaml --out runs/kpi --method.init_args.n_states 300
+    python train.py --config configs/duffing_pf.yaml --print_config
+
+The system, the method and the bases are chosen in YAML by ``class_path`` / ``init_args``, so a class of your
+own (a subclass of :class:`sdeoc_torch.systems.ControlAffineSDE`, of :class:`sdeoc_torch.pipelines.Pipeline` or
+of :class:`sdeoc_torch.pipelines.BasisFactory`) in your own importable module works without touching the library.
+
+Writes into ``--out``: ``controller.pt`` (load with ``sdeoc_torch.artifacts.load_controller``), ``value.pt``
+(methods with a value function), ``metrics.json``, ``config.yaml`` (the resolved config), ``figures/*.png`` and
+TensorBoard event files under ``tensorboard/``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from jsonargparse import ActionConfigFile, ArgumentParser
+
+from sdeoc_torch.artifacts import save_controller, save_value
+from sdeoc_torch.errors import SDEOCError, ValidationError
+from sdeoc_torch.pipelines import EvaluationConfig, Pipeline, Reporter, _jsonable, run_pipeline
+from sdeoc_torch.systems import ControlAffineSDE
+
+__all__ = ["build_parser", "main"]
+
+
+def build_parser() -> ArgumentParser:
+    p = ArgumentParser(
+        prog="train.py",
+        description="Data-driven stochastic optimal control: estimate operators, synthesise a controller, judge it.",
+        exit_on_error=True,
+    )
+    p.add_argument("--config", action=ActionConfigFile, help="YAML config (see configs/)")
+    p.add_argument("--out", type=str, default="runs/default", help="output folder")
+    p.add_argument("--runner", type=str, default="lightning", choices=["lightning", "plain"],
+                   help="lightning: Trainer per stage (checkpoints, TensorBoard); plain: a simple loop (PNG only)")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: leave torch's default)")
+    p.add_argument("--float64", type=bool, default=True, help="set torch's default dtype to float64")
+    p.add_subclass_arguments(ControlAffineSDE, "system", required=True, help="the SDE (class_path/init_args)")
+    p.add_subclass_arguments(Pipeline, "method", required=True, help="the method (class_path/init_args)")
+    p.add_class_arguments(EvaluationConfig, "evaluation", help="closed-loop judging (SPEC protocol)")
+    from sdeoc_torch.lightning.runner import TrainerOptions
+
+    p.add_class_arguments(TrainerOptions, "trainer", help="Lightning Trainer options")
+    p.add_argument("--evaluate", type=bool, default=True, help="run the closed-loop evaluation stage")
+    return p
+
+
+def _summary_metrics(pipeline: Pipeline) -> dict[str, float]:
+    """Flat final metrics for hparams / the console (J, J/J*, stabilised share of the method)."""
+    out: dict[str, float] = {}
+    ev = pipeline.metrics.get("evaluation")
+    if isinstance(ev, dict):
+        ctrls = ev.get("controllers", ev)
+        for label, r in ctrls.items() if isinstance(ctrls, dict) else []:
+            if not isinstance(r, dict):
+                continue
+            for key in ("J", "J_ratio", "stabilised_share"):
+                v = r.get(key)
+                if isinstance(v, (int, float)) and math.isfinite(float(v)):
+                    out[f"final/{label}/{key}"] = float(v)
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    """Parse ``argv``, run, write the artifacts; returns ``{"out": path, "metrics": ..., "pipeline": ...}``."""
+    parser = build_parser()
+    cfg = parser.parse_args(list(argv) if argv is not None else None)
+    if cfg.threads and cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    if cfg.float64:
+        torch.set_default_dtype(torch.float64)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        init = parser.instantiate_classes(cfg)
+    except (ValidationError, ValueError, TypeError) as e:
+        parser.error(f"invalid configuration: {e}")
+    system, pipeline = init.system, init.method
+    evaluation: EvaluationConfig | None = init.evaluation if cfg.evaluate else None
+    (out / "config.yaml").write_text(parser.dump(cfg, skip_none=False))
+
+    t_start = time.perf_counter()
+    if cfg.runner == "lightning":
+        from sdeoc_torch.lightning import TensorBoardReporter, run_with_trainer
+
+        reporter: Reporter = TensorBoardReporter(out)
+        try:
+            run_with_trainer(pipeline, system, out, reporter, evaluation=evaluation, options=init.trainer)
+        except SDEOCError as e:
+            reporter.text("error", f"{type(e).__name__}: {e}")
+            reporter.flush()
+            raise
+    else:
+        reporter = Reporter(out)
+        run_pipeline(pipeline, system, evaluation=evaluation, reporter=reporter)
+    total = time.perf_counter() - t_start
+
+    # artifacts
+    probe = system.sample_box(16, generator=torch.Generator().manual_seed(0))
+    meta = {"system": system.name, "system_class": f"{type(system).__module__}.{type(system).__qualname__}",
+            "n": system.n, "m": system.m, "method": type(pipeline).__name__}
+    paths = {"controller": save_controller(pipeline.controller, out / "controller.pt", metadata=meta,
+                                           example_input=probe)}
+    if pipeline.value is not None:
+        paths["value"] = save_value(pipeline.value, out / "value.pt", metadata=meta, example_input=probe)
+    final = _summary_metrics(pipeline)
+    metrics = {"system": system.name, "method": type(pipeline).__name__, **_jsonable(pipeline.metrics),
+               "summary": final, "wall_time_s": {**pipeline.timings, "total": total}}
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    reporter.hparams({"system": system.name, **pipeline.hparams()}, final)
+    reporter.flush()
+    if hasattr(reporter, "close"):
+        reporter.close()
+
+    print(f"\nfinished in {total:.1f} s")
+    for k, v in final.items():
+        if k.startswith("final/method/"):
+            print(f"  {k.removeprefix('final/method/')}: {v:.4g}")
+    print(f"controller: {paths['controller']}   (sdeoc_torch.artifacts.load_controller(path))")
+    if "value" in paths:
+        print(f"value:      {paths['value']}   (sdeoc_torch.artifacts.load_value(path))")
+    print(f"metrics:    {out / 'metrics.json'}")
+    print(f"config:     {out / 'config.yaml'}")
+    print(f"figures:    {out / 'figures'}")
+    if cfg.runner == "lightning":
+        print(f"TensorBoard: tensorboard --logdir {out}")
+    return {"out": out, "metrics": metrics, "pipeline": pipeline, "paths": paths}
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except SDEOCError as err:
+        print(f"error: {type(err).__name__}: {err}", file=sys.stderr)
+        sys.exit(1)
