@@ -84,7 +84,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     try:
-        init = parser.instantiate_classes(cfg)
+        init = parser.instantiate(cfg) if hasattr(parser, "instantiate") else parser.instantiate_classes(cfg)
     except (ValidationError, ValueError, TypeError) as e:
         parser.error(f"invalid configuration: {e}")
     system, pipeline = init.system, init.method
