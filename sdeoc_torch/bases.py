@@ -506,18 +506,21 @@ class GaussianRBF(Basis):
         bx = self._box(box)
         c, s = self.centers, self.widths
         s2 = s * s
-        ss = s2[:, None, :] + s2[None, :, :]  # (K, K, n)
-        diff = c[:, None, :] - c[None, :, :]
-        amp = torch.exp(-0.5 * (diff * diff / ss).sum(dim=-1))  # (K, K)
-        var = s2[:, None, :] * s2[None, :, :] / ss
-        sd = var.sqrt()
-        if bx is None:
-            mass = (_SQRT_2PI * sd).prod(dim=-1)
-        else:
-            mean = (c[:, None, :] * s2[None, :, :] + c[None, :, :] * s2[:, None, :]) / ss
-            lo, hi = (bx[:, 0] - mean) / (_SQRT2 * sd), (bx[:, 1] - mean) / (_SQRT2 * sd)
-            mass = (_SQRT_PI_2 * sd * _erf_diff(lo, hi)).prod(dim=-1)
-        return amp * mass
+        out = None
+        for d in range(self.n):  # one dimension at a time: O(K^2) memory, not O(K^2 n)
+            ss = s2[:, None, d] + s2[None, :, d]  # (K, K)
+            diff = c[:, None, d] - c[None, :, d]
+            sd = (s2[:, None, d] * s2[None, :, d] / ss).sqrt()
+            if bx is None:
+                mass = _SQRT_2PI * sd
+            else:
+                mean = (c[:, None, d] * s2[None, :, d] + c[None, :, d] * s2[:, None, d]) / ss
+                lo, hi = (bx[d, 0] - mean) / (_SQRT2 * sd), (bx[d, 1] - mean) / (_SQRT2 * sd)
+                mass = _SQRT_PI_2 * sd * _erf_diff(lo, hi)
+            term = torch.exp(-0.5 * diff * diff / ss) * mass
+            out = term if out is None else out * term
+        assert out is not None
+        return out
 
     def integral(self, box: Tensor | Sequence | None = None) -> Tensor:
         """``int_box psi_k dx``, ``(K,)`` (``box`` ``(n, 2)``; None = ``R^n``, giving ``prod_d sqrt(2 pi) s_kd``)."""
@@ -601,9 +604,13 @@ def _per_dim_floats(value: float | Sequence[float], n: int, name: str, allow_zer
 
 
 def _per_dim_width(width: TensorLike, K: int, n: int) -> TensorLike:  # noqa: N803
-    # grid/random read a 1-D width of length n as per-dimension (written (1, n) for __init__); otherwise pass through.
-    w = width.detach() if isinstance(width, Tensor) else torch.as_tensor(width, dtype=torch.float64)
-    if w.dim() == 1 and w.shape[0] == n and n > 1:
+    # grid/random read a 1-D width of length n as per-dimension (written (1, n) for __init__), even when K = n;
+    # otherwise pass through.
+    try:
+        w = width.detach() if isinstance(width, Tensor) else torch.as_tensor(width, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError):
+        return width  # __init__ raises the ValidationError naming "widths"
+    if w.dim() == 1 and w.shape[0] == n:
         return w.reshape(1, n)
     return width
 

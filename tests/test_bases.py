@@ -100,8 +100,8 @@ def test_jacobian_and_hessian_match_autograd(basis: Basis) -> None:
         def f(z: torch.Tensor) -> torch.Tensor:
             return basis(z[None])[0]
 
-        j_ad = ad_jacobian(f, x[b])  # (K, n)
-        h_ad = ad_jacobian(lambda z: ad_jacobian(f, z, create_graph=True), x[b])  # (K, n, n)
+        j_ad = ad_jacobian(f, x[b], vectorize=True)  # (K, n)
+        h_ad = ad_jacobian(lambda z: ad_jacobian(f, z, create_graph=True, vectorize=True), x[b], vectorize=True)
         torch.testing.assert_close(J[b], j_ad, rtol=1e-12, atol=1e-12)
         torch.testing.assert_close(H[b], h_ad, rtol=1e-12, atol=1e-12)
     # hessians are symmetric in (i, j)
@@ -358,13 +358,14 @@ def test_trainable_vs_fixed_parameters_buffers_and_state_dict() -> None:
     assert [n for n, _ in only_w.named_buffers()] == ["centers"]
     assert set(fixed.state_dict()) == set(both.state_dict()) == {"centers", "raw_widths"}
     # train a little, then move the state into a fixed basis: identical features
-    opt = torch.optim.SGD(both.parameters(), lr=0.1)
     x = _points(2, B=32, seed=2)
-    for _ in range(3):
-        opt.zero_grad()
+    for _ in range(3):  # plain gradient steps (no optimiser import needed)
+        both.zero_grad()
         loss = (both(x).sum(dim=1) - 1.0).square().mean()
         loss.backward()
-        opt.step()
+        with torch.no_grad():
+            for p in both.parameters():
+                p.sub_(0.1 * p.grad)
     assert not torch.equal(both.centers.detach(), fixed.centers)
     assert bool((both.widths > 0).all())
     fixed.load_state_dict(both.state_dict())
@@ -635,3 +636,15 @@ def test_spec_errors() -> None:
     spec["args"]["widths"] = [[-1.0]] * 3
     with pytest.raises(ValidationError, match="widths must be > 0"):
         basis_from_spec(spec)
+
+
+def test_grid_and_random_read_length_n_width_as_per_dimension() -> None:
+    one = GaussianRBF.grid([[-1.0, 1.0]], 5, width=[0.3])
+    assert one.widths.shape == (5, 1) and torch.allclose(one.widths, torch.full((5, 1), 0.3, dtype=F64))
+    # K = n = 2: a length-2 width is per dimension, not per centre (documented)
+    two = GaussianRBF.grid([[-1.0, 1.0], [0.0, 1.0]], [2, 1], width=[0.3, 0.6])
+    torch.testing.assert_close(two.widths, torch.tensor([[0.3, 0.6], [0.3, 0.6]], dtype=F64), rtol=1e-15, atol=0)
+    per_centre = GaussianRBF.grid([[-1.0, 1.0]], 3, width=torch.tensor([0.1, 0.2, 0.3], dtype=F64))
+    torch.testing.assert_close(per_centre.widths[:, 0], torch.tensor([0.1, 0.2, 0.3], dtype=F64), rtol=1e-15, atol=0)
+    with pytest.raises(ValidationError, match="widths must be numeric"):
+        GaussianRBF.grid([[-1.0, 1.0]], 3, width="wide")
