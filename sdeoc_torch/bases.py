@@ -506,7 +506,7 @@ class GaussianRBF(Basis):
         bx = self._box(box)
         c, s = self.centers, self.widths
         s2 = s * s
-        out = None
+        out = torch.ones(self.K, self.K, dtype=c.dtype, device=c.device)
         for d in range(self.n):  # one dimension at a time: O(K^2) memory, not O(K^2 n)
             ss = s2[:, None, d] + s2[None, :, d]  # (K, K)
             diff = c[:, None, d] - c[None, :, d]
@@ -518,8 +518,7 @@ class GaussianRBF(Basis):
                 lo, hi = (bx[d, 0] - mean) / (_SQRT2 * sd), (bx[d, 1] - mean) / (_SQRT2 * sd)
                 mass = _SQRT_PI_2 * sd * _erf_diff(lo, hi)
             term = torch.exp(-0.5 * diff * diff / ss) * mass
-            out = term if out is None else out * term
-        assert out is not None
+            out = out * term
         return out
 
     def integral(self, box: Tensor | Sequence | None = None) -> Tensor:
