@@ -271,9 +271,9 @@ class KoopmanPolicyIteration:
         lambda_floor: a discount below it is set to 0.
         max_iter: iteration budget. tol: convergence test on ``|W_i - W_{i-1}| / max(1, |W_i|)``.
         reg: Tikhonov term added to Gram matrices (EDMD and projections).
-        common_noise: same initial states and Wiener increments for every input mode and every policy
-            (common random numbers; a simulator can do this, a real plant cannot). False: fresh noise per mode and
-            per iteration.
+        common_noise: same Wiener increments for every input mode and every policy (common random numbers; a
+            simulator can do this, a real plant cannot). False: fresh noise per input mode and per iteration. The
+            initial states are the same fixed sample either way.
         seed: seed of all data. q_tol: relative residual above which ``q`` counts as not representable.
         mc_paths: Monte Carlo paths for the final check (0 = off), horizon ``mc_T``, step ``mc_dt`` (default
             ``dt``); DivergenceError if more than ``mc_max_diverged`` of them diverge.
@@ -306,6 +306,7 @@ class KoopmanPolicyIteration:
         common_noise: bool = True,
         seed: int = 0,
         q_tol: float = 1e-6,
+        zero_gradient: bool = True,
         strict: bool = True,
         mc_paths: int = 0,
         mc_T: float = 20.0,  # noqa: N803
@@ -357,6 +358,7 @@ class KoopmanPolicyIteration:
         self.common_noise = bool(common_noise)
         self.seed = check_int(seed, "seed", minimum=0)
         self.q_tol = check_positive(q_tol, "q_tol")
+        self.zero_gradient = bool(zero_gradient)
         self.strict = bool(strict)
         self.mc_paths = check_int(mc_paths, "mc_paths", minimum=0)
         self.mc_T = check_positive(mc_T, "mc_T")
@@ -372,7 +374,7 @@ class KoopmanPolicyIteration:
         self._identified = False
 
     # ------------------------------------------------------------------ data and generators
-    def _sampler(self, seed: int) -> Any:
+    def _sampler(self, seed: int) -> Any:  # the states x0 ~ U(box) are fixed by the seed
         from ..data import OneStepSampler  # local import: data.py is a sibling module written in parallel
 
         return OneStepSampler(
@@ -386,15 +388,21 @@ class KoopmanPolicyIteration:
             device=self.device,
         )
 
-    def _generator_from(self, inputs: Any, seed: int, keep_states: bool = False) -> tuple[Tensor, Tensor | None]:
-        """EDMD generator ``(K, K)`` from one pass of one-step data with the given input mode."""
+    def _generator_from(
+        self, inputs: Any, noise_stream: str | None = None, keep_states: bool = False
+    ) -> tuple[Tensor, Tensor | None]:
+        """EDMD generator ``(K, K)`` from one pass of one-step data with the given input mode (same initial states
+        for every mode; noise common to all modes, or the named fresh stream when ``common_noise`` is False)."""
         from ..operators import GramAccumulator, edmd, koopman_generator
 
         acc = GramAccumulator(self.basis, dtype=self.dtype)
         xs: list[Tensor] = []
-        for chunk in self._sampler(seed).chunks(inputs=inputs, common_noise=self.common_noise):
+        chunks = self._sampler(self.seed).chunks(
+            inputs=inputs, common_noise=self.common_noise, noise_stream=None if self.common_noise else noise_stream
+        )
+        for chunk in chunks:
             acc.update(chunk)
-            if keep_states:
+            if keep_states and chunk.new_states:
                 xs.append(chunk.x.to(self.dtype))
         L = koopman_generator(edmd(acc.G, acc.A, reg=self.reg), self.dt)  # noqa: N806
         if not bool(torch.isfinite(L).all()):
@@ -403,9 +411,9 @@ class KoopmanPolicyIteration:
 
     def identify(self) -> None:
         """Estimate ``L0`` ``(K, K)``, ``Lg`` ``(m, K, K)`` and the sample moments. Called by :meth:`fit`."""
-        L0, X = self._generator_from("zero", self.seed, keep_states=True)  # noqa: N806
+        L0, X = self._generator_from("zero", keep_states=True)  # noqa: N806
         assert X is not None
-        Lg = [self._generator_from(("step", j), self.seed)[0] - L0 for j in range(self.system.m)]  # noqa: N806
+        Lg = [self._generator_from(("step", j))[0] - L0 for j in range(self.system.m)]  # noqa: N806
         self.L0, self.Lg, self.X = L0, torch.stack(Lg), X
         K = self.basis.K  # noqa: N806
         eye = torch.eye(K, dtype=self.dtype, device=X.device)
@@ -419,12 +427,18 @@ class KoopmanPolicyIteration:
             self.Gp = gp + self.reg * torch.eye(Kp, dtype=self.dtype, device=X.device)
             self._Gp_chol = _cholesky(self.Gp, "G_p = E[Phi_p Phi_p'] over the sample states")
             self.Cpv = self._moment(lambda phi, x: self.policy_basis(x).T @ phi)  # (Kp, K)
-        # V(0) = Phi(0)'W = 0: null space of Phi(0)' (None when Phi(0) = 0, e.g. monomials without constant)
-        phi0 = self.basis(torch.zeros(1, self.system.n, dtype=self.dtype, device=X.device))[0]
-        self.phi0 = phi0
-        if float(phi0.norm()) > 0:
-            Q, _ = torch.linalg.qr(phi0[:, None], mode="complete")  # noqa: N806
-            self._null = Q[:, 1:]
+        # V(0) = Phi(0)'W = 0 and (zero_gradient) grad V(0) = J(0)'W = 0: W = N z with N an orthonormal basis of the
+        # null space of the constraint rows (N = None when the rows vanish, e.g. monomials of degree >= 2)
+        zero = torch.zeros(1, self.system.n, dtype=self.dtype, device=X.device)
+        rows = [self.basis(zero)]
+        if self.zero_gradient:
+            rows.append(self.basis.jacobian(zero)[0].T)  # (n, K)
+        C = torch.cat(rows)  # noqa: N806
+        self._constraints = C
+        if float(C.abs().max()) > 0:
+            _, S, Vh = torch.linalg.svd(C)
+            rank = int((S > 1e-12 * S.max()).sum())
+            self._null = Vh[rank:].T.contiguous()  # (K, K - rank)
         else:
             self._null = None
         # the constant function, if representable, is an exact zero mode of every EDMD generator; remove it from
@@ -525,8 +539,7 @@ class KoopmanPolicyIteration:
         if self.closed_loop == "projected":
             return self.projected_generator(coef)
         policy = PolynomialPolicy(self.policy_basis, coef)
-        seed = self.seed if self.common_noise else self.seed + 1 + iteration
-        return self._generator_from(policy, seed)[0]
+        return self._generator_from(policy, noise_stream=f"kpi-policy-{iteration}")[0]
 
     def spectrum(self, Lc: Tensor) -> Tensor:  # noqa: N803
         """Eigenvalues of ``Lc`` (complex ``(K,)``, or ``(K-1,)`` with the constant's zero mode removed)."""
@@ -559,8 +572,8 @@ class KoopmanPolicyIteration:
                 term = Kc @ term
                 acc = acc + term
             W = self.dt * acc  # noqa: N806
-            if N is not None:
-                W = W - self.phi0 * (self.phi0 @ W) / (self.phi0 @ self.phi0)  # noqa: N806
+            if N is not None:  # orthogonal projection onto the constraint set
+                W = N @ (N.T @ W)  # noqa: N806
         res = float((M @ W + b).norm() / b.norm().clamp_min(1e-300))
         return W, res
 

@@ -1,0 +1,243 @@
+"""Koopman policy iteration: truth from closed forms (scalar stochastic Riccati, luo2d's V* at sigma = 0, the
+generator spectrum of a linear SDE on monomials, the finite-horizon value of a linear closed loop)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from sdeoc_torch.artifacts import load_controller, load_value
+from sdeoc_torch.bases import Monomials
+from sdeoc_torch.control import KoopmanPolicyIteration, PolynomialPolicy, ValueFunction
+from sdeoc_torch.errors import DivergenceError, ValidationError
+from sdeoc_torch.systems import LinearSDE, get_system
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # the CI box has 2 shared cores: intra-op threads only add contention for these small matrices
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def riccati_p(a: float, b: float, s: float, q: float, r: float) -> float:
+    """Positive root of 2 a p + s^2 p + q - p^2 b^2 / r = 0 (scalar stochastic Riccati, multiplicative noise)."""
+    c = 2 * a + s * s
+    return r * (c + math.sqrt(c * c + 4 * q * b * b / r)) / (2 * b * b)
+
+
+def lq(a: float = -0.5, b: float = 1.0, s: float = 0.3, r: float = 4.0) -> LinearSDE:
+    return LinearSDE(A=a, B=b, Q=1.0, r=r, sigma=s, box=[[-1.0, 1.0]])
+
+
+def value_and_policy_bases() -> tuple[Monomials, Monomials]:
+    return Monomials(1, (1, 2)), Monomials(1, (1, 1))
+
+
+def test_lq_converges_to_stochastic_riccati() -> None:
+    # N R = 4e6 pairs: the Wiener term's error in the x^2 generator is ~0.4% (1 sd); EM bias dt a_c^2 / |e| ~ 0.4%
+    a, b, s, r = -0.5, 1.0, 0.3, 4.0
+    p = riccati_p(a, b, s, 1.0, r)
+    assert abs(riccati_p(a, b, 0.0, 1.0, r) - p) / p > 0.05  # the test tells stochastic from deterministic
+    basis, pbasis = value_and_policy_bases()
+    infos: list[dict] = []
+    kpi = KoopmanPolicyIteration(
+        lq(a, b, s, r), basis, 0.01, 4000, 1000, policy_basis=pbasis, closed_loop="projected",
+        callbacks=[infos.append],
+    )
+    res = kpi.fit()  # k0 = 0 stabilises (a < 0): no discount needed
+    assert res.converged
+    assert float(res.lambdas.max()) == 0.0
+    w = res.W
+    assert abs(float(w[basis.index_of((2,))]) - p) / p < 0.01
+    assert abs(float(w[basis.index_of((1,))])) < 1e-12  # grad V(0) = 0 enforced
+    gain = float(res.policy_coef[0, 0])
+    assert abs(gain - (-b * p / r)) / (b * p / r) < 0.01
+    # callback contract, one call per iteration
+    assert [i["iteration"] for i in infos] == list(range(res.iterations))
+    for key in ("W", "k", "change", "spectral_abscissa", "lambda", "stabilising", "residual"):
+        assert key in infos[-1]
+    assert res.values.shape == (res.iterations, basis.K)
+    assert res.policies.shape == (res.iterations + 1, pbasis.K, 1)
+
+
+def test_lq_closed_loop_from_fresh_data() -> None:
+    # the paper's variant: Lc re-identified from data under each policy. N R = 1e6 (1 sd noise ~0.75%): 2%.
+    a, b, s, r = -0.5, 1.0, 0.3, 4.0
+    p = riccati_p(a, b, s, 1.0, r)
+    basis, pbasis = value_and_policy_bases()
+    res = KoopmanPolicyIteration(
+        lq(a, b, s, r), basis, 0.01, 2000, 500, policy_basis=pbasis, closed_loop="data"
+    ).fit()
+    assert res.converged
+    assert abs(float(res.W[basis.index_of((2,))]) - p) / p < 0.02
+
+
+def test_continuation_from_non_stabilising_k0_reaches_riccati() -> None:
+    # open loop unstable (a > 0): k0 = 0 has closed-loop eigenvalues a and 2a + s^2 > 0
+    a, b, s, r = 0.5, 1.0, 0.3, 4.0
+    p = riccati_p(a, b, s, 1.0, r)
+    basis, pbasis = value_and_policy_bases()
+    res = KoopmanPolicyIteration(
+        lq(a, b, s, r), basis, 0.01, 2000, 500, policy_basis=pbasis, closed_loop="projected", max_iter=60
+    ).fit()
+    assert res.converged
+    assert float(res.spectral_abscissa[0]) > 0 and float(res.lambdas[0]) > float(res.spectral_abscissa[0])
+    assert float(res.lambdas[-1]) == 0.0
+    assert abs(float(res.W[basis.index_of((2,))]) - p) / p < 0.02  # N R = 1e6, see above
+
+
+@pytest.mark.parametrize("closed_loop", ["projected", "data"])
+def test_luo2d_sigma0_from_zero_policy(closed_loop: str) -> None:
+    # V* = 0.5 x1^2 + x2^2 (exact for sigma = 0); k0 = 0 does not stabilise the box (SPEC error 9)
+    system = get_system("luo2d_kpi", sigma=0.0)
+    basis = Monomials(2, (1, 4))
+    res = KoopmanPolicyIteration(system, basis, 0.01, 3000, 1, closed_loop=closed_loop, max_iter=40).fit()
+    assert res.converged
+    assert float(res.spectral_abscissa[0]) > 0  # the paper's k0 = 0 is flagged as non-stabilising
+    target = torch.zeros(basis.K, dtype=torch.float64)
+    target[basis.index_of((2, 0))] = 0.5
+    target[basis.index_of((0, 2))] = 1.0
+    assert float((res.W - target).abs().max()) < 0.02
+    # policy ~ -x1 x2 on the box
+    x = torch.rand(500, 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64) * 4 - 2
+    err = res.policy()(x)[:, 0] + x[:, 0] * x[:, 1]
+    # |u*| reaches 4 at the corners; measured max error 0.05 (projected) / 0.11 (data), RMS 0.01 / 0.02
+    assert float(err.abs().max()) < 0.15
+    assert float(err.pow(2).mean().sqrt()) < 0.04
+
+
+def test_luo2d_monte_carlo_check_and_exports(tmp_path) -> None:
+    system = get_system("luo2d_kpi", sigma=0.0)
+    basis = Monomials(2, (1, 4))
+    res = KoopmanPolicyIteration(
+        system, basis, 0.01, 2000, 1, closed_loop="projected", mc_paths=200, mc_T=6.0
+    ).fit()
+    assert res.mc is not None and res.mc["diverged_share"] == 0.0 and res.mc["near_origin_share"] > 0.99
+    pol, val = res.policy(), res.value_function()
+    assert isinstance(pol, PolynomialPolicy) and isinstance(val, ValueFunction)
+    x = torch.tensor([[1.0, -0.5], [0.3, 2.0], [-2.0, -2.0]], dtype=torch.float64)
+    assert pol(x).shape == (3, 1) and val(x).shape == (3,)
+    pol.save(tmp_path / "k.pt")
+    val.save(tmp_path / "v.pt")
+    pol2, val2 = load_controller(tmp_path / "k.pt"), load_value(tmp_path / "v.pt")
+    assert torch.equal(pol2(x), pol(x)) and torch.equal(val2(x), val(x))
+    # per-iteration history for plotting
+    V, U = res.history_on(x)  # noqa: N806
+    assert V.shape == (res.iterations, 3) and U.shape == (res.iterations + 1, 3, 1)
+    assert torch.allclose(V[-1], val(x))
+
+
+def test_spectrum_of_uncontrollable_unstable_system_and_divergence_diagnosis() -> None:
+    # B = 0: the policy cannot change, the closed loop stays unstable; generator on {x, x^2} has eigenvalues a and
+    # 2a + s^2 (Ito), so continuation can never reach lambda = 0 -> DivergenceError with that spectrum
+    a, s = 0.4, 0.3
+    system = LinearSDE(A=a, B=0.0, Q=1.0, r=1.0, sigma=s, box=[[-1.0, 1.0]])
+    kpi = KoopmanPolicyIteration(system, Monomials(1, (1, 2)), 0.01, 2000, 200, zero_gradient=False, max_iter=8)
+    with pytest.raises(DivergenceError) as ei:
+        kpi.fit()
+    d = ei.value.diagnosis
+    assert d["lambda"] > 0
+    eig = np.sort(d["spectrum"].real.numpy())
+    # EM one-step bias is O(dt): 2a + s^2 + dt a^2
+    assert np.allclose(eig, np.sort([a, 2 * a + s * s]), rtol=0.05, atol=0.02)
+
+
+def test_plain_policy_iteration_refuses_non_stabilising_policy() -> None:
+    kpi = KoopmanPolicyIteration(lq(a=0.5), *value_and_policy_bases()[:1], 0.01, 200, 20, discount="none")
+    with pytest.raises(DivergenceError, match="not stabilising") as ei:
+        kpi.fit()
+    assert ei.value.diagnosis["iteration"] == 0
+    assert ei.value.diagnosis["spectral_abscissa"] > 0
+
+
+def test_series_evaluation_is_a_finite_horizon_value() -> None:
+    # SPEC error 8: W = dt sum_{l<=M} Kc^l b is the value over a horizon (M+1) dt, not an infinite horizon.
+    # Closed loop u = -c x: V_T(x) = x^2 (1 + r c^2) (1 - e^{e T}) / (-e), e = 2(a - b c) + s^2.
+    a, b, s, r, c = -0.5, 1.0, 0.3, 1.0, 1.0
+    basis = Monomials(1, (2, 2))
+    # closed-loop data (the projected generator cannot see u = -c x through an x^2-only basis: g.grad x^2 = 2 b x
+    # has no x^2 component)
+    kpi = KoopmanPolicyIteration(
+        lq(a, b, s, r), basis, 0.01, 2000, 500, policy_basis=Monomials(1, (1, 1)), closed_loop="data",
+        evaluation="series", zero_gradient=False,
+    )
+    kpi.identify()
+    coef = torch.tensor([[-c]], dtype=torch.float64)
+    Lc = kpi.closed_loop_generator(coef, 0)  # noqa: N806
+    b_ = kpi.cost_coefficients(coef)
+    w_series, _ = kpi.evaluate(Lc, b_)
+    e = 2 * (a - b * c) + s * s
+    T = (kpi.series_terms + 1) * kpi.dt  # noqa: N806
+    truth = (1 + r * c * c) * (1 - math.exp(e * T)) / (-e)
+    # tolerances: EM one-step bias dt (a - b c)^2 / |e| ~ 0.8%, Wiener-term noise ~0.4%, left-point sum ~1%
+    assert kpi.series_terms == 15
+    assert abs(float(w_series[0]) - truth) / truth < 0.03
+    kpi.evaluation = "solve"
+    w_inf, _ = kpi.evaluate(Lc, b_)
+    assert abs(float(w_inf[0]) - (1 + r * c * c) / (-e)) / ((1 + r * c * c) / (-e)) < 0.02
+    assert float(w_series[0]) < 0.4 * float(w_inf[0])
+
+
+# ------------------------------------------------------------------------------------------------ error paths
+def test_basis_that_cannot_represent_q() -> None:
+    kpi = KoopmanPolicyIteration(get_system("luo2d_kpi"), Monomials(2, (3, 4)), 0.01, 100, 1)
+    with pytest.raises(ValidationError, match="cannot represent q"):
+        kpi.fit()
+
+
+def test_bad_arguments() -> None:
+    system = lq()
+    basis = Monomials(1, (1, 2))
+    with pytest.raises(ValidationError, match="dt"):
+        KoopmanPolicyIteration(system, basis, 0.0, 10, 10)
+    with pytest.raises(ValidationError, match="n_states"):
+        KoopmanPolicyIteration(system, basis, 0.01, 0, 10)
+    with pytest.raises(ValidationError, match="basis.n"):
+        KoopmanPolicyIteration(system, Monomials(2, (1, 2)), 0.01, 10, 10)
+    with pytest.raises(ValidationError, match="evaluation"):
+        KoopmanPolicyIteration(system, basis, 0.01, 10, 10, evaluation="exact")
+    with pytest.raises(ValidationError, match="closed_loop"):
+        KoopmanPolicyIteration(system, basis, 0.01, 10, 10, closed_loop="model")
+    with pytest.raises(ValidationError, match="discount"):
+        KoopmanPolicyIteration(system, basis, 0.01, 10, 10, discount="yes")
+    with pytest.raises(ValidationError, match="discount_decay"):
+        KoopmanPolicyIteration(system, basis, 0.01, 10, 10, discount_decay=1.5)
+    with pytest.raises(ValidationError, match="callbacks"):
+        KoopmanPolicyIteration(system, basis, 0.01, 10, 10, callbacks=[3])
+    with pytest.raises(ValidationError, match="r"):
+        LinearSDE(A=-1.0, B=1.0, r=0.0)
+    system.r = -1.0  # a system mutated after construction is still refused
+    with pytest.raises(ValidationError, match="system.r"):
+        KoopmanPolicyIteration(system, basis, 0.01, 10, 10)
+
+
+def test_bad_initial_policies() -> None:
+    kpi = KoopmanPolicyIteration(lq(), Monomials(1, (1, 2)), 0.01, 50, 5)
+    with pytest.raises(ValidationError, match="NaN"):
+        kpi.fit(lambda x: torch.full_like(x, float("nan")))
+    with pytest.raises(ValidationError, match="k0"):
+        kpi.fit(lambda x: torch.zeros(x.shape[0], 3, dtype=x.dtype))
+    with pytest.raises(ValidationError, match="k0 coefficients"):
+        kpi.fit(torch.zeros(5, 1, dtype=torch.float64))
+    with pytest.raises(ValidationError, match="k0 coefficients"):
+        kpi.fit(torch.tensor([[float("inf")], [0.0]], dtype=torch.float64))
+    with pytest.raises(ValidationError, match="k0"):
+        kpi.fit("lqr")  # type: ignore[arg-type]
+
+
+def test_modules_reject_bad_coefficients() -> None:
+    basis = Monomials(1, (1, 2))
+    with pytest.raises(ValidationError, match="coef"):
+        PolynomialPolicy(basis, torch.zeros(3, 1, dtype=torch.float64))
+    with pytest.raises(ValidationError, match="NaN"):
+        PolynomialPolicy(basis, torch.tensor([[float("nan")], [0.0]], dtype=torch.float64))
+    with pytest.raises(ValidationError, match="W"):
+        ValueFunction(basis, torch.zeros(3, dtype=torch.float64))
+    with pytest.raises(ValidationError, match="W"):
+        ValueFunction(basis, torch.tensor([0.0, float("inf")], dtype=torch.float64))
