@@ -1,0 +1,455 @@
+"""Local linear control from data: DMD fit of ``(A, B)``, (stochastic) LQR, local Lyapunov matrix.
+
+The paper (Section "Data-driven design of local stabilizing control") fits ``x_{k+1} = A x_k + B u_k`` by least
+squares to one-step data taken with zero and step inputs near the origin, and designs a discrete LQR (MATLAB
+``lqrd``). The Riccati solution ``P`` is the local Lyapunov matrix used by the local density
+``rho_L = max((x'Px)^-3 - gamma, 0)`` (see :mod:`sdeoc_torch.control.blending`).
+
+What we add, because the benchmark systems have *multiplicative* noise (``0.5 x dW``) that the deterministic LQR
+ignores: the noise enters the Riccati equation of the linearisation,
+
+    A'P + P A + Pi(P) + Q - P B R^{-1} B' P = 0,       Pi(P) = sum_k C_k' P C_k,
+
+and ``Pi`` is identifiable from the same one-step data: the conditional covariance of a one-step successor is
+``Cov(y | x) = dt * S(x)`` with ``S(x) = sum_k C_k x x' C_k'``, and ``x' Pi(P) x = tr(P S(x))``. We regress the
+sample covariance over the R realisations of each state on the quadratic monomials of x and read ``Pi`` off the
+coefficients (:func:`fit_linear_dmd`). Scalar check (scalar_pf: a = 0, b = 1, s = 0.5, q = r = 1):
+``P = (s^2 + sqrt(s^4 + 4)) / 2 = 1.1328`` instead of 1 (SPEC: the stochastic LQR law near the origin helped).
+
+Conventions: discrete-time model ``(A_d, B_d)`` at step ``dt``; continuous-time generator ``A_c = (A_d - I)/dt``,
+``B_c = B_d/dt``. Gains are ``u = -K x``. ``vec`` is row-major (``vec(M X N) = (M kron N') vec(X)``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+import torch
+from torch import Tensor, nn
+
+from .._validation import as_states, check_int, check_positive
+from ..errors import SolverError, ValidationError
+
+__all__ = [
+    "LocalLinearModel",
+    "LocalLQR",
+    "LinearFeedback",
+    "fit_linear_dmd",
+    "fit_local_linear_model",
+    "noise_operator_from_matrices",
+    "dlqr",
+    "lqr",
+    "design_local_lqr",
+]
+
+
+def _np(t: Tensor | np.ndarray | float | Sequence, name: str, ndim: int | None = None) -> np.ndarray:
+    try:
+        a = np.asarray(t.detach().cpu().numpy() if isinstance(t, Tensor) else t, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise ValidationError(f"{name} must be numeric: {e}") from None
+    if ndim is not None:
+        if a.ndim == 0 and ndim == 2:
+            a = a.reshape(1, 1)
+        if a.ndim != ndim:
+            raise ValidationError(f"{name} must be {ndim}-D, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValidationError(f"{name} contains NaN or inf")
+    return a
+
+
+def _weights(Q: Tensor | np.ndarray | float, R: Tensor | np.ndarray | float, n: int, m: int) -> tuple[np.ndarray, ...]:
+    Q_ = _np(Q, "Q", 2)
+    if Q_.shape != (n, n):
+        raise ValidationError(f"Q must have shape ({n}, {n}), got {Q_.shape}")
+    Q_ = 0.5 * (Q_ + Q_.T)
+    if np.linalg.eigvalsh(Q_).min() < -1e-12 * max(1.0, np.abs(Q_).max()):
+        raise ValidationError("Q must be positive semidefinite")
+    R_ = _np(R, "R")
+    if R_.ndim == 0:
+        if not R_ > 0:
+            raise ValidationError(f"R must be > 0, got {float(R_)}")
+        R_ = float(R_) * np.eye(m)
+    if R_.shape != (m, m):
+        raise ValidationError(f"R must be a positive scalar or a ({m}, {m}) matrix, got shape {R_.shape}")
+    R_ = 0.5 * (R_ + R_.T)
+    if np.linalg.eigvalsh(R_).min() <= 0:
+        raise ValidationError("R must be positive definite")
+    return Q_, R_
+
+
+def _check_AB(A: Tensor | np.ndarray, B: Tensor | np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N802
+    A_ = _np(A, "A", 2)
+    n = A_.shape[0]
+    if A_.shape != (n, n):
+        raise ValidationError(f"A must be square, got shape {A_.shape}")
+    B_ = _np(B, "B")
+    if B_.ndim == 1:
+        B_ = B_.reshape(-1, 1)
+    if B_.ndim != 2 or B_.shape[0] != n:
+        raise ValidationError(f"B must have shape ({n}, m), got {B_.shape}")
+    return A_, B_
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# DMD fit
+# ----------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class LocalLinearModel:
+    """A discrete-time linear model ``y = A x + B u (+ noise)`` fitted near the origin.
+
+    Attributes:
+        A: ``(n, n)`` float64 discrete-time state matrix (``x_{k+1} = A x_k + B u_k``).
+        B: ``(n, m)`` float64 discrete-time input matrix.
+        dt: the sampling step of the data.
+        noise_operator: ``(n*n, n*n)`` float64 ``Pi`` with ``vec(Pi(P)) = Pi @ vec(P)`` (row-major vec), the
+            multiplicative-noise term of the continuous-time Riccati equation; None when not estimated.
+        additive_noise: ``(n, n)`` constant part of ``Cov(y|x)/dt`` (does not change the LQR gain); None if not fitted.
+        residual: relative least-squares residual ``|Ybar - [A B][X; U]|_F / |Ybar - X|_F`` of the mean successors.
+        n_samples: number of (state, input) rows used.
+    """
+
+    A: Tensor
+    B: Tensor
+    dt: float
+    noise_operator: Tensor | None = None
+    additive_noise: Tensor | None = None
+    residual: float = float("nan")
+    n_samples: int = 0
+
+    @property
+    def n(self) -> int:
+        return int(self.A.shape[0])
+
+    @property
+    def m(self) -> int:
+        return int(self.B.shape[1])
+
+    def continuous(self) -> tuple[Tensor, Tensor]:
+        """``(A_c, B_c) = ((A - I)/dt, B/dt)``: the generator of the fitted one-step map (Euler inverse)."""
+        eye = torch.eye(self.n, dtype=self.A.dtype)
+        return (self.A - eye) / self.dt, self.B / self.dt
+
+
+def noise_operator_from_matrices(C: Tensor | np.ndarray | Sequence) -> Tensor:
+    """``Pi = sum_k kron(C_k', C_k')`` ``(n*n, n*n)`` for noise ``sum_k C_k x dW_k`` (``C``: ``(p, n, n)``)."""
+    Cs = _np(C, "C")
+    if Cs.ndim == 2:
+        Cs = Cs[None]
+    if Cs.ndim != 3 or Cs.shape[1] != Cs.shape[2]:
+        raise ValidationError(f"C must have shape (p, n, n), got {Cs.shape}")
+    n = Cs.shape[1]
+    Pi = np.zeros((n * n, n * n))
+    for Ck in Cs:
+        Pi += np.kron(Ck.T, Ck.T)
+    return torch.from_numpy(Pi)
+
+
+def fit_linear_dmd(
+    x: Tensor,
+    y: Tensor,
+    u: Tensor,
+    dt: float,
+    estimate_noise: bool = True,
+) -> LocalLinearModel:
+    """Least-squares fit of ``y = A x + B u`` (the paper's eq. (dmdalgo)) plus the multiplicative-noise operator.
+
+    Args:
+        x: ``(N, n)`` states.
+        y: ``(N, R, n)`` one-step successors (R realisations per state; ``(N, n)`` is read as R = 1).
+        u: ``(N, m)`` or ``(N, R, m)`` inputs (constant over the realisations of a state).
+        dt: sampling step (> 0).
+        estimate_noise: fit ``Pi`` from the within-state sample covariance (needs R >= 2).
+
+    The mean of the R successors is regressed on ``[x, u]`` (no intercept: the origin is an equilibrium). The noise
+    operator: ``S_i = Cov_l(y_i^l) / dt`` (unbiased, R - 1) is regressed entrywise on ``{x_c x_d : c <= d}`` and a
+    constant; ``T[a, b, c, d]`` (``S_ab(x) = sum_cd T_abcd x_c x_d``, symmetric in c, d) gives
+    ``Pi(P)_cd = sum_ab T_abcd P_ab``. Using the within-state covariance makes the noise estimate independent of
+    how well the linear model fits the drift.
+
+    Returns: :class:`LocalLinearModel` (float64).
+    """
+    dt = check_positive(dt, "dt")
+    x = as_states(x, None, "x").to(torch.float64)
+    N, n = x.shape
+    if not isinstance(y, Tensor) or not y.is_floating_point():
+        raise ValidationError("y must be a floating tensor of shape (N, R, n)")
+    y = y.to(torch.float64)
+    if y.dim() == 2:
+        y = y.unsqueeze(1)
+    if y.dim() != 3 or y.shape[0] != N or y.shape[2] != n:
+        raise ValidationError(f"y must have shape ({N}, R, {n}), got {tuple(y.shape)}")
+    if not isinstance(u, Tensor) or not u.is_floating_point():
+        raise ValidationError("u must be a floating tensor of shape (N, m) or (N, R, m)")
+    u = u.to(torch.float64)
+    if u.dim() == 3:
+        if u.shape[:2] != y.shape[:2]:
+            raise ValidationError(f"u must have shape ({N}, {y.shape[1]}, m), got {tuple(u.shape)}")
+        if not torch.allclose(u, u[:, :1].expand_as(u)):
+            raise ValidationError("u must be constant over the realisations of each state (zero or step inputs)")
+        u = u[:, 0]
+    if u.dim() != 2 or u.shape[0] != N:
+        raise ValidationError(f"u must have shape ({N}, m), got {tuple(u.shape)}")
+    for t, name in ((y, "y"), (u, "u")):
+        if not bool(torch.isfinite(t).all()):
+            raise ValidationError(f"{name} contains NaN or inf")
+    m = u.shape[1]
+    Z = torch.cat([x, u], dim=1)  # (N, n + m)
+    if N < n + m:
+        raise ValidationError(f"need at least n + m = {n + m} samples, got N = {N}")
+    ybar = y.mean(dim=1)
+    sol = torch.linalg.lstsq(Z, ybar).solution  # (n + m, n): ybar ~ Z sol
+    A = sol[:n].T.contiguous()
+    B = sol[n:].T.contiguous()
+    denom = float(torch.linalg.norm(ybar - x))
+    residual = float(torch.linalg.norm(ybar - Z @ sol)) / max(denom, 1e-300)
+    Pi = add = None
+    R = y.shape[1]
+    if estimate_noise:
+        if R < 2:
+            raise ValidationError("estimate_noise needs at least 2 realisations per state (y of shape (N, R>=2, n))")
+        e = y - ybar.unsqueeze(1)
+        S = torch.einsum("nla,nlb->nab", e, e) / ((R - 1) * dt)  # (N, n, n)
+        iu = torch.triu_indices(n, n)
+        feats = torch.cat([(x[:, iu[0]] * x[:, iu[1]]), torch.ones(N, 1, dtype=x.dtype)], dim=1)  # (N, nq + 1)
+        coef = torch.linalg.lstsq(feats, S.reshape(N, n * n)).solution  # (nq + 1, n*n)
+        T = torch.zeros(n, n, n, n, dtype=torch.float64)
+        for k in range(iu.shape[1]):
+            c, d = int(iu[0, k]), int(iu[1, k])
+            vals = coef[k].reshape(n, n)
+            if c == d:
+                T[:, :, c, c] = vals
+            else:  # x_c x_d appears twice in sum_cd T_abcd x_c x_d
+                T[:, :, c, d] = 0.5 * vals
+                T[:, :, d, c] = 0.5 * vals
+        T = 0.5 * (T + T.permute(1, 0, 2, 3))  # S is symmetric in (a, b)
+        # Pi[(c, d), (a, b)] = T[a, b, c, d]
+        Pi = T.permute(2, 3, 0, 1).reshape(n * n, n * n).contiguous()
+        add = coef[-1].reshape(n, n)
+        add = 0.5 * (add + add.T)
+    return LocalLinearModel(A=A, B=B, dt=dt, noise_operator=Pi, additive_noise=add, residual=residual, n_samples=N)
+
+
+def fit_local_linear_model(
+    system: object,
+    dt: float,
+    radius: float | Sequence[float],
+    n_states: int = 400,
+    n_realizations: int = 200,
+    step_amplitude: float = 1.0,
+    seed: int = 0,
+    common_noise: bool = False,
+    estimate_noise: bool = True,
+) -> LocalLinearModel:
+    """Generate zero- and step-input one-step data in the box ``[-radius, radius]^n`` and fit :func:`fit_linear_dmd`.
+
+    Args:
+        system: a :class:`~sdeoc_torch.systems.ControlAffineSDE` (used only as a data source).
+        dt: data step.
+        radius: half-width of the sampling box around the origin (scalar or per dimension); keep it small enough
+            that the dynamics are near-linear there, large enough that the noise term ``~ |x|`` is measurable.
+        n_states, n_realizations: N initial states (per input mode) and R realisations each.
+        step_amplitude: the step input ``u = a e_j`` used for channel j.
+        seed: data seed. common_noise: replay the same noise for every input mode (False = a real plant).
+    """
+    from ..data import OneStepSampler  # local import: data imports systems; keep lqr importable standalone
+
+    n, m = int(system.n), int(system.m)  # type: ignore[attr-defined]
+    rad = [float(radius)] * n if not isinstance(radius, Sequence) else [float(v) for v in radius]
+    if len(rad) != n:
+        raise ValidationError(f"radius must be a scalar or have n = {n} entries, got {radius!r}")
+    for v in rad:
+        check_positive(v, "radius")
+    amp = check_positive(step_amplitude, "step_amplitude")
+    n_states = check_int(n_states, "n_states")
+    R = check_int(n_realizations, "n_realizations", minimum=2 if estimate_noise else 1)
+    box = [[-v, v] for v in rad]
+    sampler = OneStepSampler(system, dt, n_states, R, seed=seed, box=box)  # type: ignore[arg-type]
+    xs, ys, us = [], [], []
+    modes: list[object] = ["zero"] + [("step", j, amp) for j in range(m)]
+    for mode in modes:
+        for ch in sampler.chunks(inputs=mode, common_noise=common_noise):
+            xs.append(ch.x)
+            ys.append(ch.y)
+            us.append(ch.u[:, 0])
+    # chunks may split realisations of one state; regroup to full (N, R, n) per mode
+    x_all = torch.cat(xs)
+    y_all = torch.cat(ys)
+    u_all = torch.cat(us)
+    if y_all.shape[1] != R:
+        raise SolverError("fit_local_linear_model: realisations were split across chunks; raise max_chunk_elements")
+    return fit_linear_dmd(x_all, y_all, u_all, dt, estimate_noise=estimate_noise)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Riccati
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def dlqr(
+    A: Tensor | np.ndarray, B: Tensor | np.ndarray, Q: Tensor | np.ndarray | float, R: Tensor | np.ndarray | float
+) -> tuple[Tensor, Tensor]:
+    """Discrete-time LQR: ``x_{k+1} = A x_k + B u_k``, cost ``sum x'Qx + u'Ru``; ``(K (m, n), P (n, n))``, u = -K x.
+
+    ``P`` solves ``P = A'PA - A'PB (R + B'PB)^{-1} B'PA + Q`` (scipy ``solve_discrete_are``),
+    ``K = (R + B'PB)^{-1} B'PA``. For a sampled continuous problem pass ``Q dt``, ``R dt`` (MATLAB ``lqrd``'s
+    first-order discretisation): then ``P`` approximates the continuous-time value matrix.
+    Raises :class:`SolverError` when no stabilising solution exists.
+    """
+    A_, B_ = _check_AB(A, B)
+    n, m = B_.shape
+    Q_, R_ = _weights(Q, R, n, m)
+    try:
+        P = scipy.linalg.solve_discrete_are(A_, B_, Q_, R_)
+    except (np.linalg.LinAlgError, ValueError) as e:
+        raise SolverError(f"dlqr: no stabilising solution of the discrete Riccati equation ({e})") from e
+    K = np.linalg.solve(R_ + B_.T @ P @ B_, B_.T @ P @ A_)
+    if not np.all(np.isfinite(P)) or np.abs(np.linalg.eigvals(A_ - B_ @ K)).max() >= 1.0:
+        raise SolverError("dlqr: the Riccati solution does not stabilise (A, B)")
+    return torch.from_numpy(K.copy()), torch.from_numpy(0.5 * (P + P.T))
+
+
+def lqr(
+    A: Tensor | np.ndarray,
+    B: Tensor | np.ndarray,
+    Q: Tensor | np.ndarray | float,
+    R: Tensor | np.ndarray | float,
+    noise_operator: Tensor | np.ndarray | None = None,
+    tol: float = 1e-12,
+    max_iter: int = 200,
+) -> tuple[Tensor, Tensor]:
+    """Continuous-time (stochastic) LQR: ``(K (m, n), P (n, n))`` with ``u = -K x`` and value ``x'Px``.
+
+    Solves ``A'P + PA + Pi(P) + Q - P B R^{-1} B' P = 0`` where ``vec(Pi(P)) = noise_operator @ vec(P)``
+    (None: ``Pi = 0``, the ordinary CARE via scipy). With noise: fixed-point iterations
+    ``P <- CARE(A, B, Q + Pi(P), R)`` from the deterministic solution until the gain is mean-square stabilising
+    (the spectrum of ``X -> Acl'X + X Acl + Pi(X)`` in the open left half plane), then Newton-Kleinman steps.
+    Raises :class:`SolverError` when the pair is not (mean-square) stabilisable.
+    """
+    A_, B_ = _check_AB(A, B)
+    n, m = B_.shape
+    Q_, R_ = _weights(Q, R, n, m)
+    Rinv = np.linalg.inv(R_)
+
+    def care(Qe: np.ndarray) -> np.ndarray:
+        try:
+            return scipy.linalg.solve_continuous_are(A_, B_, Qe, R_)
+        except (np.linalg.LinAlgError, ValueError) as e:
+            raise SolverError(f"lqr: (A, B) is not stabilisable / the Riccati equation has no solution ({e})") from e
+
+    P = care(Q_)
+    K = Rinv @ B_.T @ P
+    if noise_operator is not None:
+        Pi = _np(noise_operator, "noise_operator", 2)
+        if Pi.shape != (n * n, n * n):
+            raise ValidationError(f"noise_operator must have shape ({n * n}, {n * n}), got {Pi.shape}")
+        eye = np.eye(n)
+
+        def pi(X: np.ndarray) -> np.ndarray:
+            Y = (Pi @ X.reshape(-1)).reshape(n, n)
+            return 0.5 * (Y + Y.T)
+
+        def op(K_: np.ndarray) -> np.ndarray:
+            Acl = A_ - B_ @ K_
+            return np.kron(Acl.T, eye) + np.kron(eye, Acl.T) + Pi
+
+        def ms_stable(K_: np.ndarray) -> bool:
+            return bool(np.linalg.eigvals(op(K_)).real.max() < 0)
+
+        for _ in range(max_iter):
+            if ms_stable(K):
+                break
+            P = care(Q_ + pi(P))
+            K = Rinv @ B_.T @ P
+            if not np.all(np.isfinite(P)) or np.abs(P).max() > 1e14:
+                break
+        if not ms_stable(K):
+            raise SolverError("lqr: no mean-square stabilising gain (the multiplicative noise is too strong)")
+        for _ in range(max_iter):
+            P_new = np.linalg.solve(op(K), -(Q_ + K.T @ R_ @ K).reshape(-1)).reshape(n, n)
+            P_new = 0.5 * (P_new + P_new.T)
+            K = Rinv @ B_.T @ P_new
+            done = np.abs(P_new - P).max() <= tol * max(1.0, np.abs(P_new).max())
+            P = P_new
+            if done:
+                break
+        res = A_.T @ P + P @ A_ + pi(P) + Q_ - P @ B_ @ Rinv @ B_.T @ P
+        if np.abs(res).max() > 1e-7 * max(1.0, np.abs(P).max()) ** 2:
+            raise SolverError(f"lqr: Riccati residual {np.abs(res).max():.3e} too large")
+    return torch.from_numpy(K.copy()), torch.from_numpy(0.5 * (P + P.T))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# controller
+# ----------------------------------------------------------------------------------------------------------------
+
+
+class LinearFeedback(nn.Module):
+    """``u = -K x`` as an nn.Module. K: ``(m, n)`` buffer. x: ``(B, n)`` -> ``(B, m)`` (x's dtype/device)."""
+
+    K: Tensor
+
+    def __init__(self, K: Tensor) -> None:  # noqa: N803
+        super().__init__()
+        K_ = torch.as_tensor(K, dtype=torch.float64)
+        if K_.dim() == 1:
+            K_ = K_.reshape(1, -1)
+        if K_.dim() != 2 or K_.numel() == 0 or not bool(torch.isfinite(K_).all()):
+            raise ValidationError(f"K must be a finite (m, n) matrix, got shape {tuple(K_.shape)}")
+        self.register_buffer("K", K_.clone())
+
+    def forward(self, x: Tensor) -> Tensor:
+        if x.dim() != 2 or x.shape[1] != self.K.shape[1]:
+            raise ValidationError(f"x must have shape (B, {self.K.shape[1]}), got {tuple(x.shape)}")
+        return -x @ self.K.to(dtype=x.dtype, device=x.device).T
+
+
+@dataclass
+class LocalLQR:
+    """Result of :func:`design_local_lqr`: gain ``K (m, n)``, Lyapunov/value matrix ``P (n, n)``, the model and
+    the method; :attr:`controller` is the :class:`LinearFeedback` ``u = -K x``."""
+
+    K: Tensor
+    P: Tensor
+    model: LocalLinearModel | None
+    method: str
+
+    @property
+    def controller(self) -> LinearFeedback:
+        return LinearFeedback(self.K)
+
+
+def design_local_lqr(
+    model: LocalLinearModel,
+    Q: Tensor | np.ndarray | float,
+    r: float | Tensor | np.ndarray,
+    method: str = "stochastic",
+) -> LocalLQR:
+    """Local LQR from a fitted model.
+
+    method:
+        ``"stochastic"``: continuous-time generalised Riccati with the estimated noise operator (needs
+        ``model.noise_operator``); ``"continuous"``: the ordinary CARE of ``(A_c, B_c)``; ``"discrete"``: the paper's
+        route, ``dlqr(A_d, B_d, Q dt, r dt)`` (``lqrd``-style), whose P approximates the continuous value matrix.
+    """
+    if not isinstance(model, LocalLinearModel):
+        raise ValidationError(f"model must be a LocalLinearModel, got {type(model).__name__}")
+    if method not in ("stochastic", "continuous", "discrete"):
+        raise ValidationError(f"method must be 'stochastic', 'continuous' or 'discrete', got {method!r}")
+    if method == "discrete":
+        Q_, R_ = _weights(Q, r, model.n, model.m)
+        K, P = dlqr(model.A, model.B, Q_ * model.dt, R_ * model.dt)
+        return LocalLQR(K=K, P=P, model=model, method=method)
+    Ac, Bc = model.continuous()
+    Pi = None
+    if method == "stochastic":
+        if model.noise_operator is None:
+            raise ValidationError("method 'stochastic' needs model.noise_operator (fit with estimate_noise=True)")
+        Pi = model.noise_operator
+    K, P = lqr(Ac, Bc, Q, r, noise_operator=Pi)
+    return LocalLQR(K=K, P=P, model=model, method=method)
