@@ -46,7 +46,6 @@ __all__ = [
     "RBFGrid",
     "MonomialBasis",
     "EvaluationConfig",
-    "LinearFeedback",
     "Pipeline",
     "KPIControl",
     "PFControl",
@@ -77,11 +76,11 @@ class Reporter:
             self._log_scalar(tag, v, int(step))
 
     def figure(self, tag: str, fig: Any, step: int = 0) -> None:
-        """Save a matplotlib figure as PNG (``figures/<tag>[_<step>].png``) and forward it."""
+        """Save a matplotlib figure as PNG (``figures/<tag>.png``, a leading "figures/" dropped) and forward it."""
         if self.out_dir is not None:
             from .plotting import save_figure
 
-            name = re.sub(r"[^A-Za-z0-9_.-]+", "_", tag)
+            name = re.sub(r"[^A-Za-z0-9_.-]+", "_", tag.removeprefix("figures/"))
             path = save_figure(fig, self.out_dir / "figures" / f"{name}.png")
             self.figure_paths[tag] = path
         self._log_figure(tag, fig, int(step))
@@ -280,22 +279,6 @@ class EvaluationConfig:
         self.plot_paths = check_int(plot_paths, "evaluation.plot_paths", minimum=0)
 
 
-class LinearFeedback(nn.Module):
-    """``u = -K x``: ``x (B, n) -> (B, m)`` with gain ``K`` ``(m, n)`` (the LQR baseline's form)."""
-
-    K: Tensor
-
-    def __init__(self, K: Tensor) -> None:  # noqa: N803
-        super().__init__()
-        K = torch.as_tensor(K, dtype=torch.float64)
-        if K.dim() != 2 or not bool(torch.isfinite(K).all()):
-            raise ValidationError(f"K must be a finite (m, n) matrix, got shape {tuple(K.shape)}")
-        self.register_buffer("K", K.clone())
-
-    def forward(self, x: Tensor) -> Tensor:
-        return -(x.to(self.K.dtype) @ self.K.T).to(x.dtype)
-
-
 # ---------------------------------------------------------------------------------------------------- pipelines
 class Pipeline:
     """Base class of a method. Subclasses implement :meth:`method_stages`; the evaluation stage is common.
@@ -338,6 +321,8 @@ class Pipeline:
         out: dict[str, Callable[[Tensor], Tensor]] = {}
         if "lqr" in names:
             try:
+                from .control.lqr import LinearFeedback
+
                 K, _ = system.stochastic_lqr()  # noqa: N806
                 out["lqr"] = LinearFeedback(K)
             except Exception as e:  # noqa: BLE001 -- a baseline that cannot be built is reported, not fatal
@@ -499,6 +484,8 @@ class KPIControl(Pipeline):
         if self.k0 == "zero":
             return None
         if self.k0 == "lqr":
+            from .control.lqr import LinearFeedback
+
             K, _ = system.stochastic_lqr()  # noqa: N806
             return LinearFeedback(K)
         return system.analytic_policy
@@ -563,15 +550,216 @@ class KPIControl(Pipeline):
 
 
 class PFControl(Pipeline):
-    """P-F convex method (dual, single shot) as a pipeline. Wired to the density program once available."""
+    """P-F convex method (dual, single shot) as a pipeline: generators -> density program -> blended law.
+
+    Stages: ``data`` (streamed one-step Gram matrices for u = 0 and a unit step per input; skipped for
+    ``generators="model"``), ``generators`` (EDMD -> P-F on coefficients, or NSDMD; mass correction),
+    ``local_lqr`` (data-driven local linear model and LQR), ``program`` (:class:`DensityOCP` solve), then the
+    common evaluation.
+
+    Args:
+        basis: the RBF basis (default ``RBFGrid(25, scale=1.4)`` per dimension).
+        generators: "data" (estimated from one-step data, the paper's method) or "model" (Galerkin generators
+            from the known model: separates estimation error from formulation error).
+        estimator: "edmd" (``K = (G + reg I)^{-1} A``, ``P = Lambda^{-1} K' Lambda``) or "nsdmd" (weighting
+            ``nsdmd_weighting``).
+        dt, n_states, n_realizations: one-step data (N initial states uniform on the basis box, R successors).
+        common_noise: the same noise for every input mode (a simulator can, a plant cannot).
+        mass_correction: make the generators mass conserving (reflecting basis box; SPEC).
+        reg: Tikhonov term of EDMD.
+        delta, constraint, control_cost, input_bound, h0_scale: passed to :class:`DensityOCP`
+            (``h0 = h0_scale * Psi'1`` on the kept centres).
+        lqr_radius: half-width of the box where the local linear model is fitted; lqr_states, lqr_realizations:
+            its data. blend_radius: support of the local density ``{x'Px < blend_radius^2}``; blend_scale its scale.
+        solver: cvxpy solver. seed: data seed. max_chunk_elements: memory bound of a data chunk.
+    """
 
     name = "pf"
 
-    def __init__(self) -> None:
+    def __init__(
+        self,
+        basis: BasisFactory | nn.Module | None = None,
+        generators: str = "data",
+        estimator: str = "edmd",
+        nsdmd_weighting: str = "edmd",
+        dt: float = 0.01,
+        n_states: int = 5000,
+        n_realizations: int = 200,
+        common_noise: bool = True,
+        mass_correction: bool = True,
+        reg: float = 0.0,
+        delta: float = 0.5,
+        constraint: str = "equality",
+        control_cost: str = "perspective",
+        input_bound: float | None = None,
+        h0_scale: float = 1.0,
+        collocation: int | None = None,
+        lqr_radius: float = 0.5,
+        lqr_states: int = 400,
+        lqr_realizations: int = 200,
+        lqr_method: str = "stochastic",
+        blend_radius: float = 1.0,
+        blend_scale: float = 1.0,
+        solver: str = "CLARABEL",
+        seed: int = 0,
+        max_chunk_elements: int = 2**22,
+    ) -> None:
         super().__init__()
+        choices = (("generators", generators, ("data", "model")), ("estimator", estimator, ("edmd", "nsdmd")),
+                   ("nsdmd_weighting", nsdmd_weighting, ("paper", "edmd", "pinv")))
+        for nm, v, allowed in choices:
+            if v not in allowed:
+                raise ValidationError(f"{nm} must be one of {allowed}, got {v!r}")
+        self.basis_spec = basis
+        self.generators = generators
+        self.estimator = estimator
+        self.nsdmd_weighting = nsdmd_weighting
+        self.dt = check_positive(dt, "dt")
+        self.n_states = check_int(n_states, "n_states")
+        self.n_realizations = check_int(n_realizations, "n_realizations")
+        self.common_noise = bool(common_noise)
+        self.mass_correction = bool(mass_correction)
+        self.reg = check_positive(reg, "reg", allow_zero=True)
+        self.ocp_kwargs: dict[str, Any] = {"delta": check_positive(delta, "delta", allow_zero=True),
+                                           "constraint": constraint, "control_cost": control_cost,
+                                           "input_bound": input_bound, "solver": solver}
+        if collocation is not None:
+            self.ocp_kwargs["collocation"] = check_int(collocation, "collocation", minimum=2)
+        self.h0_scale = check_positive(h0_scale, "h0_scale")
+        self.lqr_radius = check_positive(lqr_radius, "lqr_radius")
+        self.lqr_states = check_int(lqr_states, "lqr_states")
+        self.lqr_realizations = check_int(lqr_realizations, "lqr_realizations")
+        self.lqr_method = lqr_method
+        self.blend_radius = check_positive(blend_radius, "blend_radius")
+        self.blend_scale = check_positive(blend_scale, "blend_scale")
+        self.seed = check_int(seed, "seed", minimum=0)
+        self.max_chunk_elements = check_int(max_chunk_elements, "max_chunk_elements")
+        self.M0: Tensor | None = None
+        self.Mg: Tensor | None = None
+        self.solution: Any = None
+        self.local: Any = None
+
+    def hparams(self) -> dict[str, Any]:
+        h: dict[str, Any] = {"method": "pf", "generators": self.generators, "estimator": self.estimator,
+                             "dt": self.dt, "n_states": self.n_states, "n_realizations": self.n_realizations,
+                             "common_noise": self.common_noise, "mass_correction": self.mass_correction}
+        h.update({k: v for k, v in self.ocp_kwargs.items() if isinstance(v, (int, float, str, bool))})
+        return h
+
+    def _basis(self, system: Any) -> nn.Module:
+        spec = self.basis_spec if self.basis_spec is not None else RBFGrid(25, scale=1.4)
+        return _build_basis(spec, system, "basis")
 
     def method_stages(self, system: Any, reporter: Reporter) -> Iterator[Stage]:
-        raise NotImplementedError("PFControl is not wired yet")
+        basis = self._basis(system)
+        self.basis = basis
+        reporter.scalar("pf/K", float(basis.K), 0)
+        if self.generators == "model":
+            def model_generators(_: int) -> dict[str, float]:
+                from .control.model_based import galerkin_generators
+
+                g = galerkin_generators(system, basis, mass_correction=self.mass_correction)
+                self.M0, self.Mg = g.M0, g.Mg
+                return {"pf/leak0_max": float(g.leak0.abs().max())}
+
+            yield StepStage("generators", 1, model_generators)
+        else:
+            yield from self._data_stages(system, basis, reporter)
+        yield StepStage("local_lqr", 1, lambda _: self._local_lqr(system))
+        yield StepStage("program", 1, lambda _: self._program(system, basis), finish=lambda: self._figures(system,
+                                                                                                           reporter))
+
+    # -- data-driven generators
+    def _data_stages(self, system: Any, basis: nn.Module, reporter: Reporter) -> Iterator[Stage]:
+        from .data import OneStepSampler
+        from .operators import GramAccumulator
+
+        box = self.basis_spec.basis_box(system) if isinstance(self.basis_spec, RBFGrid) else None
+        if box is None and self.basis_spec is None:
+            box = RBFGrid(25, scale=1.4).basis_box(system)
+        sampler = OneStepSampler(system, self.dt, self.n_states, self.n_realizations, seed=self.seed,
+                                 max_chunk_elements=self.max_chunk_elements, box=box)
+        modes: dict[str, Any] = {"zero": "zero"}
+        modes.update({f"step{j}": ("step", j) for j in range(system.m)})
+        accs = {k: GramAccumulator(basis) for k in modes}
+        yield StreamStage("data", sampler, modes, accs, finish=lambda: {}, common_noise=self.common_noise)
+
+        def estimate(_: int) -> dict[str, float]:
+            return self._estimate(system, basis, accs)
+
+        yield StepStage("generators", 1, estimate)
+
+    def _estimate(self, system: Any, basis: nn.Module, accs: Mapping[str, Any]) -> dict[str, float]:
+        from .control.model_based import conserve_mass
+        from .operators import edmd, nsdmd, pf_from_koopman
+
+        Lam = basis.gram()  # noqa: N806
+        eye = torch.eye(basis.K, dtype=torch.float64)
+        out: dict[str, float] = {}
+        Ms: dict[str, Tensor] = {}
+        for key, acc in accs.items():
+            G, A = acc.G, acc.A  # noqa: N806
+            if self.estimator == "edmd":
+                Kmat = edmd(G, A, reg=self.reg)  # noqa: N806
+                P = pf_from_koopman(Kmat, Lam)  # noqa: N806
+                out[f"edmd/{key}/residual"] = float((G @ Kmat - A).norm() / A.norm())
+            else:
+                res = nsdmd(G, A, Lam, weighting=self.nsdmd_weighting)
+                P = res.P  # noqa: N806
+                out[f"nsdmd/{key}/objective"] = float(res.objective)
+                out[f"nsdmd/{key}/gap"] = float(res.residual)
+                out[f"nsdmd/{key}/iterations"] = float(res.iterations)
+            Ms[key] = (P - eye) / self.dt
+        M0 = Ms["zero"]  # noqa: N806
+        Mg = torch.stack([Ms[f"step{j}"] - M0 for j in range(system.m)])  # noqa: N806 -- SPEC error 4
+        if self.mass_correction:
+            mass = basis.integral()
+            out["pf/leak0_max"] = float((mass @ M0).abs().max())
+            M0, Mg = conserve_mass(M0, mass), conserve_mass(Mg, mass)  # noqa: N806
+        self.M0, self.Mg = M0, Mg
+        return out
+
+    # -- local law and the program
+    def _local_lqr(self, system: Any) -> dict[str, float]:
+        from .control.lqr import design_local_lqr, fit_local_linear_model
+
+        model = fit_local_linear_model(system, self.dt, self.lqr_radius, n_states=self.lqr_states,
+                                       n_realizations=self.lqr_realizations, seed=self.seed + 1,
+                                       common_noise=self.common_noise)
+        Q = system.q_matrix if system.q_matrix is not None else torch.eye(system.n, dtype=torch.float64)  # noqa: N806
+        self.local = design_local_lqr(model, Q, system.r, method=self.lqr_method)
+        out = {"lqr/model_residual": float(model.residual)}
+        for i, k in enumerate(self.local.K.reshape(-1).tolist()):
+            out[f"lqr/K{i}"] = float(k)
+        return out
+
+    def _program(self, system: Any, basis: nn.Module) -> dict[str, float]:
+        from .control.blending import BlendedController, LocalDensity
+        from .control.density_ocp import DensityOCP
+
+        ocp = DensityOCP((self.M0, self.Mg), basis, system, h0=self.h0_scale if self.h0_scale != 1.0 else None,
+                         **self.ocp_kwargs)
+        self.ocp = ocp
+        sol = ocp.solve()
+        self.solution = sol
+        local_density = LocalDensity.from_radius(self.local.P, self.blend_radius, scale=self.blend_scale)
+        self.controller = BlendedController(sol.controller, self.local.controller, local_density)
+        self.metrics["program"] = {"objective": sol.objective, "state_cost": sol.state_cost,
+                                   "control_cost": sol.control_cost, "status": sol.status, "solver": sol.solver,
+                                   "residual": sol.residual, "min_density": sol.min_density,
+                                   "solve_time_s": sol.solve_time, "K_kept": int(ocp.K_kept)}
+        return {"program/objective": sol.objective, "program/state_cost": sol.state_cost,
+                "program/control_cost": sol.control_cost, "program/solve_time_s": sol.solve_time,
+                "program/optimal": float(sol.status == "optimal"), "program/residual": sol.residual,
+                "program/min_density": sol.min_density}
+
+    def _figures(self, system: Any, reporter: Reporter) -> dict[str, float]:
+        from .plotting import plot_density
+
+        sol = self.solution
+        reporter.figure("figures/density", plot_density(sol.controller.density, system.box, log=True,
+                                                         title=f"{system.name}: occupation density rho = Psi'v"))
+        return {}
 
 
 # ---------------------------------------------------------------------------------------------------- runner

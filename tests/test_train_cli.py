@@ -158,7 +158,7 @@ def test_cli_kpi_end_to_end(tmp_path, capsys):
     assert steps == list(range(len(steps))) and len(steps) == m["kpi"]["iterations"]
     for img in ("figures/controller", "figures/value_iterations", "figures/trajectories"):
         assert img in tags["images"], img
-        assert (out / "figures" / (img.replace("/", "_") + ".png")).is_file()
+        assert (out / "figures" / (img.removeprefix("figures/") + ".png")).is_file()
     printed = capsys.readouterr().out
     assert f"tensorboard --logdir {out}" in printed.splitlines()[-1]
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import time
 import warnings
 from pathlib import Path
@@ -80,6 +81,9 @@ def run_with_trainer(
     """
     opts = options or TrainerOptions()
     out = Path(out_dir)
+    # one Trainer per stage: Lightning's per-fit banner (GPU/TPU availability, tips) would repeat every stage
+    for name in ("lightning.pytorch.utilities.rank_zero", "lightning.pytorch.accelerators.cuda", "lightning.pytorch"):
+        logging.getLogger(name).setLevel(logging.WARNING)
     for k, stage in enumerate(pipeline.stages(system, reporter, evaluation)):
         ckpt_dir = out / "checkpoints" / f"{k:02d}_{stage.name}"
         timer = StageTimer(stage.name, reporter, pipeline.timings)
@@ -104,6 +108,9 @@ def run_with_trainer(
             warnings.filterwarnings("ignore", message=".*IterableDataset.*")
             warnings.filterwarnings("ignore", message=".*no parameters.*")
             warnings.filterwarnings("ignore", message=".*GPU available but not used.*")
+            warnings.filterwarnings("ignore", message=".*LeafSpec.*")
+            warnings.filterwarnings("ignore", message=".*Total length of .* across ranks is zero.*")
+            warnings.filterwarnings("ignore", message=".*exists and is not empty.*")
             trainer.fit(module, datamodule=dm, ckpt_path=ckpt)
         if opts.checkpoint_every_n_steps > 0:
             trainer.save_checkpoint(last)

@@ -1,0 +1,16 @@
+# vdp3_pf with the paper's data sizes (SPEC): 512 RBF (8^3, authors' sigma_bar 0.14 -> s ~ 0.1), N = 5e5, R = 1e3.
+system:
+  class_path: sdeoc_torch.systems.VanDerPol3PF
+method:
+  class_path: sdeoc_torch.pipelines.PFControl
+  init_args:
+    basis:
+      class_path: sdeoc_torch.pipelines.RBFGrid
+      init_args: {num_per_dim: 8, scale: 1.0, width: 0.099}
+    generators: data
+    dt: 0.01
+    n_states: 500000
+    n_realizations: 1000
+    delta: 0.3
+evaluation: {n_paths: 2000, T: 20.0, dt: 0.005, reference: false, baselines: [lqr]}
+trainer: {enable_progress_bar: true}
