@@ -1,0 +1,23 @@
+"""Operator estimation: streaming Gram matrices, EDMD, NSDMD, and control generators."""
+
+from .edmd import edmd, koopman_generator, pf_from_koopman
+from .generators import ESTIMATORS, TransferGenerators, estimate_generators, generators_from_grams, mass_correct
+from .gram import GramAccumulator
+from .nsdmd import NSDMDResult, nsdmd, nsdmd_objective
+from .simplex import project_simplex
+
+__all__ = [
+    "GramAccumulator",
+    "edmd",
+    "koopman_generator",
+    "pf_from_koopman",
+    "project_simplex",
+    "nsdmd",
+    "nsdmd_objective",
+    "NSDMDResult",
+    "TransferGenerators",
+    "estimate_generators",
+    "generators_from_grams",
+    "mass_correct",
+    "ESTIMATORS",
+]

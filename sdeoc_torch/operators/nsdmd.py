@@ -1,0 +1,360 @@
+"""NSDMD: Perron-Frobenius matrices with non-negative, mass-preserving (column-stochastic) structure.
+
+The estimate is ``P = P_hat'`` where every row of ``P_hat`` lies on the probability simplex, so ``P``
+is non-negative with unit column sums. Three ways to pick ``P_hat`` from the Gram matrices
+``G = E[Psi(x) Psi(x)']``, ``A = E[Psi(x) Psi(y)']`` and ``Lam = ∫ Psi Psi'`` (see :func:`nsdmd`).
+
+Solver (``weighting`` "paper" and "edmd"): both objectives are convex quadratics
+``f(X) = ||Ghat X W - C||_F^2`` with ``Ghat = G Lam^-1`` and ``W = I`` or ``Lam``, i.e.
+``f(X) = <X, H X S> - 2 <B, X> + c`` with ``H = Ghat'Ghat``, ``S = W W'``, ``B = Ghat' C W'``.
+The Hessian is the Kronecker product ``2 S ⊗ H``, so a gradient ``2 (H X S - B)`` costs two ``K x K``
+GEMMs and the Lipschitz constant is ``2 lambda_max(H) lambda_max(S)`` exactly. We run accelerated
+projected gradient (FISTA) with the gradient-based adaptive restart of O'Donoghue & Candès (2015)
+and stop on the Frank-Wolfe duality gap ``gap(X) = <grad f(X), X> - sum_i min_j grad f(X)_ij``,
+which by convexity bounds ``f(X) - f*`` from above: the reported ``gap`` is a certificate, not a
+heuristic. Iterates are always feasible (each is a simplex projection), so the constraints hold to
+rounding (~1e-15) whatever happens.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import torch
+
+from .._validation import check_finite, check_int, check_positive
+from ..errors import ConvergenceWarning, ValidationError
+from .simplex import project_simplex
+
+__all__ = ["NSDMDResult", "nsdmd", "nsdmd_objective"]
+
+_WEIGHTINGS = ("paper", "edmd", "pinv")
+
+
+@dataclass
+class NSDMDResult:
+    """Result of :func:`nsdmd`. Batch dims ``...`` are those of the broadcast inputs.
+
+    P: ``(..., K, K)`` P-F matrix on density coefficients (``rho = Psi'v -> Psi'(P v)``), entries >= 0,
+       columns summing to 1. ``P_hat = P'`` is the row-stochastic optimisation variable.
+    objective: ``(...,)`` ``||Ghat P_hat W - C||_F^2`` at the solution for the weighting used
+       ("pinv" reports the "paper" objective of its matrix, for comparison).
+    residual: ``(...,)`` certified optimality measure: the Frank-Wolfe duality gap, an upper bound on
+       ``objective - min``; NaN for "pinv" (not an optimiser).
+    pg_norm: ``(...,)`` projected-gradient norm ``L ||X - proj(X - grad/L)||_F`` (zero iff optimal).
+    iterations: FISTA iterations used (the largest over the batch).
+    converged: ``(...,)`` bool, gap <= rtol * objective + atol.
+    """
+
+    P: torch.Tensor
+    objective: torch.Tensor
+    residual: torch.Tensor
+    pg_norm: torch.Tensor
+    iterations: int
+    converged: torch.Tensor
+    weighting: str
+
+    @property
+    def P_hat(self) -> torch.Tensor:
+        """``(..., K, K)`` the row-stochastic variable ``P'``."""
+        return self.P.transpose(-1, -2)
+
+
+def _check_square(M: torch.Tensor, name: str) -> torch.Tensor:
+    if not isinstance(M, torch.Tensor) or not M.is_floating_point():
+        raise ValidationError(f"{name} must be a floating torch.Tensor of shape (..., K, K), got {type(M).__name__}")
+    if M.dim() < 2 or M.shape[-1] != M.shape[-2] or M.shape[-1] == 0:
+        raise ValidationError(f"{name} must have shape (..., K, K), got {tuple(M.shape)}")
+    check_finite(M.reshape(-1, M.shape[-1]), name)
+    return M.to(torch.float64)
+
+
+def _quadratic_data(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor, weighting: str):
+    """Return Ghat, C, W (None = identity) with f(X) = ||Ghat X W - C||_F^2; all ``(b, K, K)``."""
+    L, info = torch.linalg.cholesky_ex(Lam)
+    if bool((info != 0).any()):
+        raise ValidationError("Lam must be symmetric positive definite (Cholesky failed)")
+    # Ghat = G Lam^-1 = (Lam^-1 G')' since Lam is symmetric.
+    Ghat = torch.cholesky_solve(G.transpose(-1, -2), L).transpose(-1, -2)
+    if weighting == "paper":
+        C = torch.cholesky_solve(A.transpose(-1, -2), L).transpose(-1, -2)
+        return Ghat, C, None
+    return Ghat, A, Lam
+
+
+def nsdmd_objective(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor, P: torch.Tensor,
+                    weighting: str = "paper") -> torch.Tensor:
+    """``||G Lam^-1 P' W - C||_F^2`` for a P-F matrix ``P`` (``(..., K, K)``) -> ``(...,)``.
+
+    "paper": ``W = I, C = A Lam^-1``; "edmd": ``W = Lam, C = A`` (the EDMD residual ``||G K - A||``
+    with ``K = Lam^-1 P' Lam``). Computed from the residual matrix, not the expanded quadratic, so it
+    keeps its relative accuracy when the fit is good.
+    """
+    w = "paper" if weighting == "pinv" else weighting
+    G, A, Lam, P = (_check_square(M, nm) for M, nm in ((G, "G"), (A, "A"), (Lam, "Lam"), (P, "P")))
+    Ghat, C, W = _quadratic_data(G, A, Lam, w)
+    R = Ghat @ P.transpose(-1, -2)
+    if W is not None:
+        R = R @ W
+    return ((R - C) ** 2).sum(dim=(-1, -2))
+
+
+def _face_solve(F: torch.Tensor, H: torch.Tensor, S: torch.Tensor | None, B: torch.Tensor) -> torch.Tensor | None:
+    """Minimiser of f on the affine face {X_ij = 0 off F, X 1 = 1} (signs unconstrained), ``(K, K)``.
+
+    With ``S = I`` ("paper") the Hessian is block diagonal by columns, so each column ``j`` gives
+    ``x_j = H_j^-1 (b_j + mu_j / 2)`` on its free rows and the row sums give one ``K x K`` system for
+    ``mu``: cost ``sum_j |F_j|^3 + K^3`` instead of ``(|F| + K)^3``.
+    """
+    K = F.shape[-1]
+    if S is None:
+        M = torch.zeros(K, K, dtype=H.dtype, device=H.device)
+        r = torch.ones(K, dtype=H.dtype, device=H.device)
+        parts = []
+        for j in range(K):
+            idx = F[:, j].nonzero().flatten()
+            if idx.numel() == 0:
+                parts.append(None)
+                continue
+            Hinv = torch.linalg.pinv(H[idx][:, idx], hermitian=True)
+            parts.append((idx, Hinv))
+            M[idx[:, None], idx[None, :]] += Hinv
+            r[idx] -= Hinv @ B[idx, j]
+        mu2, info = torch.linalg.solve_ex(M, r)  # mu / 2
+        if int(info) != 0 or not bool(torch.isfinite(mu2).all()):
+            return None
+        X = torch.zeros(K, K, dtype=H.dtype, device=H.device)
+        for j, part in enumerate(parts):
+            if part is not None:
+                idx, Hinv = part
+                X[idx, j] = Hinv @ (B[idx, j] + mu2[idx])
+        return X
+    rows, cols = F.nonzero(as_tuple=True)
+    nf = rows.numel()
+    Q = 2.0 * H[rows][:, rows]
+    Q = Q * (S[cols][:, cols] if S is not None else (cols[:, None] == cols[None, :]).to(Q.dtype))
+    kkt = torch.zeros(nf + K, nf + K, dtype=H.dtype, device=H.device)
+    kkt[:nf, :nf] = Q
+    kkt[nf + rows, torch.arange(nf, device=H.device)] = 1.0
+    kkt[:nf, nf:] = kkt[nf:, :nf].T
+    rhs = torch.cat([2.0 * B[rows, cols], torch.ones(K, dtype=H.dtype, device=H.device)])
+    sol, info = torch.linalg.solve_ex(kkt, rhs)
+    if int(info) != 0 or not bool(torch.isfinite(sol).all()):
+        return None
+    X = torch.zeros(K, K, dtype=H.dtype, device=H.device)
+    X[rows, cols] = sol[:nf]
+    return X
+
+
+def _polish(X: torch.Tensor, H: torch.Tensor, S: torch.Tensor | None, B: torch.Tensor, max_free: int,
+            rounds: int = 3) -> torch.Tensor | None:
+    """A few primal active-set rounds started from the support of the FISTA iterate ``X`` ``(K, K)``.
+
+    Each round solves the equality-constrained QP on the current face exactly (KKT system of size
+    ``|F| + K`` with ``Q = 2 (S ⊗ H)_FF``); negative entries leave the face, and, once feasible, the
+    zero entry with the most negative reduced gradient in each row enters it. Returns a feasible
+    ``X`` (rows on the simplex) or None. Skipped when ``|F| > max_free`` (cost ``O(|F|^3)``).
+    """
+    F = X > 0
+    best = None
+    for _ in range(rounds):
+        if int(F.sum()) > max_free:
+            return best
+        Xf = _face_solve(F, H, S, B)
+        if Xf is None:
+            return best
+        neg = F & (Xf < 0)
+        if bool(neg.any()):
+            F = F & ~neg
+            F = F | (F.sum(dim=-1, keepdim=True) == 0) & (X == X.max(dim=-1, keepdim=True).values)
+            continue
+        best = project_simplex(Xf.clamp_min(0.0))  # removes rounding in the row sums; a no-op otherwise
+        g = 2.0 * ((H @ best) if S is None else (H @ best @ S)) - 2.0 * B
+        mu = torch.where(F, g, torch.full_like(g, float("inf"))).min(dim=-1, keepdim=True).values
+        red = torch.where(F, torch.zeros_like(g), g - mu)
+        worst = red.min(dim=-1, keepdim=True)
+        add = (red == worst.values) & (worst.values < -1e-12 * g.abs().max())
+        if not bool(add.any()):
+            return best
+        F = F | add
+    return best
+
+
+def nsdmd(
+    G: torch.Tensor,
+    A: torch.Tensor,
+    Lam: torch.Tensor,
+    weighting: str = "paper",
+    rtol: float = 1e-9,
+    atol: float = 0.0,
+    max_iter: int = 20000,
+    check_every: int = 10,
+    P0: torch.Tensor | None = None,
+    polish: bool = True,
+    max_free: int = 4000,
+) -> NSDMDResult:
+    """Non-negative, Markov (column-stochastic) P-F matrix from Gram matrices.
+
+    G: ``(..., K, K)`` ``(1/N) sum Psi(x_i) Psi(x_i)'``; A: ``(..., K, K)`` ``(1/(NR)) sum Psi(x_i) Psi(y_i^l)'``;
+    Lam: ``(..., K, K)`` ``∫ Psi Psi'`` (symmetric positive definite). Batch dims broadcast, so
+    ``M0`` and every ``M1_j`` can be solved in one call (``G`` shared, ``A`` stacked).
+
+    weighting:
+      * ``"paper"``: ``min ||G Lam^-1 P_hat - A Lam^-1||_F`` s.t. rows of ``P_hat`` on the simplex
+        (the paper's "efficient" coordinates, eq. (nsdmd)).
+      * ``"edmd"``: ``min ||G Lam^-1 P_hat Lam - A||_F``, i.e. the EDMD residual ``||G K - A||`` of the
+        Koopman matrix ``K = Lam^-1 P_hat Lam`` (the paper's eq. (nsdmd_algo), the same constraints).
+      * ``"pinv"``: ``P_hat = proj(rownormalise(pinv(G) A))`` -- the Koopman EDMD matrix with its rows
+        divided by their sums and projected onto the simplex, read directly as ``P'`` (``Lam`` is
+        then not used; this is the public-code heuristic, not a least-squares solution).
+
+    The optimiser is FISTA with adaptive restart and a certified stop (module docstring):
+    it stops when ``gap <= rtol * objective + atol``; at ``max_iter`` it warns ConvergenceWarning
+    with the gap reached. Start: ``P0`` if given (projected), else the better (by objective) of the
+    identity (``P ≈ I`` for small dt) and the projected unconstrained least-squares solution.
+    ``polish``: when the support of the iterate stops changing between two checks, solve the
+    equality-constrained QP on that face exactly (KKT system of size ``|support| + K``, skipped when
+    ``|support| > max_free``) and keep it if it is feasible and no worse; the certificate decides.
+    Everything is float64 on the inputs' device.
+
+    Returns :class:`NSDMDResult` with ``P = P_hat'`` of shape ``(..., K, K)``.
+    """
+    if weighting not in _WEIGHTINGS:
+        raise ValidationError(f"weighting must be one of {_WEIGHTINGS}, got {weighting!r}")
+    G, A, Lam = (_check_square(M, nm) for M, nm in ((G, "G"), (A, "A"), (Lam, "Lam")))
+    K = G.shape[-1]
+    if A.shape[-1] != K or Lam.shape[-1] != K:
+        raise ValidationError(f"G, A, Lam must share K; got {tuple(G.shape)}, {tuple(A.shape)}, {tuple(Lam.shape)}")
+    try:
+        batch = torch.broadcast_shapes(G.shape[:-2], A.shape[:-2], Lam.shape[:-2])
+    except RuntimeError:
+        raise ValidationError(
+            f"batch dims of G {tuple(G.shape)}, A {tuple(A.shape)}, Lam {tuple(Lam.shape)} do not broadcast"
+        ) from None
+    rtol = check_positive(rtol, "rtol", allow_zero=True)
+    atol = check_positive(atol, "atol", allow_zero=True)
+    max_iter = check_int(max_iter, "max_iter", minimum=1)
+    check_every = check_int(check_every, "check_every", minimum=1)
+    b = math.prod(batch)
+    G, A, Lam = (M.expand(*batch, K, K).reshape(b, K, K) for M in (G, A, Lam))
+    eye = torch.eye(K, dtype=torch.float64, device=G.device)
+
+    if weighting == "pinv":
+        Kmat = torch.linalg.pinv(G, hermitian=True) @ A
+        s = Kmat.sum(dim=-1, keepdim=True)
+        s = torch.where(s.abs() > 1e-300, s, torch.ones_like(s))
+        X = project_simplex(Kmat / s)
+        P = X.transpose(-1, -2)
+        obj = nsdmd_objective(G, A, Lam, P, "paper")
+        nan = torch.full((b,), float("nan"), dtype=torch.float64, device=G.device)
+        return NSDMDResult(P.reshape(*batch, K, K), obj.reshape(batch), nan.reshape(batch), nan.reshape(batch), 0,
+                           torch.ones(batch, dtype=torch.bool, device=G.device), weighting)
+
+    Ghat, C, W = _quadratic_data(G, A, Lam, weighting)
+    H = Ghat.transpose(-1, -2) @ Ghat  # (b, K, K) symmetric PSD
+    H = 0.5 * (H + H.transpose(-1, -2))
+    if W is None:
+        S = None
+        B = Ghat.transpose(-1, -2) @ C
+        lam_S = torch.ones(b, dtype=torch.float64, device=G.device)
+    else:
+        S = W @ W.transpose(-1, -2)
+        S = 0.5 * (S + S.transpose(-1, -2))
+        B = Ghat.transpose(-1, -2) @ C @ W.transpose(-1, -2)
+        lam_S = torch.linalg.eigvalsh(S)[..., -1]
+    c0 = (C**2).sum(dim=(-1, -2))
+    lam_H = torch.linalg.eigvalsh(H)[..., -1]
+    # Exact Lipschitz constant of grad f = 2 (H X S - B); a hair above it guards against eigvalsh rounding.
+    Lip = (2.0 * lam_H * lam_S * (1 + 1e-10)).clamp_min(1e-300).reshape(b, 1, 1)
+
+    def hxs(X: torch.Tensor) -> torch.Tensor:
+        Y = H @ X
+        return Y if S is None else Y @ S
+
+    def obj_grad(X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        HXS = hxs(X)
+        f = (X * HXS).sum(dim=(-1, -2)) - 2 * (B * X).sum(dim=(-1, -2)) + c0
+        return f, 2.0 * (HXS - B)
+
+    # Starting point.
+    if P0 is not None:
+        P0 = _check_square(P0, "P0")
+        X = project_simplex(P0.expand(*batch, K, K).reshape(b, K, K).transpose(-1, -2))
+    else:
+        X = eye.expand(b, K, K).clone()
+        Lc, info = torch.linalg.cholesky_ex(G)
+        if bool((info == 0).all()):
+            Kmat = torch.cholesky_solve(A, Lc)
+            Lam_c = torch.linalg.cholesky(Lam)
+            Xu = torch.cholesky_solve((Lam @ Kmat).transpose(-1, -2), Lam_c).transpose(-1, -2)  # Lam K Lam^-1
+            if bool(torch.isfinite(Xu).all()):
+                Xu = project_simplex(Xu)
+                better = (obj_grad(Xu)[0] < obj_grad(X)[0]).reshape(b, 1, 1)
+                X = torch.where(better, Xu, X)
+
+    def fw_gap(X: torch.Tensor, gX: torch.Tensor) -> torch.Tensor:
+        return ((gX * X).sum(dim=(-1, -2)) - gX.min(dim=-1).values.sum(dim=-1)).clamp_min(0.0)
+
+    Y = X.clone()
+    t = torch.ones(b, 1, 1, dtype=torch.float64, device=G.device)
+    active = torch.ones(b, dtype=torch.bool, device=G.device)
+    polished_support: list[torch.Tensor | None] = [None] * b
+    last_support: list[torch.Tensor | None] = [None] * b
+    it = 0
+    for it in range(1, max_iter + 1):
+        gY = 2.0 * (hxs(Y) - B)
+        Xn = project_simplex(Y - gY / Lip)
+        # Adaptive restart: momentum points uphill when <Y - Xn, Xn - X> > 0.
+        restart = ((Y - Xn) * (Xn - X)).sum(dim=(-1, -2), keepdim=True) > 0
+        tn = 0.5 * (1 + torch.sqrt(1 + 4 * t * t))
+        Yn = torch.where(restart, Xn, Xn + ((t - 1) / tn) * (Xn - X))
+        tn = torch.where(restart, torch.ones_like(tn), tn)
+        a3 = active.reshape(b, 1, 1)
+        X, Y, t = torch.where(a3, Xn, X), torch.where(a3, Yn, Y), torch.where(a3, tn, t)
+        if it % check_every and it != max_iter:
+            continue
+        f_cur, gX = obj_grad(X)
+        gap = fw_gap(X, gX)
+        done = gap <= rtol * f_cur.clamp_min(0.0) + atol
+        # Polish: once the support is the same at two checks in a row, jump to the exact minimiser on that face.
+        if polish:
+            for i in (active & ~done).nonzero().flatten().tolist():
+                supp = X[i] > 0
+                stable = last_support[i] is not None and bool(torch.equal(supp, last_support[i]))
+                last_support[i] = supp
+                if not stable or (polished_support[i] is not None and torch.equal(supp, polished_support[i])):
+                    continue
+                polished_support[i] = supp
+                Xp = _polish(X[i], H[i], None if S is None else S[i], B[i], max_free)
+                if Xp is None:
+                    continue
+                fp, gp = obj_grad(Xp.unsqueeze(0))
+                if bool(fp[0] <= f_cur[i]):
+                    X[i], Y[i], t[i] = Xp, Xp, 1.0
+                    gap_p = fw_gap(Xp.unsqueeze(0), gp)[0]
+                    done[i] = bool(gap_p <= rtol * fp[0].clamp_min(0.0) + atol)
+        active = active & ~done
+        if not bool(active.any()):
+            break
+
+    P = X.transpose(-1, -2)
+    obj = nsdmd_objective(G, A, Lam, P, weighting)
+    _, gX = obj_grad(X)
+    gap = fw_gap(X, gX)
+    pg = Lip.reshape(b) * torch.linalg.matrix_norm(X - project_simplex(X - gX / Lip))
+    converged = gap <= rtol * obj + atol
+    # The check used the expanded quadratic; the final flag uses the residual-form objective.
+    if not bool(converged.all()):
+        bad = (~converged).nonzero().flatten().tolist()
+        rel = (gap / obj.clamp_min(1e-300))[~converged]
+        warnings.warn(
+            f"nsdmd ({weighting}) stopped at max_iter = {max_iter} before the optimality test passed for "
+            f"{len(bad)} of {b} problems: duality gap {gap[~converged].max().item():.3e} "
+            f"(relative {rel.max().item():.3e}, rtol {rtol:g}); the iterate is feasible but not optimal",
+            ConvergenceWarning,
+            stacklevel=2,
+        )
+    return NSDMDResult(P.reshape(*batch, K, K), obj.reshape(batch), gap.reshape(batch), pg.reshape(batch), it,
+                       converged.reshape(batch), weighting)
