@@ -515,7 +515,8 @@ def solve_hjb_grid(
     max_iter = check_int(max_iter, "max_iter")
     tol = check_positive(tol, "tol")
     b = _grid_box(system, box, margin)
-    stages = sorted({check_positive(c, "continuation") for c in continuation if float(c) > lam_final}, reverse=True)
+    levels = [check_positive(c, "continuation") for c in continuation]
+    stages = sorted({c for c in levels if c > lam_final}, reverse=True)
     stages.append(lam_final)
     ulo, uhi = _bounds(u_bounds, m)
     chain = _Chain(system, nums, b, check_int(max_nodes, "max_nodes"))
