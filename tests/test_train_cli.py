@@ -14,7 +14,7 @@ import torch
 from sdeoc_torch.artifacts import load_controller, load_value
 from sdeoc_torch.data import OneStepSampler
 from sdeoc_torch.pipelines import Pipeline, Reporter, Stage, StreamStage
-from sdeoc_torch.systems import ScalarKPI
+from sdeoc_torch.systems import ScalarKPI, ScalarPF
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -239,3 +239,39 @@ def test_user_defined_system_by_import_path(tmp_path, monkeypatch):
     assert abs(float(V(x)) - P) < 0.05 * P
     u = load_controller(out / "controller.pt")(x)
     assert abs(float(u) + P / r) < 0.1 * P / r
+
+
+TINY_PF_MODEL = """
+system:
+  class_path: sdeoc_torch.systems.ScalarPF
+method:
+  class_path: sdeoc_torch.pipelines.PFControl
+  init_args:
+    basis:
+      class_path: sdeoc_torch.pipelines.RBFGrid
+      init_args: {num_per_dim: 41, scale: 1.4}
+    generators: model
+    lqr_states: 100
+    lqr_realizations: 50
+trainer: {enable_progress_bar: false, checkpoint_every_n_steps: 0}
+"""
+
+
+def test_cli_pf_model_based_matches_hjb_away_from_origin(tmp_path):
+    """Model-based generators: the P-F law agrees with the independent grid-HJB optimum for |x| in [3, 8]."""
+    from sdeoc_torch.reference import solve_hjb_grid
+
+    out = tmp_path / "pf"
+    train.main(["--config", str(_write(tmp_path, TINY_PF_MODEL)), "--out", str(out), "--evaluate", "false"])
+    ctrl = load_controller(out / "controller.pt")
+    x = torch.tensor([[3.0], [5.0], [8.0], [-3.0], [-8.0]], dtype=torch.float64)
+    ref = solve_hjb_grid(ScalarPF(), num=201)
+    u, u_star = ctrl(x), ref.policy(x)
+    assert bool(((u - u_star).abs() <= 0.15 * u_star.abs()).all()), (u.T, u_star.T)
+    ea = _events(out)
+    for tag in ("program/objective", "program/solve_time_s", "program/optimal"):
+        assert tag in ea.Tags()["scalars"], tag
+    assert ea.Scalars("program/optimal")[0].value == 1.0
+    assert "figures/density" in ea.Tags()["images"]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["program"]["status"] == "optimal" and m["wall_time_s"]["program"] > 0
