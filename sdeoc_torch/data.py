@@ -170,6 +170,7 @@ class OneStepSampler:
 
     STATE_BLOCK = 64
     REALIZATION_BLOCK = 256
+    _CACHE_BLOCKS = 8
 
     def __init__(
         self,
@@ -219,6 +220,7 @@ class OneStepSampler:
             self.realizations_per_chunk = (rc // self.REALIZATION_BLOCK) * self.REALIZATION_BLOCK or rc
         b = max(1, self.max_chunk_elements // (self.realizations_per_chunk * n))
         self.states_per_chunk = (b // self.STATE_BLOCK) * self.STATE_BLOCK or b
+        self._cache: dict[tuple, Tensor] = {}
 
     # -- geometry ------------------------------------------------------------------------------------------------
     def _range(self, state_range: tuple[int, int] | None) -> tuple[int, int]:
@@ -281,13 +283,24 @@ class OneStepSampler:
         """``(s1 - s0, r1 - r0, width)`` standard normals (or U[0, 1)) assembled from the covering blocks."""
         Sb, Rb, R = self.STATE_BLOCK, self.REALIZATION_BLOCK, self.n_realizations
         out = torch.empty(s1 - s0, r1 - r0, width, dtype=self.dtype, device=self.device)
+        # only blocks a chunk covers in part can be needed again by the next chunk
+        partial = (s1 - s0) < Sb or (r1 - r0) < min(Rb, R)
         for sb in range(s0 // Sb, (s1 - 1) // Sb + 1):
             slo, shi = max(s0, sb * Sb), min(s1, (sb + 1) * Sb)
             for rb in range(r0 // Rb, (r1 - 1) // Rb + 1):
                 rlo, rhi = max(r0, rb * Rb), min(r1, (rb + 1) * Rb)
-                gen = stream_generator(self.seed, stream, sb, rb, device=self.device)
-                shape = (Sb, min(Rb, R - rb * Rb), width)  # fixed per block: independent of the chunking
-                z = (torch.rand if uniform else torch.randn)(shape, generator=gen, dtype=self.dtype, device=self.device)
+                key = (stream, sb, rb, width, uniform)
+                z = self._cache.get(key)
+                if z is None:
+                    gen = stream_generator(self.seed, stream, sb, rb, device=self.device)
+                    shape = (Sb, min(Rb, R - rb * Rb), width)  # fixed per block: independent of the chunking
+                    draw = torch.rand if uniform else torch.randn
+                    z = draw(shape, generator=gen, dtype=self.dtype, device=self.device)
+                    if partial:
+                        # small chunks revisit the same block: keep the few most recent (bounded memory)
+                        self._cache[key] = z
+                        while len(self._cache) > self._CACHE_BLOCKS:
+                            self._cache.pop(next(iter(self._cache)))
                 out[slo - s0:shi - s0, rlo - r0:rhi - r0] = z[slo - sb * Sb:shi - sb * Sb, rlo - rb * Rb:rhi - rb * Rb]
         return out
 
