@@ -58,18 +58,15 @@ def build_parser() -> ArgumentParser:
 
 
 def _summary_metrics(pipeline: Pipeline) -> dict[str, float]:
-    """Flat final metrics for hparams / the console (J, J/J*, stabilised share of the method)."""
+    """Flat final metrics for hparams / the console (J, J/J*, stabilised share per controller)."""
     out: dict[str, float] = {}
-    ev = pipeline.metrics.get("evaluation")
-    if isinstance(ev, dict):
-        ctrls = ev.get("controllers", ev)
-        for label, r in ctrls.items() if isinstance(ctrls, dict) else []:
-            if not isinstance(r, dict):
-                continue
-            for key in ("J", "J_ratio", "stabilised_share"):
-                v = r.get(key)
-                if isinstance(v, (int, float)) and math.isfinite(float(v)):
-                    out[f"final/{label}/{key}"] = float(v)
+    res = getattr(pipeline, "evaluation_result", None)
+    if res is not None:
+        for label, sc in res.scores.items():
+            out[f"final/{label}/J"] = float(sc.J)
+            out[f"final/{label}/stabilised_share"] = float(sc.stabilised)
+            if sc.ratio is not None and math.isfinite(sc.ratio):
+                out[f"final/{label}/J_ratio"] = float(sc.ratio)
     return out
 
 
@@ -89,7 +86,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         parser.error(f"invalid configuration: {e}")
     system, pipeline = init.system, init.method
     evaluation: EvaluationConfig | None = init.evaluation if cfg.evaluate else None
-    (out / "config.yaml").write_text(parser.dump(cfg, skip_none=False))
+    (out / "config.yaml").write_text(parser.dump(cfg))
 
     t_start = time.perf_counter()
     if cfg.runner == "lightning":

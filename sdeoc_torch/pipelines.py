@@ -297,6 +297,7 @@ class Pipeline:
         self.reference: Any = None
         self.system: Any = None
         self.reporter: Reporter = Reporter()
+        self.evaluation_result: Any = None
 
     # -- to implement
     def method_stages(self, system: Any, reporter: Reporter) -> Iterator[Stage]:
@@ -362,17 +363,19 @@ class Pipeline:
             from .evaluation import evaluate_controllers
 
             ctrls: dict[str, Callable[[Tensor], Tensor]] = {"method": self.controller}  # type: ignore[dict-item]
-            ctrls.update(self.baselines(system, cfg.baselines))
-            res = evaluate_controllers(
-                system, ctrls, n_paths=cfg.n_paths, T=cfg.T, dt=cfg.dt, seed=cfg.seed, reference=self.reference
-            )
-            self.metrics["evaluation"] = _jsonable(res)
+            ctrls.update({k: v for k, v in self.baselines(system, cfg.baselines).items() if k != "hjb"})
+            res = evaluate_controllers(system, ctrls, n_paths=cfg.n_paths, T=cfg.T, dt=cfg.dt, seed=cfg.seed,
+                                       reference=self.reference, with_reference=self.reference is not None)
+            self.evaluation_result = res
+            self.metrics["evaluation"] = _jsonable(res.to_dict())
+            self.reporter.text("evaluation", "<pre>" + res.table() + "</pre>")
+            print(res.table())
             out: dict[str, float] = {}
-            for label, r in res.get("controllers", res).items() if isinstance(res, Mapping) else []:
-                if isinstance(r, Mapping):
-                    for key in ("J", "J_ratio", "stabilised_share"):
-                        if key in r and isinstance(r[key], (int, float)):
-                            out[f"eval/{label}/{key}"] = float(r[key])
+            for label, sc in res.scores.items():
+                out[f"eval/{label}/J"] = sc.J
+                out[f"eval/{label}/stabilised_share"] = sc.stabilised
+                if sc.ratio is not None:
+                    out[f"eval/{label}/J_ratio"] = sc.ratio
             return out
 
         yield StepStage("evaluate", 1, evaluate, finish=lambda: self._evaluation_figures(system, reporter, cfg))
@@ -395,7 +398,8 @@ class Pipeline:
                 paths[label] = sim.paths
             S = next(iter(paths.values())).shape[0]  # noqa: N806
             t = torch.arange(S, dtype=torch.float64) * (T / max(S - 1, 1))
-            reporter.figure("figures/trajectories", plot_trajectories(t, paths, title=f"{system.name}: closed loop"))
+            reporter.figure("figures/trajectories", plot_trajectories(t, paths, box=system.box,
+                                                                     title=f"{system.name}: closed loop"))
         return {}
 
 
@@ -561,8 +565,8 @@ class PFControl(Pipeline):
         basis: the RBF basis (default ``RBFGrid(25, scale=1.4)`` per dimension).
         generators: "data" (estimated from one-step data, the paper's method) or "model" (Galerkin generators
             from the known model: separates estimation error from formulation error).
-        estimator: "edmd" (``K = (G + reg I)^{-1} A``, ``P = Lambda^{-1} K' Lambda``) or "nsdmd" (weighting
-            ``nsdmd_weighting``).
+        estimator: one of :data:`sdeoc_torch.operators.ESTIMATORS` ("edmd": ``K = (G + reg I)^{-1} A``,
+            ``P = Lambda^{-1} K' Lambda``; "nsdmd", "nsdmd_edmd": NSDMD weightings; "pinv").
         dt, n_states, n_realizations: one-step data (N initial states uniform on the basis box, R successors).
         common_noise: the same noise for every input mode (a simulator can, a plant cannot).
         mass_correction: make the generators mass conserving (reflecting basis box; SPEC).
@@ -581,7 +585,6 @@ class PFControl(Pipeline):
         basis: BasisFactory | nn.Module | None = None,
         generators: str = "data",
         estimator: str = "edmd",
-        nsdmd_weighting: str = "edmd",
         dt: float = 0.01,
         n_states: int = 5000,
         n_realizations: int = 200,
@@ -605,15 +608,15 @@ class PFControl(Pipeline):
         max_chunk_elements: int = 2**22,
     ) -> None:
         super().__init__()
-        choices = (("generators", generators, ("data", "model")), ("estimator", estimator, ("edmd", "nsdmd")),
-                   ("nsdmd_weighting", nsdmd_weighting, ("paper", "edmd", "pinv")))
+        from .operators import ESTIMATORS
+
+        choices = (("generators", generators, ("data", "model")), ("estimator", estimator, tuple(ESTIMATORS)))
         for nm, v, allowed in choices:
             if v not in allowed:
                 raise ValidationError(f"{nm} must be one of {allowed}, got {v!r}")
         self.basis_spec = basis
         self.generators = generators
         self.estimator = estimator
-        self.nsdmd_weighting = nsdmd_weighting
         self.dt = check_positive(dt, "dt")
         self.n_states = check_int(n_states, "n_states")
         self.n_realizations = check_int(n_realizations, "n_realizations")
@@ -690,33 +693,29 @@ class PFControl(Pipeline):
         yield StepStage("generators", 1, estimate)
 
     def _estimate(self, system: Any, basis: nn.Module, accs: Mapping[str, Any]) -> dict[str, float]:
-        from .control.model_based import conserve_mass
-        from .operators import edmd, nsdmd, pf_from_koopman
+        from .operators import generators_from_grams
 
-        Lam = basis.gram()  # noqa: N806
-        eye = torch.eye(basis.K, dtype=torch.float64)
-        out: dict[str, float] = {}
-        Ms: dict[str, Tensor] = {}
-        for key, acc in accs.items():
-            G, A = acc.G, acc.A  # noqa: N806
-            if self.estimator == "edmd":
-                Kmat = edmd(G, A, reg=self.reg)  # noqa: N806
-                P = pf_from_koopman(Kmat, Lam)  # noqa: N806
-                out[f"edmd/{key}/residual"] = float((G @ Kmat - A).norm() / A.norm())
-            else:
-                res = nsdmd(G, A, Lam, weighting=self.nsdmd_weighting)
-                P = res.P  # noqa: N806
-                out[f"nsdmd/{key}/objective"] = float(res.objective)
-                out[f"nsdmd/{key}/gap"] = float(res.residual)
-                out[f"nsdmd/{key}/iterations"] = float(res.iterations)
-            Ms[key] = (P - eye) / self.dt
-        M0 = Ms["zero"]  # noqa: N806
-        Mg = torch.stack([Ms[f"step{j}"] - M0 for j in range(system.m)])  # noqa: N806 -- SPEC error 4
-        if self.mass_correction:
-            mass = basis.integral()
-            out["pf/leak0_max"] = float((mass @ M0).abs().max())
-            M0, Mg = conserve_mass(M0, mass), conserve_mass(Mg, mass)  # noqa: N806
+        keys = ["zero"] + [f"step{j}" for j in range(system.m)]
+        G = torch.stack([accs[k].G for k in keys])  # noqa: N806
+        A = torch.stack([accs[k].A for k in keys])  # noqa: N806
+        mass = basis.integral() if self.mass_correction else None
+        M0, Mg, diag = generators_from_grams(G, A, basis.gram(), self.dt, kind="pf", estimator=self.estimator,  # noqa: N806
+                                             reg=self.reg, mass=mass)
         self.M0, self.Mg = M0, Mg
+        self.metrics["generators"] = _jsonable(diag)
+        out: dict[str, float] = {}
+        if self.estimator == "edmd":
+            from .operators import edmd
+
+            for i, k in enumerate(keys):  # relative EDMD residual |G K - A| / |A| per input mode
+                Km = edmd(G[i], A[i], reg=self.reg)  # noqa: N806
+                out[f"edmd/{k}/residual"] = float((G[i] @ Km - A[i]).norm() / A[i].norm())
+        for key in ("objective", "gap"):
+            if key in diag:
+                for i, v in enumerate(diag[key] if isinstance(diag[key], list) else [diag[key]]):
+                    out[f"nsdmd/{keys[i] if i < len(keys) else i}/{key}"] = float(v)
+        if "mass_defect_before" in diag:
+            out["pf/mass_defect_before"] = float(diag["mass_defect_before"])
         return out
 
     # -- local law and the program

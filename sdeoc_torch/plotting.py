@@ -278,12 +278,15 @@ def plot_trajectories(
     max_paths: int = 20,
     state_names: Sequence[str] | None = None,
     title: str = "closed-loop trajectories",
+    box: torch.Tensor | Sequence | None = None,
 ) -> Figure:
     """Sample paths per controller, one panel per state coordinate.
 
     Args:
         t: ``(S,)`` times in seconds.
         paths: label -> ``(S, P, n)`` recorded states; the first ``max_paths`` paths are drawn.
+        box: optional ``(n, 2)`` domain; the y-axes are limited to it widened by 30% (a diverging path leaves
+            the frame instead of flattening all others).
     """
     t = np.asarray(torch.as_tensor(t).cpu(), dtype=np.float64)
     if not paths:
@@ -303,6 +306,11 @@ def plot_trajectories(
             ax.plot(t, sub, color=colors[i % 10], lw=0.8, alpha=0.6)
             ax.plot([], [], color=colors[i % 10], lw=1.5, label=f"{label} ({min(max_paths, v.shape[1])} paths)")
         ax.axhline(0.0, color="0.4", lw=0.6)
+        if box is not None:
+            b = as_box(box, n, "box")
+            half = 0.65 * float(b[d, 1] - b[d, 0])
+            mid = 0.5 * float(b[d, 1] + b[d, 0])
+            ax.set_ylim(mid - half, mid + half)
         ax.set_xlabel("t [s]")
         ax.set_ylabel(names[d])
         ax.grid(alpha=0.3)
