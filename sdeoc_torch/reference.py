@@ -29,8 +29,12 @@ node itself). The continuous analogue is a state reflected at the box edge for f
 *downwards* near the edge wherever the optimally controlled (or the noise-driven) motion points outwards: the
 wall does for nothing what the control would have to pay for, and the upwinded outward gradient at the edge is
 zero, so the computed policy there is too weak (it may even be 0: "let the wall push back"). The error decays
-into the interior over a layer of a few ``|b| / |control authority|`` widths; hence ``margin``: solve on a box
-larger than the domain ``D`` of interest (default: half-widths enlarged by 50%) and trust only ``D``.
+into the interior over a boundary layer (wider where the diffusion ``a`` is large against the drift); hence
+``margin``: solve on a box larger than the domain ``D`` of interest (default ``margin = 1``: half-widths doubled)
+and trust only ``D``.
+Measured on scalar_pf (D = [-10, 10], sigma = 0.5 x): with margin 0.25 / 0.5 / 1 / 2 the policy at the edge of D is
+u(10) = -18.9 / -28.4 / -29.2 / -29.2 and at x = 12 it is -2.5 / -32.7 / -45.2 / -45.2; the policy tends to 0 at
+the grid edge itself (Neumann condition V' = 0 of the reflecting wall).
 
 Origin: the grid is built to contain ``x = 0`` as a node, which is made *absorbing* with ``V(0) = 0``
 (Dirichlet). Why: the problem is undiscounted with ``q(0) = 0``. For the systems this project targets
@@ -466,7 +470,7 @@ def solve_hjb_grid(
     system: Any,
     num: int | Sequence[int] = 201,
     box: Tensor | Sequence | None = None,
-    margin: float = 0.5,
+    margin: float = 1.0,
     u_bounds: tuple[Any, Any] | None = None,
     discount: float = 0.0,
     continuation: Sequence[float] = (1.0, 0.1, 0.01, 0.001),
@@ -487,7 +491,8 @@ def solve_hjb_grid(
             multiples ``k h_d`` of ``h_d = width_d / (num_d - 1)`` inside the box, so the origin is a node;
             for a symmetric box and odd ``num`` exactly ``num`` nodes span it.
         box: ``(n, 2)`` domain; default ``system.box``.
-        margin: each half-width of the box is enlarged by this fraction on both sides (0 = the box itself).
+        margin: each half-width of the box is enlarged by this fraction on both sides (0 = the box itself;
+            default 1, i.e. the grid box is D scaled by 2 about its centre).
         u_bounds: optional ``(low, high)`` input bounds (scalars or ``(m,)``); must contain 0.
         discount: final discount rate ``lambda >= 0``.
         continuation: discounts walked down (stages kept only while larger than ``discount``) before the final

@@ -134,7 +134,7 @@ def test_scalar_pf_stochastic_optimum_at_2() -> None:
 
 def test_luo2d_deterministic_closed_form() -> None:
     sys_ = get_system("luo2d_kpi", sigma=0.0)
-    sols = {num: solve_hjb_grid(sys_, num=num) for num in (41, 81)}
+    sols = {num: solve_hjb_grid(sys_, num=num, margin=0.5) for num in (41, 81)}
     x = torch.tensor([[1.0, 0.5], [0.5, -1.0], [-1.0, 1.0], [-0.7, -0.3]], dtype=torch.float64)
     v_exact = 0.5 * x[:, 0] ** 2 + x[:, 1] ** 2
     u_exact = -x[:, 0] * x[:, 1]

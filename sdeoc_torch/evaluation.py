@@ -1,0 +1,454 @@
+"""The judging protocol every controller in the project is scored with (SPEC "How a controller is judged").
+
+:func:`evaluate_controllers`:
+
+* initial states ``x0 ~ Uniform(D)`` (D = ``system.box``), drawn from ``seed`` (or given);
+* Monte Carlo on the true SDE (:func:`sdeoc_torch.data.simulate`, Euler-Maruyama with a fine step ``dt``, horizon
+  ``T``), in batches of paths so that memory does not grow with ``n_paths`` or ``T``;
+* common random numbers: every controller sees the same ``x0`` and the same Brownian increments (per batch one
+  seed derived from ``(seed, batch index)``; ``simulate`` draws one ``randn(P, p)`` per step independently of the
+  controller);
+* the reference: the grid-HJB optimal policy (:func:`sdeoc_torch.reference.solve_hjb_grid`) simulated on the same
+  noise, giving ``J*``; scores are ``J / J*`` with a paired (delta-method) standard error, plus the mean of the grid
+  value ``V_grid(x0)`` as a cross-check of ``J*``;
+* the share of paths that end near the origin, ``|x_T|_2 < tol`` (default ``tol = 0.05 * min half-width of D``),
+  counting diverged paths as not stabilised;
+* diverged paths (``simulate`` flags a path when ``|x|_inf`` exceeds its bound, default 100 x the box size, or turns
+  non-finite) are never dropped: their cost is the cost accumulated until divergence, so ``J`` is then a *lower
+  bound* on the true cost, and the score says so in ``notes``.
+
+The horizon truncates the infinite-horizon cost: ``J`` is ``E int_0^T``; choose ``T`` so that ``V(x_T)`` is negligible
+(the stabilised share and ``mean_final_norm`` tell).
+
+Baselines: :func:`lqr_of_linearization` (continuous-time LQR of the linearisation at the origin, Q = Hessian of q / 2,
+R = r I), :func:`analytic_controller` (the system's closed-form law, deterministic optimum where one exists) and
+:func:`baseline_controllers` (both, where they exist).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+import torch
+from torch import Tensor, nn
+
+from ._validation import as_states, check_int, check_positive
+from .data import simulate
+from .errors import SolverError, ValidationError
+from .reference import HJBSolution, solve_hjb_grid
+
+__all__ = [
+    "ControllerScore",
+    "ReferenceScore",
+    "EvaluationResult",
+    "LinearFeedback",
+    "AnalyticController",
+    "evaluate_controllers",
+    "lqr_of_linearization",
+    "analytic_controller",
+    "baseline_controllers",
+    "REFERENCE_NAME",
+]
+
+#: name under which the grid-HJB policy appears in the scores
+REFERENCE_NAME = "hjb_grid"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# baselines
+# ---------------------------------------------------------------------------------------------------------------
+
+
+class LinearFeedback(nn.Module):
+    """``u = -K x``. ``forward``: ``(B, n) -> (B, m)``; K ``(m, n)`` is a float64 buffer."""
+
+    def __init__(self, K: Tensor, P: Tensor | None = None) -> None:
+        super().__init__()
+        K = torch.as_tensor(K, dtype=torch.float64)
+        if K.dim() != 2 or not bool(torch.isfinite(K).all()):
+            raise ValidationError(f"K must be a finite (m, n) matrix, got shape {tuple(K.shape)}")
+        self.register_buffer("K", K.clone())
+        self.register_buffer("P", torch.as_tensor(P, dtype=torch.float64).clone() if P is not None else None)
+
+    def forward(self, x: Tensor) -> Tensor:
+        x = as_states(x, self.K.shape[1], "x", allow_empty=True)
+        return -(x @ self.K.to(device=x.device, dtype=x.dtype).T)
+
+
+class AnalyticController(nn.Module):
+    """Wraps ``system.analytic_policy`` as an ``nn.Module`` ``(B, n) -> (B, m)``."""
+
+    def __init__(self, system: Any) -> None:
+        super().__init__()
+        self.system = system
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.system.analytic_policy(x)
+
+
+def lqr_of_linearization(system: Any) -> LinearFeedback:
+    """Continuous-time LQR of the linearisation at the origin: ``u = -K x``, ``K = R^{-1} B' P``.
+
+    ``A, B`` from ``system.linearization()``, ``Q = hess q(0) / 2`` (autograd), ``R = r I``, P from
+    :func:`scipy.linalg.solve_continuous_are`. The noise is ignored (the deterministic LQR). When ``B = 0`` at the
+    origin (e.g. luo2d_kpi, g(0) = 0) and A is Hurwitz the stabilising solution is the Lyapunov one and ``K = 0``.
+
+    Returns: :class:`LinearFeedback` with buffers ``K (m, n)`` and ``P (n, n)``.
+    Raises: :class:`SolverError` when ``(A, B)`` is not stabilisable.
+    """
+    A, B = system.linearization()
+    A = np.asarray(torch.as_tensor(A, dtype=torch.float64), dtype=float)
+    B = np.asarray(torch.as_tensor(B, dtype=torch.float64), dtype=float).reshape(A.shape[0], -1)
+    x0 = torch.zeros(system.n, dtype=torch.float64)
+    H = torch.autograd.functional.hessian(lambda z: system.q(z.unsqueeze(0)).squeeze(0), x0)
+    Q = 0.5 * np.asarray(H, dtype=float)
+    Q = 0.5 * (Q + Q.T)
+    R = float(system.r) * np.eye(B.shape[1])
+    if np.abs(B).max() == 0.0:
+        if np.linalg.eigvals(A).real.max() >= 0:
+            raise SolverError("lqr_of_linearization: B = 0 at the origin and A is not Hurwitz: not stabilisable")
+        P = scipy.linalg.solve_continuous_lyapunov(A.T, -Q)
+        K = np.zeros((B.shape[1], A.shape[0]))
+    else:
+        try:
+            P = scipy.linalg.solve_continuous_are(A, B, Q, R)
+        except (np.linalg.LinAlgError, ValueError) as e:
+            raise SolverError(f"lqr_of_linearization: (A, B) not stabilisable (no stabilising ARE root): {e}") from e
+        K = np.linalg.solve(R, B.T @ P)
+    return LinearFeedback(torch.from_numpy(K), torch.from_numpy(np.asarray(P)))
+
+
+def analytic_controller(system: Any) -> AnalyticController | None:
+    """The system's closed-form law as a controller, or None when it has none (NotImplementedError)."""
+    try:
+        system.analytic_policy(torch.zeros(1, system.n, dtype=torch.float64))
+    except NotImplementedError:
+        return None
+    return AnalyticController(system)
+
+
+def baseline_controllers(system: Any) -> dict[str, Callable[[Tensor], Tensor]]:
+    """``{"lqr_linearization": ..., "analytic": ...}`` (each only where it exists)."""
+    out: dict[str, Callable[[Tensor], Tensor]] = {}
+    try:
+        out["lqr_linearization"] = lqr_of_linearization(system)
+    except SolverError:
+        pass
+    ac = analytic_controller(system)
+    if ac is not None:
+        out["analytic"] = ac
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# results
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ControllerScore:
+    """Monte Carlo score of one controller (all on the same x0 and noise).
+
+    Attributes:
+        name: controller name.
+        J: mean closed-loop cost ``E int_0^T q + r|u|^2 dt``; J_stderr its standard error.
+        ratio: ``J / J*`` (None without reference); ratio_stderr its paired delta-method standard error.
+        diff: ``J - J*``; diff_stderr the paired standard error (common random numbers make it small).
+        stabilised: share of paths with ``|x_T| < tol`` and not diverged.
+        n_diverged: paths flagged diverged by ``simulate`` (cost counted until divergence).
+        J_non_diverged: mean cost over the non-diverged paths only (NaN when all diverged).
+        mean_final_norm: mean ``|x_T|`` over the non-diverged paths.
+        runtime_s: simulation wall time.
+        notes: warnings (divergence, lower bound).
+    """
+
+    name: str
+    J: float
+    J_stderr: float
+    ratio: float | None
+    ratio_stderr: float | None
+    diff: float | None
+    diff_stderr: float | None
+    stabilised: float
+    n_diverged: int
+    n_paths: int
+    J_non_diverged: float
+    mean_final_norm: float
+    runtime_s: float
+    notes: list[str] = field(default_factory=list)
+
+
+@dataclass
+class ReferenceScore:
+    """The reference optimum: ``J*`` (Monte Carlo of the grid-HJB policy on the same noise) and grid diagnostics.
+
+    Attributes:
+        J_star, J_star_stderr: Monte Carlo cost of the grid policy.
+        value_mean, value_stderr: mean of ``V_grid(x0)`` over the same x0 (the solver's own prediction of J*; the
+            grid value has an O(h) upwind bias and the MC a truncation at T, so expect agreement to a few %).
+        solver: :meth:`HJBSolution.summary` of the solve.
+    """
+
+    J_star: float
+    J_star_stderr: float
+    value_mean: float
+    value_stderr: float
+    solver: dict[str, Any]
+
+
+@dataclass
+class EvaluationResult:
+    """Outcome of :func:`evaluate_controllers`. ``result[name]`` gives a :class:`ControllerScore`."""
+
+    system: str
+    settings: dict[str, Any]
+    scores: dict[str, ControllerScore]
+    reference: ReferenceScore | None
+    runtime_s: float
+
+    def __getitem__(self, name: str) -> ControllerScore:
+        return self.scores[name]
+
+    def __contains__(self, name: object) -> bool:
+        return name in self.scores
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable dict (floats, ints, strings, lists; NaN stays NaN)."""
+        return {
+            "system": self.system,
+            "settings": dict(self.settings),
+            "reference": None if self.reference is None else asdict(self.reference),
+            "scores": {k: asdict(v) for k, v in self.scores.items()},
+            "runtime_s": self.runtime_s,
+        }
+
+    def table(self) -> str:
+        """A fixed-width text table: J +- se, J/J* +- se, stabilised share, diverged count, time."""
+        s = self.settings
+        head = (
+            f"{self.system}: n_paths={s['n_paths']}, T={s['T']}, dt={s['dt']}, seed={s['seed']}, "
+            f"tol={s['tol']:.3g}"
+        )
+        if self.reference is not None:
+            ref = self.reference
+            head += (
+                f"\n  J* (MC of grid-HJB policy) = {ref.J_star:.5g} +- {ref.J_star_stderr:.2g};"
+                f" mean V_grid(x0) = {ref.value_mean:.5g} +- {ref.value_stderr:.2g}"
+            )
+        cols = f"  {'controller':<22} {'J':>12} {'+-se':>9} {'J/J*':>9} {'+-se':>8} {'stab %':>7} {'div':>6} {'s':>7}"
+        lines = [head, cols, "  " + "-" * (len(cols) - 2)]
+        for sc in self.scores.values():
+            ratio = f"{sc.ratio:9.4f}" if sc.ratio is not None else f"{'-':>9}"
+            rse = f"{sc.ratio_stderr:8.4f}" if sc.ratio_stderr is not None else f"{'-':>8}"
+            lines.append(
+                f"  {sc.name:<22} {sc.J:12.5g} {sc.J_stderr:9.2g} {ratio} {rse} {100 * sc.stabilised:7.2f} "
+                f"{sc.n_diverged:6d} {sc.runtime_s:7.1f}"
+            )
+            for note in sc.notes:
+                lines.append(f"    note: {note}")
+        return "\n".join(lines)
+
+    def __str__(self) -> str:
+        return self.table()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the protocol
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def _derived_seed(seed: int, *ids: int) -> int:
+    """A 63-bit seed from ``(seed, *ids)`` (independent streams for x0 and for each batch's noise)."""
+    state = np.random.SeedSequence([int(seed), 7919, *(int(i) for i in ids)]).generate_state(1, dtype=np.uint64)
+    return int(state[0] >> np.uint64(1))
+
+
+def evaluate_controllers(
+    system: Any,
+    controllers: Mapping[str, Callable[[Tensor], Tensor]],
+    n_paths: int = 10_000,
+    T: float = 10.0,
+    dt: float = 1e-3,
+    seed: int = 0,
+    reference: HJBSolution | None = None,
+    x0: Tensor | None = None,
+    tol: float | None = None,
+    batch_size: int = 16_384,
+    with_reference: bool = True,
+    reference_kwargs: Mapping[str, Any] | None = None,
+    divergence_bound: float | None = None,
+    device: torch.device | str | None = None,
+) -> EvaluationResult:
+    """Score controllers by the SPEC judging protocol (see the module docstring).
+
+    Args:
+        system: the true SDE (a ``ControlAffineSDE``).
+        controllers: ``{name: callable (B, n) -> (B, m)}`` (``nn.Module`` welcome). The name ``"hjb_grid"`` is
+            reserved for the reference.
+        n_paths: Monte Carlo paths (shared by all controllers).
+        T, dt: horizon and Euler-Maruyama step.
+        seed: seeds x0 (when not given) and the noise of every batch.
+        reference: a solved :class:`HJBSolution`; None solves one with ``reference_kwargs`` (default
+            ``solve_hjb_grid`` settings with 4001 nodes in 1-D, 201 per dimension otherwise; margin 1).
+        x0: optional ``(n_paths, n)`` initial states (default Uniform(D) from ``seed``).
+        tol: stabilised means ``|x_T|_2 < tol`` (default 0.05 x the smallest half-width of D).
+        batch_size: paths per ``simulate`` call (memory ~ batch_size x (n + m + p) per tensor; independent of T).
+        with_reference: False skips the HJB reference (no ratios).
+        reference_kwargs: keyword arguments for :func:`solve_hjb_grid` when ``reference`` is None.
+        divergence_bound: passed to ``simulate`` (default there: 100 x the largest |box| coordinate).
+        device: where to simulate (default: CPU).
+
+    Returns:
+        :class:`EvaluationResult`; the reference policy's own score is ``result["hjb_grid"]`` (ratio 1).
+    """
+    t0 = time.perf_counter()
+    if not isinstance(controllers, Mapping):
+        raise ValidationError(f"controllers must be a dict name -> callable, got {type(controllers).__name__}")
+    for name, c in controllers.items():
+        if not isinstance(name, str) or not name:
+            raise ValidationError(f"controllers keys must be non-empty strings, got {name!r}")
+        if name == REFERENCE_NAME:
+            raise ValidationError(f"controllers: the name {REFERENCE_NAME!r} is reserved for the reference policy")
+        if not callable(c):
+            raise ValidationError(f"controllers[{name!r}] must be callable (B, n) -> (B, m)")
+    if not controllers and not with_reference:
+        raise ValidationError("controllers is empty and with_reference is False: nothing to evaluate")
+    n_paths = check_int(n_paths, "n_paths")
+    T = check_positive(T, "T")
+    dt = check_positive(dt, "dt")
+    if dt > T:
+        raise ValidationError(f"dt must be <= T, got dt = {dt}, T = {T}")
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ValidationError(f"seed must be an integer, got {seed!r}")
+    batch_size = check_int(batch_size, "batch_size")
+    n = int(system.n)
+    box = system.box.to(torch.float64)
+    half = 0.5 * (box[:, 1] - box[:, 0])
+    tol = 0.05 * float(half.min()) if tol is None else check_positive(tol, "tol")
+    dev = torch.device("cpu") if device is None else torch.device(device)
+    x0_given = x0 is not None
+    if x0 is None:
+        gen = torch.Generator(device="cpu")
+        gen.manual_seed(_derived_seed(seed, 0))
+        x0 = box[:, 0] + (box[:, 1] - box[:, 0]) * torch.rand(n_paths, n, generator=gen, dtype=torch.float64)
+    else:
+        x0 = as_states(x0, n, "x0", dtype=torch.float64)
+        if x0.shape[0] != n_paths:
+            raise ValidationError(f"x0 must have n_paths = {n_paths} rows, got {x0.shape[0]}")
+    if reference is not None and not isinstance(reference, HJBSolution):
+        raise ValidationError(f"reference must be an HJBSolution or None, got {type(reference).__name__}")
+    if with_reference and reference is None:
+        kw = dict(reference_kwargs or {})
+        kw.setdefault("num", 4001 if n == 1 else 201)
+        reference = solve_hjb_grid(system, **kw)
+    elif reference_kwargs is not None and reference is not None:
+        raise ValidationError("reference_kwargs is only used when reference is None")
+
+    runs: dict[str, Callable[[Tensor], Tensor]] = {}
+    if with_reference:
+        assert reference is not None
+        runs[REFERENCE_NAME] = reference.controller().to(dev)
+    runs.update(controllers)
+
+    costs: dict[str, list[Tensor]] = {k: [] for k in runs}
+    finals: dict[str, list[Tensor]] = {k: [] for k in runs}
+    divs: dict[str, list[Tensor]] = {k: [] for k in runs}
+    times = dict.fromkeys(runs, 0.0)
+    for b, start in enumerate(range(0, n_paths, batch_size)):
+        xb = x0[start : start + batch_size].to(dev)
+        sb = _derived_seed(seed, 1, b)
+        for name, ctrl in runs.items():
+            ts = time.perf_counter()
+            res = simulate(system, ctrl, xb, T, dt, seed=sb, divergence_bound=divergence_bound)
+            times[name] += time.perf_counter() - ts
+            costs[name].append(res.cost.detach().to("cpu", torch.float64))
+            finals[name].append(res.x_final.detach().to("cpu", torch.float64))
+            divs[name].append(res.diverged.detach().to("cpu"))
+
+    C = {k: torch.cat(v) for k, v in costs.items()}
+    XF = {k: torch.cat(v) for k, v in finals.items()}
+    DV = {k: torch.cat(v) for k, v in divs.items()}
+    sq = math.sqrt(n_paths)
+
+    def se(t: Tensor) -> float:
+        return float(t.std(unbiased=True) / sq) if t.numel() > 1 else float("nan")
+
+    ref_score = None
+    c_ref = None
+    if with_reference:
+        assert reference is not None
+        c_ref = C[REFERENCE_NAME]
+        v0 = reference.value(x0)
+        ref_score = ReferenceScore(
+            J_star=float(c_ref.mean()),
+            J_star_stderr=se(c_ref),
+            value_mean=float(v0.mean()),
+            value_stderr=se(v0),
+            solver=reference.summary(),
+        )
+
+    scores: dict[str, ControllerScore] = {}
+    for name in runs:
+        c, dv, xf = C[name], DV[name], XF[name]
+        norm = xf.norm(dim=1)
+        stab = (~dv) & (norm < tol)
+        J = float(c.mean())
+        ratio = ratio_se = diff = diff_se = None
+        if c_ref is not None:
+            js = float(c_ref.mean())
+            ratio = J / js
+            # paired delta method: Var(mean(c) / mean(c*)) ~ Var(c - ratio c*) / (N J*^2)
+            ratio_se = se(c - ratio * c_ref) / js
+            diff = J - js
+            diff_se = se(c - c_ref)
+        nd = int(dv.sum())
+        notes = []
+        if nd:
+            notes.append(
+                f"{nd} of {n_paths} paths diverged (counted as not stabilised; their cost is counted until divergence, "
+                "so J is a lower bound)"
+            )
+        if name == REFERENCE_NAME and nd:
+            notes.append("the reference policy itself diverged on some paths: J* is not an optimum there")
+        ok = ~dv
+        scores[name] = ControllerScore(
+            name=name,
+            J=J,
+            J_stderr=se(c),
+            ratio=ratio,
+            ratio_stderr=ratio_se,
+            diff=diff,
+            diff_stderr=diff_se,
+            stabilised=float(stab.double().mean()),
+            n_diverged=nd,
+            n_paths=n_paths,
+            J_non_diverged=float(c[ok].mean()) if bool(ok.any()) else float("nan"),
+            mean_final_norm=float(norm[ok].mean()) if bool(ok.any()) else float("nan"),
+            runtime_s=times[name],
+            notes=notes,
+        )
+    settings = {
+        "n_paths": n_paths,
+        "T": T,
+        "dt": dt,
+        "seed": seed,
+        "tol": tol,
+        "batch_size": batch_size,
+        "x0": "given" if x0_given else "uniform(D)",
+        "box": box.tolist(),
+        "divergence_bound": divergence_bound,
+        "device": str(dev),
+    }
+    return EvaluationResult(
+        system=str(getattr(system, "name", type(system).__name__)),
+        settings=settings,
+        scores=scores,
+        reference=ref_score,
+        runtime_s=time.perf_counter() - t0,
+    )
