@@ -19,15 +19,23 @@ one-step Euler-Maruyama data:
   multiplication operator ``Pi(k_j) = G^{-1} E[Phi k_j Phi']``, giving ``Lc = L0 + sum_j Pi(k_j) Lg_j``
   (``G = E[Phi Phi']`` over the sample states). No new data is needed per iteration.
 
-Policy evaluation solves ``(Lc - lambda I) W = -b`` subject to ``V(0) = Phi(0)'W = 0`` by
+Policy evaluation solves ``(Lc - lambda I) W = -b`` subject to ``V(0) = Phi(0)'W = 0`` and (``zero_gradient``,
+default) ``grad V(0) = 0`` -- true for every value of a stabilising policy, since ``V >= 0`` with ``V(0) = 0`` has its
+minimum at the origin; it keeps constant and linear terms, which sample asymmetry otherwise puts into ``W`` and
+``k(0) = -(1/2r) g(0)'grad V(0)``, out. ``W = N z`` on the null space ``N`` of the constraint rows, then
 
-* ``"solve"`` (default): exact solve (least squares in coefficient space on the null space of ``Phi(0)'`` when the
-  basis has a constant term, since then ``Lc`` has the trivial zero column of the constant);
-* ``"lstsq"``: least squares of the HJB residual in function space, ``min (M W + b)' G (M W + b)``;
+* ``"lstsq"`` (default): least squares of the evaluation residual in function space on the sample states,
+  ``min (M N z + b)' G (M N z + b)`` with ``M = Lc - lambda I``;
+* ``"solve"``: exact solve when there are no constraints (``Phi(0) = 0`` and no gradient rows), otherwise least
+  squares in coefficient space (the basis-dependent weighting of the paper's ``Lc W = -b``);
 * ``"series"``: the paper's truncated Neumann series ``W = dt sum_{l=0}^{M} Kc^l b`` with
-  ``Kc = I + dt (Lc - lambda I)`` and ``M = 15 n`` by default. SPEC error 8: with ``dt = 0.01`` this covers a
-  horizon of ``0.16 n`` seconds, not an infinite horizon; it is kept for reproduction and is not the default
-  (see ``benchmarks/KPI.md`` for the measured errors).
+  ``Kc = I + dt (Lc - lambda I)`` and ``M = 15 n`` by default, then projected onto the constraints. SPEC error 8:
+  with ``dt = 0.01`` this covers a horizon of ``0.16 n`` seconds, not an infinite horizon; it is kept for
+  reproduction and is not the default.
+
+Measured (``benchmarks/KPI.md``): on ``scalar_kpi`` with the paper's basis ``x^0..x^3`` "lstsq" gave a value within
+7% of the grid HJB optimum where "solve" was 25% off (it fits a spurious ``x^3``); on ``luo2d_kpi`` both agree to
+4 digits; "series" underestimates by a factor ~2.
 
 Improvement: ``k_j = -(1/2r) Phi' Lg_j W``. This lies in the value basis, so by default the policy basis *is* the
 value basis and the policy coefficients are exactly ``C[:, j] = -(1/2r) Lg_j W`` ``(K, m)``. A different policy basis
@@ -260,7 +268,7 @@ class KoopmanPolicyIteration:
         policy_basis: basis of the policy (default: ``basis``, in which the improved policy is exact).
         closed_loop: ``"data"`` (fresh one-step data under each policy, the paper) or ``"projected"``
             (``Lc = L0 + sum_j Pi(k_j) Lg_j``, no new data).
-        evaluation: ``"solve"`` | ``"lstsq"`` | ``"series"`` (see module docstring).
+        evaluation: ``"lstsq"`` (default) | ``"solve"`` | ``"series"`` (see module docstring).
         series_terms: ``M`` of the truncated series (default ``15 n``, the paper's).
         discount: ``"auto"`` (continuation only if ``k0`` is not stabilising), ``"continuation"`` (always start at
             ``lambda0``), ``"none"`` (plain policy iteration; a non-stabilising policy raises DivergenceError when
@@ -275,6 +283,8 @@ class KoopmanPolicyIteration:
             simulator can do this, a real plant cannot). False: fresh noise per input mode and per iteration. The
             initial states are the same fixed sample either way.
         seed: seed of all data. q_tol: relative residual above which ``q`` counts as not representable.
+        zero_gradient: also enforce ``grad V(0) = 0`` (default True; see module docstring).
+        strict: with ``discount="none"``, raise on a non-stabilising policy (False: evaluate it anyway, for studies).
         mc_paths: Monte Carlo paths for the final check (0 = off), horizon ``mc_T``, step ``mc_dt`` (default
             ``dt``); DivergenceError if more than ``mc_max_diverged`` of them diverge.
         callbacks: callables ``info -> None`` called after every iteration with ``iteration``, ``W`` ``(K,)``,
@@ -293,7 +303,7 @@ class KoopmanPolicyIteration:
         *,
         policy_basis: Basis | None = None,
         closed_loop: str = "data",
-        evaluation: str = "solve",
+        evaluation: str = "lstsq",
         series_terms: int | None = None,
         discount: str = "auto",
         lambda0: float | None = None,
