@@ -1,0 +1,126 @@
+"""Streaming Gram accumulation: exact formulas, chunking invariance, merging, split realisations, bad input."""
+
+import pytest
+import torch
+
+from sdeoc_torch import ValidationError
+from sdeoc_torch.bases import GaussianRBF
+from sdeoc_torch.operators import GramAccumulator
+
+
+def _data(N=60, R=7, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = 4 * torch.rand(N, 2, generator=g, dtype=torch.float64) - 2
+    y = x[:, None, :] + 0.3 * torch.randn(N, R, 2, generator=g, dtype=torch.float64)
+    return x, y
+
+
+@pytest.fixture(scope="module")
+def basis():
+    return GaussianRBF.grid([[-2, 2], [-2, 2]], 4)
+
+
+def _direct(basis, x, y):
+    # Outside truth: the defining sums, written with explicit loops over realisations.
+    N, R, _ = y.shape
+    px = basis(x)
+    G = px.T @ px / N
+    A = sum(px.T @ basis(y[:, l]) for l in range(R)) / (N * R)
+    return G, A
+
+
+def test_matches_definition_and_chunking_invariance(basis):
+    x, y = _data()
+    G, A = _direct(basis, x, y)
+    for max_elements, rows in [(2**21, 60), (16, 60), (5, 7), (100, 13)]:
+        acc = GramAccumulator(basis, max_elements=max_elements)
+        for b0 in range(0, 60, rows):
+            acc.update_xy(x[b0 : b0 + rows], y[b0 : b0 + rows])
+        assert acc.n_pairs == 60 * 7 and acc.n_states == 60
+        torch.testing.assert_close(acc.G, G, rtol=1e-12, atol=1e-14)
+        torch.testing.assert_close(acc.A, A, rtol=1e-12, atol=1e-14)
+
+
+def test_split_realisations_count_each_state_once(basis):
+    # The R = 7 realisations of every state arrive in three chunks (3 + 3 + 1): G must still be (1/N) sum psi psi'.
+    x, y = _data()
+    G, A = _direct(basis, x, y)
+    acc = GramAccumulator(basis)
+    for l0, l1 in [(0, 3), (3, 6), (6, 7)]:
+        acc.update_xy(x, y[:, l0:l1], new_states=(l0 == 0))
+    assert acc.n_states == 60 and acc.n_pairs == 420
+    torch.testing.assert_close(acc.G, G, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(acc.A, A, rtol=1e-12, atol=1e-14)
+
+
+def test_merge_of_two_halves_equals_whole_and_state_dict_roundtrip(basis, tmp_path):
+    x, y = _data()
+    whole = GramAccumulator(basis)
+    whole.update_xy(x, y)
+    a, b = GramAccumulator(basis), GramAccumulator(basis)
+    a.update_xy(x[:25], y[:25])
+    b.update_xy(x[25:], y[25:])
+    torch.save(b.state_dict(), tmp_path / "b.pt")
+    c = GramAccumulator(basis)
+    c.load_state_dict(torch.load(tmp_path / "b.pt", weights_only=True))
+    a.merge(c)
+    assert a.n_pairs == whole.n_pairs and a.n_states == whole.n_states
+    torch.testing.assert_close(a.G, whole.G, rtol=1e-13, atol=1e-15)
+    torch.testing.assert_close(a.A, whole.A, rtol=1e-13, atol=1e-15)
+
+
+def test_with_sampler_chunks(basis):
+    from sdeoc_torch.data import OneStepSampler
+    from sdeoc_torch.systems import get_system
+
+    system = get_system("duffing_pf")
+    # small chunks so realisations are split across chunks
+    s = OneStepSampler(system, 0.01, 40, 300, seed=3, max_chunk_elements=200)
+    acc = GramAccumulator(basis)
+    xs, ys = [], {}
+    for ch in s.chunks("zero"):
+        acc.update(ch)
+        if ch.new_states:
+            xs.append(ch.x)
+        ys.setdefault(ch.state_slice, []).append(ch.y)
+    x = torch.cat(xs)
+    y = torch.cat([torch.cat(v, dim=1) for _, v in sorted(ys.items())])
+    G, A = _direct(basis, x, y)
+    assert acc.n_states == 40 and acc.n_pairs == 40 * 300
+    torch.testing.assert_close(acc.G, G, rtol=1e-11, atol=1e-14)
+    torch.testing.assert_close(acc.A, A, rtol=1e-11, atol=1e-14)
+
+
+def test_bad_input(basis):
+    x, y = _data(N=5, R=3)
+    acc = GramAccumulator(basis)
+    with pytest.raises(ValidationError, match="no data"):
+        _ = acc.G
+    y2 = y.clone()
+    y2[1, 0, 0] = float("nan")
+    y2[3, 2, 1] = float("inf")
+    with pytest.raises(ValidationError, match="y contains NaN or inf in 2 of 5 rows"):
+        acc.update_xy(x, y2)
+    x2 = x.clone()
+    x2[0, 0] = float("nan")
+    with pytest.raises(ValidationError, match="x contains NaN or inf in 1 of 5 rows"):
+        acc.update_xy(x2, y)
+    with pytest.raises(ValidationError, match="n = 2"):
+        acc.update_xy(x[:, :1], y[:, :, :1])
+    with pytest.raises(ValidationError, match=r"\(B, Rc, n\)"):
+        acc.update_xy(x, y[:, 0])
+    with pytest.raises(ValidationError, match="floating"):
+        acc.update_xy(x.long(), y)
+    with pytest.raises(ValidationError, match="x .B, n. and y"):
+        acc.update(object())
+    with pytest.raises(ValidationError, match="max_elements"):
+        GramAccumulator(basis, max_elements=0)
+    with pytest.raises(ValidationError, match="dtype"):
+        GramAccumulator(basis, dtype=torch.int64)
+    other = GramAccumulator(GaussianRBF.grid([[-2, 2], [-2, 2]], 3))
+    other.update_xy(x, y)
+    acc.update_xy(x, y)
+    with pytest.raises(ValidationError, match="K = 16 and K = 9"):
+        acc.merge(other)
+    with pytest.raises(ValidationError, match="state_dict"):
+        acc.load_state_dict({"S_xx": None})

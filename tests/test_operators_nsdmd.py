@@ -1,0 +1,139 @@
+"""Simplex projection and NSDMD against cvxpy/Clarabel, certificates, warnings, bad input."""
+
+import warnings
+
+import cvxpy as cp
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sdeoc_torch import ConvergenceWarning, ValidationError
+from sdeoc_torch.operators import nsdmd, nsdmd_objective, project_simplex
+
+_TIGHT = dict(tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)  # Clarabel defaults are ~1e-8
+
+
+def _cvx_projection(V: np.ndarray) -> np.ndarray:
+    P = cp.Variable(V.shape)
+    cp.Problem(cp.Minimize(cp.sum_squares(P - V)), [P >= 0, cp.sum(P, axis=1) == 1]).solve(solver="CLARABEL", **_TIGHT)
+    return P.value
+
+
+@settings(max_examples=8, deadline=None)
+@given(st.integers(1, 12), st.integers(0, 10_000), st.floats(0.1, 50.0))
+def test_projection_properties_and_cvxpy(K, seed, scale):
+    V = scale * torch.randn(4, K, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    P = project_simplex(V)
+    assert bool((P >= 0).all())
+    torch.testing.assert_close(P.sum(-1), torch.ones(4, dtype=torch.float64), rtol=0, atol=1e-12)
+    torch.testing.assert_close(project_simplex(P), P, rtol=0, atol=1e-14)  # idempotent
+    # Optimality (variational inequality): <v - p, q - p> <= 0 for every vertex q = e_j of the simplex.
+    gapv = (V - P) - ((V - P) * P).sum(-1, keepdim=True)
+    assert float(gapv.max()) <= 1e-10 * (1 + scale)
+    np.testing.assert_allclose(P.numpy(), _cvx_projection(V.numpy()), atol=1e-8)
+
+
+def test_projection_batched_and_bad_input():
+    V = torch.randn(2, 3, 5, dtype=torch.float64)
+    torch.testing.assert_close(project_simplex(V), project_simplex(V.reshape(6, 5)).reshape(2, 3, 5))
+    with pytest.raises(ValidationError, match="V contains NaN or inf"):
+        project_simplex(torch.tensor([[0.0, float("nan")]]))
+    with pytest.raises(ValidationError, match="floating"):
+        project_simplex(torch.ones(3, dtype=torch.int64))
+
+
+def _instance(K, seed, noise=0.05):
+    # A P-F-like problem: Gaussian-kernel Lam, G = Lam-ish from samples, A from a perturbed stochastic matrix.
+    g = torch.Generator().manual_seed(seed)
+    c = torch.linspace(-1, 1, K, dtype=torch.float64)
+    s = 2.0 / K
+    Lam = torch.exp(-((c[:, None] - c[None, :]) ** 2) / (4 * s * s)) * s * np.sqrt(np.pi)
+    X = torch.rand(8 * K, 1, generator=g, dtype=torch.float64) * 2.4 - 1.2
+    Px = torch.exp(-((X - c) ** 2) / (2 * s * s))
+    G = Px.T @ Px / X.shape[0]
+    T = project_simplex(torch.eye(K, dtype=torch.float64) * 3 + torch.rand(K, K, generator=g, dtype=torch.float64))
+    E = torch.randn(K, K, generator=g, dtype=torch.float64)
+    A = G @ torch.linalg.solve(Lam, T @ Lam) + noise * E * G.norm() / K
+    return G, A, Lam
+
+
+def _cvx_nsdmd(G, A, Lam, weighting):
+    Gh = torch.linalg.solve(Lam, G.T).T.numpy()
+    K = G.shape[0]
+    X = cp.Variable((K, K))
+    if weighting == "paper":
+        expr = Gh @ X - torch.linalg.solve(Lam, A.T).T.numpy()
+    else:
+        expr = Gh @ X @ Lam.numpy() - A.numpy()
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(expr)), [X >= 0, cp.sum(X, axis=1) == 1])
+    prob.solve(solver="CLARABEL", **_TIGHT)
+    return prob.value, X.value
+
+
+@settings(max_examples=4, deadline=None)
+@given(st.integers(3, 8), st.integers(0, 1000))
+def test_nsdmd_paper_matches_cvxpy(K, seed):
+    G, A, Lam = _instance(K, seed)
+    res = nsdmd(G, A, Lam, weighting="paper")
+    ref, _ = _cvx_nsdmd(G, A, Lam, "paper")
+    P = res.P
+    assert bool(res.converged)
+    assert bool((P >= 0).all())
+    torch.testing.assert_close(P.sum(0), torch.ones(K, dtype=torch.float64), rtol=0, atol=1e-12)
+    # The certificate bounds the true gap, and Clarabel's optimum is within its own tolerance (~1e-8).
+    assert float(res.objective) <= ref * (1 + 1e-7) + 1e-12
+    assert float(res.objective) - float(res.residual) <= ref * (1 + 1e-7) + 1e-12
+    assert abs(float(res.objective) - ref) <= 1e-6 * ref + 1e-12
+
+
+def test_nsdmd_edmd_weighting_and_batch():
+    Gs, As, Lams = zip(*[_instance(6, s) for s in (1, 2)], strict=True)
+    G, A, Lam = torch.stack(Gs), torch.stack(As), torch.stack(Lams)
+    res = nsdmd(G, A, Lam, weighting="edmd", max_iter=50000)
+    for i in range(2):
+        ref, _ = _cvx_nsdmd(Gs[i], As[i], Lams[i], "edmd")
+        assert abs(float(res.objective[i]) - ref) <= 1e-5 * ref + 1e-12
+        one = nsdmd(Gs[i], As[i], Lams[i], weighting="edmd", max_iter=50000)
+        assert abs(float(one.objective) - float(res.objective[i])) <= 1e-6 * ref + 1e-12
+    # nsdmd_objective evaluates the same quantity from P
+    torch.testing.assert_close(nsdmd_objective(G, A, Lam, res.P, "edmd"), res.objective)
+
+
+def test_pinv_is_rownormalised_projection():
+    G, A, Lam = _instance(5, 3)
+    res = nsdmd(G, A, Lam, weighting="pinv")
+    Kmat = np.linalg.pinv(G.numpy()) @ A.numpy()
+    Kmat = Kmat / Kmat.sum(1, keepdims=True)
+    np.testing.assert_allclose(res.P_hat.numpy(), _cvx_projection(Kmat), atol=1e-8)
+
+
+def test_not_converged_warns_with_residual():
+    G, A, Lam = _instance(8, 5)
+    with pytest.warns(ConvergenceWarning, match=r"duality gap [0-9.e+-]+ \(relative"):
+        res = nsdmd(G, A, Lam, weighting="edmd", max_iter=3, polish=False)
+    assert not bool(res.converged) and float(res.residual) > 0
+    assert bool((res.P >= 0).all())  # still feasible
+    torch.testing.assert_close(res.P.sum(0), torch.ones(8, dtype=torch.float64), rtol=0, atol=1e-12)
+
+
+def test_nsdmd_bad_input():
+    G, A, Lam = _instance(4, 0)
+    with pytest.raises(ValidationError, match="weighting"):
+        nsdmd(G, A, Lam, weighting="foo")
+    Gb = G.clone()
+    Gb[0, 0] = float("inf")
+    with pytest.raises(ValidationError, match="G contains NaN or inf in 1 of 4 rows"):
+        nsdmd(Gb, A, Lam)
+    with pytest.raises(ValidationError, match="share K"):
+        nsdmd(G, A[:3, :3], Lam)
+    with pytest.raises(ValidationError, match="positive definite"):
+        nsdmd(G, A, -Lam)
+    with pytest.raises(ValidationError, match="max_iter"):
+        nsdmd(G, A, Lam, max_iter=0)
+    with pytest.raises(ValidationError, match=r"\(\.\.\., K, K\)"):
+        nsdmd(G[0], A, Lam)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        nsdmd(G, A, Lam)  # a normal solve warns nothing
