@@ -76,6 +76,17 @@ def _as_matrix(value: Any, name: str, shape: tuple[int | None, int | None] | Non
     return t.clone()
 
 
+def _real(value: Any, name: str) -> float:
+    """A finite real number (any sign)."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValidationError(f"{name} must be a real number, got {value!r}") from None
+    if not math.isfinite(v):
+        raise ValidationError(f"{name} must be finite, got {value!r}")
+    return v
+
+
 def _check_psd(Q: Tensor, name: str) -> Tensor:
     """Symmetric positive semidefinite check (tolerance relative to the largest entry)."""
     if Q.shape[0] != Q.shape[1]:
@@ -417,12 +428,7 @@ class ScalarCubic(ControlAffineSDE):
         box: Sequence | Tensor = (-10.0, 10.0),
         name: str = "scalar_cubic",
     ) -> None:
-        try:
-            self.a = float(a)
-        except (TypeError, ValueError):
-            raise ValidationError(f"a must be a real number, got {a!r}") from None
-        if not math.isfinite(self.a):
-            raise ValidationError(f"a must be finite, got {a!r}")
+        self.a = _real(a, "a")
         super().__init__(n=1, m=1, p=1, sigma=sigma, r=r, box=box, name=name, q_matrix=[[1.0]])
 
     def f(self, x: Tensor) -> Tensor:
@@ -497,7 +503,7 @@ class DuffingPF(ControlAffineSDE):
         Q: Sequence | None = None,
         name: str = "duffing_pf",
     ) -> None:
-        self.damping = float(damping)
+        self.damping = _real(damping, "damping")
         super().__init__(n=2, m=1, p=1, sigma=sigma, r=r, box=box, name=name, q_matrix=_identity_or(Q, 2))
 
     def f(self, x: Tensor) -> Tensor:
@@ -529,7 +535,7 @@ class VanDerPol3PF(ControlAffineSDE):
         Q: Sequence | None = None,
         name: str = "vdp3_pf",
     ) -> None:
-        self.input_gain = float(input_gain)
+        self.input_gain = _real(input_gain, "input_gain")
         super().__init__(n=3, m=1, p=1, sigma=sigma, r=r, box=box, name=name, q_matrix=_identity_or(Q, 3))
 
     def f(self, x: Tensor) -> Tensor:

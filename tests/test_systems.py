@@ -325,6 +325,8 @@ def test_user_system_multi_input():
         (lambda: DuffingPF(box=[[-2, 2]]), "box must have n = 2 rows"),
         (lambda: ScalarCubic(a=float("inf")), "a must be finite"),
         (lambda: ScalarCubic(a="x"), "a must be a real number"),
+        (lambda: DuffingPF(damping=float("nan")), "damping must be finite"),
+        (lambda: VanDerPol3PF(input_gain=None), "input_gain must be a real number"),
         (lambda: DuffingPF(Q=[[1.0, 0.0], [0.0, -1.0]]), "Q must be positive semidefinite"),
         (lambda: DuffingPF(Q=[[1.0, 1.0], [0.0, 1.0]]), "Q must be symmetric"),
         (lambda: LinearSDE(A=[[1.0, 2.0]]), "A must be square"),
