@@ -12,5 +12,6 @@ method:
     n_states: 6000
     n_realizations: 50
     delta: 0.5
+    residual_tol: 1.0e-3
 evaluation: {n_paths: 300, T: 10.0, dt: 0.01, hjb_num: [61, 61], plot_paths: 10}
 trainer: {enable_progress_bar: false}

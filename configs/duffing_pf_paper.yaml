@@ -13,5 +13,6 @@ method:
     n_states: 200000
     n_realizations: 1000
     delta: 0.5
+    residual_tol: 1.0e-3
 evaluation: {n_paths: 4000, T: 20.0, dt: 0.005, hjb_num: [121, 121]}
 trainer: {enable_progress_bar: true}

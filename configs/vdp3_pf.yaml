@@ -12,6 +12,7 @@ method:
     n_states: 4000
     n_realizations: 20
     delta: 0.3
+    residual_tol: 1.0e-3
     collocation: 10
 evaluation: {n_paths: 200, T: 10.0, dt: 0.01, reference: false, baselines: [lqr], plot_paths: 10}
 trainer: {enable_progress_bar: false}

@@ -12,5 +12,6 @@ method:
     n_states: 500000
     n_realizations: 1000
     delta: 0.3
+    residual_tol: 1.0e-3
 evaluation: {n_paths: 2000, T: 20.0, dt: 0.005, reference: false, baselines: [lqr]}
 trainer: {enable_progress_bar: true}

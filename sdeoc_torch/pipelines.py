@@ -575,7 +575,8 @@ class PFControl(Pipeline):
             (``h0 = h0_scale * Psi'1`` on the kept centres).
         lqr_radius: half-width of the box where the local linear model is fitted; lqr_states, lqr_realizations:
             its data. blend_radius: support of the local density ``{x'Px < blend_radius^2}``; blend_scale its scale.
-        solver: cvxpy solver. seed: data seed. max_chunk_elements: memory bound of a data chunk.
+        solver: cvxpy solver. residual_tol: accepted relative constraint residual of the solution.
+        seed: data seed. max_chunk_elements: memory bound of a data chunk.
     """
 
     name = "pf"
@@ -604,10 +605,12 @@ class PFControl(Pipeline):
         blend_radius: float = 1.0,
         blend_scale: float = 1.0,
         solver: str = "CLARABEL",
+        residual_tol: float = 1e-4,
         seed: int = 0,
         max_chunk_elements: int = 2**22,
     ) -> None:
         super().__init__()
+        self.residual_tol = check_positive(residual_tol, "residual_tol")
         from .operators import ESTIMATORS
 
         choices = (("generators", generators, ("data", "model")), ("estimator", estimator, tuple(ESTIMATORS)))
@@ -739,7 +742,7 @@ class PFControl(Pipeline):
         ocp = DensityOCP((self.M0, self.Mg), basis, system, h0=self.h0_scale if self.h0_scale != 1.0 else None,
                          **self.ocp_kwargs)
         self.ocp = ocp
-        sol = ocp.solve()
+        sol = ocp.solve(residual_tol=self.residual_tol)
         self.solution = sol
         local_density = LocalDensity.from_radius(self.local.P, self.blend_radius, scale=self.blend_scale)
         self.controller = BlendedController(sol.controller, self.local.controller, local_density)
