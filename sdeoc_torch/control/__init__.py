@@ -22,10 +22,10 @@ from .lqr import (  # noqa: E402
     lqr,
     noise_operator_from_matrices,
 )
-from .model_based import GalerkinGenerators, conserve_mass, galerkin_generators, quadrature_rule  # noqa: E402
+from .model_based import GalerkinGenerators, galerkin_generators, quadrature_rule  # noqa: E402
 
 __all__ += ["BlendedController", "LocalDensity"]
 __all__ += ["DensityController", "DensityOCP", "DensityOCPSolution", "stabilization_program"]
 __all__ += ["LinearFeedback", "LocalLinearModel", "LocalLQR", "design_local_lqr", "dlqr", "fit_linear_dmd",
             "fit_local_linear_model", "lqr", "noise_operator_from_matrices"]
-__all__ += ["GalerkinGenerators", "conserve_mass", "galerkin_generators", "quadrature_rule"]
+__all__ += ["GalerkinGenerators", "galerkin_generators", "quadrature_rule"]

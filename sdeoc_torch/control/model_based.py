@@ -26,7 +26,7 @@ centres) or Monte Carlo (uniform samples, seeded).
 ``s = int Psi``. The projected one does not: where the basis ends, ``s' Lambda^{-1} Psi`` (the projection of the
 constant 1) falls off and mass leaks out of the represented region. SPEC measured that this leak is fatal for the
 convex program (leaving the basis box is a free exit and the optimiser pushes mass out instead of steering it to the
-origin). :func:`conserve_mass` removes it by putting the defect on the diagonal,
+origin). :func:`sdeoc_torch.operators.mass_correct` removes it by putting the defect on the diagonal,
 ``M <- M - diag(s'M / s)``: mass that would leave through bump j stays in bump j (a reflecting boundary at the edge
 of the basis). Column sums (s-weighted) are then exactly zero; removing the bumps in B_delta afterwards makes the
 reduced matrices sub-stochastic with the only leak into the origin (SPEC error 7).
@@ -44,8 +44,9 @@ from torch import Tensor
 
 from .._validation import as_box, check_int, check_positive
 from ..errors import ValidationError
+from ..operators.generators import mass_correct
 
-__all__ = ["GalerkinGenerators", "galerkin_generators", "conserve_mass", "quadrature_rule"]
+__all__ = ["GalerkinGenerators", "galerkin_generators", "quadrature_rule"]
 
 
 @dataclass
@@ -59,7 +60,7 @@ class GalerkinGenerators:
         mass: ``(K,)`` ``s = int Psi`` (closed form over R^n).
         leak0: ``(K,)`` ``s'M0`` before the mass correction (zero for an exactly conservative generator).
         leak_g: ``(m, K)`` ``s'Mg_j`` before the correction.
-        mass_corrected: whether :func:`conserve_mass` was applied.
+        mass_corrected: whether :func:`~sdeoc_torch.operators.mass_correct` was applied.
         kind: always "pf". dt: None (a generator, not a one-step matrix).
         metadata: quadrature details.
     """
@@ -74,24 +75,6 @@ class GalerkinGenerators:
     kind: str = "pf"
     dt: float | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
-
-
-def conserve_mass(M: Tensor, mass: Tensor) -> Tensor:
-    """Reflecting-boundary correction: ``M - diag(s'M / s)`` so that ``s'M = 0`` exactly.
-
-    M: ``(K, K)`` or ``(m, K, K)`` generator(s) on density coefficients; mass: ``(K,)`` ``s = int Psi`` (> 0).
-    Returns a new tensor of M's shape.
-    """
-    if not isinstance(M, Tensor) or M.dim() not in (2, 3) or M.shape[-1] != M.shape[-2]:
-        raise ValidationError(f"M must be a (K, K) or (m, K, K) tensor, got {getattr(M, 'shape', type(M))}")
-    K = M.shape[-1]
-    if not isinstance(mass, Tensor) or mass.shape != (K,):
-        raise ValidationError(f"mass must be a ({K},) tensor, got {getattr(mass, 'shape', type(mass))}")
-    if not bool((mass > 0).all()):
-        raise ValidationError("mass must be > 0 (s = int Psi of a non-negative basis)")
-    s = mass.to(M.dtype)
-    defect = torch.einsum("i,...ij->...j", s, M) / s  # (..., K)
-    return M - torch.diag_embed(defect)
 
 
 def quadrature_rule(
@@ -174,7 +157,7 @@ def galerkin_generators(
             integrand, a product of two bumps times a polynomial, is below 1e-10 there).
         n_points: number of Monte Carlo samples (quadrature="monte_carlo").
         box: explicit integration box ``(n, 2)`` (overrides the default).
-        mass_correction: apply :func:`conserve_mass` (reflecting box; see the module docstring).
+        mass_correction: apply :func:`~sdeoc_torch.operators.mass_correct` (reflecting box; module docstring).
         chunk_size: quadrature nodes per evaluation batch (memory ``chunk_size * K * n^2`` floats).
         seed: Monte Carlo seed.
 
@@ -235,8 +218,8 @@ def galerkin_generators(
     leak0 = mass @ M0
     leak_g = torch.einsum("i,mij->mj", mass, Mg)
     if mass_correction:
-        M0 = conserve_mass(M0, mass)
-        Mg = conserve_mass(Mg, mass)
+        M0 = mass_correct(M0, mass)
+        Mg = mass_correct(Mg, mass)
     meta = {
         "quadrature": quadrature,
         "n_nodes": int(nodes.shape[0]),
