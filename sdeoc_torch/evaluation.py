@@ -125,10 +125,11 @@ def lqr_of_linearization(system: Any) -> LinearFeedback:
 
 
 def analytic_controller(system: Any) -> AnalyticController | None:
-    """The system's closed-form law as a controller, or None when it has none (NotImplementedError)."""
+    """The system's closed-form law as a controller, or None when it has none (NotImplementedError, or a
+    SolverError when the closed form does not exist for these parameters)."""
     try:
         system.analytic_policy(torch.zeros(1, system.n, dtype=torch.float64))
-    except NotImplementedError:
+    except (NotImplementedError, SolverError):
         return None
     return AnalyticController(system)
 
