@@ -242,11 +242,11 @@ class EvaluationResult:
                 f"\n  J* (MC of grid-HJB policy) = {ref.J_star:.5g} +- {ref.J_star_stderr:.2g};"
                 f" mean V_grid(x0) = {ref.value_mean:.5g} +- {ref.value_stderr:.2g}"
             )
-        cols = f"  {'controller':<22} {'J':>12} {'+-se':>9} {'J/J*':>9} {'+-se':>8} {'stab %':>7} {'div':>6} {'s':>7}"
+        cols = f"  {'controller':<22} {'J':>12} {'+-se':>9} {'J/J*':>9} {'+-se':>9} {'stab %':>7} {'div':>6} {'s':>7}"
         lines = [head, cols, "  " + "-" * (len(cols) - 2)]
         for sc in self.scores.values():
-            ratio = f"{sc.ratio:9.4f}" if sc.ratio is not None else f"{'-':>9}"
-            rse = f"{sc.ratio_stderr:8.4f}" if sc.ratio_stderr is not None else f"{'-':>8}"
+            ratio = f"{sc.ratio:9.5f}" if sc.ratio is not None else f"{'-':>9}"
+            rse = f"{sc.ratio_stderr:9.1e}" if sc.ratio_stderr is not None else f"{'-':>9}"
             lines.append(
                 f"  {sc.name:<22} {sc.J:12.5g} {sc.J_stderr:9.2g} {ratio} {rse} {100 * sc.stabilised:7.2f} "
                 f"{sc.n_diverged:6d} {sc.runtime_s:7.1f}"
