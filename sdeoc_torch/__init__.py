@@ -1,10 +1,33 @@
 """sdeoc_torch: data-driven stochastic optimal control through linear transfer operators.
 
-The numerical core (systems, data, bases, operators, control) imports neither Lightning nor
-TensorBoard; those live in :mod:`sdeoc_torch.lightning` and ``train.py``.
+The numerical core (systems, data, bases, operators, control, reference, evaluation) imports neither
+Lightning nor TensorBoard; those live in :mod:`sdeoc_torch.lightning` and ``train.py``.
+
+Sub-packages and modules, one concept each:
+
+- :mod:`sdeoc_torch.systems`: control-affine SDEs and the benchmark problems.
+- :mod:`sdeoc_torch.data`: one-step Euler-Maruyama data in bounded chunks, closed-loop simulation.
+- :mod:`sdeoc_torch.bases`: ``GaussianRBF`` and ``Monomials`` dictionaries (``nn.Module``).
+- :mod:`sdeoc_torch.operators`: Gram accumulation, ``edmd``, ``nsdmd``, transfer generators.
+- :mod:`sdeoc_torch.control`: ``DensityOCP`` (P-F convex method), ``KoopmanPolicyIteration``, local LQR, blending.
+- :mod:`sdeoc_torch.reference`, :mod:`sdeoc_torch.evaluation`: grid HJB reference and the judging protocol.
+- :mod:`sdeoc_torch.artifacts`: pickle-free saving and loading of controllers.
 """
 
 from . import errors
+from .artifacts import load_controller, load_value, save_controller, save_value
+from .bases import Basis, GaussianRBF, Monomials, basis_from_spec, width_from_authors_sigma
+from .control import (
+    BlendedController,
+    DensityController,
+    DensityOCP,
+    KoopmanPolicyIteration,
+    PolynomialPolicy,
+    ValueFunction,
+    galerkin_generators,
+    stabilization_program,
+)
+from .data import OneStepChunk, OneStepSampler, SimulationResult, simulate
 from .errors import (
     ArtifactError,
     ConvergenceWarning,
@@ -16,11 +39,37 @@ from .errors import (
     SolverInaccurateWarning,
     ValidationError,
 )
+from .operators import (
+    GramAccumulator,
+    NSDMDResult,
+    TransferGenerators,
+    edmd,
+    estimate_generators,
+    koopman_generator,
+    mass_correct,
+    nsdmd,
+    pf_from_koopman,
+    project_simplex,
+)
+from .systems import (
+    ControlAffineSDE,
+    DuffingPF,
+    LinearSDE,
+    Luo2dKPI,
+    OrnsteinUhlenbeck,
+    ScalarCubic,
+    ScalarKPI,
+    ScalarPF,
+    VanDerPol3PF,
+    get_system,
+    solve_stochastic_care,
+)
 
 __version__ = "0.1.0"
 
 __all__ = [
     "errors",
+    # errors
     "SDEOCError",
     "ValidationError",
     "InfeasibleProblemError",
@@ -30,4 +79,51 @@ __all__ = [
     "ConvergenceWarning",
     "IllConditionedWarning",
     "SolverInaccurateWarning",
+    # systems and data
+    "ControlAffineSDE",
+    "ScalarCubic",
+    "ScalarPF",
+    "ScalarKPI",
+    "DuffingPF",
+    "VanDerPol3PF",
+    "Luo2dKPI",
+    "LinearSDE",
+    "OrnsteinUhlenbeck",
+    "get_system",
+    "solve_stochastic_care",
+    "OneStepChunk",
+    "OneStepSampler",
+    "SimulationResult",
+    "simulate",
+    # bases
+    "Basis",
+    "GaussianRBF",
+    "Monomials",
+    "basis_from_spec",
+    "width_from_authors_sigma",
+    # operators
+    "GramAccumulator",
+    "edmd",
+    "koopman_generator",
+    "pf_from_koopman",
+    "project_simplex",
+    "nsdmd",
+    "NSDMDResult",
+    "TransferGenerators",
+    "estimate_generators",
+    "mass_correct",
+    # control
+    "DensityOCP",
+    "DensityController",
+    "stabilization_program",
+    "BlendedController",
+    "galerkin_generators",
+    "KoopmanPolicyIteration",
+    "PolynomialPolicy",
+    "ValueFunction",
+    # artifacts
+    "load_controller",
+    "save_controller",
+    "load_value",
+    "save_value",
 ]
