@@ -20,6 +20,7 @@ from sdeoc_torch.bases import Monomials
 from sdeoc_torch.control import KoopmanPolicyIteration
 from sdeoc_torch.data import simulate
 from sdeoc_torch.errors import DivergenceError
+from sdeoc_torch.evaluation import baseline_controllers, evaluate_controllers
 from sdeoc_torch.reference import solve_hjb_grid
 from sdeoc_torch.systems import LinearSDE, get_system
 
@@ -39,7 +40,8 @@ def run_kpi(system: Any, basis: Monomials, n: int, r: int, k0: Any = None, **kw:
     except DivergenceError as e:
         d = getattr(e, "diagnosis", {})
         return {"error": str(e), "iteration": d.get("iteration"), "spectral_abscissa": d.get("spectral_abscissa"),
-                "runtime_s": time.perf_counter() - t}
+                "runtime_s": time.perf_counter() - t, "_values": d.get("values"),
+                "spectral_abscissae": d.get("spectral_abscissae")}
     out = res.summary()
     out["runtime_s"] = time.perf_counter() - t
     out["_result"] = res
@@ -48,36 +50,16 @@ def run_kpi(system: Any, basis: Monomials, n: int, r: int, k0: Any = None, **kw:
 
 def judge(system: Any, controllers: dict[str, Any], ref: Any, n_paths: int, T: float, dt: float,  # noqa: N803
           seed: int = 1) -> dict[str, Any]:
-    """Closed-loop cost from x0 ~ U(D) with common random numbers; J/J* against the grid HJB policy simulated on the
-    same paths (evaluate_controllers from sdeoc_torch.evaluation is used when it exists)."""
-    try:
-        from sdeoc_torch.evaluation import evaluate_controllers  # type: ignore[attr-defined]
-    except ImportError:
-        evaluate_controllers = None
-    if evaluate_controllers is not None:
-        rep = evaluate_controllers(system, controllers, n_paths=n_paths, T=T, dt=dt, seed=seed, reference=ref)
-        return {"protocol": "sdeoc_torch.evaluation.evaluate_controllers", "report": _plain(rep)}
-    gen = torch.Generator().manual_seed(seed)
-    box = system.box
-    x0 = box[:, 0] + torch.rand(n_paths, system.n, generator=gen, dtype=torch.float64) * (box[:, 1] - box[:, 0])
+    """SPEC judging protocol (sdeoc_torch.evaluation): x0 ~ U(D), common random numbers, J/J* against the grid-HJB
+    policy simulated on the same noise, stabilised share; baselines (LQR of the linearisation, analytic law)."""
     allc = dict(controllers)
-    allc["hjb_grid"] = ref.controller()
-    rows: dict[str, Any] = {}
-    for name, c in allc.items():
-        sim = simulate(system, c, x0, T, dt, seed=seed)
-        ok = ~sim.diverged
-        near = (sim.x_final.norm(dim=1) < 0.05 * float((box[:, 1] - box[:, 0]).max())) & ok
-        cost = sim.cost
-        rows[name] = {
-            "J": float(cost.mean()), "J_stderr": float(cost.std() / math.sqrt(n_paths)),
-            "diverged_share": float(sim.diverged.double().mean()), "stabilised_share": float(near.double().mean()),
-        }
-    jstar = rows["hjb_grid"]["J"]
-    for v in rows.values():
-        v["J_over_Jstar"] = v["J"] / jstar
-    rows["E_V_grid(x0)"] = float(ref.value(x0).mean())
-    return {"protocol": f"fallback: simulate(), {n_paths} paths, T={T}, dt={dt}, common noise; J* = grid HJB policy",
-            "rows": rows}
+    try:
+        allc.update(baseline_controllers(system))
+    except Exception as e:  # noqa: BLE001 -- a missing baseline must not stop the benchmark
+        print("baselines unavailable:", e)
+    rep = evaluate_controllers(system, allc, n_paths=n_paths, T=T, dt=dt, seed=seed, reference=ref)
+    print(rep.table())
+    return rep.to_dict()
 
 
 def _plain(obj: Any) -> Any:
@@ -94,11 +76,41 @@ def _plain(obj: Any) -> Any:
     return str(obj)
 
 
-def value_error(res: Any, ref: Any, x: torch.Tensor) -> dict[str, float]:
+class Richardson:
+    """Value reference from two grid-HJB solves on the same box with spacings h and h/2. The upwind scheme is first
+    order where the drift dominates (measured on luo2d: V_grid(0.5, 0) = 0.150 at h = 0.04, 0.137 at h = 0.02, while
+    Monte Carlo of u* = -x1 x2 gives 0.126), so V_0 ~ 2 V_{h/2} - V_h removes the leading error."""
+
+    def __init__(self, system: Any, num: int | tuple[int, ...], margin: float) -> None:
+        fine = tuple(2 * k - 1 for k in num) if isinstance(num, tuple) else 2 * num - 1
+        t = time.perf_counter()
+        self.coarse = solve_hjb_grid(system, num=num, margin=margin)
+        self.fine = solve_hjb_grid(system, num=fine, margin=margin)
+        self.runtime_s = time.perf_counter() - t
+
+    def value(self, x: torch.Tensor) -> torch.Tensor:
+        return 2.0 * self.fine.value(x) - self.coarse.value(x)
+
+    def summary(self) -> dict[str, Any]:
+        return {"coarse": self.coarse.summary(), "fine": self.fine.summary(), "runtime_s": self.runtime_s}
+
+
+def value_error(res: Any, ref: Any, x: torch.Tensor) -> dict[str, Any]:
     v = res.value_function()(x)
-    vr = ref.value(x)
-    rel = (v - vr).abs() / vr.abs()
-    return {"max_rel": float(rel.max()), "mean_rel": float(rel.mean()), "argmax": x[int(rel.argmax())].tolist()}
+    out: dict[str, Any] = {}
+    refs = {"richardson": ref.value(x), "grid_fine": ref.fine.value(x)} if isinstance(ref, Richardson) else {
+        "grid": ref.value(x)}
+    for name, vr in refs.items():
+        rel = (v - vr).abs() / vr.abs()
+        i = int(rel.argmax())
+        out[name] = {"max_rel": float(rel.max()), "mean_rel": float(rel.mean()), "argmax": x[i].tolist()}
+    return out
+
+
+def mc_value(system: Any, policy: Any, pts: torch.Tensor, paths: int, T: float, dt: float) -> torch.Tensor:  # noqa: N803
+    """Monte Carlo cost-to-go of ``policy`` from each point (an upper bound on V* there). ``(P, n) -> (P,)``."""
+    sim = simulate(system, policy, pts.repeat_interleave(paths, 0), T, dt, seed=11)
+    return sim.cost.reshape(pts.shape[0], paths).mean(1)
 
 
 def strip(d: dict[str, Any]) -> dict[str, Any]:
@@ -127,6 +139,20 @@ def section_lq() -> dict[str, Any]:
                                 "converged": run["converged"], "lambda0": run["lambdas"][0]})
                 out[f"a={a}/{mode}/{ev}"] = row
                 print("lq", f"a={a}", mode, ev, {k: row[k] for k in row if k in ("p_kpi", "rel_err", "error")})
+    # spread over data seeds at the test's sizes (N R = 4e6), projected and data
+    a, b, s, r = -0.5, 1.0, 0.3, 4.0
+    p = riccati_p(a, b, s, 1.0, r)
+    system = LinearSDE(A=a, B=b, Q=1.0, r=r, sigma=s, box=[[-1.0, 1.0]])
+    for mode in ("projected", "data"):
+        errs = []
+        for seed in range(8):
+            run = run_kpi(system, Monomials(1, (1, 2)), 4000, 1000, policy_basis=Monomials(1, (1, 1)),
+                          closed_loop=mode, seed=seed)
+            errs.append((run["W"][1] - p) / p)
+        out[f"seeds/{mode}"] = {"signed_rel_err": errs, "mean": sum(errs) / len(errs),
+                                "max_abs": max(abs(e) for e in errs),
+                                "share_within_1pct": sum(abs(e) < 0.01 for e in errs) / len(errs)}
+        print("lq seeds", mode, out[f"seeds/{mode}"])
     # the issue's "x^2 only" basis: the value is fine from closed-loop data, the projected variant cannot see u
     a, b, s, r = -0.5, 1.0, 0.3, 4.0
     system = LinearSDE(A=a, B=b, Q=1.0, r=r, sigma=s, box=[[-1.0, 1.0]])
@@ -169,7 +195,11 @@ def section_luo2d0() -> dict[str, Any]:
                     "lambdas": run["lambdas"], "spectral_abscissa": run["spectral_abscissa"],
                 })
             else:
-                row.update(error=run["error"])
+                row.update(error=run["error"], spectral_abscissa=run["spectral_abscissae"])
+                if run["_values"] is not None:
+                    dev = (run["_values"] - luo_target(basis)).abs().max(dim=1).values
+                    row["dev_per_iteration"] = dev.tolist()
+                    row["norm_W_minus_Wstar_per_iteration"] = (run["_values"] - luo_target(basis)).norm(dim=1).tolist()
             out[f"{mode}/{disc}"] = row
             print("luo2d sigma=0", mode, disc, {k: row.get(k) for k in ("iterations", "max_abs_dev_from_Vstar",
                                                                         "error")})
@@ -184,9 +214,14 @@ def box_minus_ball(lo: float, hi: float, num: int, radius: float) -> torch.Tenso
 
 def section_luo2d() -> dict[str, Any]:
     system = get_system("luo2d_kpi")
-    t = time.perf_counter()
-    ref = solve_hjb_grid(system, num=(201, 201))
-    out: dict[str, Any] = {"hjb": {**ref.summary(), "runtime": time.perf_counter() - t}}
+    ref = Richardson(system, (151, 151), margin=0.5)  # h = 0.04 and 0.02 on [-3, 3]^2
+    out: dict[str, Any] = {"hjb": ref.summary()}
+    pts = torch.tensor([[0.5, 0.0], [0.0, 0.5], [1.0, 1.0], [1.5, 0.0], [0.0, 1.5], [2.0, -2.0], [-2.0, 2.0],
+                        [2.0, 2.0]], dtype=torch.float64)
+    out["pointwise"] = {"x": pts.tolist(), "grid_h0.04": ref.coarse.value(pts).tolist(),
+                        "grid_h0.02": ref.fine.value(pts).tolist(), "richardson": ref.value(pts).tolist(),
+                        "mc_cost_of_u*=-x1x2": mc_value(system, system.analytic_policy, pts, 400, 20.0, 0.002).tolist(),
+                        "deterministic_Vstar": system.analytic_value(pts).tolist()}
     xs = box_minus_ball(-2.0, 2.0, 81, 0.5)
     controllers: dict[str, Any] = {"deterministic u* = -x1 x2": system.analytic_policy}
     for mode in ("data", "projected"):
@@ -200,18 +235,19 @@ def section_luo2d() -> dict[str, Any]:
                 "max_rel": float(((res.value_function()(xs) - system.analytic_value(xs)).abs()
                                   / system.analytic_value(xs)).max())}
             controllers[f"kpi_{mode}"] = res.policy()
+            row["pointwise_V_kpi"] = res.value_function()(pts).tolist()
+            row["pointwise_mc_cost_of_kpi_policy"] = mc_value(system, res.policy(), pts, 400, 20.0, 0.002).tolist()
         out[f"kpi/{mode}"] = row
         print("luo2d", mode, row.get("value_error_vs_grid"), row.get("error"), f"{row['runtime_s']:.1f}s")
-    out["judge"] = judge(system, controllers, ref, n_paths=4000, T=20.0, dt=0.005)
-    print("luo2d judge", json.dumps(out["judge"], indent=1)[:2000])
+    print("luo2d pointwise", out["pointwise"])
+    out["judge"] = judge(system, controllers, ref.fine, n_paths=4000, T=20.0, dt=0.005)
     return out
 
 
 def section_scalar() -> dict[str, Any]:
     system = get_system("scalar_kpi")
-    t = time.perf_counter()
-    ref = solve_hjb_grid(system, num=2001)
-    out: dict[str, Any] = {"hjb": {**ref.summary(), "runtime": time.perf_counter() - t}}
+    ref = Richardson(system, 2001, margin=1.0)  # h = 0.01 and 0.005 on [-10, 10]
+    out: dict[str, Any] = {"hjb": ref.summary()}
     xs = torch.linspace(-5, 5, 2001, dtype=torch.float64)[:, None]
     xs = xs[xs[:, 0].abs() >= 0.5]
     gain = math.sqrt(1.0 / 0.1)  # LQR(Q = 1, R = 0.1) of x' = u: u = -sqrt(Q/R) x
@@ -228,20 +264,23 @@ def section_scalar() -> dict[str, Any]:
         ("x0..x4/data/lstsq", (0, 4), {"closed_loop": "data", "evaluation": "lstsq"}),
         ("x0..x4/data/lstsq/dt=0.001", (0, 4), {"closed_loop": "data", "evaluation": "lstsq", "dt": 0.001}),
         ("x0..x3/data/lstsq/fresh-noise", (0, 3), {"closed_loop": "data", "common_noise": False}),
+        ("x0..x4/data/lstsq/N=5000", (0, 4), {"closed_loop": "data", "n_states": 5000}),
+        ("x0..x4/data/lstsq/N=5000/dt=0.001", (0, 4), {"closed_loop": "data", "n_states": 5000, "dt": 0.001}),
     ]
     for name, deg, kw in variants:
         basis = Monomials(1, deg)
-        run = run_kpi(system, basis, 500, 100, k0=k0, max_iter=40, **kw)
+        n_states = kw.pop("n_states", 500)
+        run = run_kpi(system, basis, n_states, 100, k0=k0, max_iter=40, **kw)
         row: dict[str, Any] = strip(run)
         if "_result" in run:
             res = run["_result"]
             row["value_error_vs_grid"] = value_error(res, ref, xs)
-            if name in ("x0..x3/data/lstsq", "x0..x3/data/solve", "x0..x4/data/lstsq", "x0..x3/projected/lstsq"):
+            if name in ("x0..x3/data/lstsq", "x0..x3/data/solve", "x0..x4/data/lstsq", "x0..x3/projected/lstsq",
+                        "x0..x4/data/lstsq/N=5000"):
                 controllers[f"kpi {name}"] = res.policy()
         out[name] = row
         print("scalar", name, row.get("W"), row.get("value_error_vs_grid"), row.get("error"))
-    out["judge"] = judge(system, controllers, ref, n_paths=4000, T=20.0, dt=0.005)
-    print("scalar judge", json.dumps(out["judge"], indent=1)[:2000])
+    out["judge"] = judge(system, controllers, ref.fine, n_paths=4000, T=20.0, dt=0.005)
     return out
 
 
