@@ -1,7 +1,8 @@
 """Reference optimum and baselines for the SPEC problems, by the judging protocol.
 
 For each system: solve the grid HJB (two grids, for a convergence/Richardson check of V at a few points), then
-evaluate the baselines (LQR of the linearisation, the analytic law where one exists) and the grid-HJB policy with
+evaluate the baselines (LQR of the linearisation, the analytic law where one exists), the coarse-grid policy and the
+fine-grid HJB policy (the reference J*) with
 :func:`sdeoc_torch.evaluation.evaluate_controllers` (x0 ~ U(D), common random numbers). Prints the tables and
 writes ``benchmarks/out/reference.json``.
 
@@ -67,6 +68,9 @@ def run_system(name: str, args: argparse.Namespace) -> dict:
                      f" u {probe['u_analytic_deterministic'][i]:.4f})")
         print(line)
     ctrls = baseline_controllers(system)
+    # the coarse grid's policy on the same noise: how far from optimal a grid policy is at half the resolution
+    # (the fine policy's own sub-optimality is expected to be about half of that, first-order scheme)
+    ctrls["hjb_grid_coarse"] = coarse.controller()
     t1 = time.perf_counter()
     res = evaluate_controllers(system, ctrls, n_paths=args.n_paths, T=args.T, dt=args.dt, seed=args.seed,
                                reference=fine, batch_size=args.batch_size)
