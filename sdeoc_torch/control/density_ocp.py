@@ -229,7 +229,7 @@ class DensityOCP:
         delta_center: the equilibrium (default the origin).
         h0: initial density: None = ``Psi'1`` on the kept centres (SPEC); a float ``a`` = ``a * 1``; a ``(K,)``
             tensor on the full basis (entries of removed bumps dropped) or ``(K',)`` on the kept one; or a callable
-            ``(B, n) -> (B,)`` that is L2-projected on the kept basis (collocation quadrature).
+            ``(B, n) -> (B,)`` sampled at the kept centres (``m_k = h0(c_k)``).
         constraint: "equality" or "inequality" (``-(M0 v + Mg W) >= m``).
         control_cost: "perspective" (default), "kappa" (the paper's relaxation with error 5 repaired) or "none"
             (feasibility; the objective is then ``d'v + effort * |W|_1`` to keep it bounded).
@@ -244,6 +244,10 @@ class DensityOCP:
             "coefficients") or "collocation" (``|Psi'w_j| <= M_j Psi'v`` on the collocation points).
         forbidden: the forbidden set F = R^c: a box ``(n, 2)``, a stack of disjoint boxes ``(k, n, 2)``, or a
             callable ``(B, n) -> (B,)`` bool (integrated by collocation quadrature). Must not contain the origin.
+            The source h0 is switched off on bumps with more than 1e-3 of their mass in F. Use it with
+            ``constraint="inequality"``: with the coefficient-wise equality the bumps near F lose their freedom
+            and the solves come back inaccurate (measured on a scalar problem; the inequality form solved to
+            optimality with zero closed-loop time in F).
         forbidden_tol: ``int_F rho <= forbidden_tol`` (0 = the paper's equality).
         effort: weight of ``|W|_1`` when control_cost="none".
         solver: primary cvxpy solver (default "CLARABEL"); fallback_solvers: tried in order when it errors or is
@@ -453,15 +457,16 @@ class DensityOCP:
         if isinstance(h0, (int, float)) and not isinstance(h0, bool):
             return check_positive(h0, "h0") * torch.ones(Kk, dtype=torch.float64)
         if callable(h0) and not isinstance(h0, Tensor):
-            vals = torch.as_tensor(h0(self.collocation_all)).to(torch.float64).reshape(-1)
-            if vals.shape != (self.collocation_all.shape[0],) or not bool(torch.isfinite(vals).all()):
+            # sampled at the kept centres (m_k = h0(c_k)): non-negative, and h0 = 1 gives the SPEC default. An L2
+            # projection would be more faithful pointwise but has oscillating, partly negative coefficients on an
+            # overlapping basis, which the coefficient-wise equality turns into a distorted law (measured).
+            cen = self.basis_kept.centers.detach().cpu().to(torch.float64)
+            vals = torch.as_tensor(h0(cen)).to(torch.float64).reshape(-1)
+            if vals.shape != (Kk,) or not bool(torch.isfinite(vals).all()):
                 raise ValidationError("h0(x) must return finite (B,) values")
-            if bool((vals < 0).any()):
-                raise ValidationError("h0 must be non-negative")
-            G = self.Psi_all.T @ (self.omega.unsqueeze(1) * self.Psi_all)
-            rhs = self.Psi_all.T @ (self.omega * vals)
-            mv = torch.linalg.lstsq(G, rhs.unsqueeze(1)).solution.reshape(-1)
-            return mv
+            if bool((vals < 0).any()) or not bool((vals > 0).any()):
+                raise ValidationError("h0 must be non-negative and not identically zero on the kept centres")
+            return vals
         t = _as_f64(h0, "h0").reshape(-1)
         if t.shape == (K,):
             t = t[self.kept_index]
@@ -561,10 +566,27 @@ class DensityOCP:
 
     def _residual(self, v: Tensor, W: Tensor) -> float:
         g = -(self.M0 @ v + torch.einsum("jab,bj->a", self.Mg, W))
-        scale = float(self.m_vec.abs().max())
+        mpar = self.parameters.get("m")
+        mv = self.m_vec if mpar is None or mpar.value is None else torch.as_tensor(mpar.value, dtype=torch.float64)
+        scale = max(float(mv.abs().max()), 1e-300)
         if self.constraint == "equality":
-            return float((g - self.m_vec).abs().max()) / scale
-        return float((self.m_vec - g).clamp(min=0).max()) / scale
+            return float((g - mv).abs().max()) / scale
+        return float((mv - g).clamp(min=0).max()) / scale
+
+    def _violation(self, prob: cp.Problem) -> float:
+        """Largest violation of any constraint of ``prob`` at the current point, relative to ``|m|_inf``."""
+        mpar = self.parameters.get("m")
+        mv = self.m_vec if mpar is None or mpar.value is None else torch.as_tensor(mpar.value, dtype=torch.float64)
+        scale = max(float(mv.abs().max()), 1e-300)
+        worst = 0.0
+        for c in prob.constraints:
+            try:
+                viol = np.asarray(c.violation(), dtype=float)
+            except (ValueError, TypeError):  # no value (should not happen after a successful solve)
+                return math.inf
+            if viol.size:
+                worst = max(worst, float(np.max(viol)))
+        return worst / scale
 
     # ------------------------------------------------------------------ solve
     def solve(
@@ -606,7 +628,7 @@ class DensityOCP:
                 v = torch.from_numpy(np.asarray(v_var.value, dtype=float).copy())
                 W = torch.stack([torch.from_numpy(np.asarray(self.variables[f"w{j}"].value, dtype=float).copy())
                                  for j in range(self.m)], dim=1)
-                res = self._residual(v, W)
+                res = max(self._residual(v, W), self._violation(prob))
                 if res > residual_tol:
                     attempts[-1] = (s, f"{status} but constraint residual {res:.3e} > {residual_tol:.1e}")
                     continue
@@ -667,25 +689,36 @@ def stabilization_program(
     delta: float = 0.5,
     input_bound: float | Sequence[float] | None = None,
     effort: float = 1.0,
+    h0: Tensor | float | Callable[[Tensor], Tensor] | None = None,
     **kwargs: Any,
 ) -> DensityOCP:
     """Stochastic stabilisation as a feasibility problem (the paper's eq. (feasibility), with ``M1 -> M1 - M0``):
 
-        -(M0 v + sum_j Mg_j w_j) >= margin * h0  (> 0),    v >= 0,
+        -(M0 v + sum_j Mg_j w_j) >= margin * m  (> 0),    v >= 0,
 
-    on the basis without B_delta (SPEC error 7). The feasible set is a cone translated by ``margin * h0``; to pick a
-    point the objective is ``effort * |W|_1`` (least control coefficients), bounded below. Solve with ``.solve()``;
-    the controller is ``Psi'W / Psi'v``. Returns the :class:`DensityOCP` (so constraints can be added).
+    on the basis without B_delta (SPEC error 7); ``m`` = 1 on the kept centres unless ``h0`` says otherwise. The
+    feasible set is a translated cone; to pick a point the objective is ``effort * |W|_1`` (least control
+    coefficients), bounded below. Solve with ``.solve()``; the controller is ``Psi'W / Psi'v``. ``kwargs`` go to
+    :class:`DensityOCP` (e.g. ``forbidden``, ``solver``). Returns the :class:`DensityOCP`, so constraints can be added.
     """
     margin = check_positive(margin, "margin")
+    for bad in ("constraint", "control_cost", "state_cost"):
+        if bad in kwargs:
+            raise ValidationError(f"stabilization_program fixes {bad!r}; do not pass it")
     r = kwargs.pop("r", None)
     if r is None:
         r = getattr(system, "r", 1.0) if system is not None else 1.0
-    kwargs.pop("state_cost", None)
     K = int(getattr(basis, "K", 0))
+    if h0 is None:
+        h0 = margin
+    elif isinstance(h0, (int, float)) and not isinstance(h0, bool):
+        h0 = margin * check_positive(h0, "h0")
+    elif isinstance(h0, Tensor):
+        h0 = margin * h0
+    else:
+        fn = h0
+        h0 = lambda x: margin * fn(x)  # noqa: E731
     return DensityOCP(
-        generators, basis, system=None if system is None else system, r=r, delta=delta,
-        h0=margin * torch.ones(K, dtype=torch.float64) if kwargs.get("h0") is None else kwargs.pop("h0"),
-        constraint="inequality", control_cost="none", input_bound=input_bound, effort=effort,
-        state_cost=torch.zeros(K, dtype=torch.float64), **{k: v for k, v in kwargs.items() if k != "h0"},
+        generators, basis, system=system, r=r, delta=delta, h0=h0, constraint="inequality", control_cost="none",
+        input_bound=input_bound, effort=effort, state_cost=torch.zeros(K, dtype=torch.float64), **kwargs,
     )
