@@ -293,3 +293,33 @@ def test_error_paths() -> None:
         LearnedRBF(5, learn_centers=False, learn_widths=False)
     with pytest.raises(ValidationError, match="pin_radius"):
         LearnedRBF(5, pin_radius=-1.0)
+
+
+# ---------------------------------------------------------------------------------------------------- Lightning
+def test_lightning_module_matches_fit_basis_and_logs_to_tensorboard(tmp_path) -> None:
+    pytest.importorskip("lightning")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from sdeoc_torch.lightning.basis_learning import BasisLearningModule, train_basis
+
+    train, held = _ou_data(0, n=300), _ou_data(1, n=200)
+    kw = {"steps": 12, "lr": 0.5, "seed": 4, "batch_states": 64, "batch_realizations": 4,
+          "width_bounds": (0.05, 4.0), "center_box": [[-2.0, 2.0]]}
+    plain = _narrow_basis()
+    res = fit_basis(plain, train, VAMP2(eps=1e-8), validation=held, eval_every=6, **kw)
+    module = BasisLearningModule(_narrow_basis(), train, VAMP2(eps=1e-8), validation=held, eval_every=6, **kw)
+    train_basis(module, log_dir=tmp_path)
+    assert module.basis.centers.dtype == torch.float64
+    assert torch.allclose(module.basis.centers.detach(), plain.centers.detach(), rtol=0, atol=1e-10)
+    assert torch.allclose(module.basis.raw_widths.detach(), plain.raw_widths.detach(), rtol=0, atol=1e-10)
+    assert [s for s, _ in module.history["validation"]] == [0, 6, 12]
+    assert module.history["validation"][-1][1] == pytest.approx(res.final_validation, rel=1e-9)
+    events = list(tmp_path.rglob("events.out.tfevents.*"))
+    assert events
+    acc = EventAccumulator(str(events[0].parent))
+    acc.Reload()
+    tags = acc.Tags()["scalars"]
+    assert "basis/vamp2" in tags and "basis/vamp2_validation" in tags
+    logged = [e.value for e in acc.Scalars("basis/vamp2")]
+    assert len(logged) == 12
+    assert logged == pytest.approx([v for _, v in res.train], rel=1e-6)  # float32 in the event file
