@@ -34,8 +34,8 @@ minimum at the origin; it keeps constant and linear terms, which sample asymmetr
   reproduction and is not the default.
 
 Measured (``benchmarks/KPI.md``): on ``scalar_kpi`` with the paper's basis ``x^0..x^3`` "lstsq" gave a value within
-7% of the grid HJB optimum where "solve" was 25% off (it fits a spurious ``x^3``); on ``luo2d_kpi`` both agree to
-4 digits; "series" underestimates by a factor ~2.
+7.6% of the (Richardson-extrapolated) grid HJB optimum where "solve" was 25% off (it fits a spurious ``x^3``); on
+``luo2d_kpi`` and the LQ check both agree to 4 digits; "series" is 50-83% low.
 
 Improvement: ``k_j = -(1/2r) Phi' Lg_j W``. This lies in the value basis, so by default the policy basis *is* the
 value basis and the policy coefficients are exactly ``C[:, j] = -(1/2r) Lg_j W`` ``(K, m)``. A different policy basis
