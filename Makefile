@@ -23,7 +23,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check sdeoc_torch tests $(wildcard benchmarks train.py)
 
 test: lint
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -q
 
 train: $(STAMP)
 	$(BIN)/python train.py --config $(CONFIG) --out $(OUT)
