@@ -426,7 +426,7 @@ class KPIControl(Pipeline):
         k0: initial policy: "zero", "lqr" (LQR of the linearisation with its noise) or "analytic".
         dt, n_states, n_realizations: one-step data (SPEC: dt = 0.01).
         closed_loop, evaluation, discount, lambda0, discount_decay, max_iter, tol, reg, common_noise,
-            series_terms, mc_paths: passed to :class:`KoopmanPolicyIteration`.
+            series_terms, mc_paths, zero_gradient: passed to :class:`KoopmanPolicyIteration`.
         seed: data seed.
     """
 
@@ -441,7 +441,7 @@ class KPIControl(Pipeline):
         n_states: int = 500,
         n_realizations: int = 100,
         closed_loop: str = "data",
-        evaluation: str = "solve",
+        evaluation: str = "lstsq",
         discount: str = "auto",
         lambda0: float | None = None,
         discount_decay: float = 0.6,
@@ -451,6 +451,7 @@ class KPIControl(Pipeline):
         common_noise: bool = True,
         series_terms: int | None = None,
         mc_paths: int = 0,
+        zero_gradient: bool = True,
         seed: int = 0,
     ) -> None:
         super().__init__()
@@ -474,6 +475,7 @@ class KPIControl(Pipeline):
             "common_noise": common_noise,
             "series_terms": series_terms,
             "mc_paths": mc_paths,
+            "zero_gradient": zero_gradient,
             "seed": seed,
         }
         self.result: Any = None
