@@ -1,0 +1,217 @@
+"""P-F convex optimal control: data-driven and model-based, judged by the SPEC protocol.
+
+For each problem: a Gaussian RBF basis on a box wider than D, generators either from one-step data (EDMD, the mass
+correction, unit-step control data with or without common random numbers) or from the model (Galerkin), the density
+program (B_delta removed, perspective cost), a local stochastic LQR fitted from data near the origin, the blended law,
+and :func:`sdeoc_torch.evaluation.evaluate_controllers` (x0 ~ U(D), common random numbers, J/J* against the grid-HJB
+policy, share stabilised) next to the baselines (LQR of the linearisation, the analytic law where one exists).
+Also: the input bound on a dense grid and a state constraint in closed loop (scalar_pf).
+
+    python benchmarks/bench_pf_control.py --problem scalar_pf [--quick]
+
+Prints the tables and writes ``benchmarks/out/pf_control_<problem>.json``. Sizes are modest on purpose (two shared
+CPU cores); ``--quick`` shrinks them further for a smoke run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from sdeoc_torch.bases import GaussianRBF
+from sdeoc_torch.control.blending import BlendedController, LocalDensity
+from sdeoc_torch.control.density_ocp import DensityOCP
+from sdeoc_torch.control.lqr import design_local_lqr, fit_local_linear_model
+from sdeoc_torch.control.model_based import galerkin_generators
+from sdeoc_torch.data import simulate
+from sdeoc_torch.errors import InfeasibleProblemError
+from sdeoc_torch.evaluation import baseline_controllers, evaluate_controllers
+from sdeoc_torch.operators import estimate_generators
+from sdeoc_torch.systems import get_system
+
+OUT = Path(__file__).resolve().parent / "out"
+
+# per problem: basis box half-width, RBF per dim, width (= spacing unless given), data sizes, delta, blend radius,
+# evaluation sizes. Widths are standard deviations (exp(-d^2 / (2 s^2))).
+CONFIGS: dict[str, dict[str, Any]] = {
+    "scalar_pf": dict(basis_half=18.0, per_dim=96, width=None, N=7000, R=2000, dt=0.01, delta=0.5, blend_radius=1.0,
+                      local_radius=1.0, n_paths=2000, T=10.0, eval_dt=2e-3, hjb=None, collocation=None),
+    "duffing_pf": dict(basis_half=3.0, per_dim=17, width=None, N=20000, R=200, dt=0.01, delta=0.3, blend_radius=0.3,
+                       local_radius=0.3, n_paths=1000, T=15.0, eval_dt=2e-3, hjb=None, collocation=41),
+    "vdp3_pf": dict(basis_half=1.6, per_dim=8, width=None, N=20000, R=100, dt=0.01, delta=0.25, blend_radius=0.25,
+                    local_radius=0.25, n_paths=500, T=15.0, eval_dt=2e-3, hjb=None, collocation=13),
+}
+
+
+def _basis(system: Any, cfg: dict[str, Any]) -> GaussianRBF:
+    half = cfg["basis_half"]
+    box = [[-half, half]] * system.n
+    return GaussianRBF.grid(box, cfg["per_dim"], width=cfg["width"])
+
+
+def _program(gen: Any, basis: GaussianRBF, system: Any, cfg: dict[str, Any], **kw: Any) -> Any:
+    t0 = time.perf_counter()
+    ocp = DensityOCP(gen, basis, system, delta=cfg["delta"], collocation=cfg["collocation"], **kw)
+    sol = ocp.solve()
+    return ocp, sol, time.perf_counter() - t0
+
+
+def _score_row(res: Any, name: str) -> dict[str, Any]:
+    sc = res[name]
+    return {"J": sc.J, "J_stderr": sc.J_stderr, "ratio": sc.ratio, "ratio_stderr": sc.ratio_stderr,
+            "stabilised": sc.stabilised, "n_diverged": sc.n_diverged}
+
+
+def run(problem: str, quick: bool = False, seed: int = 0) -> dict[str, Any]:
+    torch.set_num_threads(int(os.environ.get("BENCH_THREADS", "1")))
+    cfg = dict(CONFIGS[problem])
+    if quick:
+        cfg.update(N=max(500, cfg["N"] // 10), R=max(50, cfg["R"] // 10), n_paths=200, T=min(cfg["T"], 8.0))
+    system = get_system(problem)
+    basis = _basis(system, cfg)
+    out: dict[str, Any] = {"problem": problem, "config": cfg, "K": basis.K,
+                           "width": float(basis.widths[0, 0]), "timings": {}, "laws": {}}
+    print(f"== {problem}: K = {basis.K} RBF on +-{cfg['basis_half']}, width {float(basis.widths[0, 0]):.4f}, "
+          f"N = {cfg['N']}, R = {cfg['R']}, dt = {cfg['dt']}, delta = {cfg['delta']}", flush=True)
+
+    # local stochastic LQR from data near the origin (fresh noise per input mode: what a plant gives)
+    t0 = time.perf_counter()
+    lm = fit_local_linear_model(system, cfg["dt"], radius=cfg["local_radius"], n_states=400, n_realizations=200,
+                                seed=seed + 11)
+    loc = design_local_lqr(lm, system.q_matrix, system.r, method="stochastic")
+    K_model, _ = system.stochastic_lqr()
+    out["local_lqr"] = {"K_data": loc.K.tolist(), "P_data": loc.P.tolist(), "K_model": K_model.tolist()}
+    out["timings"]["local_lqr"] = time.perf_counter() - t0
+    print(f"local stochastic LQR from data: K = {loc.K.numpy().round(4).tolist()} (model: "
+          f"{K_model.numpy().round(4).tolist()})", flush=True)
+
+    controllers: dict[str, Any] = {}
+    sols: dict[str, Any] = {}
+
+    def add(name: str, gen: Any) -> None:
+        ocp, sol, ts = _program(gen, basis, system, cfg)
+        out["timings"][f"program_{name}"] = ts
+        print(f"  program[{name}]: {sol.status} by {sol.solver} in {ts:.1f}s, objective {sol.objective:.5g}, "
+              f"residual {sol.residual:.1e}, K kept {ocp.K_kept}", flush=True)
+        ld = LocalDensity.from_radius(loc.P, cfg["blend_radius"], scale=1e6)
+        controllers[f"pf_{name}"] = BlendedController(sol.controller, loc.controller, ld)
+        controllers[f"pf_{name}_raw"] = sol.controller
+        sols[name] = sol
+
+    # model-based (Galerkin) generators
+    t0 = time.perf_counter()
+    gal = galerkin_generators(system, basis, points_per_width=2.5, margin_widths=6.0)
+    out["timings"]["galerkin"] = time.perf_counter() - t0
+    add("model", gal)
+    # data-driven EDMD + mass correction, with and without common random numbers across the input modes
+    for cn in (True, False):
+        tag = "data_crn" if cn else "data_fresh"
+        t0 = time.perf_counter()
+        box = [[-cfg["basis_half"], cfg["basis_half"]]] * system.n
+        gen = estimate_generators(system, basis, cfg["dt"], cfg["N"], cfg["R"], box=box, mass_correction=True,
+                                  common_noise=cn, seed=seed)
+        out["timings"][f"estimate_{tag}"] = time.perf_counter() - t0
+        print(f"  estimated {tag} in {out['timings'][f'estimate_{tag}']:.1f}s", flush=True)
+        add(tag, gen)
+
+    controllers.update(baseline_controllers(system))
+    # the laws at a few points (1-D: vs the grid HJB, filled after evaluation)
+    t0 = time.perf_counter()
+    warnings.simplefilter("ignore", category=UserWarning)
+    res = evaluate_controllers(system, controllers, n_paths=cfg["n_paths"], T=cfg["T"], dt=cfg["eval_dt"],
+                               seed=seed + 1, with_reference=system.n <= 2)
+    out["timings"]["evaluation"] = time.perf_counter() - t0
+    print(res.table(), flush=True)
+    out["evaluation"] = res.to_dict()
+    out["scores"] = {name: _score_row(res, name) for name in res.scores}
+    if system.n == 1:
+        from sdeoc_torch.reference import solve_hjb_grid
+
+        ref = solve_hjb_grid(system, num=2001)
+        xs = torch.tensor([[1.5], [3.0], [5.0], [8.0], [10.0]], dtype=torch.float64)
+        out["laws"]["x"] = xs[:, 0].tolist()
+        out["laws"]["hjb"] = ref.policy(xs)[:, 0].tolist()
+        for name, sol in sols.items():
+            out["laws"][name] = sol.controller(xs)[:, 0].tolist()
+        print("laws at x =", out["laws"]["x"])
+        for k, v in out["laws"].items():
+            if k != "x":
+                print(f"  {k:<12}", [round(a, 3) for a in v])
+
+    # input bound and state constraint (scalar_pf; model-based and data-driven generators)
+    if problem == "scalar_pf":
+        out["constraints"] = constraint_checks(system, basis, cfg, gal, seed)
+    return out
+
+
+def constraint_checks(system: Any, basis: GaussianRBF, cfg: dict[str, Any], gal: Any, seed: int) -> dict[str, Any]:
+    res: dict[str, Any] = {}
+    xs = torch.linspace(-cfg["basis_half"], cfg["basis_half"], 20001, dtype=torch.float64).reshape(-1, 1)
+    # |u| <= 20 is reported infeasible (the drift 0.01 x^3 exceeds 20 for |x| > 12.6, inside the basis box, so no
+    # bounded law brings that mass back); 60 exceeds the drift on the whole basis box and binds near its edge.
+    for M in (20.0, 60.0):
+        for mode in ("coefficients", "collocation"):
+            key = f"input_bound_{mode}_{M:g}"
+            try:
+                _, sol, ts = _program(gal, basis, system, cfg, input_bound=M, input_bound_mode=mode)
+            except InfeasibleProblemError as e:
+                res[key] = {"M": M, "infeasible": True, "message": str(e)[:300]}
+                print(f"  input bound |u| <= {M} ({mode}): infeasible (reported, no controller)", flush=True)
+                continue
+            umax = float(sol.controller(xs).abs().max())
+            ev = evaluate_controllers(system, {"pf_bounded": sol.controller}, n_paths=1000, T=cfg["T"],
+                                      dt=cfg["eval_dt"], seed=seed + 5)
+            res[key] = {"M": M, "max_u_dense_grid": umax, "solve_s": ts, **_score_row(ev, "pf_bounded"),
+                        "J_star": ev.reference.J_star if ev.reference is not None else None}
+            print(f"  input bound |u| <= {M} ({mode}): max |u| on 20001 points of the basis box = {umax:.6g}; "
+                  f"J/J* = {ev['pf_bounded'].ratio:.4f}, stabilised {100 * ev['pf_bounded'].stabilised:.2f}%",
+                  flush=True)
+    # state constraint: F = [6, inf) (a box past the basis edge), x0 ~ U[-10, 4]
+    F = [[6.0, 100.0]]
+    _, sol, ts = _program(gal, basis, system, cfg, forbidden=F, forbidden_tol=1e-4, constraint="inequality")
+    g = torch.Generator().manual_seed(seed + 9)
+    x0 = -10.0 + 14.0 * torch.rand(1000, 1, generator=g, dtype=torch.float64)
+    sim = simulate(system, sol.controller, x0, T=cfg["T"], dt=cfg["eval_dt"], seed=seed + 10, record_every=5)
+    assert sim.paths is not None
+    frac = float((sim.paths[:, :, 0] >= 6.0).double().mean())
+    stab = float(((sim.x_final.abs()[:, 0] < 0.5) & ~sim.diverged).double().mean())
+    res["state_constraint"] = {"F": F, "forbidden_mass": sol.info["forbidden_mass"],
+                               "total_mass": sol.info["total_mass"], "time_fraction_in_F": frac,
+                               "stabilised": stab, "n_diverged": int(sim.diverged.sum()), "solve_s": ts}
+    print(f"  state constraint F = [6, inf): int_F rho = {sol.info['forbidden_mass']:.2e} of "
+          f"{sol.info['total_mass']:.3g}; closed loop from U[-10, 4]: time fraction in F = {frac:.2e}, "
+          f"stabilised {100 * stab:.2f}%, diverged {int(sim.diverged.sum())}", flush=True)
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--problem", choices=sorted(CONFIGS), default="scalar_pf")
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args()
+    t0 = time.perf_counter()
+    out = run(a.problem, quick=a.quick, seed=a.seed)
+    out["wall_s"] = time.perf_counter() - t0
+    out["machine"] = {"platform": platform.platform(), "python": sys.version.split()[0], "torch": torch.__version__,
+                      "threads": torch.get_num_threads(), "cpu_count": os.cpu_count()}
+    out["command"] = "python benchmarks/bench_pf_control.py " + " ".join(sys.argv[1:])
+    OUT.mkdir(parents=True, exist_ok=True)
+    path = OUT / f"pf_control_{a.problem}{'_quick' if a.quick else ''}.json"
+    path.write_text(json.dumps(out, indent=2, default=lambda o: None if isinstance(o, float) and math.isnan(o)
+                               else str(o)))
+    print(f"wrote {path} ({out['wall_s']:.0f}s)")
+
+
+if __name__ == "__main__":
+    main()
