@@ -149,14 +149,16 @@ def _narrow_basis() -> GaussianRBF:
 
 
 def test_fit_basis_increases_held_out_score() -> None:
-    train, held = _ou_data(0), _ou_data(1)
+    train, held = _ou_data(0, n=400), _ou_data(1, n=400)
     basis = _narrow_basis()
-    res = fit_basis(basis, train, VAMP2(eps=1e-8), steps=60, lr=0.5, seed=0, batch_states=256,
-                    batch_realizations=4, validation=held, eval_every=20,
+    res = fit_basis(basis, train, VAMP2(eps=1e-8), steps=30, lr=0.5, seed=0, batch_states=256,
+                    batch_realizations=4, validation=held, eval_every=10,
                     width_bounds=(0.05, 4.0), center_box=[[-2.0, 2.0]])
-    assert res.steps == 60 and len(res.train) == 60
-    # the held-out score (data never used in training) goes up substantially, and stays <= K
-    assert res.final_validation > res.initial_validation + 0.3
+    assert res.steps == 30 and len(res.train) == 30
+    assert [s for s, _ in res.validation] == [0, 10, 20, 30]
+    # the held-out score (data never used in training) goes up substantially (measured 2.08 -> 4.40 of at most
+    # K = 5 over seeds 0-2), and stays <= K
+    assert res.final_validation > res.initial_validation + 1.5
     assert res.final_validation <= basis.K
     # an independent recomputation of the held-out score with the numpy formula
     with torch.no_grad():
