@@ -39,6 +39,7 @@ from .errors import (
     SolverInaccurateWarning,
     ValidationError,
 )
+from .learning import VAMP2, FitResult, LearnedRBF, ParameterBounds, PredictionError, fit_basis, vamp2_score
 from .operators import (
     GramAccumulator,
     NSDMDResult,
@@ -121,6 +122,14 @@ __all__ = [
     "KoopmanPolicyIteration",
     "PolynomialPolicy",
     "ValueFunction",
+    # learnable bases
+    "VAMP2",
+    "PredictionError",
+    "LearnedRBF",
+    "ParameterBounds",
+    "FitResult",
+    "fit_basis",
+    "vamp2_score",
     # artifacts
     "load_controller",
     "save_controller",

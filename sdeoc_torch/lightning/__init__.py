@@ -4,15 +4,19 @@
 * :mod:`.modules` -- Gram-accumulator estimation module (checkpointed accumulators) and the step module
   (policy-iteration iterations, NSDMD segments, convex solves, evaluation);
 * :mod:`.callbacks` -- TensorBoard reporter (scalars, figures, hparams) and stage timing;
+* :mod:`.basis_learning` -- trainable RBF centres/widths fitted under a Trainer (objective logged);
 * :mod:`.runner` -- :func:`run_with_trainer`: one Trainer fit per pipeline stage.
 """
 
+from .basis_learning import BasisLearningModule, train_basis
 from .callbacks import StageTimer, TensorBoardReporter
 from .datamodule import ChunkDataset, OneStepDataModule, StepDataModule, StepDataset
 from .modules import GramEstimationModule, StepModule
 from .runner import TrainerOptions, run_with_trainer
 
 __all__ = [
+    "BasisLearningModule",
+    "train_basis",
     "ChunkDataset",
     "OneStepDataModule",
     "StepDataset",
