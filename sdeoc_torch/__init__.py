@@ -39,6 +39,7 @@ from .errors import (
     SolverInaccurateWarning,
     ValidationError,
 )
+from .evaluation import EvaluationResult, baseline_controllers, evaluate_controllers, lqr_of_linearization
 from .learning import VAMP2, FitResult, LearnedRBF, ParameterBounds, PredictionError, fit_basis, vamp2_score
 from .operators import (
     GramAccumulator,
@@ -52,6 +53,7 @@ from .operators import (
     pf_from_koopman,
     project_simplex,
 )
+from .reference import HJBSolution, grid_generator, solve_hjb_grid
 from .systems import (
     ControlAffineSDE,
     DuffingPF,
@@ -122,6 +124,14 @@ __all__ = [
     "KoopmanPolicyIteration",
     "PolynomialPolicy",
     "ValueFunction",
+    # reference and judging
+    "solve_hjb_grid",
+    "HJBSolution",
+    "grid_generator",
+    "evaluate_controllers",
+    "EvaluationResult",
+    "baseline_controllers",
+    "lqr_of_linearization",
     # learnable bases
     "VAMP2",
     "PredictionError",
