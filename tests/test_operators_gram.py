@@ -124,3 +124,86 @@ def test_bad_input(basis):
         acc.merge(other)
     with pytest.raises(ValidationError, match="state_dict"):
         acc.load_state_dict({"S_xx": None})
+
+
+def _numpy_sums(basis, x, y):
+    # Outside truth: numpy Gaussians from the stated formula, flushed below sqrt(tiny) as the basis documents.
+    import math
+
+    import numpy as np
+
+    c, s = basis.centers.numpy(), basis.widths.numpy()
+
+    def feats(z):
+        e = np.exp(-0.5 * (((z[:, None, :] - c[None]) / s[None]) ** 2).sum(-1))
+        return np.where(e > math.sqrt(np.finfo(np.float64).tiny), e, 0.0)
+
+    xn, yn = x.numpy(), y.numpy()
+    N, R, n = yn.shape
+    px = feats(xn)
+    py = feats(yn.reshape(N * R, n)).reshape(N, R, -1).sum(1)
+    return torch.from_numpy(px.T @ px / N), torch.from_numpy(px.T @ py / (N * R))
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        "1d_narrow",  # many centres provably zero per block (skipped) and exponents far below -700 (clamped)
+        "3d_anisotropic",  # random centres, per-centre anisotropic widths, nothing skipped
+        "split_realisations",  # R * K > max_elements: realisations of a state split across blocks
+    ],
+)
+def test_rbf_fast_path_matches_numpy_and_generic_path(case):
+    g = torch.Generator().manual_seed(5)
+    if case == "1d_narrow":
+        basis = GaussianRBF.grid([[-10, 10]], 60, width=0.1)
+        x = 20 * torch.rand(90, 1, generator=g, dtype=torch.float64) - 10
+        y = x[:, None] + 0.3 * torch.randn(90, 40, 1, generator=g, dtype=torch.float64)
+        me = 2**14
+    elif case == "3d_anisotropic":
+        widths = 0.1 + 0.4 * torch.rand(30, 3, generator=g, dtype=torch.float64)
+        basis = GaussianRBF.random([[-1, 1]] * 3, 30, widths, seed=1)
+        x = 2 * torch.rand(70, 3, generator=g, dtype=torch.float64) - 1
+        y = x[:, None] + 0.2 * torch.randn(70, 25, 3, generator=g, dtype=torch.float64)
+        me = 2**12
+    else:
+        basis = GaussianRBF.grid([[-2, 2], [-2, 2]], 5, width=0.3)
+        x, y = _data(N=20, R=130)
+        me = 1000  # 130 * 25 > 1000: 4 pieces per state
+    fast, slow = GramAccumulator(basis, max_elements=me), GramAccumulator(basis, max_elements=me, fast=False)
+    half = x.shape[0] // 2
+    for a in (fast, slow):  # two updates: the kernel's buffers are reused
+        a.update_xy(x[:half], y[:half])
+        a.update_xy(x[half:], y[half:])
+    G, A = _numpy_sums(basis, x, y)
+    # vs numpy: the basis' own expansion error eps (half-extent / width)^2 (2e-12 for 1d_narrow) bounds rtol
+    for a in (fast, slow):
+        torch.testing.assert_close(a.G, G, rtol=1e-10, atol=1e-300)
+        torch.testing.assert_close(a.A, A, rtol=1e-10, atol=1e-150)  # documented: differs by < Rc sqrt(tiny)
+    # fast vs generic: the same arithmetic up to summation order (and the GEMM's blocking)
+    torch.testing.assert_close(fast.G, slow.G, rtol=1e-12, atol=1e-300)
+    torch.testing.assert_close(fast.A, slow.A, rtol=1e-12, atol=1e-150)
+    assert fast.evaluated + fast.skipped == x.shape[0] * y.shape[1] * basis.K
+    if case == "1d_narrow":
+        assert fast.skipped > 0.5 * (fast.evaluated + fast.skipped)  # the exact skip does fire here
+    if case == "3d_anisotropic":
+        assert fast.skipped == 0
+
+
+def test_rbf_fast_path_follows_in_place_basis_changes_and_rejects_nan():
+    basis = GaussianRBF.grid([[-2, 2], [-2, 2]], 4, trainable_centers=True)
+    x, y = _data(N=10, R=5)
+    acc = GramAccumulator(basis)
+    acc.update_xy(x, y)
+    with torch.no_grad():
+        basis.centers.add_(0.3)  # an optimiser step: the cached GEMM operands must be rebuilt
+    acc2 = GramAccumulator(basis, fast=False)
+    acc2.update_xy(x, y)
+    acc.load_state_dict({"S_xx": None, "S_xy": None, "n_pairs": 0, "n_states": 0})
+    acc.update_xy(x, y)
+    torch.testing.assert_close(acc.A, acc2.A, rtol=1e-12, atol=1e-300)
+    y2 = y.clone()
+    y2[4, 1, 0] = float("nan")
+    with pytest.raises(ValidationError, match="y contains NaN or inf in 1 of 10 rows"):
+        acc.update_xy(x, y2)
+    assert acc.n_pairs == 50  # the failed update left the sums untouched

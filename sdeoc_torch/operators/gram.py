@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from .._validation import check_finite, check_int
@@ -13,12 +15,63 @@ from ..errors import ValidationError
 __all__ = ["GramAccumulator"]
 
 
+_F64_TINY = torch.finfo(torch.float64).tiny
+_SQRT_TINY = math.sqrt(_F64_TINY)  # the basis flushes values <= this to 0 (GaussianRBF forward semantics)
+_LOG_SQRT_TINY = math.log(_SQRT_TINY)  # -354.4
+_ARG_FLOOR = -700.0  # exp(-700) = 9.9e-305 is a normal number: exp stays on its fast path (no subnormal/underflow)
+
+
+class _RBFPlan:
+    """GEMM operands for summing Gaussian-RBF features over realisations, one cache-sized block at a time.
+
+    With ``z = y - ref`` (``ref`` the centres' midpoint, as in :meth:`GaussianRBF.forward`) the exponent is
+    ``-0.5 sum_d w_kd (z_d - c_kd)^2 = [z^2, z, 1] @ rhs`` with ``rhs = [-0.5 w; w c; -0.5 sum_d w c^2]``
+    (``(2n + 1, K)``), so one GEMM with the bias folded in writes the exponent and ``exp_`` runs in place.
+    Per block the exact range of the exponent over the block's bounding box of ``z`` decides (a) which centres
+    cannot reach ``sqrt(tiny)`` anywhere in the block (their features are flushed to 0 by the basis; we skip
+    them, which is exact), and (b) whether any exponent can fall below -700 (only then a clamp pass is needed to
+    keep ``exp`` off its 50-100x slower underflow path).
+    """
+
+    def __init__(self, basis: Any, device: torch.device) -> None:
+        c = basis.centers.detach().to(dtype=torch.float64, device=device)
+        w = basis.widths.detach().to(dtype=torch.float64, device=device).reciprocal().square()
+        self.ref = 0.5 * (c.amax(dim=0) + c.amin(dim=0))
+        self.c = c - self.ref  # (K, n)
+        self.w = w  # (K, n)
+        const = -0.5 * (self.c * self.c * w).sum(dim=1, keepdim=True)
+        self.rhs_t = torch.cat([-0.5 * w, w * self.c, const], dim=1).contiguous()  # (K, 2n + 1); rows sliceable
+        self.K, self.n = c.shape
+
+    def arg_bounds(self, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Exact max and min of the exponent over boxes ``[lo, hi]`` (``(nb, n)`` each, in z) -> ``(nb, K)`` x 2."""
+        amax = torch.zeros(lo.shape[0], self.K, dtype=lo.dtype, device=lo.device)
+        amin = torch.zeros_like(amax)
+        for d in range(self.n):  # one dimension at a time: (nb, K) temporaries only
+            c, w = self.c[:, d], -0.5 * self.w[:, d]
+            a, b = lo[:, d : d + 1] - c, c - hi[:, d : d + 1]  # (nb, K)
+            near = torch.maximum(a, b).clamp_(min=0.0)
+            far = torch.maximum(a.neg_(), b.neg_())
+            amax.addcmul_(near.square_(), w)
+            amin.addcmul_(far.square_(), w)
+        return amax, amin
+
+
+def _is_plain_rbf(basis: Any) -> bool:
+    from ..bases import GaussianRBF
+
+    return isinstance(basis, GaussianRBF) and type(basis)._features is GaussianRBF._features
+
+
 class GramAccumulator:
     """Accumulate ``G = (1/N) sum_i Psi(x_i) Psi(x_i)'`` and ``A = (1/(N R)) sum_i sum_l Psi(x_i) Psi(y_i^l)'``.
 
     basis: module mapping ``(B, n) -> (B, K)``; dtype: accumulator dtype (float64 by default, also the
     dtype the basis is evaluated in); max_elements: cap on the ``(rows, K)`` feature block evaluated
-    at once, so memory is ``O(max_elements + K^2)`` whatever ``N``, ``R`` and the chunk size.
+    at once (default ``2**17`` = 1 MiB of float64, sized to stay in a core's L2 cache), so working memory
+    is ``O(max_elements + K^2)`` plus ``O(chunk)`` whatever ``N`` and ``R``; fast: use the Gaussian-RBF
+    kernel (:class:`~sdeoc_torch.bases.GaussianRBF`, float64) described in :meth:`_update_rbf`, which
+    gives the same sums as evaluating ``basis`` (``fast=False``, the path for any other basis).
 
     Bookkeeping (exact when a state's R realisations are split over several chunks): we keep the
     pair-weighted sums ``S_xx = sum_chunks Rc * sum_b Psi(x_b) Psi(x_b)'`` and
@@ -32,10 +85,12 @@ class GramAccumulator:
     rounding in the sums: :meth:`merge`, :meth:`state_dict`.
 
     Attributes: ``G``, ``A``: ``(K, K)``; ``n_pairs``: pairs seen; ``n_states``: initial states seen
-    (rows of chunks whose ``new_states`` is True, i.e. first appearance of a state).
+    (rows of chunks whose ``new_states`` is True, i.e. first appearance of a state); ``evaluated`` /
+    ``skipped``: successor features computed with ``exp`` / skipped as provably zero (fast path).
     """
 
-    def __init__(self, basis: nn.Module | Any, dtype: torch.dtype = torch.float64, max_elements: int = 2**21) -> None:
+    def __init__(self, basis: nn.Module | Any, dtype: torch.dtype = torch.float64, max_elements: int = 2**17,
+                 fast: bool = True) -> None:
         if not callable(basis):
             raise ValidationError(f"basis must be callable (B, n) -> (B, K), got {type(basis).__name__}")
         if dtype not in (torch.float64, torch.float32):
@@ -43,12 +98,19 @@ class GramAccumulator:
         self.basis = basis
         self.dtype = dtype
         self.max_elements = check_int(max_elements, "max_elements", minimum=1)
+        self.fast = bool(fast)
         self.K: int | None = int(basis.K) if hasattr(basis, "K") else None
         self.n: int | None = int(basis.n) if hasattr(basis, "n") else None
         self.S_xx: torch.Tensor | None = None
         self.S_xy: torch.Tensor | None = None
         self.n_pairs = 0
         self.n_states = 0
+        #: realisation features evaluated with exp / skipped as provably below sqrt(tiny) (fast path only)
+        self.evaluated = 0
+        self.skipped = 0
+        self._plan: _RBFPlan | None = None
+        self._plan_key: tuple | None = None
+        self._buf: torch.Tensor | None = None
 
     # -- accumulation
     def _features(self, z: torch.Tensor) -> torch.Tensor:
@@ -89,7 +151,17 @@ class GramAccumulator:
         if B == 0 or Rc == 0:
             raise ValidationError(f"empty chunk: x {tuple(x.shape)}, y {tuple(y.shape)}")
         check_finite(x, "x")
+        if self.fast and self.dtype == torch.float64 and _is_plain_rbf(self.basis):
+            self._update_rbf(x, y)
+        else:
+            self._update_generic(x, y)
+        self.n_pairs += B * Rc
+        if new_states:
+            self.n_states += B
+
+    def _update_generic(self, x: torch.Tensor, y: torch.Tensor) -> None:
         check_finite(y, "y")
+        B, Rc, n = y.shape
         # Rows per block so that a (rows * Rc, K) feature block stays under max_elements.
         K_guess = self.K or 1
         rows = max(1, self.max_elements // max(1, Rc * K_guess))
@@ -110,9 +182,109 @@ class GramAccumulator:
                     py += self._features(ys.reshape(-1, n)).reshape(bsz, ys.shape[1], K).sum(dim=1)
             self.S_xx.addmm_(px.t(), px, alpha=float(Rc))
             self.S_xy.addmm_(px.t(), py)
-        self.n_pairs += B * Rc
-        if new_states:
-            self.n_states += B
+
+    def _get_plan(self, device: torch.device) -> _RBFPlan:
+        b = self.basis
+        # rebuild when the basis changed in place (trainable centres/widths updated by an optimiser)
+        key = (device, b.centers.data_ptr(), b.centers._version, b.raw_widths.data_ptr(), b.raw_widths._version)
+        if self._plan is None or self._plan_key != key:
+            self._plan, self._plan_key = _RBFPlan(b, device), key
+        return self._plan
+
+    def _update_rbf(self, x: torch.Tensor, y: torch.Tensor) -> None:
+        """Gaussian-RBF fast path: blocked GEMM + exp + realisation sum, each block cache-resident.
+
+        Same sums as the generic path: ``px = basis(x)`` exactly (flush below ``sqrt(tiny)`` included); the
+        realisation sums ``py`` skip centres that the exact exponent bound puts below ``sqrt(tiny) / e`` for the
+        whole block (the basis would return exact zeros there), clamp exponents at -700 only in blocks where they
+        can go lower, and flush ``py`` entries ``<= sqrt(tiny)`` after the sum. So ``A`` differs from the sum of
+        flushed features by at most ``Rc * sqrt(tiny) = O(1e-151)`` per entry (absolute), and ``G`` not at all.
+        ``y`` is checked for NaN/inf through the blocks' bounding boxes (min/max propagate them).
+        """
+        B, Rc, n = y.shape
+        dev = x.device
+        x = x.to(torch.float64)
+        y = y.to(torch.float64)
+        plan = self._get_plan(dev)
+        K = plan.K
+        cap = self.max_elements
+        if Rc * K <= cap:  # several whole states per block: order the states so a block is spatially compact
+            rows, lstep = min(B, max(1, cap // (Rc * K))), Rc
+            if rows > 1 and B > rows:
+                perm = _locality_order(x, rows)
+                x, y = x[perm], y[perm]
+        else:  # one state per block, its realisations split in (near) equal pieces of at most cap // K
+            rows = 1
+            pieces = -(-Rc // max(1, cap // K))
+            lstep = -(-Rc // pieces)
+        # lhs^T = [z^2; z; 1] with z = y - ref, stored (2n + 1, B Rc) so every row is written contiguously.
+        M = B * Rc
+        lhs_t = torch.empty(2 * n + 1, M, dtype=torch.float64, device=dev)
+        yf = y.reshape(M, n)
+        for d in range(n):
+            torch.sub(yf[:, d], plan.ref[d], out=lhs_t[n + d])
+            torch.mul(lhs_t[n + d], lhs_t[n + d], out=lhs_t[d])
+        lhs_t[2 * n].fill_(1.0)
+        z3 = lhs_t[n : 2 * n].view(n, B, Rc)
+        # Per-block bounding boxes of z (reductions over the realisations, then over states); NaN/inf propagate.
+        if lstep == Rc:
+            lo_s, hi_s = z3.amin(dim=2), z3.amax(dim=2)  # (n, B)
+            pad = (-B) % rows
+            if pad:  # repeat the last state: min/max unchanged
+                lo_s = torch.cat([lo_s, lo_s[:, -1:].expand(n, pad)], dim=1)
+                hi_s = torch.cat([hi_s, hi_s[:, -1:].expand(n, pad)], dim=1)
+            lo, hi = lo_s.view(n, -1, rows).amin(dim=2).t(), hi_s.view(n, -1, rows).amax(dim=2).t()
+            blocks = [(s0, min(B, s0 + rows), 0, Rc) for s0 in range(0, B, rows)]
+        else:
+            per = -(-Rc // lstep)
+            pad = per * lstep - Rc
+            zp = torch.cat([z3, z3[:, :, -1:].expand(n, B, pad)], dim=2) if pad else z3
+            zp = zp.reshape(n, B * per, lstep)
+            lo, hi = zp.amin(dim=2).t(), zp.amax(dim=2).t()
+            blocks = [(s, s + 1, l0, min(Rc, l0 + lstep)) for s in range(B) for l0 in range(0, Rc, lstep)]
+        if not bool(torch.isfinite(lo).all() and torch.isfinite(hi).all()):
+            check_finite(y, "y")  # raises with the row count
+        self._init(K, dev)
+        px = self._features(x)
+        amax, amin = plan.arg_bounds(lo, hi)  # (nb, K)
+        act = amax > _LOG_SQRT_TINY - 1.0
+        ar = torch.arange(K, device=dev)
+        k_lo = torch.where(act, ar, K).amin(dim=1)
+        k_hi = torch.where(act, ar, -1).amax(dim=1) + 1
+        inrange = (ar >= k_lo[:, None]) & (ar < k_hi[:, None])
+        clamp = ((amin < _ARG_FLOOR) & inrange).any(dim=1)
+        meta = torch.stack([k_lo, k_hi, clamp.long()], dim=1).tolist()  # one host sync per update
+        need = max(((b1 - b0) * (l1 - l0) * (k1 - k0) for (b0, b1, l0, l1), (k0, k1, _) in zip(blocks, meta,
+                    strict=True) if k1 > k0), default=1)
+        if self._buf is None or self._buf.numel() < need or self._buf.device != dev:
+            self._buf = torch.empty(need, dtype=torch.float64, device=dev)
+        py = torch.zeros(B, K, dtype=torch.float64, device=dev)
+        rhs = plan.rhs_t.t()  # (2n + 1, K) view
+        lhs = lhs_t.t()  # (M, 2n + 1) view (column-major: BLAS reads it transposed, no copy)
+        buf = self._buf
+        # E[i, j] = 1 iff realisation row j of a block belongs to its state i: (rows, rows * lstep)
+        E = torch.block_diag(*[torch.ones(1, lstep, dtype=torch.float64, device=dev)] * rows) if rows <= 16 else None
+        n_eval = 0
+        for (s0, s1, l0, l1), (k0, k1, cl) in zip(blocks, meta, strict=True):
+            if k1 <= k0:
+                continue
+            nr, kk = (s1 - s0) * (l1 - l0), k1 - k0
+            r0 = s0 * Rc + l0
+            out = buf[: nr * kk].view(nr, kk)
+            torch.mm(lhs[r0 : r0 + nr], rhs[:, k0:k1], out=out)
+            if cl:
+                out.clamp_(min=_ARG_FLOOR, max=0.0)
+            out.exp_()
+            if E is not None:  # realisation sum as a GEMM against block-diagonal ones, accumulated in place
+                py[s0:s1, k0:k1].addmm_(E[: s1 - s0, :nr], out)
+            else:  # many short states per block: a strided reduction is cheaper than a large E
+                py[s0:s1, k0:k1] += out.view(s1 - s0, l1 - l0, kk).sum(dim=1)
+            n_eval += nr * kk
+        F.threshold_(py, _SQRT_TINY, 0.0)
+        self.evaluated += n_eval
+        self.skipped += M * K - n_eval
+        self.S_xx.addmm_(px.t(), px, alpha=float(Rc))
+        self.S_xy.addmm_(px.t(), py)
 
     # -- results
     def _check_ready(self) -> None:
@@ -170,3 +342,20 @@ class GramAccumulator:
         self.K = int(S_xx.shape[0])
         self.S_xx, self.S_xy = S_xx.to(self.dtype).clone(), S_xy.to(self.dtype).clone()
         self.n_pairs, self.n_states = n_pairs, n_states
+
+
+def _locality_order(x: torch.Tensor, rows: int) -> torch.Tensor:
+    """Permutation of the ``(B, n)`` states that puts nearby states next to each other (cells of a coarse grid
+    with about ``rows`` states each, visited in row-major order), so a block of ``rows`` consecutive states has a
+    small bounding box. Only the order of summation changes."""
+    B, n = x.shape
+    if n == 1:
+        return torch.argsort(x[:, 0])
+    q = max(1, round((B / rows) ** (1.0 / n)))
+    lo, hi = x.amin(dim=0), x.amax(dim=0)
+    cell = ((x - lo) / (hi - lo).clamp_min(1e-300) * q).long().clamp_(0, q - 1)
+    key = torch.zeros(B, dtype=torch.long, device=x.device)
+    for d in range(n):
+        key = key * q + cell[:, d]
+    # within a cell, order by the last coordinate so the blocks that split a cell stay compact too
+    return torch.argsort(key.to(torch.float64) * (hi[-1] - lo[-1] + 1.0) + (x[:, -1] - lo[-1]), stable=True)
