@@ -45,11 +45,16 @@ OUT = Path(__file__).resolve().parent / "out"
 # evaluation sizes. Widths are standard deviations (exp(-d^2 / (2 s^2))).
 CONFIGS: dict[str, dict[str, Any]] = {
     "scalar_pf": dict(basis_half=18.0, per_dim=96, width=None, N=7000, R=2000, dt=0.01, delta=0.5, blend_radius=1.0,
-                      local_radius=1.0, n_paths=2000, T=10.0, eval_dt=2e-3, hjb=None, collocation=None),
+                      local_radius=1.0, n_paths=2000, T=10.0, eval_dt=2e-3, collocation=None, constraint="equality",
+                      drop_tol=1e-14, gal_ppw=2.5, gal_margin=6.0),
     "duffing_pf": dict(basis_half=3.0, per_dim=17, width=None, N=20000, R=200, dt=0.01, delta=0.3, blend_radius=0.3,
-                       local_radius=0.3, n_paths=1000, T=15.0, eval_dt=2e-3, hjb=None, collocation=41),
-    "vdp3_pf": dict(basis_half=1.6, per_dim=8, width=None, N=20000, R=100, dt=0.01, delta=0.25, blend_radius=0.25,
-                    local_radius=0.25, n_paths=500, T=15.0, eval_dt=2e-3, hjb=None, collocation=13),
+                       local_radius=0.3, n_paths=1000, T=15.0, eval_dt=2e-3, collocation=41, constraint="equality",
+                       drop_tol=1e-14, gal_ppw=2.5, gal_margin=6.0),
+    # vdp3: 8 per dim has no centre at 0, delta = 0.45 removes the 8 innermost; the coefficient-wise equality was
+    # reported infeasible there, the >= relaxation solves (110 s)
+    "vdp3_pf": dict(basis_half=1.6, per_dim=8, width=None, N=20000, R=100, dt=0.01, delta=0.45, blend_radius=0.3,
+                    local_radius=0.3, n_paths=300, T=10.0, eval_dt=2e-3, collocation=13, constraint="inequality",
+                    drop_tol=1e-8, gal_ppw=2.0, gal_margin=5.0),
 }
 
 
@@ -61,7 +66,9 @@ def _basis(system: Any, cfg: dict[str, Any]) -> GaussianRBF:
 
 def _program(gen: Any, basis: GaussianRBF, system: Any, cfg: dict[str, Any], **kw: Any) -> Any:
     t0 = time.perf_counter()
-    ocp = DensityOCP(gen, basis, system, delta=cfg["delta"], collocation=cfg["collocation"], **kw)
+    opts = {"constraint": cfg["constraint"], **kw}
+    ocp = DensityOCP(gen, basis, system, delta=cfg["delta"], collocation=cfg["collocation"], drop_tol=cfg["drop_tol"],
+                     **opts)
     sol = ocp.solve()
     return ocp, sol, time.perf_counter() - t0
 
@@ -110,7 +117,7 @@ def run(problem: str, quick: bool = False, seed: int = 0) -> dict[str, Any]:
 
     # model-based (Galerkin) generators
     t0 = time.perf_counter()
-    gal = galerkin_generators(system, basis, points_per_width=2.5, margin_widths=6.0)
+    gal = galerkin_generators(system, basis, points_per_width=cfg["gal_ppw"], margin_widths=cfg["gal_margin"])
     out["timings"]["galerkin"] = time.perf_counter() - t0
     add("model", gal)
     # data-driven EDMD + mass correction, with and without common random numbers across the input modes

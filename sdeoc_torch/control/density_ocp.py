@@ -564,29 +564,36 @@ class DensityOCP:
         s = self.basis_kept.integral().detach().cpu().to(torch.float64)
         return s @ self.M0
 
-    def _residual(self, v: Tensor, W: Tensor) -> float:
-        g = -(self.M0 @ v + torch.einsum("jab,bj->a", self.Mg, W))
+    def _m_current(self) -> Tensor:
         mpar = self.parameters.get("m")
-        mv = self.m_vec if mpar is None or mpar.value is None else torch.as_tensor(mpar.value, dtype=torch.float64)
-        scale = max(float(mv.abs().max()), 1e-300)
+        return self.m_vec if mpar is None or mpar.value is None else torch.as_tensor(mpar.value, dtype=torch.float64)
+
+    def _residual(self, v: Tensor, W: Tensor) -> float:
+        a0 = self.M0 @ v
+        ag = torch.einsum("jab,bj->a", self.Mg, W)
+        g = -(a0 + ag)
+        mv = self._m_current()
+        # relative to the size of the terms, as the solvers' own tolerances are (data-driven generators are large
+        # and ill-conditioned: |M0 v| >> |m| is common)
+        scale = max(float(mv.abs().max()) + float(a0.abs().max()) + float(ag.abs().max()), 1e-300)
         if self.constraint == "equality":
             return float((g - mv).abs().max()) / scale
         return float((mv - g).clamp(min=0).max()) / scale
 
     def _violation(self, prob: cp.Problem) -> float:
-        """Largest violation of any constraint of ``prob`` at the current point, relative to ``|m|_inf``."""
-        mpar = self.parameters.get("m")
-        mv = self.m_vec if mpar is None or mpar.value is None else torch.as_tensor(mpar.value, dtype=torch.float64)
-        scale = max(float(mv.abs().max()), 1e-300)
+        """Largest violation of the constraints after the generator one (checked by :meth:`_residual`), each
+        relative to ``|m|_inf`` plus the size of its own arguments (how solver tolerances scale)."""
+        mscale = float(self._m_current().abs().max())
         worst = 0.0
-        for c in prob.constraints:
+        for c in list(prob.constraints)[1:]:
             try:
                 viol = np.asarray(c.violation(), dtype=float)
+                size = max((float(np.max(np.abs(a.value))) for a in c.args if a.value is not None), default=0.0)
             except (ValueError, TypeError):  # no value (should not happen after a successful solve)
                 return math.inf
             if viol.size:
-                worst = max(worst, float(np.max(viol)))
-        return worst / scale
+                worst = max(worst, float(np.max(viol)) / max(mscale + size, 1e-300))
+        return worst
 
     # ------------------------------------------------------------------ solve
     def solve(
