@@ -137,3 +137,33 @@ def test_nsdmd_bad_input():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         nsdmd(G, A, Lam)  # a normal solve warns nothing
+
+
+def test_callback_and_history_report_the_iterations():
+    G, A, Lam = _instance(6, 3)
+    seen = []
+    res = nsdmd(G, A, Lam, weighting="paper", check_every=2, callback=seen.append, history=True)
+    assert len(seen) >= 1 and res.history is not None and len(res.history) == len(seen)
+    assert all(d["iteration"] % 2 == 0 or d["iteration"] == res.iterations for d in seen)
+    # the reported objective is the weighted residual of that iterate: the last one equals the result's (outside
+    # truth: the residual form nsdmd_objective), and the gap is an upper bound on objective - optimum (cvxpy)
+    last = seen[-1]
+    assert last["iteration"] == res.iterations and last["active"] == 0
+    np.testing.assert_allclose(last["objective"][0], float(res.objective), rtol=1e-9)
+    ref, _ = _cvx_nsdmd(G, A, Lam, "paper")
+    for d in seen:
+        assert d["objective"][0] - ref <= d["gap"][0] + 1e-9 * ref
+    assert seen[0]["objective"][0] >= last["objective"][0] - 1e-12
+    # default: no history kept
+    assert nsdmd(G, A, Lam).history is None
+    with pytest.raises(ValidationError, match="callback"):
+        nsdmd(G, A, Lam, callback=3)
+
+
+def test_michelot_projection_equals_sort_projection():
+    from sdeoc_torch.operators.simplex import _project_simplex_michelot
+
+    g = torch.Generator().manual_seed(0)
+    for K in (1, 2, 7, 60):
+        V = 3 * torch.randn(5, K, K, generator=g, dtype=torch.float64)
+        torch.testing.assert_close(_project_simplex_michelot(V), project_simplex(V), rtol=0, atol=1e-14)

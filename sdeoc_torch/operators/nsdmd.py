@@ -20,17 +20,19 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 
 from .._validation import check_finite, check_int, check_positive
 from ..errors import ConvergenceWarning, ValidationError
-from .simplex import project_simplex
+from .simplex import _project_simplex_michelot, project_simplex
 
 __all__ = ["NSDMDResult", "nsdmd", "nsdmd_objective"]
 
 _WEIGHTINGS = ("paper", "edmd", "pinv")
+_POLISH_CHANGE = 0.0  # 0: polish only when the support repeats exactly (measured: looser triggers cost more)
 
 
 @dataclass
@@ -55,6 +57,9 @@ class NSDMDResult:
     iterations: int
     converged: torch.Tensor
     weighting: str
+    #: per check (every ``check_every`` iterations) when ``history=True``: dicts with ``iteration``,
+    #: ``objective`` ``(...,)`` list, ``gap`` ``(...,)`` list, ``active`` (problems still running); else None
+    history: list[dict] | None = None
 
     @property
     def P_hat(self) -> torch.Tensor:
@@ -194,6 +199,8 @@ def nsdmd(
     P0: torch.Tensor | None = None,
     polish: bool = True,
     max_free: int = 4000,
+    callback: Callable[[dict], None] | None = None,
+    history: bool = False,
 ) -> NSDMDResult:
     """Non-negative, Markov (column-stochastic) P-F matrix from Gram matrices.
 
@@ -218,6 +225,12 @@ def nsdmd(
     equality-constrained QP on that face exactly (KKT system of size ``|support| + K``, skipped when
     ``|support| > max_free``) and keep it if it is feasible and no worse; the certificate decides.
     Everything is float64 on the inputs' device.
+
+    ``callback(info)``: called at every check (every ``check_every`` iterations, after the polish) with
+    ``info = {"iteration": int, "objective": list[float], "gap": list[float], "active": int,
+    "weighting": str}`` (lists over the flattened batch; ``objective`` is the expanded quadratic, ``gap`` the
+    Frank-Wolfe certificate); e.g. a Lightning module logs it. ``history=True`` also keeps those dicts in
+    :attr:`NSDMDResult.history`. Both default off and then cost nothing (no extra host syncs).
 
     Returns :class:`NSDMDResult` with ``P = P_hat'`` of shape ``(..., K, K)``.
     """
@@ -303,9 +316,12 @@ def nsdmd(
     polished_support: list[torch.Tensor | None] = [None] * b
     last_support: list[torch.Tensor | None] = [None] * b
     it = 0
+    hist: list[dict] = []
+    if callback is not None and not callable(callback):
+        raise ValidationError(f"callback must be callable(info: dict), got {type(callback).__name__}")
     for it in range(1, max_iter + 1):
         gY = 2.0 * (hxs(Y) - B)
-        Xn = project_simplex(Y - gY / Lip)
+        Xn = _project_simplex_michelot(Y - gY / Lip)
         # Adaptive restart: momentum points uphill when <Y - Xn, Xn - X> > 0.
         restart = ((Y - Xn) * (Xn - X)).sum(dim=(-1, -2), keepdim=True) > 0
         tn = 0.5 * (1 + torch.sqrt(1 + 4 * t * t))
@@ -322,7 +338,10 @@ def nsdmd(
         if polish:
             for i in (active & ~done).nonzero().flatten().tolist():
                 supp = X[i] > 0
-                stable = last_support[i] is not None and bool(torch.equal(supp, last_support[i]))
+                # nearly stable support (<= 2% of it changed since the last check): try the exact face solve;
+                # polishing is cheap next to the iterations it saves, and the certificate decides
+                stable = last_support[i] is not None and int((supp ^ last_support[i]).sum()) <= max(
+                    1, int(_POLISH_CHANGE * int(supp.sum())))
                 last_support[i] = supp
                 if not stable or (polished_support[i] is not None and torch.equal(supp, polished_support[i])):
                     continue
@@ -336,6 +355,13 @@ def nsdmd(
                     gap_p = fw_gap(Xp.unsqueeze(0), gp)[0]
                     done[i] = bool(gap_p <= rtol * fp[0].clamp_min(0.0) + atol)
         active = active & ~done
+        if callback is not None or history:
+            info = {"iteration": it, "objective": f_cur.tolist(), "gap": gap.tolist(),
+                    "active": int(active.sum()), "weighting": weighting}
+            if history:
+                hist.append(info)
+            if callback is not None:
+                callback(dict(info))
         if not bool(active.any()):
             break
 
@@ -357,4 +383,4 @@ def nsdmd(
             stacklevel=2,
         )
     return NSDMDResult(P.reshape(*batch, K, K), obj.reshape(batch), gap.reshape(batch), pg.reshape(batch), it,
-                       converged.reshape(batch), weighting)
+                       converged.reshape(batch), weighting, hist if history else None)

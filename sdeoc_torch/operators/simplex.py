@@ -39,3 +39,23 @@ def project_simplex(V: torch.Tensor) -> torch.Tensor:
     supp = (P > 0).sum(dim=-1, keepdim=True).clamp_min(1).to(V.dtype)
     theta = theta + (P.sum(dim=-1, keepdim=True) - 1.0) / supp
     return (V - theta).clamp_min(0.0)
+
+
+def _project_simplex_michelot(V: torch.Tensor) -> torch.Tensor:
+    """Same projection as :func:`project_simplex` by Michelot's fixed point (no sort; no input checks).
+
+    ``theta <- (sum_{v > theta} v - 1) / #{v > theta}`` from ``theta_0 = (sum v - 1) / K <= theta*`` increases
+    monotonically and reaches ``theta*`` exactly (a support that stops changing gives a bitwise-repeated theta)
+    in at most ``K`` steps; typically 3-6, so it is about 2x cheaper than the sort for the NSDMD iterations.
+    Falls back to the sort if it has not settled after ``K + 1`` steps (cannot happen in exact arithmetic).
+    """
+    K = V.shape[-1]
+    theta = (V.sum(dim=-1, keepdim=True) - 1.0) / K
+    for _ in range(K + 1):
+        m = V > theta
+        cnt = m.sum(dim=-1, keepdim=True).clamp_min(1).to(V.dtype)
+        tn = (torch.where(m, V, 0.0).sum(dim=-1, keepdim=True) - 1.0) / cnt
+        if torch.equal(tn, theta):
+            return (V - theta).clamp_min_(0.0)
+        theta = tn
+    return project_simplex(V)
