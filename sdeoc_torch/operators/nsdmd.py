@@ -354,6 +354,7 @@ def nsdmd(
                     X[i], Y[i], t[i] = Xp, Xp, 1.0
                     gap_p = fw_gap(Xp.unsqueeze(0), gp)[0]
                     done[i] = bool(gap_p <= rtol * fp[0].clamp_min(0.0) + atol)
+                    f_cur[i], gap[i] = fp[0], gap_p  # what the callback reports is the polished iterate
         active = active & ~done
         if callback is not None or history:
             info = {"iteration": it, "objective": f_cur.tolist(), "gap": gap.tolist(),
