@@ -244,42 +244,121 @@ def section_luo2d() -> dict[str, Any]:
     return out
 
 
+SCALAR_DEFAULT = {"degree": (0, 4), "n_states": 5000, "n_realizations": 100, "dt": 0.0025}  # configs/scalar_kpi.yaml
+SCALAR_PAPER = {"degree": (0, 3), "n_states": 500, "n_realizations": 100, "dt": 0.01}  # the paper's (SPEC)
+
+
+def scalar_reference_check(system: Any, xs: torch.Tensor) -> dict[str, Any]:
+    """Accuracy of the grid value reference on ``xs``: grids with h = 0.01, 0.005, 0.0025 on [-10, 10], the two
+    Richardson pairs, and at sigma = 0 the closed form V* (SPEC error 1, r = 0.1) as outside truth."""
+    out: dict[str, Any] = {}
+    for name, sysm in (("sigma=0.1", system), ("sigma=0", get_system("scalar_kpi", sigma=0.0))):
+        v = {num: solve_hjb_grid(sysm, num=num, margin=1.0).value(xs) for num in (2001, 4001, 8001)}
+        r1, r2 = 2 * v[4001] - v[2001], 2 * v[8001] - v[4001]
+
+        def rel(a: torch.Tensor, b: torch.Tensor) -> float:
+            return float(((a - b).abs() / b.abs()).max())
+
+        row = {f"grid_h{h}_vs_richardson_fine": rel(v[num], r2) for h, num in ((0.01, 2001), (0.005, 4001),
+                                                                              (0.0025, 8001))}
+        row["richardson_coarse_vs_fine"] = rel(r1, r2)
+        if name == "sigma=0":
+            vstar = sysm.analytic_value(xs)
+            row["richardson_coarse_vs_closed_form"] = rel(r1, vstar)
+            row["grid_h0.01_vs_closed_form"] = rel(v[2001], vstar)
+        out[name] = row
+        print("scalar reference", name, row)
+    return out
+
+
 def section_scalar() -> dict[str, Any]:
     system = get_system("scalar_kpi")
-    ref = Richardson(system, 2001, margin=1.0)  # h = 0.01 and 0.005 on [-10, 10]
-    out: dict[str, Any] = {"hjb": ref.summary()}
     xs = torch.linspace(-5, 5, 2001, dtype=torch.float64)[:, None]
     xs = xs[xs[:, 0].abs() >= 0.5]
+    out: dict[str, Any] = {"reference_accuracy": scalar_reference_check(system, xs)}
+    ref = Richardson(system, 2001, margin=1.0)  # h = 0.01 and 0.005 on [-10, 10]
+    out["hjb"] = ref.summary()
+    # the reference's shape: V/x^2 is not constant, and its L2 projection onto {x^2, x^4} (or x^2..x^6) is exact to
+    # 0.04% (0.01%) on the test set, while onto {x^2, x^3} it is 2.9% off: the value is not a cubic
+    xg = torch.linspace(-5, 5, 2001, dtype=torch.float64)[:, None]
+    vg = ref.value(xg)
+    out["reference_shape"] = {"x": [0.5, 1.0, 2.0, 3.0, 4.0, 5.0]}
+    px = torch.tensor(out["reference_shape"]["x"], dtype=torch.float64)[:, None]
+    out["reference_shape"]["V_over_x2"] = (ref.value(px) / px[:, 0] ** 2).tolist()
+    for powers in ((2, 3), (2, 3, 4), (2, 4, 6)):
+        P = torch.stack([xg[:, 0] ** k for k in powers], 1)  # noqa: N806
+        w = torch.linalg.lstsq(P, vg[:, None]).solution[:, 0]
+        rel = ((P @ w - vg).abs() / vg.abs())[xg[:, 0].abs() >= 0.5]
+        out["reference_shape"][f"L2_fit_x^{powers}"] = {"coef": w.tolist(), "max_rel": float(rel.max())}
+    print("scalar reference shape", out["reference_shape"])
     gain = math.sqrt(1.0 / 0.1)  # LQR(Q = 1, R = 0.1) of x' = u: u = -sqrt(Q/R) x
 
     def k0(x: torch.Tensor) -> torch.Tensor:
         return -gain * x
 
+    def cfg(base: dict[str, Any], **over: Any) -> dict[str, Any]:
+        c = dict(base)
+        c.update(over)
+        return c
+
     controllers: dict[str, Any] = {"k0 = LQR": k0, "deterministic analytic": system.analytic_policy}
     variants = [
-        ("x0..x3/data/lstsq", (0, 3), {"closed_loop": "data", "evaluation": "lstsq"}),
-        ("x0..x3/data/solve", (0, 3), {"closed_loop": "data", "evaluation": "solve"}),
-        ("x0..x3/data/series", (0, 3), {"closed_loop": "data", "evaluation": "series"}),
-        ("x0..x3/projected/lstsq", (0, 3), {"closed_loop": "projected", "evaluation": "lstsq"}),
-        ("x0..x4/data/lstsq", (0, 4), {"closed_loop": "data", "evaluation": "lstsq"}),
-        ("x0..x4/data/lstsq/dt=0.001", (0, 4), {"closed_loop": "data", "evaluation": "lstsq", "dt": 0.001}),
-        ("x0..x3/data/lstsq/fresh-noise", (0, 3), {"closed_loop": "data", "common_noise": False}),
-        ("x0..x4/data/lstsq/N=5000", (0, 4), {"closed_loop": "data", "n_states": 5000}),
-        ("x0..x4/data/lstsq/N=5000/dt=0.001", (0, 4), {"closed_loop": "data", "n_states": 5000, "dt": 0.001}),
+        ("PAPER x0..x3/N=500/dt=0.01/data/lstsq", SCALAR_PAPER, {}),
+        ("x0..x3/N=500/dt=0.01/data/solve", SCALAR_PAPER, {"evaluation": "solve"}),
+        ("x0..x3/N=500/dt=0.01/data/series", SCALAR_PAPER, {"evaluation": "series"}),
+        ("x0..x3/N=500/dt=0.01/projected/lstsq", SCALAR_PAPER, {"closed_loop": "projected"}),
+        ("x0..x3/N=500/dt=0.01/data/fresh-noise", SCALAR_PAPER, {"common_noise": False}),
+        ("x0..x4/N=500/dt=0.01", cfg(SCALAR_PAPER, degree=(0, 4)), {}),
+        ("x0..x4/N=5000/dt=0.01", cfg(SCALAR_DEFAULT, dt=0.01), {}),
+        ("x0..x4/N=5000/dt=0.005", cfg(SCALAR_DEFAULT, dt=0.005), {}),
+        ("DEFAULT x0..x4/N=5000/dt=0.0025", SCALAR_DEFAULT, {}),
+        ("x0..x4/N=5000/dt=0.0025/projected", SCALAR_DEFAULT, {"closed_loop": "projected"}),
+        ("x0..x6/N=5000/dt=0.0025", cfg(SCALAR_DEFAULT, degree=(0, 6)), {}),
+        ("x0..x3/N=5000/dt=0.0025", cfg(SCALAR_DEFAULT, degree=(0, 3)), {}),
     ]
-    for name, deg, kw in variants:
-        basis = Monomials(1, deg)
-        n_states = kw.pop("n_states", 500)
-        run = run_kpi(system, basis, n_states, 100, k0=k0, max_iter=40, **kw)
+    judged = ("PAPER x0..x3/N=500/dt=0.01/data/lstsq", "x0..x3/N=500/dt=0.01/data/solve",
+              "x0..x3/N=500/dt=0.01/projected/lstsq", "x0..x4/N=5000/dt=0.005", "DEFAULT x0..x4/N=5000/dt=0.0025")
+    for name, c, kw in variants:
+        run = run_kpi(system, Monomials(1, c["degree"]), c["n_states"], c["n_realizations"], k0=k0, max_iter=40,
+                      dt=c["dt"], **kw)
         row: dict[str, Any] = strip(run)
         if "_result" in run:
             res = run["_result"]
             row["value_error_vs_grid"] = value_error(res, ref, xs)
-            if name in ("x0..x3/data/lstsq", "x0..x3/data/solve", "x0..x4/data/lstsq", "x0..x3/projected/lstsq",
-                        "x0..x4/data/lstsq/N=5000"):
+            if name in judged:
                 controllers[f"kpi {name}"] = res.policy()
         out[name] = row
-        print("scalar", name, row.get("W"), row.get("value_error_vs_grid"), row.get("error"))
+        print("scalar", name, [round(w, 5) for w in row.get("W", [])], row.get("value_error_vs_grid"),
+              row.get("error"))
+    # seed spread (data sample and noise) of the max relative error, paper basis vs default, and the dt ladder
+    seeds = list(range(9))
+    for name, c in (("PAPER", SCALAR_PAPER), ("DEFAULT", SCALAR_DEFAULT), ("x0..x4/N=5000/dt=0.005",
+                                                                         cfg(SCALAR_DEFAULT, dt=0.005)),
+                    ("x0..x4/N=5000/dt=0.01", cfg(SCALAR_DEFAULT, dt=0.01))):
+        errs, w2 = [], []
+        for seed in seeds:
+            run = run_kpi(system, Monomials(1, c["degree"]), c["n_states"], c["n_realizations"], k0=k0, max_iter=40,
+                          dt=c["dt"], seed=seed)
+            errs.append(value_error(run["_result"], ref, xs)["richardson"]["max_rel"])
+            w2.append(run["W"][2])
+        out[f"seeds/{name}"] = {"seeds": seeds, "max_rel": errs, "worst": max(errs), "mean": sum(errs) / len(errs),
+                                "W_x2": w2}
+        print("scalar seeds", name, f"worst {100 * max(errs):.2f}% mean {100 * sum(errs) / len(errs):.2f}%",
+              [round(e * 100, 2) for e in errs])
+    # Euler-Maruyama one-step bias of (K - I)/dt: for V = p x^2 under u = -(p/r) x (a_c = -p/r) the estimate of
+    # A x^2 = (2 a_c + s^2) x^2 is (2 a_c + s^2 + a_c^2 dt) x^2, so V is too large by a_c^2 dt / |2 a_c + s^2|.
+    # Measured with 10x the realisations (R = 1000) so that sampling noise is small, against the L2 fit of the
+    # reference onto {x^2, x^4}.
+    p_ref = out["reference_shape"]["L2_fit_x^(2, 3, 4)"]["coef"][0]
+    a_c = -p_ref / system.r
+    ladder = {}
+    for dt in (0.01, 0.005, 0.0025):
+        run = run_kpi(system, Monomials(1, (0, 4)), 5000, 1000, k0=k0, max_iter=40, dt=dt)
+        ladder[str(dt)] = {"W_x2": run["W"][2], "rel_to_reference_fit": run["W"][2] / p_ref - 1.0,
+                           "predicted_bias": a_c**2 * dt / abs(2 * a_c + 0.1**2),
+                           "max_rel": value_error(run["_result"], ref, xs)["richardson"]["max_rel"]}
+        print("scalar dt ladder", dt, ladder[str(dt)])
+    out["dt_bias_R=1000"] = ladder
     out["judge"] = judge(system, controllers, ref.fine, n_paths=4000, T=20.0, dt=0.005)
     return out
 

@@ -137,6 +137,31 @@ def test_luo2d_monte_carlo_check_and_exports(tmp_path) -> None:
     assert torch.allclose(V[-1], val(x))
 
 
+def test_scalar_kpi_value_within_2pct_of_grid_reference() -> None:
+    # Truth: the grid HJB solver, Richardson-extrapolated over h = 0.02 / 0.01 on [-10, 10] (first order in h: the
+    # raw h = 0.01 grid is 2% high). Measured: this pair matches the h = 0.01 / 0.005 pair to 0.03% on these points,
+    # which matches h = 0.005 / 0.0025 to 1e-4 and, at sigma = 0, the closed form V* to 1e-4 (benchmarks/KPI.md).
+    # The default of configs/scalar_kpi.yaml (x^0..x^4, N = 5000, dt = 0.0025) measured a worst
+    # case of 1.1% over 9 seeds; the paper's basis x^0..x^3 at N = 500, dt = 0.01 is 7.1-7.9% off.
+    from sdeoc_torch.reference import solve_hjb_grid
+
+    system = get_system("scalar_kpi")
+    coarse, fine = solve_hjb_grid(system, num=1001, margin=1.0), solve_hjb_grid(system, num=2001, margin=1.0)
+    x = torch.linspace(-5, 5, 201, dtype=torch.float64)[:, None]
+    x = x[x[:, 0].abs() >= 0.5]
+    v_ref = 2 * fine.value(x) - coarse.value(x)
+
+    def k0(z: torch.Tensor) -> torch.Tensor:
+        return -math.sqrt(10.0) * z  # LQR(Q = 1, R = 0.1) of x' = u
+
+    def max_rel(degree: tuple[int, int], n: int, dt: float) -> float:
+        res = KoopmanPolicyIteration(system, Monomials(1, degree), dt, n, 100, max_iter=40).fit(k0)
+        assert res.converged and res.final_spectral_abscissa < 0
+        return float(((res.value_function()(x) - v_ref).abs() / v_ref).max())
+
+    assert max_rel((0, 4), 5000, 0.0025) < 0.02
+    assert max_rel((0, 3), 500, 0.01) > 0.05  # the paper's basis misses: the test can tell
+
 def test_spectrum_of_uncontrollable_unstable_system_and_divergence_diagnosis() -> None:
     # B = 0: the policy cannot change, the closed loop stays unstable; generator on {x, x^2} has eigenvalues a and
     # 2a + s^2 (Ito), so continuation can never reach lambda = 0 -> DivergenceError with that spectrum

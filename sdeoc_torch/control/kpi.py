@@ -35,7 +35,11 @@ minimum at the origin; it keeps constant and linear terms, which sample asymmetr
 
 Measured (``benchmarks/KPI.md``): on ``scalar_kpi`` with the paper's basis ``x^0..x^3`` "lstsq" gave a value within
 7.6% of the (Richardson-extrapolated) grid HJB optimum where "solve" was 25% off (it fits a spurious ``x^3``); on
-``luo2d_kpi`` and the LQ check both agree to 4 digits; "series" is 50-83% low.
+``luo2d_kpi`` and the LQ check both agree to 4 digits; "series" is 50-83% low. The 7.6% is the basis: the optimum
+is ``V ~ 0.3166 x^2 + 5.2e-4 x^4`` on ``[-5, 5]`` (its L2 projection onto ``{x^2, x^3}`` alone is already 2.9% off).
+With ``x^0..x^4`` what remains is the Euler-Maruyama one-step bias of ``(K - I)/dt``: for ``V = p x^2`` under
+``u = a_c x`` it estimates ``A x^2`` as ``(2 a_c + s^2 + a_c^2 dt) x^2``, so V comes out ``a_c^2 dt / |2 a_c + s^2|``
+too large (1.6% at ``dt = 0.01``, measured 1.56%). ``x^0..x^4``, N = 5000, ``dt = 0.0025`` is within 1.1% on 9 seeds.
 
 Improvement: ``k_j = -(1/2r) Phi' Lg_j W``. This lies in the value basis, so by default the policy basis *is* the
 value basis and the policy coefficients are exactly ``C[:, j] = -(1/2r) Lg_j W`` ``(K, m)``. A different policy basis
