@@ -300,3 +300,18 @@ def test_bad_inputs_fail_before_any_solve(tiny) -> None:
         DensityOCP(M0=M0, Mg=torch.stack([Mg[0], Mg[0]]), basis=basis, system=sysc)
     with pytest.raises(ValidationError, match="state_cost"):
         DensityOCP(gen, basis, None, r=1.0, state_cost=torch.ones(3, dtype=torch.float64))
+
+
+def test_koopman_generators_are_converted_to_pf(tiny) -> None:
+    from sdeoc_torch.operators import TransferGenerators
+
+    sysc, basis, gen = tiny
+    Lam = basis.gram()
+    # Koopman coefficients L with M = Lam^-1 L' Lam  <=>  L = Lam^-1 M' Lam
+    L0 = torch.linalg.solve(Lam, gen.M0.T @ Lam)
+    Lg = torch.stack([torch.linalg.solve(Lam, gen.Mg[0].T @ Lam)])
+    tg = TransferGenerators(M0=L0, Mg=Lg, kind="koopman", dt=0.01, estimator="edmd")
+    ocp = DensityOCP(tg, basis, sysc, delta=0.5, collocation=40)
+    scale = float(gen.M0.abs().max())
+    assert float((ocp.M0_full - gen.M0).abs().max()) < 1e-6 * scale
+    assert float((ocp.Mg_full - gen.Mg).abs().max()) < 1e-6 * scale
