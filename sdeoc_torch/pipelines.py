@@ -387,6 +387,12 @@ class Pipeline:
         ctrls: dict[str, Callable[[Tensor], Tensor]] = {"method": self.controller}  # type: ignore[dict-item]
         ctrls.update(self.baselines(system, cfg.baselines))
         reporter.figure("figures/controller", plot_policy(ctrls, system.box, title=f"{system.name}: feedback law u(x)"))
+        if self.value is not None and self.reference is not None:
+            from .plotting import plot_value
+
+            values = {"method": self.value, "grid HJB reference": self.reference.value}
+            title = f"{system.name}: value function V(x)"
+            reporter.figure("figures/value", plot_value(values, system.box, title=title))
         if cfg.plot_paths > 0:
             gen = torch.Generator().manual_seed(cfg.seed + 1)
             x0 = system.sample_box(cfg.plot_paths, generator=gen)
@@ -525,6 +531,18 @@ class KPIControl(Pipeline):
             return {"kpi/iterations": float(self.result.iterations), "kpi/converged": float(self.result.converged)}
 
         yield StepStage("policy_iteration", 1, iterate, finish=lambda: self._finish(system, reporter))
+
+    def _evaluation_figures(self, system: Any, reporter: Reporter, cfg: EvaluationConfig) -> dict[str, float]:
+        out = super()._evaluation_figures(system, reporter, cfg)
+        if self.reference is not None and self.result is not None:
+            # Redraw the iterates now that the grid reference exists (at sigma > 0 there is no analytic V*).
+            from .plotting import plot_value_iterations
+
+            iterates = [self.result.value_function(i) for i in range(self.result.iterations)]
+            reporter.figure("figures/value_iterations", plot_value_iterations(
+                iterates, system.box, reference=self.reference.value,
+                title=f"{system.name}: KPI iterates W_i vs grid HJB"))
+        return out
 
     def _finish(self, system: Any, reporter: Reporter) -> dict[str, float]:
         from .plotting import plot_history, plot_value_iterations
