@@ -239,6 +239,9 @@ def estimate_generators(
     the same for every input mode; ``common_noise``: also the same noise (common random numbers) or
     fresh noise per mode (what a real plant gives). ``mass_correction``: :func:`mass_correct` with
     ``s = basis.integral()`` (``∫_{R^n} Psi``). Returns :class:`TransferGenerators` (M0 ``(K, K)``, Mg ``(m, K, K)``).
+
+    Default ``estimator="edmd"``: measured best of the five on scalar_pf at paper size (benchmarks/ESTIMATORS.md:
+    Mg correlation 0.69-0.85, gain 0.96-0.99, against -0.55..0.72 for the NSDMD weightings and pinv).
     """
     from ..data import OneStepSampler
 
