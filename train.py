@@ -4,6 +4,12 @@
     python train.py --config configs/default.yaml --out runs/default
     python train.py --config configs/scalar_kpi.yaml --out runs/kpi --method.init_args.n_states 300
     python train.py --config configs/duffing_pf.yaml --print_config
+    python train.py --config configs/vdp3_pf.yaml --out runs/vdp3 --trainer.accelerator gpu --trainer.devices 4
+
+Several processes (``--trainer.devices N`` / ``--trainer.num_nodes M``, strategy "ddp"): each reduces a disjoint
+shard of the initial states, the Gram sums are all-reduced (float64 sums, int64 counts), the later stages run on
+every rank and rank 0 writes the outputs. Lightning starts the N local processes itself; under ``torchrun
+--nproc_per_node N`` or SLURM ``srun --ntasks-per-node N --nodes M`` it joins the processes already started.
 
 The system, the method and the bases are chosen in YAML by ``class_path`` / ``init_args``, so a class of your
 own (a subclass of :class:`sdeoc_torch.systems.ControlAffineSDE`, of :class:`sdeoc_torch.pipelines.Pipeline` or
@@ -28,6 +34,7 @@ import torch
 from jsonargparse import ActionConfigFile, ArgumentParser
 
 from sdeoc_torch.artifacts import save_controller, save_value
+from sdeoc_torch.distributed import env_is_rank_zero
 from sdeoc_torch.errors import SDEOCError, ValidationError
 from sdeoc_torch.pipelines import EvaluationConfig, Pipeline, Reporter, _jsonable, run_pipeline
 from sdeoc_torch.systems import ControlAffineSDE
@@ -86,13 +93,18 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         parser.error(f"invalid configuration: {e}")
     system, pipeline = init.system, init.method
     evaluation: EvaluationConfig | None = init.evaluation if cfg.evaluate else None
-    (out / "config.yaml").write_text(parser.dump(cfg))
+    # several processes (--trainer.strategy ddp / devices > 1, torchrun, srun): only global rank 0 writes
+    rank_zero = env_is_rank_zero()
+    if rank_zero:
+        (out / "config.yaml").write_text(parser.dump(cfg))
+    if cfg.runner != "lightning" and init.trainer.multi_process():
+        parser.error("--trainer.strategy ddp / devices > 1 needs --runner lightning")
 
     t_start = time.perf_counter()
     if cfg.runner == "lightning":
         from sdeoc_torch.lightning import TensorBoardReporter, run_with_trainer
 
-        reporter: Reporter = TensorBoardReporter(out)
+        reporter: Reporter = TensorBoardReporter(out) if rank_zero else Reporter(None)
         try:
             run_with_trainer(pipeline, system, out, reporter, evaluation=evaluation, options=init.trainer)
         except SDEOCError as e:
@@ -103,6 +115,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         reporter = Reporter(out)
         run_pipeline(pipeline, system, evaluation=evaluation, reporter=reporter)
     total = time.perf_counter() - t_start
+    if not env_is_rank_zero():  # the process group exists now; the other ranks hold the same results
+        return {"out": out, "metrics": None, "pipeline": pipeline, "paths": {}}
 
     # artifacts
     probe = system.sample_box(16, generator=torch.Generator().manual_seed(0))

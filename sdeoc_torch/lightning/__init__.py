@@ -5,6 +5,8 @@
   (policy-iteration iterations, NSDMD segments, convex solves, evaluation);
 * :mod:`.callbacks` -- TensorBoard reporter (scalars, figures, hparams) and stage timing;
 * :mod:`.basis_learning` -- trainable RBF centres/widths fitted under a Trainer (objective logged);
+* :mod:`.strategy` -- :class:`AccumulationStrategy`: several processes (DDP launching, process group, NCCL/gloo)
+  without the gradient wrapper; Gram sums reduced by an explicit all-reduce (:mod:`sdeoc_torch.distributed`);
 * :mod:`.runner` -- :func:`run_with_trainer`: one Trainer fit per pipeline stage.
 """
 
@@ -13,6 +15,7 @@ from .callbacks import StageTimer, TensorBoardReporter
 from .datamodule import ChunkDataset, OneStepDataModule, StepDataModule, StepDataset
 from .modules import GramEstimationModule, StepModule
 from .runner import TrainerOptions, run_with_trainer
+from .strategy import AccumulationStrategy
 
 __all__ = [
     "BasisLearningModule",
@@ -27,4 +30,5 @@ __all__ = [
     "StageTimer",
     "TrainerOptions",
     "run_with_trainer",
+    "AccumulationStrategy",
 ]

@@ -11,24 +11,44 @@ from typing import Any
 import lightning.pytorch as pl
 from lightning.pytorch.callbacks import ModelCheckpoint
 
+from .._validation import check_int
+from ..errors import ValidationError
 from ..pipelines import EvaluationConfig, Pipeline, Reporter, StepStage, StreamStage
 from .callbacks import StageTimer
 from .datamodule import OneStepDataModule, StepDataModule
 from .modules import GramEstimationModule, StepModule
+from .strategy import AccumulationStrategy
 
 __all__ = ["TrainerOptions", "run_with_trainer"]
+
+
+_STRATEGIES = ("auto", "single", "ddp")
 
 
 class TrainerOptions:
     """What the Trainer of every stage gets.
 
     Args:
-        accelerator, devices: Lightning's (single process: ``devices=1``; the data device is the pipeline's).
+        accelerator: Lightning's ("cpu", "gpu"/"cuda", "auto"). The streamed Gram pass runs on the Trainer's device
+            (chunks drawn there, basis and sums moved there); everything after it (generator estimation, convex
+            program, evaluation) gets float64 CPU tensors.
+        devices: processes per node (an int, or "auto").
+        num_nodes: machines (each running ``devices`` processes).
+        strategy: "auto" (one process when ``devices == 1`` and ``num_nodes == 1``, else "ddp"), "single" (one
+            process, ``devices`` must be 1), or "ddp": several processes with
+            :class:`~sdeoc_torch.lightning.strategy.AccumulationStrategy` -- DDP's launching and process group
+            without the gradient wrapper; each rank reduces a disjoint shard of the initial states, the sums and
+            counts are all-reduced, later stages run replicated on every rank (rank 0 writes the outputs).
+            Launch: ``python train.py ... --trainer.devices 2`` (Lightning starts the other processes itself), or
+            ``torchrun --nproc_per_node 4 train.py ... --trainer.devices 4``, or under SLURM ``srun`` with
+            ``--ntasks-per-node`` = ``devices`` and ``--nodes`` = ``num_nodes`` (Lightning reads the environment).
+        process_group_backend: "gloo", "nccl", or None (NCCL on GPUs, gloo on CPUs).
         enable_progress_bar: show a progress bar per stage.
         checkpoint_every_n_steps: save ``checkpoints/<stage>/last.ckpt`` every so many chunks/steps (0: only
             at the end of each stage).
         resume: continue from ``checkpoints/<stage>/last.ckpt`` where present (a finished stage is replayed
-            from its final state, an unfinished one continues with the chunks/steps not yet done).
+            from its final state, an unfinished one continues with the chunks/steps not yet done; the same
+            number of processes as when it was written).
     """
 
     def __init__(
@@ -38,12 +58,43 @@ class TrainerOptions:
         enable_progress_bar: bool = True,
         checkpoint_every_n_steps: int = 50,
         resume: bool = False,
+        strategy: str = "auto",
+        num_nodes: int = 1,
+        process_group_backend: str | None = None,
     ) -> None:
+        if not isinstance(accelerator, str) or not accelerator:
+            raise ValidationError(f"trainer.accelerator must be a non-empty string, got {accelerator!r}")
+        if isinstance(devices, bool) or not (isinstance(devices, int) and devices >= 1 or devices == "auto"):
+            raise ValidationError(f"trainer.devices must be an integer >= 1 or 'auto', got {devices!r}")
+        if strategy not in _STRATEGIES:
+            raise ValidationError(f"trainer.strategy must be one of {_STRATEGIES}, got {strategy!r}")
+        if process_group_backend not in (None, "gloo", "nccl"):
+            raise ValidationError(f"trainer.process_group_backend must be 'gloo', 'nccl' or None, "
+                                  f"got {process_group_backend!r}")
+        self.num_nodes = check_int(num_nodes, "trainer.num_nodes")
+        if strategy == "single" and (devices != 1 or self.num_nodes != 1):
+            raise ValidationError(f"trainer.strategy 'single' needs devices = 1 and num_nodes = 1, got devices = "
+                                  f"{devices!r}, num_nodes = {self.num_nodes}")
         self.accelerator = accelerator
         self.devices = devices
+        self.strategy = strategy
+        self.process_group_backend = process_group_backend
         self.enable_progress_bar = bool(enable_progress_bar)
-        self.checkpoint_every_n_steps = int(checkpoint_every_n_steps)
+        self.checkpoint_every_n_steps = check_int(checkpoint_every_n_steps, "trainer.checkpoint_every_n_steps",
+                                                  minimum=0)
         self.resume = bool(resume)
+
+    def multi_process(self) -> bool:
+        """Whether the Trainers run several processes (the "ddp" strategy)."""
+        if self.strategy == "ddp":
+            return True
+        return self.strategy == "auto" and (self.devices != 1 or self.num_nodes != 1)
+
+    def lightning_strategy(self) -> Any:
+        """The ``strategy`` argument of the Trainers."""
+        if self.multi_process():
+            return AccumulationStrategy(process_group_backend=self.process_group_backend)
+        return "auto"
 
 
 def _trainer(opts: TrainerOptions, ckpt_dir: Path, timer: StageTimer) -> pl.Trainer:
@@ -56,6 +107,8 @@ def _trainer(opts: TrainerOptions, ckpt_dir: Path, timer: StageTimer) -> pl.Trai
     return pl.Trainer(
         accelerator=opts.accelerator,
         devices=opts.devices,
+        num_nodes=opts.num_nodes,
+        strategy=opts.lightning_strategy(),
         max_epochs=1,
         logger=False,
         enable_checkpointing=opts.checkpoint_every_n_steps > 0,
@@ -64,6 +117,8 @@ def _trainer(opts: TrainerOptions, ckpt_dir: Path, timer: StageTimer) -> pl.Trai
         num_sanity_val_steps=0,
         callbacks=callbacks,
         default_root_dir=str(ckpt_dir),
+        # the datasets shard themselves (disjoint state ranges); a DistributedSampler would pad with duplicates
+        use_distributed_sampler=False,
     )
 
 
@@ -113,7 +168,10 @@ def run_with_trainer(
             warnings.filterwarnings("ignore", message=".*exists and is not empty.*")
             trainer.fit(module, datamodule=dm, ckpt_path=ckpt)
         if opts.checkpoint_every_n_steps > 0:
-            trainer.save_checkpoint(last)
+            trainer.save_checkpoint(last)  # partial (per-rank) sums: a resumed stage is reduced exactly once
+        if isinstance(module, GramEstimationModule):
+            for key, v in module.finalize().items():  # all-reduce across ranks, back to the CPU
+                reporter.scalar(key, v, 0)
         t1 = time.perf_counter()
         for key, v in dict(stage.finish()).items():
             reporter.scalar(key, float(v), 0)
