@@ -14,4 +14,7 @@ method:
     delta: 0.3
     residual_tol: 1.0e-3
 evaluation: {n_paths: 2000, T: 20.0, dt: 0.005, reference: false, baselines: [lqr]}
-trainer: {enable_progress_bar: true}
+# Scale-out (the Gram pass; later stages run replicated, rank 0 writes): one GPU --trainer.accelerator gpu;
+# N processes --trainer.devices N (Lightning starts them; gloo on CPU, NCCL on GPUs), or torchrun / srun
+# with --trainer.devices = processes per node and --trainer.num_nodes. See benchmarks/RESULTS.md.
+trainer: {enable_progress_bar: true, accelerator: cpu, devices: 1, num_nodes: 1, strategy: auto}

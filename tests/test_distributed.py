@@ -238,6 +238,12 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _controller_values(out: Path) -> torch.Tensor:
+    from sdeoc_torch.artifacts import load_controller
+
+    return load_controller(out / "controller.pt")(torch.linspace(-10.0, 10.0, 201).reshape(-1, 1))
+
+
 def test_two_process_gloo_run_equals_one_process(tmp_path, monkeypatch):
     """train.py --trainer.devices 2 (Lightning launches the 2nd process; gloo on CPU) against one process."""
     (tmp_path / "ddp_capture.py").write_text(CAPTURE)
@@ -255,7 +261,18 @@ def test_two_process_gloo_run_equals_one_process(tmp_path, monkeypatch):
         import train
 
         monkeypatch.syspath_prepend(str(tmp_path))
-        train.main(["--config", str(cfg), "--out", str(tmp_path / "one"), "--threads", "1"])
+        args = ["--config", str(cfg), "--out", str(tmp_path / "one"), "--threads", "1"]
+        train.main(args)
+        first = torch.load(tmp_path / "grams_w1_r0.pt")
+        u_first = _controller_values(tmp_path / "one")
+        # resuming the finished run: the stream stage replays its checkpointed sums (no chunk counted twice),
+        # the step stages without a checkpointable state are recomputed (same controller)
+        train.main([*args, "--trainer.resume", "true"])
+        again = torch.load(tmp_path / "grams_w1_r0.pt")
+        for k in first["grams"]:
+            assert torch.equal(again["grams"][k]["S_xy"], first["grams"][k]["S_xy"])
+            assert again["grams"][k]["n_pairs"] == first["grams"][k]["n_pairs"]
+        assert torch.equal(_controller_values(tmp_path / "one"), u_first)
         system = ScalarPF()
         basis = GaussianRBF.grid(torch.tensor([[-14.0, 14.0]]), 31)
         ref = _direct_grams(system, basis, N_STATES, N_REAL, 3, {"zero": "zero", "step0": ("step", 0)},
@@ -290,11 +307,7 @@ def test_two_process_gloo_run_equals_one_process(tmp_path, monkeypatch):
     assert ck["world_size"] == 2 and [r["accumulators"]["zero"]["n_states"] for r in ck["ranks"]] == [513, 512]
     assert sum(m == "__pad__" for m, _ in ck["ranks"][1]["done"]) == 2
     # the fits downstream ran replicated; rank 0 alone wrote the outputs, equal to the one-process run's
-    from sdeoc_torch.artifacts import load_controller
-
-    x = torch.linspace(-10.0, 10.0, 201).reshape(-1, 1)
-    u1 = load_controller(tmp_path / "one" / "controller.pt")(x)
-    u2 = load_controller(tmp_path / "ddp" / "controller.pt")(x)
+    u1, u2 = _controller_values(tmp_path / "one"), _controller_values(tmp_path / "ddp")
     assert _rel(u2, u1) <= 1e-6  # convex solves on inputs equal to ~1e-16: agree to the solver's tolerance
     m1 = json.loads((tmp_path / "one" / "metrics.json").read_text())
     m2 = json.loads((tmp_path / "ddp" / "metrics.json").read_text())

@@ -48,7 +48,8 @@ class TrainerOptions:
             at the end of each stage).
         resume: continue from ``checkpoints/<stage>/last.ckpt`` where present (a finished stage is replayed
             from its final state, an unfinished one continues with the chunks/steps not yet done; the same
-            number of processes as when it was written).
+            number of processes as when it was written). Step stages that cannot save their state
+            (no ``state``/``load_state``) are recomputed.
     """
 
     def __init__(
@@ -154,7 +155,10 @@ def run_with_trainer(
         else:
             raise TypeError(f"unknown stage type {type(stage).__name__}")
         last = ckpt_dir / "last.ckpt"
-        ckpt = str(last) if (opts.resume and last.is_file()) else None
+        # a step stage without state()/load_state() keeps its results in Python objects the checkpoint does not
+        # hold: resuming would skip its steps and lose them, so such a stage is recomputed from its start
+        restorable = isinstance(stage, StreamStage) or (stage.state is not None and stage.load_state is not None)
+        ckpt = str(last) if (opts.resume and last.is_file() and restorable) else None
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             # expected for these parameter-free, optimiser-free modules; keep the console readable
