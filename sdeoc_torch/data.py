@@ -30,7 +30,9 @@ from ._validation import as_box, as_states, check_int, check_positive
 from .errors import ValidationError
 from .systems import ControlAffineSDE
 
-__all__ = ["OneStepChunk", "OneStepSampler", "SimulationResult", "simulate", "InputSpec", "stream_generator"]
+__all__ = [
+    "OneStepChunk", "OneStepSampler", "SimulationResult", "simulate", "InputSpec", "stream_generator", "grid_counts",
+]
 
 #: "zero" | ("step", j) | ("step", j, amplitude) | "random" | ("random", bound) | callable (B, n) -> (B, m)
 InputSpec = str | tuple | Callable[[Tensor], Tensor]
@@ -70,6 +72,9 @@ class OneStepChunk:
     index: int = 0
     state_slice: tuple[int, int] = (0, 0)
     realization_slice: tuple[int, int] = (0, 0)
+    #: total realisations per state R over all chunks (0 = unknown); lets a consumer tell whole states
+    #: (``realization_slice == (0, R)``) from pieces of states
+    n_realizations: int = 0
 
     @property
     def new_states(self) -> bool:
@@ -134,6 +139,35 @@ def _parse_inputs(inputs: Any, m: int) -> _InputMode:
     raise ValidationError(msg)
 
 
+def grid_counts(n_states: int, n: int) -> list[int]:
+    """Per-dimension counts ``q_d = max(1, round(n_states^(1/n)))`` of the ``x0="grid"`` midpoint grid."""
+    q = max(1, int(round(n_states ** (1.0 / n))))
+    # guard against floating error in the root (e.g. 125 ** (1/3) = 4.999...)
+    for cand in (q - 1, q + 1):
+        if cand >= 1 and abs(cand**n - n_states) < abs(q**n - n_states):
+            q = cand
+    return [q] * n
+
+
+def _grid_states(box: Tensor, n_states: int) -> Tensor:
+    """``(prod q_d, n)`` midpoints of the product grid of ``box`` ``(n, 2)``, last coordinate fastest."""
+    n = box.shape[0]
+    axes = []
+    for d, q in enumerate(grid_counts(n_states, n)):
+        lo, hi = float(box[d, 0]), float(box[d, 1])
+        axes.append(lo + (hi - lo) * (torch.arange(q, dtype=torch.float64) + 0.5) / q)
+    return torch.cartesian_prod(*axes).reshape(-1, n)
+
+
+def _sobol_states(box: Tensor, n_states: int, scramble_seed: int) -> Tensor:
+    """``(n_states, n)`` first points of a scrambled Sobol sequence mapped affinely onto ``box``."""
+    n = box.shape[0]
+    eng = torch.quasirandom.SobolEngine(n, scramble=True, seed=scramble_seed)
+    u01 = eng.draw(n_states, dtype=torch.float64)
+    b = box.to(torch.float64)
+    return b[:, 0] + (b[:, 1] - b[:, 0]) * u01
+
+
 def _call_controller(controller: Callable[[Tensor], Tensor], x: Tensor, m: int, name: str) -> Tensor:
     """Evaluate a policy under no_grad; cast x to an nn.Module's dtype/device; return ``(B, m)`` in x's dtype."""
     xin = x
@@ -161,7 +195,17 @@ class OneStepSampler:
         dt: time step (> 0).
         n_states: N (>= 1); may be None when ``x0`` is given.
         n_realizations: R (>= 1).
-        x0: ``(N, n)`` initial states; default N states uniform in ``box`` (drawn per block of states).
+        x0: the initial states: ``"uniform"`` (default; None means the same): N states i.i.d. uniform in ``box``,
+            drawn per block of states; ``"grid"``: the product midpoint grid of ``box`` with ``q_d`` points per
+            dimension, ``q_d = round(N^(1/n))`` for every d, so **N is rounded to** ``prod q_d`` (exact for n = 1;
+            :attr:`n_states` holds the value used), spacing ``(hi_d - lo_d) / q_d``, row-major order (last
+            coordinate fastest); ``"sobol"``: the first N points of a scrambled Sobol sequence
+            (``torch.quasirandom.SobolEngine``, scrambled with a seed derived from ``seed``) mapped to ``box``;
+            or an explicit ``(N, n)`` tensor. Grid and Sobol states are deterministic functions of the state
+            index, so chunks and ``state_range`` shards are reproducible exactly as for uniform states. The grid
+            is a midpoint quadrature rule for the ``x``-integrals behind the Gram matrices: on scalar_pf it
+            removes the Monte Carlo error of the initial states that dominates the generator error
+            (benchmarks/ESTIMATORS.md).
         seed: integer seed; all randomness derives from it.
         max_chunk_elements: bound on ``B * Rc * n`` (entries of a chunk's ``y``); working memory is a small multiple.
         dtype, device: of the generated tensors (float64 default).
@@ -178,7 +222,7 @@ class OneStepSampler:
         dt: float,
         n_states: int | None,
         n_realizations: int,
-        x0: Tensor | None = None,
+        x0: Tensor | str | None = None,
         seed: int = 0,
         max_chunk_elements: int = 2**22,
         dtype: torch.dtype = torch.float64,
@@ -199,6 +243,21 @@ class OneStepSampler:
         self.seed = seed
         self.max_chunk_elements = check_int(max_chunk_elements, "max_chunk_elements")
         self.box = system.box.clone() if box is None else as_box(box, system.n, "box")
+        if x0 is None or (isinstance(x0, str) and x0 == "uniform"):
+            self.x0_mode = "uniform"
+            x0 = None
+        elif isinstance(x0, str):
+            if x0 not in ("grid", "sobol"):
+                raise ValidationError(f"x0 must be 'uniform', 'grid', 'sobol' or an (N, n) tensor, got {x0!r}")
+            if n_states is None:
+                raise ValidationError(f"n_states must be given for x0 = {x0!r}")
+            n_states = check_int(n_states, "n_states")
+            self.x0_mode = x0
+            x0 = (_grid_states(self.box, n_states) if x0 == "grid"
+                  else _sobol_states(self.box, n_states, _stream_seed(seed, "x0:sobol")))
+            n_states = x0.shape[0]
+        else:
+            self.x0_mode = "tensor"
         if x0 is not None:
             x0 = as_states(x0, system.n, "x0")
             if n_states is not None and check_int(n_states, "n_states") != x0.shape[0]:
@@ -395,7 +454,8 @@ class OneStepSampler:
                 y.addcmul_(nx[:, :, 0].unsqueeze(1), dW)  # (B,1,n) * (B,Rc,1)
             else:
                 y.add_(torch.einsum("bnp,brp->brn", nx, dW))
-        return OneStepChunk(x=x, y=y, u=u, index=index, state_slice=(s0, s1), realization_slice=(r0, r1))
+        return OneStepChunk(x=x, y=y, u=u, index=index, state_slice=(s0, s1), realization_slice=(r0, r1),
+                            n_realizations=self.n_realizations)
 
     def __repr__(self) -> str:
         return (

@@ -437,3 +437,77 @@ def test_simulate_errors():
         simulate(s, None, x0, T=1.0, dt=0.1, seed=None)
     with pytest.raises(ValidationError, match="generator must be a torch.Generator"):
         simulate(s, None, x0, T=1.0, dt=0.1, generator=3)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# initial-state designs: x0 = "uniform" | "grid" | "sobol"
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def test_grid_x0_is_the_midpoint_grid_of_the_box():
+    S = OneStepSampler(get_system("scalar_pf"), 0.01, 50, 2, x0="grid")
+    expect = -10.0 + 20.0 * (np.arange(50) + 0.5) / 50  # midpoints, spacing 0.4
+    np.testing.assert_allclose(S.initial_states()[:, 0].numpy(), expect, rtol=0, atol=1e-12)
+    assert S.x0_mode == "grid"
+    # 2-D, anisotropic box; 103 rounds to 10 x 10 = 100 states
+    sys2 = DuffingPF(box=[[-2.0, 2.0], [0.0, 1.0]])
+    S2 = OneStepSampler(sys2, 0.01, 103, 2, x0="grid")
+    assert S2.n_states == 100
+    x = S2.initial_states().numpy()
+    for d, (lo, hi) in enumerate([(-2.0, 2.0), (0.0, 1.0)]):
+        u = np.unique(np.round(x[:, d], 12))
+        h = (hi - lo) / 10
+        np.testing.assert_allclose(u, lo + h * (np.arange(10) + 0.5), atol=1e-12)
+    # every grid cell holds exactly one state
+    cells = np.floor((x - np.array([-2.0, 0.0])) / np.array([0.4, 0.1])).astype(int)
+    assert len({tuple(c) for c in cells}) == 100
+    # 125 = 5^3 exactly despite the floating cube root
+    from sdeoc_torch.data import grid_counts
+
+    assert grid_counts(125, 3) == [5, 5, 5]
+
+
+def test_sobol_x0_is_seeded_in_the_box_and_stratified():
+    sysm = get_system("scalar_pf")
+    a = OneStepSampler(sysm, 0.01, 64, 2, x0="sobol", seed=3).initial_states()
+    b = OneStepSampler(sysm, 0.01, 64, 2, x0="sobol", seed=3).initial_states()
+    c = OneStepSampler(sysm, 0.01, 64, 2, x0="sobol", seed=4).initial_states()
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    assert bool(((a >= -10) & (a <= 10)).all())
+    # scrambled Sobol points keep the (0, m, 1)-net property: 2^6 points, one in each of 64 equal intervals
+    bins = np.floor((a[:, 0].numpy() + 10) / 20 * 64).astype(int)
+    assert sorted(bins.tolist()) == list(range(64))
+    # 2-D: chi-square of a 4x4 cell count against uniform is far below the 1e-3 critical value (low discrepancy)
+    x = OneStepSampler(DuffingPF(), 0.01, 1024, 2, x0="sobol", seed=0).initial_states().numpy()
+    assert ((x >= -2) & (x <= 2)).all()
+    counts = np.histogram2d(x[:, 0], x[:, 1], bins=4, range=[[-2, 2], [-2, 2]])[0]
+    assert ((counts - 64) ** 2 / 64).sum() < scipy.stats.chi2.ppf(1e-3, 15)
+
+
+@pytest.mark.parametrize("x0", ["grid", "sobol", "uniform"])
+def test_x0_modes_shards_and_chunking_equal_the_full_run(x0):
+    sysm = get_system("scalar_pf")
+    full = OneStepSampler(sysm, 0.01, 300, 40, x0=x0, seed=7)
+    small = OneStepSampler(sysm, 0.01, 300, 40, x0=x0, seed=7, max_chunk_elements=50)
+    xf, yf, _ = _full(full)
+    xs, ys, _ = _full(small)
+    assert torch.equal(xf, xs) and torch.equal(yf, ys)
+    for r in range(3):
+        s0, s1 = OneStepSampler.shard_range(300, r, 3)
+        xr, yr, _ = _full(small, state_range=(s0, s1))
+        assert torch.equal(xr, xf[s0:s1]) and torch.equal(yr, yf[s0:s1])
+    # the states are the same for every input mode and noise setting
+    c = next(iter(full.chunks(inputs=("step", 0), common_noise=False)))
+    assert torch.equal(c.x, xf[: c.x.shape[0]])
+    assert c.n_realizations == 40
+
+
+def test_x0_mode_errors():
+    sysm = get_system("scalar_pf")
+    with pytest.raises(ValidationError, match="x0"):
+        OneStepSampler(sysm, 0.01, 10, 2, x0="halton")
+    with pytest.raises(ValidationError, match="n_states"):
+        OneStepSampler(sysm, 0.01, None, 2, x0="grid")
+    with pytest.raises(ValidationError, match="n_states"):
+        OneStepSampler(sysm, 0.01, 0, 2, x0="sobol")
+    assert OneStepSampler(sysm, 0.01, 10, 2, x0="uniform").x0 is None
