@@ -47,7 +47,9 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "scalar_pf": dict(basis_half=18.0, per_dim=96, width=None, N=7000, R=2000, dt=0.01, delta=0.5, blend_radius=1.0,
                       local_radius=1.0, n_paths=2000, T=10.0, eval_dt=2e-3, collocation=None, constraint="equality",
                       drop_tol=1e-14, gal_ppw=2.5, gal_margin=6.0),
-    "duffing_pf": dict(basis_half=3.0, per_dim=17, width=None, N=20000, R=200, dt=0.01, delta=0.3, blend_radius=0.3,
+    # duffing: with the local law only on x'Px < 0.3^2 the paths stalled at |x| ~ 0.4 (36% stabilised; the density
+    # law is weak next to the removed bumps); blend_ball: the local region covers the Euclidean ball of that radius
+    "duffing_pf": dict(basis_half=3.0, per_dim=17, width=None, N=20000, R=200, dt=0.01, delta=0.3, blend_ball=0.6,
                        local_radius=0.3, n_paths=1000, T=15.0, eval_dt=2e-3, collocation=41, constraint="equality",
                        drop_tol=1e-14, gal_ppw=2.5, gal_margin=6.0),
     # vdp3: 8 per dim has no centre at 0, delta = 0.45 removes the 8 innermost; the coefficient-wise equality was
@@ -110,7 +112,11 @@ def run(problem: str, quick: bool = False, seed: int = 0) -> dict[str, Any]:
         out["timings"][f"program_{name}"] = ts
         print(f"  program[{name}]: {sol.status} by {sol.solver} in {ts:.1f}s, objective {sol.objective:.5g}, "
               f"residual {sol.residual:.1e}, K kept {ocp.K_kept}", flush=True)
-        ld = LocalDensity.from_radius(loc.P, cfg["blend_radius"], scale=1e6)
+        if "blend_ball" in cfg:  # support {x'Px < c} containing the ball |x| <= blend_ball
+            radius = cfg["blend_ball"] * float(torch.linalg.eigvalsh(loc.P).max()) ** 0.5
+        else:  # support {x'Px < blend_radius^2}
+            radius = cfg["blend_radius"]
+        ld = LocalDensity.from_radius(loc.P, radius, scale=1e6)
         controllers[f"pf_{name}"] = BlendedController(sol.controller, loc.controller, ld)
         controllers[f"pf_{name}_raw"] = sol.controller
         sols[name] = sol
