@@ -1,10 +1,13 @@
 """Estimator study: which P-F estimator reproduces the exact generators on test densities.
 
     python benchmarks/estimator_study.py [--quick] [--only scalar_pf duffing_pf scalar_widths] [--threads 1]
+        [--x0 uniform grid sobol] [--estimators nsdmd nsdmd_edmd pinv edmd edmd+mass gedmd] [--dts 0.01 0.05]
 
-For each data set (system, basis, dt, common random numbers or not) the Gram matrices are accumulated once and
-every estimator is applied to them. For test densities ``rho = Psi'v`` the estimated generators are compared on a
-grid inside D with the exact operators, computed by autograd from the basis and the system (outside truth):
+For each data set (system, basis, dt, common random numbers or not, initial-state design x0 = uniform / grid /
+sobol, see OneStepSampler) the EDMD Gram matrices and the gEDMD sums (GeneratorAccumulator) are accumulated in
+one pass over the data and every estimator is applied to them. For test densities ``rho = Psi'v`` the estimated
+generators are compared on a grid inside D with the exact operators, computed by autograd from the basis and the
+system (outside truth):
 
 * control part:  ``Psi(x)' Mg v``  vs  ``-div(g rho)(x)``
 * drift part:    ``Psi(x)' M0 v``  vs  ``-div(f rho) + 1/2 sum_ij d_i d_j (a_ij rho)``,  ``a = D D'``,
@@ -27,22 +30,30 @@ import torch
 
 from sdeoc_torch.bases import GaussianRBF
 from sdeoc_torch.data import OneStepSampler
-from sdeoc_torch.operators import GramAccumulator, generators_from_grams
+from sdeoc_torch.operators import GeneratorAccumulator, GramAccumulator, generators_from_grams
 from sdeoc_torch.systems import get_system
 
-ESTIMATORS = [("nsdmd", False), ("nsdmd_edmd", False), ("pinv", False), ("edmd", False), ("edmd", True)]
+ESTIMATORS = ["nsdmd", "nsdmd_edmd", "pinv", "edmd", "edmd+mass", "gedmd"]
 
 
-def grams(system, basis, dt, N, R, crn, seed=0):
-    sampler = OneStepSampler(system, dt, N, R, seed=seed)
-    Gs, As = [], []
+def grams(system, basis, dt, N, R, crn, seed=0, x0="uniform", need_gram=True):
+    """EDMD (G, A (1+m, K, K)) and gEDMD (G, E (1+m, K, K), E_diffusion (1+m, K, K)) from one pass; N used."""
+    sampler = OneStepSampler(system, dt, N, R, seed=seed, x0=x0)
+    Gs, As, Es, Eds, Gg = [], [], [], [], None
     for mode in ["zero"] + [("step", j) for j in range(system.m)]:
-        acc = GramAccumulator(basis)
+        acc, gacc = GramAccumulator(basis), GeneratorAccumulator(basis, dt)
         for ch in sampler.chunks(inputs=mode, common_noise=crn):
-            acc.update(ch)
-        Gs.append(acc.G)
-        As.append(acc.A)
-    return Gs[0], torch.stack(As)
+            if need_gram:
+                acc.update(ch)
+            gacc.update(ch)
+        if need_gram:
+            Gs.append(acc.G)
+            As.append(acc.A)
+        Gg = gacc.G
+        Es.append(gacc.E)
+        Eds.append(gacc.E_diffusion)
+    edmd_data = (Gs[0], torch.stack(As)) if need_gram else None
+    return edmd_data, (Gg, torch.stack(Es), torch.stack(Eds)), sampler.n_states
 
 
 def exact_operators(system, basis, V, xs):
@@ -80,25 +91,33 @@ def scores(pred, truth):
     return float(corr.min()), float(gain.mean())
 
 
-def study(name, system, basis, dt, N, R, crn, V, xs, max_iter):
+def study(name, system, basis, dt, N, R, crn, V, xs, max_iter, x0="uniform", estimators=ESTIMATORS):
     t0 = time.perf_counter()
-    G, A = grams(system, basis, dt, N, R, crn)
+    need_gram = any(e != "gedmd" for e in estimators)
+    ed, gd, N_used = grams(system, basis, dt, N, R, crn, x0=x0, need_gram=need_gram)
     t_gram = time.perf_counter() - t0
     Lam = basis.gram()
     mass = basis.integral()
     ex_g, ex_0 = exact_operators(system, basis, V, xs)
     Px = basis(xs)
     rows = []
-    for est, mc in ESTIMATORS:
+    for name_est in estimators:
+        est, mc = name_est.split("+")[0], name_est.endswith("+mass")
         t1 = time.perf_counter()
         with warnings.catch_warnings(record=True) as w:
             warnings.simplefilter("always")
             kw = {"max_iter": max_iter} if est.startswith("nsdmd") else {}
-            M0, Mg, diag = generators_from_grams(G, A, Lam, dt, "pf", est, mass=mass if mc else None, **kw)
+            if est == "gedmd":
+                G, E, Ed = gd
+                M0, Mg, diag = generators_from_grams(G, E, Lam, dt, "pf", est, mass=mass if mc else None,
+                                                     diffusion_part=Ed)
+            else:
+                G, A = ed
+                M0, Mg, diag = generators_from_grams(G, A, Lam, dt, "pf", est, mass=mass if mc else None, **kw)
         cg, gg = scores(torch.stack([Px @ Mg[j] @ V for j in range(Mg.shape[0])]).transpose(-1, -2), ex_g)
         c0, g0 = scores((Px @ M0 @ V).t(), ex_0)
-        row = {"set": name, "dt": dt, "crn": crn, "N": N, "R": R, "K": basis.K,
-               "estimator": est + ("+mass" if mc else ""), "Mg_corr": cg, "Mg_gain": gg, "M0_corr": c0,
+        row = {"set": name, "dt": dt, "crn": crn, "x0": x0, "N": N_used, "R": R, "K": basis.K,
+               "estimator": name_est, "Mg_corr": cg, "Mg_gain": gg, "M0_corr": c0,
                "M0_gain": g0, "est_s": time.perf_counter() - t1, "gram_s": t_gram,
                "converged": diag.get("converged"), "warnings": sorted({type(x.message).__name__ for x in w})}
         print(json.dumps(row), flush=True)
@@ -112,7 +131,11 @@ def main() -> None:
     ap.add_argument("--only", nargs="+", default=["scalar_pf", "duffing_pf", "scalar_widths"])
     ap.add_argument("--dts", nargs="+", type=float, default=[0.01, 0.05])
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--x0", nargs="+", default=["uniform", "grid", "sobol"], choices=["uniform", "grid", "sobol"])
+    ap.add_argument("--estimators", nargs="+", default=ESTIMATORS, choices=ESTIMATORS)
+    ap.add_argument("--out", default="benchmarks/out/estimator_study.json")
     args = ap.parse_args()
+    est = args.estimators
     torch.set_num_threads(args.threads)
     q = args.quick
     rows = []
@@ -126,14 +149,16 @@ def main() -> None:
         N, R = (500, 200) if q else (5000, 2000)
         for dt in args.dts:
             for crn in (True, False):
-                rows += study("scalar_pf", sysm, basis, dt, N, R, crn, V, xs, 2000)
+                for x0 in args.x0:
+                    rows += study("scalar_pf", sysm, basis, dt, N, R, crn, V, xs, 2000, x0, est)
     if "scalar_widths" in args.only:  # where does NSDMD work? narrower bumps on the same 75 centres
         for width in (0.15, 0.08):
             basis = GaussianRBF.grid([[-10, 10]], 75, width=width)
             V = torch.stack([torch.exp(-0.5 * ((basis.centers[:, 0] - m) / 1.5) ** 2) for m in (-4.0, 0.0, 3.0)], 1)
             N, R = (500, 200) if q else (5000, 1000)
-            rows += [dict(r, width=width) for r in study(f"scalar_pf_w{width}", sysm, basis, 0.01, N, R, False, V,
-                                                          xs, 2000)]
+            for x0 in args.x0:
+                rows += [dict(r, width=width) for r in study(f"scalar_pf_w{width}", sysm, basis, 0.01, N, R, False,
+                                                              V, xs, 2000, x0, est)]
     if "duffing_pf" in args.only:  # reduced size: 225 RBF (sigma_bar 0.14) but N = 2e4, R = 100
         sysm = get_system("duffing_pf")
         basis = GaussianRBF.grid([[-2, 2], [-2, 2]], 15, width=0.14)
@@ -145,11 +170,12 @@ def main() -> None:
         N, R = (1000, 20) if q else (20000, 100)
         for dt in args.dts:
             for crn in (True, False):
-                rows += study("duffing_pf", sysm, basis, dt, N, R, crn, V, xs, 1000)
+                for x0 in args.x0:
+                    rows += study("duffing_pf", sysm, basis, dt, N, R, crn, V, xs, 1000, x0, est)
     res = {"machine": platform.platform(), "cpu_count": os.cpu_count(), "threads": args.threads,
            "torch": torch.__version__, "wall_s": time.perf_counter() - t_start, "rows": rows}
-    os.makedirs("benchmarks/out", exist_ok=True)
-    with open("benchmarks/out/estimator_study.json", "w") as f:
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    with open(args.out, "w") as f:
         json.dump(res, f, indent=2)
 
 

@@ -1,6 +1,7 @@
 """Operator estimation: streaming Gram matrices, EDMD, NSDMD, and control generators."""
 
 from .edmd import edmd, koopman_generator, pf_from_koopman
+from .gedmd import GeneratorAccumulator, gedmd
 from .generators import ESTIMATORS, TransferGenerators, estimate_generators, generators_from_grams, mass_correct
 from .gram import GramAccumulator
 from .nsdmd import NSDMDResult, nsdmd, nsdmd_objective
@@ -8,6 +9,8 @@ from .simplex import project_simplex
 
 __all__ = [
     "GramAccumulator",
+    "GeneratorAccumulator",
+    "gedmd",
     "edmd",
     "koopman_generator",
     "pf_from_koopman",

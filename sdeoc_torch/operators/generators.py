@@ -19,6 +19,7 @@ import torch
 from .._validation import check_int, check_positive
 from ..errors import ArtifactError, ValidationError
 from .edmd import edmd, pf_from_koopman
+from .gedmd import GeneratorAccumulator, gedmd
 from .gram import GramAccumulator
 from .nsdmd import nsdmd
 
@@ -26,6 +27,7 @@ __all__ = ["TransferGenerators", "estimate_generators", "generators_from_grams",
 
 #: estimator name -> description
 ESTIMATORS = {
+    "gedmd": "gEDMD Koopman generator (G + reg I)^-1 E from drift/diffusion estimates; P-F by duality Lam^-1 L' Lam",
     "edmd": "EDMD Koopman matrix (G + reg I)^-1 A; P-F by duality Lam^-1 K' Lam",
     "nsdmd": "NSDMD, paper weighting ||G Lam^-1 P_hat - A Lam^-1||",
     "nsdmd_edmd": "NSDMD, EDMD weighting ||G Lam^-1 P_hat Lam - A||",
@@ -173,11 +175,19 @@ def _spec_of(basis: Any) -> dict[str, Any] | None:
 
 def generators_from_grams(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor | None, dt: float, kind: str = "pf",
                           estimator: str = "edmd", reg: float = 0.0, mass: torch.Tensor | None = None,
+                          diffusion_part: torch.Tensor | None = None,
                           **nsdmd_kw: Any) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
     """``(M0, Mg, diagnostics)`` from ``G`` ``(K, K)`` or ``(1 + m, K, K)`` and ``A`` ``(1 + m, K, K)``.
 
     ``A[0]`` is the zero-input data, ``A[1 + j]`` the unit step on input ``j``. ``mass`` ``(K,)``: apply
     :func:`mass_correct` (kind "pf" only).
+
+    estimator "gedmd": ``G`` and ``A`` are :class:`GeneratorAccumulator` sums (``A[i]`` = its ``E``, already a
+    generator, so ``dt`` is not used). ``diffusion_part`` ``(1 + m, K, K)``: the accumulators' ``E_diffusion``;
+    when given, the diffusion parts of the input modes are pooled (averaged) and the control generators use the
+    drift parts only, ``Lg_j = G^-1 (E_drift[1 + j] - E_drift[0])`` -- right for control-affine systems, whose
+    diffusion does not depend on u, and it removes the diffusion estimates' noise from ``Mg`` when the input modes
+    had independent noise.
     """
     if estimator not in ESTIMATORS:
         raise ValidationError(f"estimator must be one of {sorted(ESTIMATORS)}, got {estimator!r}")
@@ -187,7 +197,22 @@ def generators_from_grams(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor | 
     K = A.shape[-1]
     eye = torch.eye(K, dtype=torch.float64, device=A.device)
     diag: dict[str, Any] = {}
-    if estimator == "edmd":
+    if diffusion_part is not None and estimator != "gedmd":
+        raise ValidationError("diffusion_part applies to estimator 'gedmd' only")
+    if estimator == "gedmd":
+        E = A.to(torch.float64)
+        if diffusion_part is not None:
+            Ed = diffusion_part.to(E)
+            if Ed.shape != E.shape:
+                raise ValidationError(f"diffusion_part must have shape {tuple(E.shape)}, got {tuple(Ed.shape)}")
+            E = E - Ed + Ed.mean(dim=0, keepdim=True)
+            diag["pooled_diffusion"] = True
+        gens = gedmd(G, E, reg=reg)
+        if kind == "pf":
+            if Lam is None:
+                raise ValidationError("Lam (the basis Gram matrix) is required for P-F generators")
+            gens = pf_from_koopman(gens, Lam)
+    elif estimator == "edmd":
         Kmat = edmd(G, A, reg=reg)
         if kind == "koopman":
             gens = (Kmat - eye) / dt
@@ -230,40 +255,61 @@ def estimate_generators(
     box: Any = None,
     max_chunk_elements: int = 2**22,
     device: torch.device | str | None = None,
+    x0: Any = "grid",
     **nsdmd_kw: Any,
 ) -> TransferGenerators:
     """Sample one-step data for ``u = 0`` and ``u = e_j`` (j < m), reduce to Gram matrices, estimate.
 
     system: a ControlAffineSDE; basis: ``(B, n) -> (B, K)`` module (``gram()`` needed for P-F and NSDMD,
-    ``integral()`` for ``mass_correction``); the initial states are ``U(box)`` (default the system's box),
-    the same for every input mode; ``common_noise``: also the same noise (common random numbers) or
-    fresh noise per mode (what a real plant gives). ``mass_correction``: :func:`mass_correct` with
-    ``s = basis.integral()`` (``∫_{R^n} Psi``). Returns :class:`TransferGenerators` (M0 ``(K, K)``, Mg ``(m, K, K)``).
+    ``integral()`` for ``mass_correction``, ``jacobian``/``hessian`` for "gedmd"); ``x0``: the initial-state
+    design of :class:`~sdeoc_torch.data.OneStepSampler` over ``box`` (default the system's box): "grid" (product
+    midpoint grid; N is rounded to ``q^n``, ``metadata["n_states"]`` holds the value used), "sobol", "uniform"
+    or an ``(N, n)`` tensor; the states are the same for every input mode. ``common_noise``: also the same
+    noise (common random numbers) or fresh noise per mode (what a real plant gives). ``mass_correction``:
+    :func:`mass_correct` with ``s = basis.integral()`` (``∫_{R^n} Psi``). estimator "gedmd": the generator from
+    per-state drift/covariance estimates (:class:`GeneratorAccumulator`), diffusion parts pooled over the input
+    modes. Returns :class:`TransferGenerators` (M0 ``(K, K)``, Mg ``(m, K, K)``).
 
-    Default ``estimator="edmd"``: measured best of the five on scalar_pf at paper size (benchmarks/ESTIMATORS.md:
-    Mg correlation 0.69-0.85, gain 0.96-0.99, against -0.55..0.72 for the NSDMD weightings and pinv).
+    Defaults ``estimator="edmd"``, ``x0="grid"``, measured on scalar_pf at paper size (75 RBF, s = 0.34, N = 5e3,
+    R = 2e3, dt = 0.01; benchmarks/ESTIMATORS.md; min correlation over three test densities against the exact
+    generators): the error is dominated by the Monte Carlo error of uniform random initial states. With the grid,
+    EDMD's Mg correlation is 0.999 with common noise / 0.873 without (uniform: 0.727 / 0.688) and M0's 0.953 /
+    0.949 (uniform: 0.235 / 0.226). gEDMD on the grid makes Mg exact with common noise (1.0000, gain 1.000 vs
+    EDMD's 0.992) but is worse elsewhere: Mg 0.664 without common noise (its linear drift estimate carries the
+    full ``sigma x dW / dt`` noise, EDMD's bounded features damp it) and M0 0.872 / 0.906. On duffing_pf (reduced
+    size) the two tie on Mg (0.959 CRN, at the basis's Galerkin limit) and M0 (0.71-0.73). NSDMD and pinv were
+    worse than EDMD on every line (uniform states).
     """
     from ..data import OneStepSampler
 
     n_states = check_int(n_states, "n_states")
     n_realizations = check_int(n_realizations, "n_realizations")
-    sampler = OneStepSampler(system, dt, n_states, n_realizations, seed=seed, max_chunk_elements=max_chunk_elements,
-                             device=device, box=box)
+    if estimator not in ESTIMATORS:
+        raise ValidationError(f"estimator must be one of {sorted(ESTIMATORS)}, got {estimator!r}")
+    sampler = OneStepSampler(system, dt, n_states, n_realizations, x0=x0, seed=seed,
+                             max_chunk_elements=max_chunk_elements, device=device, box=box)
     modes: list[Any] = ["zero"] + [("step", j) for j in range(system.m)]
-    Gs, As = [], []
+    Gs, As, Eds = [], [], []
     for mode in modes:
-        acc = GramAccumulator(basis)
+        acc: Any = (GeneratorAccumulator(basis, dt, diffusion="sample" if system.sigma > 0 and n_realizations > 1
+                                         else "none") if estimator == "gedmd" else GramAccumulator(basis))
         for chunk in sampler.chunks(inputs=mode, common_noise=common_noise):
             acc.update(chunk)
         Gs.append(acc.G)
-        As.append(acc.A)
+        if estimator == "gedmd":
+            As.append(acc.E)
+            Eds.append(acc.E_diffusion)
+        else:
+            As.append(acc.A)
     G = Gs[0] if common_noise else torch.stack(Gs)  # the states are the same, so G is too
     A = torch.stack(As)
     Lam = basis.gram().detach().to(torch.float64) if hasattr(basis, "gram") else None
     mass = basis.integral().detach().to(torch.float64) if mass_correction else None
-    M0, Mg, diag = generators_from_grams(G, A, Lam, dt, kind, estimator, reg, mass, **nsdmd_kw)
-    meta = {"system": getattr(system, "name", type(system).__name__), "n_states": n_states,
+    M0, Mg, diag = generators_from_grams(G, A, Lam, dt, kind, estimator, reg, mass,
+                                         diffusion_part=torch.stack(Eds) if Eds else None, **nsdmd_kw)
+    meta = {"system": getattr(system, "name", type(system).__name__), "n_states": sampler.n_states,
             "n_realizations": n_realizations, "common_noise": bool(common_noise), "seed": int(seed), "reg": reg,
+            "x0": x0 if isinstance(x0, str) else ("uniform" if x0 is None else "tensor"),
             "mass_correction": bool(mass_correction), "diagnostics": diag}
     return TransferGenerators(M0=M0, Mg=Mg, kind=kind, dt=dt,
                               estimator=estimator + ("+mass" if mass_correction else ""),
