@@ -266,13 +266,13 @@ def test_two_process_gloo_run_equals_one_process(tmp_path, monkeypatch):
         first = torch.load(tmp_path / "grams_w1_r0.pt")
         u_first = _controller_values(tmp_path / "one")
         # resuming the finished run: the stream stage replays its checkpointed sums (no chunk counted twice),
-        # the step stages without a checkpointable state are recomputed (same controller)
+        # the step stages without a checkpointable state are recomputed (the same controller up to the solver)
         train.main([*args, "--trainer.resume", "true"])
         again = torch.load(tmp_path / "grams_w1_r0.pt")
         for k in first["grams"]:
             assert torch.equal(again["grams"][k]["S_xy"], first["grams"][k]["S_xy"])
             assert again["grams"][k]["n_pairs"] == first["grams"][k]["n_pairs"]
-        assert torch.equal(_controller_values(tmp_path / "one"), u_first)
+        assert _rel(_controller_values(tmp_path / "one"), u_first) <= 1e-6  # re-solved: to the solver's tolerance
         system = ScalarPF()
         basis = GaussianRBF.grid(torch.tensor([[-14.0, 14.0]]), 31)
         ref = _direct_grams(system, basis, N_STATES, N_REAL, 3, {"zero": "zero", "step0": ("step", 0)},
