@@ -722,8 +722,17 @@ class PFControl(Pipeline):
         G = torch.stack([accs[k].G for k in keys])  # noqa: N806
         A = torch.stack([accs[k].A for k in keys])  # noqa: N806
         mass = basis.integral() if self.mass_correction else None
+        kw: dict[str, Any] = {}
+        if self.estimator in ("nsdmd", "nsdmd_edmd"):
+            def log_nsdmd(info: Mapping[str, Any]) -> None:  # one scalar pair per input mode and check
+                for i, (f, gap) in enumerate(zip(info["objective"], info["gap"], strict=True)):
+                    name = keys[i] if i < len(keys) else str(i)
+                    self.reporter.scalar(f"nsdmd_iter/{name}/objective", float(f), int(info["iteration"]))
+                    self.reporter.scalar(f"nsdmd_iter/{name}/gap", float(gap), int(info["iteration"]))
+
+            kw["callback"] = log_nsdmd
         M0, Mg, diag = generators_from_grams(G, A, basis.gram(), self.dt, kind="pf", estimator=self.estimator,  # noqa: N806
-                                             reg=self.reg, mass=mass)
+                                             reg=self.reg, mass=mass, **kw)
         self.M0, self.Mg = M0, Mg
         self.metrics["generators"] = _jsonable(diag)
         out: dict[str, float] = {}

@@ -1,0 +1,49 @@
+"""A P-F run with an NSDMD estimator logs the solver's iterations (objective and certified gap) to TensorBoard."""
+
+from __future__ import annotations
+
+import sys
+import textwrap
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+import train  # noqa: E402
+
+TINY_PF_NSDMD = """
+system:
+  class_path: sdeoc_torch.systems.ScalarPF
+method:
+  class_path: sdeoc_torch.pipelines.PFControl
+  init_args:
+    basis:
+      class_path: sdeoc_torch.pipelines.RBFGrid
+      init_args: {num_per_dim: 15, scale: 1.4}
+    generators: data
+    estimator: nsdmd
+    n_states: 300
+    n_realizations: 20
+evaluate: false
+trainer: {enable_progress_bar: false, checkpoint_every_n_steps: 0}
+"""
+
+
+def test_nsdmd_iterations_reach_the_event_file(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text(textwrap.dedent(TINY_PF_NSDMD))
+    out = tmp_path / "run"
+    train.main(["--config", str(cfg), "--out", str(out)])
+    ea = EventAccumulator(str(out / "tensorboard"), size_guidance={"scalars": 0})
+    ea.Reload()
+    tags = ea.Tags()["scalars"]
+    for mode in ("zero", "step0"):
+        for key in ("objective", "gap"):
+            tag = f"nsdmd_iter/{mode}/{key}"
+            assert tag in tags, (tag, tags)
+    gaps = [e.value for e in ea.Scalars("nsdmd_iter/zero/gap")]
+    steps = [e.step for e in ea.Scalars("nsdmd_iter/zero/gap")]
+    assert len(gaps) >= 2 and steps == sorted(steps)
+    # the certificate is a duality gap: non-negative, and the last check is smaller than the first
+    assert min(gaps) >= -1e-12 and gaps[-1] < gaps[0]
