@@ -39,6 +39,7 @@ import torch
 from torch import Tensor, nn
 
 from ._validation import as_states, check_int, check_positive
+from .control.lqr import LinearFeedback
 from .data import simulate
 from .errors import SolverError, ValidationError
 from .reference import HJBSolution, solve_hjb_grid
@@ -63,22 +64,6 @@ REFERENCE_NAME = "hjb_grid"
 # ---------------------------------------------------------------------------------------------------------------
 # baselines
 # ---------------------------------------------------------------------------------------------------------------
-
-
-class LinearFeedback(nn.Module):
-    """``u = -K x``. ``forward``: ``(B, n) -> (B, m)``; K ``(m, n)`` is a float64 buffer."""
-
-    def __init__(self, K: Tensor, P: Tensor | None = None) -> None:
-        super().__init__()
-        K = torch.as_tensor(K, dtype=torch.float64)
-        if K.dim() != 2 or not bool(torch.isfinite(K).all()):
-            raise ValidationError(f"K must be a finite (m, n) matrix, got shape {tuple(K.shape)}")
-        self.register_buffer("K", K.clone())
-        self.register_buffer("P", torch.as_tensor(P, dtype=torch.float64).clone() if P is not None else None)
-
-    def forward(self, x: Tensor) -> Tensor:
-        x = as_states(x, self.K.shape[1], "x", allow_empty=True)
-        return -(x @ self.K.to(device=x.device, dtype=x.dtype).T)
 
 
 class AnalyticController(nn.Module):
@@ -121,7 +106,7 @@ def lqr_of_linearization(system: Any) -> LinearFeedback:
         except (np.linalg.LinAlgError, ValueError) as e:
             raise SolverError(f"lqr_of_linearization: (A, B) not stabilisable (no stabilising ARE root): {e}") from e
         K = np.linalg.solve(R, B.T @ P)
-    return LinearFeedback(torch.from_numpy(K), torch.from_numpy(np.asarray(P)))
+    return LinearFeedback(torch.from_numpy(K), P=torch.from_numpy(np.asarray(P)))
 
 
 def analytic_controller(system: Any) -> AnalyticController | None:

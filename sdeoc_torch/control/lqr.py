@@ -390,11 +390,12 @@ def lqr(
 
 
 class LinearFeedback(nn.Module):
-    """``u = -K x`` as an nn.Module. K: ``(m, n)`` buffer. x: ``(B, n)`` -> ``(B, m)`` (x's dtype/device)."""
+    """``u = -K x`` as an nn.Module. K: ``(m, n)`` buffer; P: optional ``(n, n)`` value/Lyapunov matrix kept
+    with it (buffer, None when not given). x: ``(B, n)`` -> ``(B, m)`` (x's dtype/device)."""
 
     K: Tensor
 
-    def __init__(self, K: Tensor) -> None:  # noqa: N803
+    def __init__(self, K: Tensor, P: Tensor | None = None) -> None:  # noqa: N803
         super().__init__()
         K_ = torch.as_tensor(K, dtype=torch.float64)
         if K_.dim() == 1:
@@ -402,6 +403,7 @@ class LinearFeedback(nn.Module):
         if K_.dim() != 2 or K_.numel() == 0 or not bool(torch.isfinite(K_).all()):
             raise ValidationError(f"K must be a finite (m, n) matrix, got shape {tuple(K_.shape)}")
         self.register_buffer("K", K_.clone())
+        self.register_buffer("P", None if P is None else torch.as_tensor(P, dtype=torch.float64).clone())
 
     def forward(self, x: Tensor) -> Tensor:
         if x.dim() != 2 or x.shape[1] != self.K.shape[1]:
