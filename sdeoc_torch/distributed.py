@@ -8,8 +8,10 @@ have different numbers of chunks, the short ranks get *empty* work items (``None
 same number of steps (collectives such as checkpoint gathers stay aligned) without counting any sample twice.
 This differs from :class:`torch.utils.data.DistributedSampler`, which repeats samples to equalise the shards.
 
-The result equals the one-process sums up to float64 rounding of a different summation order (measured:
-relative difference ~1e-16, tests require <= 1e-12), the counts exactly.
+Reducible: :class:`~sdeoc_torch.operators.GramAccumulator` (EDMD/NSDMD sums) and
+:class:`~sdeoc_torch.operators.GeneratorAccumulator` (gEDMD sums); other accumulators bring an
+``all_reduce(group)`` method. The result equals the one-process sums up to float64 rounding of a different
+summation order (measured: relative difference ~1e-16, tests require <= 1e-12), the counts exactly.
 
 Works with any initialised process group: gloo (CPU tensors) or NCCL (CUDA tensors; the sums are reduced on the
 current CUDA device). The Lightning layer (:mod:`sdeoc_torch.lightning.strategy`) uses the same functions
@@ -26,7 +28,7 @@ import torch
 import torch.distributed as dist
 
 from .errors import ValidationError
-from .operators import GramAccumulator
+from .operators import GeneratorAccumulator, GramAccumulator
 
 __all__ = [
     "process_info",
@@ -105,7 +107,58 @@ def _comm_device(group: Any) -> torch.device:
     return torch.device("cpu")
 
 
+#: accumulator class -> (sum tensors, int counts) in its state_dict: what an all-reduce adds
+def _reducible() -> dict[type, tuple[tuple[str, ...], tuple[str, ...]]]:
+    return {GramAccumulator: (("S_xx", "S_xy"), ("n_pairs", "n_states")),
+            GeneratorAccumulator: (("S_xx", "S_b", "S_a"), ("n_states", "n_pairs"))}
+
+
 @torch.no_grad()
+def _all_reduce_sums(acc: Any, sums_keys: tuple[str, ...], count_keys: tuple[str, ...], group: Any,
+                     extra_counts: tuple[str, ...] = ()) -> None:
+    """Sum the tensors ``sums_keys`` and integer ``count_keys`` of ``acc.state_dict()`` over the ranks, in place.
+
+    Collective even on failure: a rank whose state cannot be read (e.g. partial states pending) makes every rank
+    raise, instead of leaving the others waiting in the all-reduce.
+    """
+    dev = _comm_device(group)
+    try:
+        st, err = acc.state_dict(), ""
+    except ValidationError as e:
+        st, err = None, str(e)
+    first = None if st is None else st[sums_keys[0]]
+    k_local = -1
+    if st is not None:
+        k_local = int(st["K"]) if st.get("K") is not None else (int(first.shape[0]) if first is not None else -1)
+    # [failed, K, -K] reduced by MAX: any failure, and the largest and smallest K of the ranks that know it
+    kk = torch.tensor([int(st is None), k_local, -k_local] if k_local >= 0 else [int(st is None), -1, -(2**62)],
+                      dtype=torch.int64, device=dev)
+    dist.all_reduce(kk, op=dist.ReduceOp.MAX, group=group)
+    failed, K, K_min = int(kk[0]), int(kk[1]), -int(kk[2])  # noqa: N806
+    if failed:
+        raise ValidationError(f"cannot all-reduce {type(acc).__name__}: " + (err or "another rank's state failed"))
+    if K < 0:
+        raise ValidationError("no rank knows the number of features K (no data and a basis without .K)")
+    if K_min != K:
+        raise ValidationError(f"ranks disagree on the number of features K (between {K_min} and {K})")
+    dtype = getattr(acc, "dtype", torch.float64)
+    home = first.device if first is not None else dev
+    if first is None:
+        sums = torch.zeros(len(sums_keys), K, K, dtype=dtype, device=dev)
+    else:
+        sums = torch.stack([st[k] for k in sums_keys]).to(device=dev, dtype=dtype)
+    counts = torch.tensor([int(st[k]) for k in count_keys] + [int(getattr(acc, k, 0)) for k in extra_counts],
+                          dtype=torch.int64, device=dev)
+    dist.all_reduce(sums, op=dist.ReduceOp.SUM, group=group)
+    dist.all_reduce(counts, op=dist.ReduceOp.SUM, group=group)
+    sums = sums.to(home)
+    c = [int(v) for v in counts.tolist()]
+    acc.load_state_dict({**st, **dict(zip(sums_keys, sums, strict=True)), **dict(zip(count_keys, c, strict=False)),
+                         "K": K})
+    for k, v in zip(extra_counts, c[len(count_keys):], strict=True):
+        setattr(acc, k, v)
+
+
 def all_reduce_gram(acc: GramAccumulator, group: Any = None) -> GramAccumulator:
     """Sum a :class:`~sdeoc_torch.operators.GramAccumulator`'s sums over the ranks of ``group``, in place.
 
@@ -119,40 +172,18 @@ def all_reduce_gram(acc: GramAccumulator, group: Any = None) -> GramAccumulator:
         raise ValidationError(f"acc must be a GramAccumulator, got {type(acc).__name__}")
     if not (dist.is_available() and dist.is_initialized()):
         return acc
-    dev = _comm_device(group)
-    st = acc.state_dict()
-    S_xx, S_xy = st["S_xx"], st["S_xy"]  # noqa: N806
-    home = S_xx.device if S_xx is not None else dev
-    k_local = int(st["K"]) if st.get("K") is not None else (int(S_xx.shape[0]) if S_xx is not None else -1)
-    # [K, -K] reduced by MAX gives the largest and the smallest K of the ranks that know it (equal when they agree)
-    kk = torch.tensor([k_local, -k_local] if k_local >= 0 else [-1, -(2**62)], dtype=torch.int64, device=dev)
-    dist.all_reduce(kk, op=dist.ReduceOp.MAX, group=group)
-    K, K_min = int(kk[0]), -int(kk[1])  # noqa: N806
-    if K < 0:
-        raise ValidationError("no rank knows the number of features K (no data and a basis without .K)")
-    if K_min != K:
-        raise ValidationError(f"ranks disagree on the number of features K (between {K_min} and {K})")
-    if S_xx is None:
-        sums = torch.zeros(2, K, K, dtype=acc.dtype, device=dev)
-    else:
-        sums = torch.stack([S_xx, S_xy]).to(device=dev, dtype=acc.dtype)
-    counts = torch.tensor([int(st["n_pairs"]), int(st["n_states"]), int(getattr(acc, "evaluated", 0)),
-                           int(getattr(acc, "skipped", 0))], dtype=torch.int64, device=dev)
-    dist.all_reduce(sums, op=dist.ReduceOp.SUM, group=group)
-    dist.all_reduce(counts, op=dist.ReduceOp.SUM, group=group)
-    sums = sums.to(home)
-    n_pairs, n_states, evaluated, skipped = (int(v) for v in counts.tolist())
-    acc.load_state_dict({"S_xx": sums[0], "S_xy": sums[1], "n_pairs": n_pairs, "n_states": n_states, "K": K})
-    if hasattr(acc, "evaluated"):
-        acc.evaluated, acc.skipped = evaluated, skipped
+    sums_keys, count_keys = _reducible()[GramAccumulator]
+    _all_reduce_sums(acc, sums_keys, count_keys, group, extra_counts=("evaluated", "skipped"))
     return acc
 
 
 def all_reduce_accumulators(accumulators: Mapping[str, Any], group: Any = None) -> None:
     """All-reduce every accumulator of a stream stage, in key order (the same on every rank).
 
-    GramAccumulators go through :func:`all_reduce_gram`; any other accumulator must have an
-    ``all_reduce(group)`` method. No-op with one process (no process group, or world size 1).
+    GramAccumulators go through :func:`all_reduce_gram`, GeneratorAccumulators (gEDMD) likewise (float64
+    ``S_xx``, ``S_b``, ``S_a``; int64 counts; no partial states may be pending -- state shards keep every state's
+    realisations on one rank); any other accumulator must have an ``all_reduce(group)`` method. No-op with one
+    process (no process group, or world size 1).
     """
     if not isinstance(accumulators, Mapping):
         raise ValidationError(f"accumulators must be a mapping name -> accumulator, got {type(accumulators).__name__}")
@@ -163,6 +194,8 @@ def all_reduce_accumulators(accumulators: Mapping[str, Any], group: Any = None) 
         acc = accumulators[key]
         if isinstance(acc, GramAccumulator):
             all_reduce_gram(acc, group)
+        elif type(acc) in _reducible():
+            _all_reduce_sums(acc, *_reducible()[type(acc)], group)
         elif callable(getattr(acc, "all_reduce", None)):
             acc.all_reduce(group)
         else:

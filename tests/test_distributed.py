@@ -28,7 +28,7 @@ from sdeoc_torch.distributed import (
     sharded_gram_pass,
 )
 from sdeoc_torch.errors import ValidationError
-from sdeoc_torch.operators import GramAccumulator
+from sdeoc_torch.operators import GeneratorAccumulator, GramAccumulator
 from sdeoc_torch.systems import DuffingPF, ScalarPF
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -179,7 +179,7 @@ import torch
 import torch.distributed as dist
 from sdeoc_torch.data import OneStepSampler
 from sdeoc_torch.distributed import all_reduce_accumulators, sharded_gram_pass
-from sdeoc_torch.operators import GramAccumulator
+from sdeoc_torch.operators import GeneratorAccumulator, GramAccumulator
 from sdeoc_torch.pipelines import PFControl
 from sdeoc_torch.systems import DuffingPF
 from sdeoc_torch.bases import GaussianRBF
@@ -198,8 +198,9 @@ class CapturePF(PFControl):
         if world > 1:  # plain torch.distributed path on the Trainer's process group: 2-D system, 3 modes
             d = DuffingPF()
             b = GaussianRBF.grid(d.box, 4)
-            modes = {"zero": "zero", "step": ("step", 0), "rand": "random"}
+            modes = {"zero": "zero", "step": ("step", 0), "rand": "random", "gen": "zero"}
             pa = {k: GramAccumulator(b) for k in modes}
+            pa["gen"] = GeneratorAccumulator(b, 0.01)  # gEDMD sums reduce the same way
             s = OneStepSampler(d, 0.01, 301, 10, seed=7, max_chunk_elements=64 * 10 * 2)
             out["plain_local"] = sharded_gram_pass(s, pa, modes, reduce=True)
             out["plain"] = {k: a.state_dict() for k, a in pa.items()}
@@ -297,9 +298,14 @@ def test_two_process_gloo_run_equals_one_process(tmp_path, monkeypatch):
             assert (g["n_states"], g["n_pairs"]) == (N_STATES, N_STATES * N_REAL)
     # the plain helper under the same 2-process group: disjoint shards, exact counts, sums to 1e-12
     assert r0["plain_local"][0] + r1["plain_local"][0] == 301
+    gen = GeneratorAccumulator(GaussianRBF.grid(d.box, 4), 0.01)
+    for c in OneStepSampler(d, 0.01, 301, 10, seed=7, max_chunk_elements=64 * 10 * 2).chunks():
+        gen.update(c)
+    plain_ref["gen"] = gen
     for k, acc in plain_ref.items():
-        for name in ("S_xx", "S_xy"):
-            assert _rel(r0["plain"][k][name], getattr(acc, name)) <= 1e-12
+        for name in ("S_xx", "S_xy", "S_b", "S_a"):
+            if hasattr(acc, name):
+                assert _rel(r0["plain"][k][name], getattr(acc, name)) <= 1e-12
         assert (r1["plain"][k]["n_states"], r1["plain"][k]["n_pairs"]) == (301, 3010)
     assert "cannot be reduced" in r0["error"] and "cannot be reduced" in r1["error"]
     # the checkpoint holds both ranks' partial (unreduced) sums; rank 1 took one empty step per mode

@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from ..distributed import all_reduce_accumulators
-from ..operators import GramAccumulator
+from ..operators import GeneratorAccumulator, GramAccumulator
 from ..pipelines import Reporter, StepStage, StreamStage
 from .datamodule import PAD_MODE
 
@@ -31,6 +31,7 @@ __all__ = ["GramEstimationModule", "StepModule"]
 _CKPT_KEY = "sdeoc_stage"
 #: feature-block cap (entries) of a GramAccumulator while it runs on a CUDA device (128 MiB of float64)
 GPU_BLOCK = 2**24
+_SUM_KEYS = ("S_xx", "S_xy", "S_b", "S_a")
 
 
 def _cpu(obj: Any) -> Any:
@@ -45,13 +46,16 @@ def _cpu(obj: Any) -> Any:
 
 
 def _move_accumulator(acc: Any, device: torch.device) -> None:
-    """Move an accumulator's basis and sums to ``device`` (GramAccumulator; others only if they have ``.to``)."""
-    if isinstance(acc, GramAccumulator):
+    """Move an accumulator's basis and sums to ``device`` (Gram/Generator accumulators; others only if they have
+    ``.to``)."""
+    if isinstance(acc, (GramAccumulator, GeneratorAccumulator)):
         if isinstance(acc.basis, nn.Module):
             acc.basis.to(device)
         st = acc.state_dict()
-        if st["S_xx"] is not None and st["S_xx"].device != device:
-            acc.load_state_dict({**st, "S_xx": st["S_xx"].to(device), "S_xy": st["S_xy"].to(device)})
+        moved = {k: st[k].to(device) for k in _SUM_KEYS if isinstance(st.get(k), torch.Tensor)
+                 and st[k].device != device}
+        if moved:
+            acc.load_state_dict({**st, **moved})
     elif callable(getattr(acc, "to", None)):
         acc.to(device)
 
