@@ -587,7 +587,10 @@ class PFControl(Pipeline):
             from the known model: separates estimation error from formulation error).
         estimator: one of :data:`sdeoc_torch.operators.ESTIMATORS` ("edmd": ``K = (G + reg I)^{-1} A``,
             ``P = Lambda^{-1} K' Lambda``; "nsdmd", "nsdmd_edmd": NSDMD weightings; "pinv").
-        dt, n_states, n_realizations: one-step data (N initial states uniform on the basis box, R successors).
+        dt, n_states, n_realizations: one-step data (N initial states on the basis box, R successors).
+        x0: how the initial states cover the basis box: "grid" (product midpoint grid, N rounded to q^n; default:
+            the estimator study measured Mg correlation 0.999 vs 0.727 for "uniform" on scalar_pf at paper size,
+            benchmarks/ESTIMATORS.md), "sobol" (scrambled, seeded) or "uniform" (i.i.d.).
         common_noise: the same noise for every input mode (a simulator can, a plant cannot).
         mass_correction: make the generators mass conserving (reflecting basis box; SPEC).
         reg: Tikhonov term of EDMD.
@@ -609,6 +612,7 @@ class PFControl(Pipeline):
         dt: float = 0.01,
         n_states: int = 5000,
         n_realizations: int = 200,
+        x0: str = "grid",
         common_noise: bool = True,
         mass_correction: bool = True,
         reg: float = 0.0,
@@ -643,6 +647,9 @@ class PFControl(Pipeline):
         self.dt = check_positive(dt, "dt")
         self.n_states = check_int(n_states, "n_states")
         self.n_realizations = check_int(n_realizations, "n_realizations")
+        if x0 not in ("grid", "sobol", "uniform"):
+            raise ValidationError(f"x0 must be one of ('grid', 'sobol', 'uniform'), got {x0!r}")
+        self.x0 = x0
         self.common_noise = bool(common_noise)
         self.mass_correction = bool(mass_correction)
         self.reg = check_positive(reg, "reg", allow_zero=True)
@@ -668,7 +675,8 @@ class PFControl(Pipeline):
     def hparams(self) -> dict[str, Any]:
         h: dict[str, Any] = {"method": "pf", "generators": self.generators, "estimator": self.estimator,
                              "dt": self.dt, "n_states": self.n_states, "n_realizations": self.n_realizations,
-                             "common_noise": self.common_noise, "mass_correction": self.mass_correction}
+                             "x0": self.x0, "common_noise": self.common_noise,
+                             "mass_correction": self.mass_correction}
         h.update({k: v for k, v in self.ocp_kwargs.items() if isinstance(v, (int, float, str, bool))})
         return h
 
@@ -704,10 +712,16 @@ class PFControl(Pipeline):
         if box is None and self.basis_spec is None:
             box = RBFGrid(25, scale=1.4).basis_box(system)
         sampler = OneStepSampler(system, self.dt, self.n_states, self.n_realizations, seed=self.seed,
-                                 max_chunk_elements=self.max_chunk_elements, box=box)
+                                 max_chunk_elements=self.max_chunk_elements, box=box, x0=self.x0)
         modes: dict[str, Any] = {"zero": "zero"}
         modes.update({f"step{j}": ("step", j) for j in range(system.m)})
-        accs = {k: GramAccumulator(basis) for k in modes}
+        if self.estimator == "gedmd":
+            from .operators import GeneratorAccumulator
+
+            diffusion = "sample" if system.sigma > 0 and self.n_realizations > 1 else "none"
+            accs = {k: GeneratorAccumulator(basis, self.dt, diffusion=diffusion) for k in modes}
+        else:
+            accs = {k: GramAccumulator(basis) for k in modes}
         yield StreamStage("data", sampler, modes, accs, finish=lambda: {}, common_noise=self.common_noise)
 
         def estimate(_: int) -> dict[str, float]:
@@ -720,9 +734,13 @@ class PFControl(Pipeline):
 
         keys = ["zero"] + [f"step{j}" for j in range(system.m)]
         G = torch.stack([accs[k].G for k in keys])  # noqa: N806
-        A = torch.stack([accs[k].A for k in keys])  # noqa: N806
-        mass = basis.integral() if self.mass_correction else None
         kw: dict[str, Any] = {}
+        if self.estimator == "gedmd":  # drift+diffusion moments; the diffusion part is pooled over input modes
+            A = torch.stack([accs[k].E for k in keys])  # noqa: N806
+            kw["diffusion_part"] = torch.stack([accs[k].E_diffusion for k in keys])
+        else:
+            A = torch.stack([accs[k].A for k in keys])  # noqa: N806
+        mass = basis.integral() if self.mass_correction else None
         if self.estimator in ("nsdmd", "nsdmd_edmd"):
             def log_nsdmd(info: Mapping[str, Any]) -> None:  # one scalar pair per input mode and check
                 for i, (f, gap) in enumerate(zip(info["objective"], info["gap"], strict=True)):
