@@ -21,13 +21,18 @@ from .control import (
     BlendedController,
     DensityController,
     DensityOCP,
+    DensityOCPSolution,
     KoopmanPolicyIteration,
+    LocalDensity,
     PolynomialPolicy,
     ValueFunction,
+    design_local_lqr,
+    fit_local_linear_model,
     galerkin_generators,
     stabilization_program,
 )
 from .data import OneStepChunk, OneStepSampler, SimulationResult, simulate
+from .distributed import all_reduce_accumulators, sharded_gram_pass
 from .errors import (
     ArtifactError,
     ConvergenceWarning,
@@ -42,11 +47,13 @@ from .errors import (
 from .evaluation import EvaluationResult, baseline_controllers, evaluate_controllers, lqr_of_linearization
 from .learning import VAMP2, FitResult, LearnedRBF, ParameterBounds, PredictionError, fit_basis, vamp2_score
 from .operators import (
+    GeneratorAccumulator,
     GramAccumulator,
     NSDMDResult,
     TransferGenerators,
     edmd,
     estimate_generators,
+    gedmd,
     koopman_generator,
     mass_correct,
     nsdmd,
@@ -106,7 +113,9 @@ __all__ = [
     "width_from_authors_sigma",
     # operators
     "GramAccumulator",
+    "GeneratorAccumulator",
     "edmd",
+    "gedmd",
     "koopman_generator",
     "pf_from_koopman",
     "project_simplex",
@@ -118,6 +127,10 @@ __all__ = [
     # control
     "DensityOCP",
     "DensityController",
+    "DensityOCPSolution",
+    "LocalDensity",
+    "design_local_lqr",
+    "fit_local_linear_model",
     "stabilization_program",
     "BlendedController",
     "galerkin_generators",
@@ -140,6 +153,9 @@ __all__ = [
     "FitResult",
     "fit_basis",
     "vamp2_score",
+    # scale-out
+    "sharded_gram_pass",
+    "all_reduce_accumulators",
     # artifacts
     "load_controller",
     "save_controller",
