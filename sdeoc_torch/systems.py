@@ -24,12 +24,11 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 import torch
 from torch import Tensor
 
 from ._validation import as_box, as_states, check_int, check_positive
-from .errors import SolverError, ValidationError
+from .errors import ValidationError
 
 __all__ = [
     "ControlAffineSDE",
@@ -187,61 +186,13 @@ def solve_stochastic_care(
             Cs = Cs[None]
         if Cs.ndim != 3 or Cs.shape[1:] != (n, n):
             raise ValidationError(f"C must have shape (p, {n}, {n}), got {Cs.shape}")
-    Rinv = np.linalg.inv(R_)
-    eye = np.eye(n)
+    # One implementation of the algorithm (control.lqr.lqr, general noise operator): sum_k C_k'PC_k in row-major
+    # vec form is (sum_k C_k' kron C_k') vec(P). Imported here because control depends on systems.
+    from .control.lqr import lqr
 
-    def noise_term(P: np.ndarray) -> np.ndarray:
-        return sum((Ck.T @ P @ Ck for Ck in Cs), np.zeros((n, n)))
-
-    def ms_operator(K: np.ndarray) -> np.ndarray:
-        # vec(Acl'X + X Acl + sum C'XC) = L vec(X) (row-major vec: vec(M X N) = (M kron N') vec(X))
-        Acl = A_ - B_ @ K
-        L = np.kron(Acl.T, eye) + np.kron(eye, Acl.T)
-        for Ck in Cs:
-            L += np.kron(Ck.T, Ck.T)
-        return L
-
-    def ms_stable(K: np.ndarray) -> bool:
-        return bool(np.linalg.eigvals(ms_operator(K)).real.max() < 0)
-
-    def care(Qeff: np.ndarray) -> np.ndarray:
-        try:
-            return scipy.linalg.solve_continuous_are(A_, B_, Qeff, R_)
-        except (np.linalg.LinAlgError, ValueError) as e:
-            raise SolverError(
-                f"(A, B) is not stabilisable or the Riccati equation has no stabilising solution: {e}"
-            ) from e
-
-    P = care(Q_)
-    K = Rinv @ B_.T @ P
-    if len(Cs):
-        # fixed point from below (monotone increasing) until the gain is mean-square stabilising
-        for _ in range(max_iter):
-            if ms_stable(K):
-                break
-            P = care(Q_ + noise_term(P))
-            K = Rinv @ B_.T @ P
-            if not np.all(np.isfinite(P)) or np.abs(P).max() > 1e14:
-                break
-        if not ms_stable(K):
-            raise SolverError(
-                "solve_stochastic_care: no mean-square stabilising feedback found (the multiplicative noise is too "
-                "strong for (A, B) to be mean-square stabilisable)"
-            )
-        # Newton-Kleinman: (A-BK)'P + P(A-BK) + sum C'PC + Q + K'RK = 0
-        for _ in range(100):
-            rhs = -(Q_ + K.T @ R_ @ K)
-            P_new = np.linalg.solve(ms_operator(K), rhs.reshape(-1)).reshape(n, n)
-            P_new = 0.5 * (P_new + P_new.T)
-            K = Rinv @ B_.T @ P_new
-            done = np.abs(P_new - P).max() <= tol * max(1.0, np.abs(P_new).max())
-            P = P_new
-            if done:
-                break
-    res = A_.T @ P + P @ A_ + noise_term(P) + Q_ - P @ B_ @ Rinv @ B_.T @ P
-    if not np.all(np.isfinite(P)) or np.abs(res).max() > 1e-7 * max(1.0, np.abs(P).max()) ** 2:
-        raise SolverError(f"solve_stochastic_care: residual {np.abs(res).max():.3e} too large")
-    return torch.from_numpy(P.copy()), torch.from_numpy(K.copy())
+    Pi = sum((np.kron(Ck.T, Ck.T) for Ck in Cs), np.zeros((n * n, n * n))) if len(Cs) else None
+    K, P = lqr(A_, B_, Q_, R_, noise_operator=Pi, tol=tol, max_iter=max_iter)
+    return P, K
 
 
 # ----------------------------------------------------------------------------------------------------------------
