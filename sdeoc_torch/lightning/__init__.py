@@ -11,7 +11,7 @@
 """
 
 from .basis_learning import BasisLearningModule, train_basis
-from .callbacks import StageTimer, TensorBoardReporter
+from .callbacks import NonFiniteError, NonFiniteGuard, StageTimer, TensorBoardReporter
 from .datamodule import ChunkDataset, OneStepDataModule, StepDataModule, StepDataset
 from .modules import GramEstimationModule, StepModule
 from .runner import TrainerOptions, run_with_trainer
@@ -28,6 +28,8 @@ __all__ = [
     "StepModule",
     "TensorBoardReporter",
     "StageTimer",
+    "NonFiniteGuard",
+    "NonFiniteError",
     "TrainerOptions",
     "run_with_trainer",
     "AccumulationStrategy",

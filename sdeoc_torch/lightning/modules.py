@@ -191,6 +191,8 @@ class StepModule(pl.LightningModule):
         self.stage = stage
         self.progress = progress
         self.reporter = reporter
+        #: scalars the last step returned (watched by :class:`~sdeoc_torch.lightning.callbacks.NonFiniteGuard`)
+        self.last_outputs: dict[str, Any] = {}
 
     def configure_optimizers(self) -> None:
         return None
@@ -199,6 +201,7 @@ class StepModule(pl.LightningModule):
         i = int(batch)
         out = dict(self.stage.step(i))
         done = bool(out.pop("done", False))
+        self.last_outputs = dict(out)
         for k, v in out.items():
             self.reporter.scalar(k, float(v), i)
         self.progress["next"] = i + 1

@@ -12,14 +12,14 @@ import lightning.pytorch as pl
 from lightning.pytorch.callbacks import ModelCheckpoint
 
 from .._validation import check_int
-from ..errors import ValidationError
+from ..errors import ArtifactError, ValidationError
 from ..pipelines import EvaluationConfig, Pipeline, Reporter, StepStage, StreamStage
-from .callbacks import StageTimer
+from .callbacks import NonFiniteGuard, StageTimer
 from .datamodule import OneStepDataModule, StepDataModule
-from .modules import GramEstimationModule, StepModule
+from .modules import _CKPT_KEY, GramEstimationModule, StepModule
 from .strategy import AccumulationStrategy
 
-__all__ = ["TrainerOptions", "run_with_trainer"]
+__all__ = ["TrainerOptions", "run_with_trainer", "check_checkpoint"]
 
 
 _STRATEGIES = ("auto", "single", "ddp")
@@ -49,7 +49,10 @@ class TrainerOptions:
         resume: continue from ``checkpoints/<stage>/last.ckpt`` where present (a finished stage is replayed
             from its final state, an unfinished one continues with the chunks/steps not yet done; the same
             number of processes as when it was written). Step stages that cannot save their state
-            (no ``state``/``load_state``) are recomputed.
+            (no ``state``/``load_state``) are recomputed. The checkpoint is read with the safe loader
+            (``weights_only=True``): a file that would run code is refused with ``ArtifactError``.
+        detect_non_finite: stop a stage with ``NonFiniteError`` when a logged metric, a step's scalars or an
+            accumulator sum becomes NaN/inf (:class:`~sdeoc_torch.lightning.callbacks.NonFiniteGuard`).
     """
 
     def __init__(
@@ -62,6 +65,7 @@ class TrainerOptions:
         strategy: str = "auto",
         num_nodes: int = 1,
         process_group_backend: str | None = None,
+        detect_non_finite: bool = True,
     ) -> None:
         if not isinstance(accelerator, str) or not accelerator:
             raise ValidationError(f"trainer.accelerator must be a non-empty string, got {accelerator!r}")
@@ -84,6 +88,7 @@ class TrainerOptions:
         self.checkpoint_every_n_steps = check_int(checkpoint_every_n_steps, "trainer.checkpoint_every_n_steps",
                                                   minimum=0)
         self.resume = bool(resume)
+        self.detect_non_finite = bool(detect_non_finite)
 
     def multi_process(self) -> bool:
         """Whether the Trainers run several processes (the "ddp" strategy)."""
@@ -98,8 +103,28 @@ class TrainerOptions:
         return "auto"
 
 
+def check_checkpoint(path: str | Path) -> None:
+    """Refuse a checkpoint that the safe loader cannot read, before Lightning touches it.
+
+    The file is opened with ``torch.load(weights_only=True)`` (tensors, numbers, strings and containers only), so
+    a pickle that would import or run code is refused rather than executed; the Trainer then resumes with
+    ``weights_only=True`` as well. Raises :class:`~sdeoc_torch.errors.ArtifactError` naming the file.
+    """
+    import torch
+
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 -- UnpicklingError, corrupt zip, truncated file: refuse, never execute
+        raise ArtifactError(f"checkpoint {str(path)!r} was refused by the safe loader (corrupt, truncated, or it "
+                            f"would run code when unpickled): {type(e).__name__}: {e}") from None
+    if not isinstance(ckpt, dict) or _CKPT_KEY not in ckpt:
+        raise ArtifactError(f"checkpoint {str(path)!r} is not an sdeoc_torch stage checkpoint")
+
+
 def _trainer(opts: TrainerOptions, ckpt_dir: Path, timer: StageTimer) -> pl.Trainer:
     callbacks: list[pl.Callback] = [timer]
+    if opts.detect_non_finite:
+        callbacks.append(NonFiniteGuard(timer.stage_name))
     if opts.checkpoint_every_n_steps > 0:
         callbacks.append(
             ModelCheckpoint(dirpath=ckpt_dir, filename="step{step}", every_n_train_steps=opts.checkpoint_every_n_steps,
@@ -159,6 +184,8 @@ def run_with_trainer(
         # hold: resuming would skip its steps and lose them, so such a stage is recomputed from its start
         restorable = isinstance(stage, StreamStage) or (stage.state is not None and stage.load_state is not None)
         ckpt = str(last) if (opts.resume and last.is_file() and restorable) else None
+        if ckpt is not None:
+            check_checkpoint(ckpt)
         t0 = time.perf_counter()
         with warnings.catch_warnings():
             # expected for these parameter-free, optimiser-free modules; keep the console readable
@@ -170,7 +197,7 @@ def run_with_trainer(
             warnings.filterwarnings("ignore", message=".*LeafSpec.*")
             warnings.filterwarnings("ignore", message=".*Total length of .* across ranks is zero.*")
             warnings.filterwarnings("ignore", message=".*exists and is not empty.*")
-            trainer.fit(module, datamodule=dm, ckpt_path=ckpt)
+            trainer.fit(module, datamodule=dm, ckpt_path=ckpt, weights_only=True)
         if opts.checkpoint_every_n_steps > 0:
             trainer.save_checkpoint(last)  # partial (per-rank) sums: a resumed stage is reduced exactly once
         if isinstance(module, GramEstimationModule):
