@@ -1,5 +1,6 @@
 """Streaming Gram accumulation: exact formulas, chunking invariance, merging, split realisations, bad input."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -207,3 +208,51 @@ def test_rbf_fast_path_follows_in_place_basis_changes_and_rejects_nan():
     with pytest.raises(ValidationError, match="y contains NaN or inf in 1 of 10 rows"):
         acc.update_xy(x, y2)
     assert acc.n_pairs == 50  # the failed update left the sums untouched
+
+
+# ------------------------------------------------------------------------------------ tensor-grid (separable) path
+@pytest.mark.parametrize("per_dim, n, R, me", [(6, 2, 40, 2**12), (4, 3, 300, 2**10), (5, 3, 7, 2**17)])
+def test_separable_grid_path_matches_the_generic_path(per_dim, n, R, me):
+    from sdeoc_torch.bases import GaussianRBF as RBF
+    from sdeoc_torch.operators.gram import _SeparablePlan
+
+    box = torch.tensor([[-1.0, 1.0], [-2.0, 0.5], [-0.5, 1.5]][:n], dtype=torch.float64)
+    basis = RBF.grid(box, per_dim, width=[0.3, 0.5, 0.2][:n])
+    assert _SeparablePlan.detect(basis, torch.device("cpu")) is not None
+    g = torch.Generator().manual_seed(1)
+    x = box[:, 0] + (box[:, 1] - box[:, 0]) * torch.rand(37, n, generator=g, dtype=torch.float64)
+    y = x[:, None, :] + 0.4 * torch.randn(37, R, n, generator=g, dtype=torch.float64)
+    fast, slow = GramAccumulator(basis, max_elements=me), GramAccumulator(basis, fast=False)
+    fast.update_xy(x, y[:, : R // 2])  # a state's realisations split over two updates
+    fast.update_xy(x, y[:, R // 2 :], new_states=False)
+    slow.update_xy(x, y)
+    assert fast._sep is not None  # the tensor-grid path was taken
+    # outside truth for the sums: the definition in numpy
+    c, s = basis.centers.numpy(), basis.widths.numpy()
+    psi = lambda z: np.exp(-(((z[..., None, :] - c) / s) ** 2).sum(-1) / 2)  # noqa: E731
+    A_np = psi(x.numpy()).T @ psi(y.numpy()).sum(1) / (37 * R)
+    np.testing.assert_allclose(fast.A.numpy(), A_np, rtol=1e-11, atol=1e-300)
+    torch.testing.assert_close(fast.A, slow.A, rtol=1e-11, atol=1e-300)
+    torch.testing.assert_close(fast.G, slow.G, rtol=1e-12, atol=0.0)
+    assert (fast.n_states, fast.n_pairs) == (37, 37 * R)
+
+
+def test_separable_path_only_for_tensor_grids_and_rejects_nan():
+    from sdeoc_torch.bases import GaussianRBF as RBF
+    from sdeoc_torch.operators.gram import _SeparablePlan
+
+    cpu = torch.device("cpu")
+    grid = RBF.grid(torch.tensor([[-1.0, 1.0], [-1.0, 1.0]]), 4, width=0.4)
+    assert _SeparablePlan.detect(grid, cpu) is not None
+    # permuted centres, a missing centre, per-centre widths, 1-D: not a tensor product in grid order
+    perm = RBF(grid.centers.flip(0), 0.4)
+    holey = RBF(grid.centers[1:], 0.4)
+    varw = RBF(grid.centers, torch.linspace(0.3, 0.5, grid.K, dtype=torch.float64))
+    one_d = RBF.grid(torch.tensor([[-1.0, 1.0]]), 5)
+    for b in (perm, holey, varw, one_d):
+        assert _SeparablePlan.detect(b, cpu) is None
+    acc = GramAccumulator(grid)
+    y = torch.zeros(2, 3, 2, dtype=torch.float64)
+    y[1, 2, 0] = float("nan")
+    with pytest.raises(ValidationError, match="1 of 2 rows"):
+        acc.update_xy(torch.zeros(2, 2, dtype=torch.float64), y)

@@ -63,6 +63,58 @@ def _is_plain_rbf(basis: Any) -> bool:
     return isinstance(basis, GaussianRBF) and type(basis)._features is GaussianRBF._features
 
 
+class _SeparablePlan:
+    """Tensor-product structure of a Gaussian-RBF grid: centres ``c_k = (u_1[i_1], ..., u_n[i_n])`` with the last
+    index fastest (as :meth:`GaussianRBF.grid` lays them out) and widths that depend on the dimension only. Then
+    ``psi_k(y) = prod_d phi_d(y_d)[i_d]`` with ``phi_d(y_d) = exp(-(y_d - u_d)^2 / (2 s_d^2))``: a point needs
+    ``sum_d q_d`` exponentials and ``K`` products instead of ``K`` exponentials and a ``(2n + 1)``-deep GEMM.
+    Factors and partial products below ``sqrt(tiny)`` are flushed to 0, which is exactly the basis' own flush
+    (every other factor is <= 1, so such a product could only end below ``sqrt(tiny)``)."""
+
+    def __init__(self, axes: list[torch.Tensor], inv2s2: torch.Tensor) -> None:
+        self.axes = axes  # n tensors (q_d,)
+        self.inv2s2 = inv2s2  # (n,)  1 / (2 s_d^2)
+
+    @staticmethod
+    def detect(basis: Any, device: torch.device) -> _SeparablePlan | None:
+        c = basis.centers.detach().to(dtype=torch.float64, device=device)
+        s = basis.widths.detach().to(dtype=torch.float64, device=device)
+        K, n = c.shape
+        # widths shared along each dimension (to rounding: grid() computes them per centre)
+        if n < 2 or not torch.allclose(s, s[:1].expand_as(s), rtol=1e-13, atol=0.0):
+            return None
+        axes = [torch.unique(c[:, d]) for d in range(n)]
+        if math.prod(int(a.numel()) for a in axes) != K:
+            return None
+        grid = torch.cartesian_prod(*axes).reshape(K, n)
+        if not torch.equal(grid, c):
+            return None
+        return _SeparablePlan(axes, 0.5 / s[0].square())
+
+    def factors(self, y: torch.Tensor) -> list[torch.Tensor]:
+        """``(..., n) -> [(..., q_d)]``: the 1-D factors, flushed below ``sqrt(tiny)``."""
+        out = []
+        for d, u in enumerate(self.axes):
+            f = (y[..., d : d + 1] - u).square_().mul_(-self.inv2s2[d]).clamp_(min=_ARG_FLOOR).exp_()
+            out.append(F.threshold_(f, _SQRT_TINY, 0.0))
+        return out
+
+    def realisation_sums(self, y: torch.Tensor) -> torch.Tensor:
+        """``y`` ``(b, r, n)`` -> ``sum_l psi(y_bl)`` ``(b, K)``.
+
+        The first ``n - 1`` factors are multiplied out (flushed below ``sqrt(tiny)``, like the basis), and the sum
+        over realisations with the last factor is one batched GEMM: ``(b, K / q_n, r) @ (b, r, q_n)``. Products
+        inside that GEMM are not flushed one by one, so an entry can differ from the sum of flushed features by at
+        most ``r * sqrt(tiny)`` (absolute), and no product is subnormal (both factors are >= ``sqrt(tiny)``).
+        """
+        fs = self.factors(y)
+        head = fs[0]
+        for f in fs[1:-1]:
+            head = (head[..., :, None] * f[..., None, :]).flatten(-2)
+            F.threshold_(head, _SQRT_TINY, 0.0)
+        return torch.bmm(head.transpose(1, 2), fs[-1]).flatten(1)
+
+
 class GramAccumulator:
     """Accumulate ``G = (1/N) sum_i Psi(x_i) Psi(x_i)'`` and ``A = (1/(N R)) sum_i sum_l Psi(x_i) Psi(y_i^l)'``.
 
@@ -110,6 +162,8 @@ class GramAccumulator:
         self.skipped = 0
         self._plan: _RBFPlan | None = None
         self._plan_key: tuple | None = None
+        self._sep: _SeparablePlan | None = None
+        self._sep_key: tuple | None = None
         self._buf: torch.Tensor | None = None
 
     # -- accumulation
@@ -152,7 +206,11 @@ class GramAccumulator:
             raise ValidationError(f"empty chunk: x {tuple(x.shape)}, y {tuple(y.shape)}")
         check_finite(x, "x")
         if self.fast and self.dtype == torch.float64 and _is_plain_rbf(self.basis):
-            self._update_rbf(x, y)
+            sep = self._get_separable(x.device)
+            if sep is not None:
+                self._update_separable(sep, x, y)
+            else:
+                self._update_rbf(x, y)
         else:
             self._update_generic(x, y)
         self.n_pairs += B * Rc
@@ -182,6 +240,37 @@ class GramAccumulator:
                     py += self._features(ys.reshape(-1, n)).reshape(bsz, ys.shape[1], K).sum(dim=1)
             self.S_xx.addmm_(px.t(), px, alpha=float(Rc))
             self.S_xy.addmm_(px.t(), py)
+
+    def _basis_key(self, device: torch.device) -> tuple:
+        b = self.basis
+        return (device, b.centers.data_ptr(), b.centers._version, b.raw_widths.data_ptr(), b.raw_widths._version)
+
+    def _get_separable(self, device: torch.device) -> _SeparablePlan | None:
+        key = self._basis_key(device)
+        if self._sep_key != key:
+            self._sep, self._sep_key = _SeparablePlan.detect(self.basis, device), key
+        return self._sep
+
+    def _update_separable(self, sep: _SeparablePlan, x: torch.Tensor, y: torch.Tensor) -> None:
+        """Tensor-grid fast path (:class:`_SeparablePlan`): blocks of whole states, or pieces of one state's
+        realisations, so a ``(rows, K)`` feature block stays under ``max_elements``."""
+        check_finite(y, "y")
+        B, Rc, n = y.shape
+        y = y.to(torch.float64)
+        K = math.prod(int(a.numel()) for a in sep.axes)
+        self._init(K, x.device)
+        px = self._features(x.to(torch.float64))
+        py = torch.zeros(B, K, dtype=torch.float64, device=x.device)
+        # block of states whose (rows, Rc, K / q_n) partial products stay under max_elements
+        per_state = Rc * max(1, K // int(sep.axes[-1].numel()))
+        rows = max(1, self.max_elements // per_state)
+        for b0 in range(0, B, rows):
+            yb = y[b0 : b0 + rows]
+            py[b0 : b0 + yb.shape[0]] = sep.realisation_sums(yb)
+        F.threshold_(py, _SQRT_TINY, 0.0)
+        self.evaluated += B * Rc * K
+        self.S_xx.addmm_(px.t(), px, alpha=float(Rc))
+        self.S_xy.addmm_(px.t(), py)
 
     def _get_plan(self, device: torch.device) -> _RBFPlan:
         b = self.basis
