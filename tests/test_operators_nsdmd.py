@@ -32,7 +32,8 @@ def test_projection_properties_and_cvxpy(K, seed, scale):
     # Optimality (variational inequality): <v - p, q - p> <= 0 for every vertex q = e_j of the simplex.
     gapv = (V - P) - ((V - P) * P).sum(-1, keepdim=True)
     assert float(gapv.max()) <= 1e-10 * (1 + scale)
-    np.testing.assert_allclose(P.numpy(), _cvx_projection(V.numpy()), atol=1e-8)
+    # Clarabel's own error grows with the scale of V (seen: 2.7e-8 at scale 32 where the exact value is 0)
+    np.testing.assert_allclose(P.numpy(), _cvx_projection(V.numpy()), atol=1e-9 * (1 + scale))
 
 
 def test_projection_batched_and_bad_input():

@@ -106,36 +106,149 @@ def nsdmd_objective(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor, P: torc
     return ((R - C) ** 2).sum(dim=(-1, -2))
 
 
+def _column_face_solve(F: torch.Tensor, H: torch.Tensor, B: torch.Tensor) -> torch.Tensor | None:
+    """Minimiser of ``<X, H X> - 2 <B, X>`` on the affine face {X_ij = 0 off F, X 1 = 1}, ``(K, K)``; or None.
+
+    The Hessian is block diagonal by columns, so column ``j`` (free rows ``F_j``) gives
+    ``x_j = H_FjFj^-1 (b_j + nu)_Fj`` and the row sums give one ``K x K`` system ``M nu = r`` with
+    ``M = sum_j E_j H_FjFj^-1 E_j'``. All columns at once: the ``H_FjFj`` are gathered into a ``(K, m, m)``
+    batch (``m = max_j |F_j|``, padded with the identity) and Cholesky-factored together; cost
+    ``K m^3 / 3 + K^3 / 3``. On the face the gradient ``2 (H X - B)`` equals ``2 nu_i`` on row ``i``'s free entries.
+    """
+    K = F.shape[-1]
+    dev, dt = H.device, H.dtype
+    Ft = F.transpose(0, 1)  # Ft[j, i] = F[i, j]: free rows of column j
+    cnt = Ft.sum(dim=1)
+    if bool((F.sum(dim=1) == 0).any()):
+        return None
+    m = int(cnt.max())
+    if m == 0:
+        return None
+    pos = Ft.cumsum(dim=1) - 1
+    jj, ii = Ft.nonzero(as_tuple=True)
+    idx = torch.zeros(K, m, dtype=torch.long, device=dev)
+    idx[jj, pos[jj, ii]] = ii
+    valid = torch.arange(m, device=dev)[None, :] < cnt[:, None]  # (K, m)
+    vm = valid[:, :, None] & valid[:, None, :]
+    Hp = torch.where(vm, H[idx[:, :, None], idx[:, None, :]], torch.eye(m, dtype=dt, device=dev))
+    L, info = torch.linalg.cholesky_ex(Hp)
+    if bool((info != 0).any()):
+        return None
+    Hinv = torch.where(vm, torch.cholesky_inverse(L), 0.0)
+    bp = torch.where(valid, B.transpose(0, 1).gather(1, idx), 0.0)  # (K, m): b_j restricted to F_j
+    hb = (Hinv @ bp.unsqueeze(-1)).squeeze(-1)
+    M = torch.zeros(K * K, dtype=dt, device=dev)
+    M.index_add_(0, (idx[:, :, None] * K + idx[:, None, :]).reshape(-1), Hinv.reshape(-1))
+    r = torch.ones(K, dtype=dt, device=dev)
+    r.index_add_(0, idx.reshape(-1), -torch.where(valid, hb, 0.0).reshape(-1))
+    nu, info = torch.linalg.solve_ex(M.reshape(K, K), r)
+    if int(info) != 0 or not bool(torch.isfinite(nu).all()):
+        return None
+    xp = hb + (Hinv @ torch.where(valid, nu[idx], 0.0).unsqueeze(-1)).squeeze(-1)
+    X = torch.zeros(K, K, dtype=dt, device=dev)
+    X[ii, jj] = xp[valid]
+    return X if bool(torch.isfinite(X).all()) else None
+
+
+def _active_set_paper(X: torch.Tensor, H: torch.Tensor, B: torch.Tensor, c0: torch.Tensor, tol: Callable,
+                      max_pdas: int = 50, max_classic: int = 200,
+                      report: Callable[[int, float, float], None] | None = None
+                      ) -> tuple[torch.Tensor, int]:
+    """Active-set solve of the "paper" problem from a feasible ``X`` ``(K, K)``; returns (best feasible X, face solves).
+
+    Phase 1, primal-dual active set (Hintermüller, Ito & Kunisch 2002, the semismooth Newton method for the
+    complementarity ``min(X, Lambda) = 0``): solve on the face, then free every zero entry with a negative
+    multiplier ``Lambda_ij = g_ij - 2 nu_i`` and fix every free entry that came out negative -- all at once, so a
+    support far from the optimal one is corrected in a few solves. It stops when the face repeats (then the face
+    solution is the exact optimum) or at a cycle (PDAS is not globally convergent for non-M-matrix Hessians).
+    Phase 2 (after a cycle), the classical monotone primal active set from the last PDAS point: ratio-test steps
+    that fix one blocking entry, and at a feasible face minimiser free the most negative multiplier of each row.
+    Every candidate is made feasible (clamp + simplex projection) and the best by objective is returned; the
+    caller certifies it with the Frank-Wolfe gap (``tol(f, gap) -> bool`` stops early).
+    """
+    def fgap(Z: torch.Tensor) -> tuple[float, float]:
+        g = 2.0 * (H @ Z - B)
+        f = float((Z * (0.5 * g - B)).sum() + c0)  # <Z, HZ> - 2<B, Z> + c0
+        gap = float(((g * Z).sum() - g.min(dim=-1).values.sum()).clamp_min(0.0))
+        return f, gap
+
+    best = X
+    fbest, gbest = fgap(X)
+    n = 0
+
+    def consider(Z: torch.Tensor) -> bool:
+        nonlocal best, fbest, gbest
+        f, gap = fgap(Z)
+        if report is not None:
+            report(n, f, gap)
+        if f <= fbest:
+            best, fbest, gbest = Z, f, gap
+        return tol(f, gap)
+
+    F = X > 0
+    seen: set[bytes] = set()
+    Xp = X
+    for _ in range(max_pdas):
+        Xf = _column_face_solve(F, H, B)
+        n += 1
+        if Xf is None:
+            return best, n
+        Xp = project_simplex(Xf.clamp_min(0.0))
+        if consider(Xp):
+            return best, n
+        g = 2.0 * (H @ Xf - B)
+        nu2 = torch.where(F, g, 0.0).sum(dim=-1, keepdim=True) / F.sum(dim=-1, keepdim=True)
+        Fn = (F & (Xf > 0)) | (~F & (g - nu2 < 0))
+        Fn = Fn | ((Fn.sum(dim=-1, keepdim=True) == 0) & (Xf == Xf.max(dim=-1, keepdim=True).values))
+        if torch.equal(Fn, F):
+            break  # the face repeats: Xf is the optimum up to rounding; the certificate decides
+        key = Fn.cpu().numpy().tobytes()
+        if key in seen:
+            break
+        seen.add(key)
+        F = Fn
+    # Phase 2: monotone primal active set from the last PDAS point with its tiny entries removed.
+    Z = torch.where(Xp > 1e-12, Xp, 0.0)
+    Z = Z / Z.sum(dim=-1, keepdim=True)
+    F = Z > 0
+    for _ in range(max_classic):
+        Xf = _column_face_solve(F, H, B)
+        n += 1
+        if Xf is None:
+            return best, n
+        neg = F & (Xf < 0)
+        if bool(neg.any()):
+            ratio = torch.where(neg, Z / (Z - Xf), torch.full_like(Z, float("inf")))
+            a = ratio.min()
+            hit = neg & (ratio <= a * (1 + 1e-12))
+            Z = torch.where(hit, 0.0, (Z + a * (Xf - Z)).clamp_min(0.0))
+            F = F & ~hit
+            Z = Z * F
+            Z = Z / Z.sum(dim=-1, keepdim=True)
+            continue
+        Z = project_simplex(Xf.clamp_min(0.0))
+        if consider(Z):
+            return best, n
+        g = 2.0 * (H @ Z - B)
+        mu = torch.where(F, g, torch.full_like(g, float("inf"))).min(dim=-1, keepdim=True).values
+        red = torch.where(F, torch.zeros_like(g), g - mu)
+        w = red.min(dim=-1, keepdim=True).values
+        add = (red == w) & (w < 0)
+        if not bool(add.any()):
+            return best, n
+        F = F | add
+    return best, n
+
+
 def _face_solve(F: torch.Tensor, H: torch.Tensor, S: torch.Tensor | None, B: torch.Tensor) -> torch.Tensor | None:
     """Minimiser of f on the affine face {X_ij = 0 off F, X 1 = 1} (signs unconstrained), ``(K, K)``.
 
-    With ``S = I`` ("paper") the Hessian is block diagonal by columns, so each column ``j`` gives
-    ``x_j = H_j^-1 (b_j + mu_j / 2)`` on its free rows and the row sums give one ``K x K`` system for
-    ``mu``: cost ``sum_j |F_j|^3 + K^3`` instead of ``(|F| + K)^3``.
+    With ``S = I`` ("paper") the Hessian is block diagonal by columns: :func:`_column_face_solve`.
+    Otherwise the KKT system of size ``|F| + K`` with ``Q = 2 (S ⊗ H)_FF``.
     """
     K = F.shape[-1]
     if S is None:
-        M = torch.zeros(K, K, dtype=H.dtype, device=H.device)
-        r = torch.ones(K, dtype=H.dtype, device=H.device)
-        parts = []
-        for j in range(K):
-            idx = F[:, j].nonzero().flatten()
-            if idx.numel() == 0:
-                parts.append(None)
-                continue
-            Hinv = torch.linalg.pinv(H[idx][:, idx], hermitian=True)
-            parts.append((idx, Hinv))
-            M[idx[:, None], idx[None, :]] += Hinv
-            r[idx] -= Hinv @ B[idx, j]
-        mu2, info = torch.linalg.solve_ex(M, r)  # mu / 2
-        if int(info) != 0 or not bool(torch.isfinite(mu2).all()):
-            return None
-        X = torch.zeros(K, K, dtype=H.dtype, device=H.device)
-        for j, part in enumerate(parts):
-            if part is not None:
-                idx, Hinv = part
-                X[idx, j] = Hinv @ (B[idx, j] + mu2[idx])
-        return X
+        return _column_face_solve(F, H, B)
     rows, cols = F.nonzero(as_tuple=True)
     nf = rows.numel()
     Q = 2.0 * H[rows][:, rows]
@@ -310,16 +423,38 @@ def nsdmd(
     def fw_gap(X: torch.Tensor, gX: torch.Tensor) -> torch.Tensor:
         return ((gX * X).sum(dim=(-1, -2)) - gX.min(dim=-1).values.sum(dim=-1)).clamp_min(0.0)
 
-    Y = X.clone()
-    t = torch.ones(b, 1, 1, dtype=torch.float64, device=G.device)
-    active = torch.ones(b, dtype=torch.bool, device=G.device)
-    polished_support: list[torch.Tensor | None] = [None] * b
-    last_support: list[torch.Tensor | None] = [None] * b
-    it = 0
-    hist: list[dict] = []
     if callback is not None and not callable(callback):
         raise ValidationError(f"callback must be callable(info: dict), got {type(callback).__name__}")
-    for it in range(1, max_iter + 1):
+    active = torch.ones(b, dtype=torch.bool, device=G.device)
+    hist: list[dict] = []
+
+    def emit(it: int, f_cur: torch.Tensor, gap: torch.Tensor) -> None:
+        if callback is not None or history:
+            info = {"iteration": it, "objective": f_cur.tolist(), "gap": gap.tolist(),
+                    "active": int(active.sum()), "weighting": weighting}
+            if history:
+                hist.append(info)
+            if callback is not None:
+                callback(dict(info))
+
+    it0 = 0
+    if polish and S is None:
+        # "paper": exact active-set solve first (column-separable faces); FISTA only finishes what it leaves.
+        for i in range(b):
+            X[i], n = _active_set_paper(
+                X[i], H[i], B[i], c0[i], lambda f, gap: gap <= rtol * max(f, 0.0) + atol)
+            it0 = max(it0, n)
+        f_cur, gX = obj_grad(X)
+        gap = fw_gap(X, gX)
+        active = ~(gap <= rtol * f_cur.clamp_min(0.0) + atol)
+        emit(it0, f_cur, gap)
+
+    Y = X.clone()
+    t = torch.ones(b, 1, 1, dtype=torch.float64, device=G.device)
+    polished_support: list[torch.Tensor | None] = [None] * b
+    last_support: list[torch.Tensor | None] = [None] * b
+    it = it0
+    for it in range(it0 + 1, it0 + max_iter + 1) if bool(active.any()) else ():
         gY = 2.0 * (hxs(Y) - B)
         Xn = _project_simplex_michelot(Y - gY / Lip)
         # Adaptive restart: momentum points uphill when <Y - Xn, Xn - X> > 0.
@@ -329,7 +464,7 @@ def nsdmd(
         tn = torch.where(restart, torch.ones_like(tn), tn)
         a3 = active.reshape(b, 1, 1)
         X, Y, t = torch.where(a3, Xn, X), torch.where(a3, Yn, Y), torch.where(a3, tn, t)
-        if it % check_every and it != max_iter:
+        if (it - it0) % check_every and it != it0 + max_iter:
             continue
         f_cur, gX = obj_grad(X)
         gap = fw_gap(X, gX)
@@ -356,13 +491,7 @@ def nsdmd(
                     done[i] = bool(gap_p <= rtol * fp[0].clamp_min(0.0) + atol)
                     f_cur[i], gap[i] = fp[0], gap_p  # what the callback reports is the polished iterate
         active = active & ~done
-        if callback is not None or history:
-            info = {"iteration": it, "objective": f_cur.tolist(), "gap": gap.tolist(),
-                    "active": int(active.sum()), "weighting": weighting}
-            if history:
-                hist.append(info)
-            if callback is not None:
-                callback(dict(info))
+        emit(it, f_cur, gap)
         if not bool(active.any()):
             break
 
