@@ -168,3 +168,61 @@ def test_michelot_projection_equals_sort_projection():
     for K in (1, 2, 7, 60):
         V = 3 * torch.randn(5, K, K, generator=g, dtype=torch.float64)
         torch.testing.assert_close(_project_simplex_michelot(V), project_simplex(V), rtol=0, atol=1e-14)
+
+
+def _paper_qp(G, A, Lam):
+    Gh = torch.linalg.solve(Lam, G.T).T
+    C = torch.linalg.solve(Lam, A.T).T
+    return Gh.T @ Gh, Gh.T @ C, (C**2).sum()
+
+
+def test_column_face_solve_equals_dense_kkt():
+    from sdeoc_torch.operators.nsdmd import _column_face_solve
+
+    G, A, Lam = _instance(7, 11)
+    H, B, _ = _paper_qp(G, A, Lam)
+    g = torch.Generator().manual_seed(1)
+    F = torch.rand(7, 7, generator=g) < 0.5
+    F[torch.arange(7), torch.arange(7)] = True
+    X = _column_face_solve(F, H, B)
+    # outside truth: the dense KKT system of the equality-constrained QP, solved by numpy
+    rows, cols = (a.numpy() for a in F.nonzero(as_tuple=True))
+    nf = len(rows)
+    Hn, Bn = H.numpy(), B.numpy()
+    kkt = np.zeros((nf + 7, nf + 7))
+    kkt[:nf, :nf] = 2 * Hn[np.ix_(rows, rows)] * (cols[:, None] == cols[None, :])
+    kkt[nf + rows, np.arange(nf)] = 1.0
+    kkt[:nf, nf:] = kkt[nf:, :nf].T
+    sol = np.linalg.solve(kkt, np.concatenate([2 * Bn[rows, cols], np.ones(7)]))
+    ref = np.zeros((7, 7))
+    ref[rows, cols] = sol[:nf]
+    np.testing.assert_allclose(X.numpy(), ref, atol=1e-10)
+    assert _column_face_solve(torch.zeros(7, 7, dtype=torch.bool), H, B) is None  # a row with no free entry
+
+
+@pytest.mark.parametrize("max_pdas", [50, 0])  # 0: only the monotone primal active set (the cycle fallback)
+def test_active_set_phases_match_cvxpy(max_pdas):
+    from sdeoc_torch.operators.nsdmd import _active_set_paper
+
+    for seed in (4, 9):
+        G, A, Lam = _instance(8, seed, noise=0.2)
+        H, B, c0 = _paper_qp(G, A, Lam)
+        X0 = torch.full((8, 8), 1 / 8, dtype=torch.float64)
+        X, n = _active_set_paper(X0, H, B, c0, lambda f, gap: gap <= 1e-10 * f, max_pdas=max_pdas)
+        assert n >= 1 and bool((X >= 0).all())
+        torch.testing.assert_close(X.sum(1), torch.ones(8, dtype=torch.float64), rtol=0, atol=1e-12)
+        ref, _ = _cvx_nsdmd(G, A, Lam, "paper")
+        f = float(nsdmd_objective(G, A, Lam, X.T, "paper"))
+        assert abs(f - ref) <= 1e-7 * ref
+
+
+def test_active_set_and_fista_agree_and_batch():
+    Gs, As, Lams = zip(*[_instance(10, s, noise=0.1) for s in (5, 6)], strict=True)
+    G, A, Lam = torch.stack(Gs), torch.stack(As), torch.stack(Lams)
+    fast = nsdmd(G, A, Lam)  # active set first
+    slow = nsdmd(G, A, Lam, polish=False, max_iter=100000)  # FISTA only
+    assert bool(fast.converged.all()) and bool(slow.converged.all())
+    torch.testing.assert_close(fast.objective, slow.objective, rtol=1e-8, atol=0)
+    for i in range(2):
+        ref, _ = _cvx_nsdmd(Gs[i], As[i], Lams[i], "paper")
+        assert abs(float(fast.objective[i]) - ref) <= 1e-6 * ref
