@@ -69,6 +69,17 @@ def _accumulator_device(acc: Any) -> torch.device | None:
     return None
 
 
+def _drop_loop_state(checkpoint: dict[str, Any]) -> None:
+    """Remove Lightning's loop progress from a checkpoint being restored (this hook runs before the loops are).
+
+    The datasets resume by themselves (the done-set / next step restored here), and their length is what is
+    *left*; Lightning's restored batch counter would count the batches already done a second time against that
+    length and end the resumed epoch early -- a run resumed after 21 of 120 chunks reduced only 78 of the
+    remaining 99 (measured), silently dropping states. Without the loop state the epoch runs the remaining items.
+    """
+    checkpoint.pop("loops", None)
+
+
 class GramEstimationModule(pl.LightningModule):
     """Streams the chunks of a :class:`StreamStage` into its accumulators, on the Trainer's device and ranks.
 
@@ -172,6 +183,7 @@ class GramEstimationModule(pl.LightningModule):
             raise RuntimeError(f"checkpoint of stage {self.stage.name!r} was written by {st.get('world_size')} "
                                f"processes; resume it with the same number (now {world})")
         mine = st["ranks"][rank]
+        _drop_loop_state(checkpoint)
         for k, acc in self.stage.accumulators.items():
             acc.load_state_dict(mine["accumulators"][k])
         self.done.clear()
@@ -223,5 +235,6 @@ class StepModule(pl.LightningModule):
         if st is None or st.get("name") != self.stage.name:
             raise RuntimeError(f"checkpoint does not belong to stage {self.stage.name!r}")
         self.progress["next"] = int(st["next"])
+        _drop_loop_state(checkpoint)
         if st.get("state") is not None and self.stage.load_state is not None:
             self.stage.load_state(st["state"])

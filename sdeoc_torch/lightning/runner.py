@@ -9,7 +9,6 @@ from pathlib import Path
 from typing import Any
 
 import lightning.pytorch as pl
-from lightning.pytorch.callbacks import ModelCheckpoint
 
 from .._validation import check_int
 from ..errors import ArtifactError, ValidationError
@@ -19,7 +18,7 @@ from .datamodule import OneStepDataModule, StepDataModule
 from .modules import _CKPT_KEY, GramEstimationModule, StepModule
 from .strategy import AccumulationStrategy
 
-__all__ = ["TrainerOptions", "run_with_trainer", "check_checkpoint"]
+__all__ = ["TrainerOptions", "run_with_trainer", "check_checkpoint", "PeriodicCheckpoint"]
 
 
 _STRATEGIES = ("auto", "single", "ddp")
@@ -121,15 +120,34 @@ def check_checkpoint(path: str | Path) -> None:
         raise ArtifactError(f"checkpoint {str(path)!r} is not an sdeoc_torch stage checkpoint")
 
 
+class PeriodicCheckpoint(pl.Callback):
+    """Writes ``path`` (atomically, via ``trainer.save_checkpoint``) after every ``every``-th training batch.
+
+    Why not Lightning's ``ModelCheckpoint(every_n_train_steps=...)``: it counts *optimizer* steps
+    (``trainer.global_step``), and the stage modules run manual optimisation with no optimizer, so the global step
+    stays 0 and it never fired: a run killed mid-pass had no checkpoint and restarted from scratch. This callback
+    counts batches (chunks or steps). Every rank calls it at the same batch (equal step counts, padding included),
+    as the modules' ``on_save_checkpoint`` collectives need; the strategy writes from rank 0.
+    """
+
+    def __init__(self, path: str | Path, every: int) -> None:
+        self.path = Path(path)
+        self.every = check_int(every, "checkpoint_every_n_steps")
+        self._batches = 0
+
+    def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs: Any, batch: Any,
+                           batch_idx: int) -> None:
+        self._batches += 1
+        if self._batches % self.every == 0:
+            trainer.save_checkpoint(self.path)
+
+
 def _trainer(opts: TrainerOptions, ckpt_dir: Path, timer: StageTimer) -> pl.Trainer:
     callbacks: list[pl.Callback] = [timer]
     if opts.detect_non_finite:
         callbacks.append(NonFiniteGuard(timer.stage_name))
     if opts.checkpoint_every_n_steps > 0:
-        callbacks.append(
-            ModelCheckpoint(dirpath=ckpt_dir, filename="step{step}", every_n_train_steps=opts.checkpoint_every_n_steps,
-                            save_top_k=1, save_last=True, monitor=None)
-        )
+        callbacks.append(PeriodicCheckpoint(ckpt_dir / "last.ckpt", opts.checkpoint_every_n_steps))
     return pl.Trainer(
         accelerator=opts.accelerator,
         devices=opts.devices,
@@ -137,7 +155,7 @@ def _trainer(opts: TrainerOptions, ckpt_dir: Path, timer: StageTimer) -> pl.Trai
         strategy=opts.lightning_strategy(),
         max_epochs=1,
         logger=False,
-        enable_checkpointing=opts.checkpoint_every_n_steps > 0,
+        enable_checkpointing=False,  # PeriodicCheckpoint writes the checkpoints (see there why)
         enable_progress_bar=opts.enable_progress_bar,
         enable_model_summary=False,
         num_sanity_val_steps=0,
