@@ -253,3 +253,32 @@ def test_blending_errors() -> None:
         BlendedController(lambda x: x, loc, ld)  # type: ignore[arg-type]
     with pytest.raises(ValidationError, match="global_density"):
         BlendedController(LinearFeedback(torch.ones(1, 2)), loc, ld)
+
+
+def test_blending_density_controller_one_basis_pass_matches_formula() -> None:
+    """With a DensityController the blend uses one basis evaluation; the law is still eq. (Blendingctrl), computed
+    here directly with numpy from the Gaussian bumps."""
+    from sdeoc_torch.bases import GaussianRBF
+    from sdeoc_torch.control.density_ocp import DensityController
+
+    basis = GaussianRBF.grid([[-2.0, 2.0]], 5)
+    v = torch.tensor([1.0, 0.5, 0.2, 0.7, 1.3], dtype=torch.float64)
+    W = torch.tensor([[2.0], [0.4], [0.0], [-0.6], [-2.5]], dtype=torch.float64)  # noqa: N806
+    dc = DensityController(basis, v, W)
+    P = torch.tensor([[2.0]], dtype=torch.float64)  # noqa: N806
+    loc = LinearFeedback(torch.tensor([[1.2]], dtype=torch.float64))
+    bl = BlendedController(dc, loc, LocalDensity.from_radius(P, 1.0, scale=3.0))
+    x = torch.tensor([[0.0], [0.1], [0.4], [0.69], [0.8], [-1.7]], dtype=torch.float64)
+    xs = x.numpy()[:, 0]
+    c = np.linspace(-2.0, 2.0, 5)
+    psi = np.exp(-((xs[:, None] - c[None, :]) ** 2) / 2.0)  # widths = spacing = 1
+    rho, rb = psi @ v.numpy(), psi @ W.numpy()[:, 0]
+    q = 2.0 * xs ** 2
+    with np.errstate(divide="ignore"):
+        rl = np.where(q < 1.0, 3.0 * (q ** -3.0 - 1.0), 0.0)
+    w = np.where(np.isinf(rl), 1.0, rl / (rl + rho))
+    want = np.where(np.isinf(rl), -1.2 * xs, w * (-1.2 * xs) + (1 - w) * rb / rho)
+    np.testing.assert_allclose(bl(x).detach().numpy()[:, 0], want, rtol=1e-12, atol=1e-15)
+    u, r = dc.control_and_density(x)
+    np.testing.assert_allclose(r.numpy(), rho, rtol=1e-13)
+    np.testing.assert_allclose(u.numpy()[:, 0], rb / rho, rtol=1e-13)

@@ -122,17 +122,24 @@ class BlendedController(nn.Module):
 
     def weight(self, x: Tensor) -> Tensor:
         """Local weight ``w = rho_L / (rho_L + rho)`` in [0, 1], ``(B,)``."""
+        return self._weight(x, self._rho(x))
+
+    def _weight(self, x: Tensor, rho: Tensor) -> Tensor:
         rl = self.local_density(x)
-        rg = self._rho(x).clamp(min=0.0)
+        rg = rho.clamp(min=0.0)
         total = rl + rg
         safe = torch.where(total > 0, total, torch.ones_like(total))
         w = torch.where(total > 0, rl / safe, torch.zeros_like(total))
         return torch.where(torch.isinf(rl), torch.ones_like(w), w)
 
     def forward(self, x: Tensor) -> Tensor:
-        w = self.weight(x).unsqueeze(-1)
+        both = getattr(self.global_controller, "control_and_density", None)
+        if self.global_density is None and callable(both):  # one basis evaluation for u_global and rho
+            ug, rho = both(x)
+        else:
+            ug, rho = self.global_controller(x), self._rho(x)
+        w = self._weight(x, rho).unsqueeze(-1)
         ul = self.local_controller(x)
-        ug = self.global_controller(x)
         # where w is exactly 0 or 1 use the pure law, so a non-finite value of the unused law cannot leak in
         mixed = w * ul + (1.0 - w) * ug
         mixed = torch.where(w >= 1.0, ul, mixed)

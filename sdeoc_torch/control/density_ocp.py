@@ -103,13 +103,18 @@ class DensityController(nn.Module):
         """``rho_bar(x) = Psi(x)'W``: ``(B, n) -> (B, m)``."""
         return self.basis(x) @ self.W.to(dtype=x.dtype, device=x.device)
 
-    def forward(self, x: Tensor) -> Tensor:
+    def control_and_density(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``(u(x), rho(x))`` from one basis evaluation: ``(B, n) -> ((B, m), (B,))`` (blending needs both)."""
         psi = self.basis(x)
         rho = psi @ self.v.to(dtype=psi.dtype, device=psi.device)
         rb = psi @ self.W.to(dtype=psi.dtype, device=psi.device)
         ok = rho > self.min_density
         safe = torch.where(ok, rho, torch.ones_like(rho))
-        return torch.where(ok.unsqueeze(-1), rb / safe.unsqueeze(-1), torch.zeros_like(rb)).to(x.dtype)
+        u = torch.where(ok.unsqueeze(-1), rb / safe.unsqueeze(-1), torch.zeros_like(rb)).to(x.dtype)
+        return u, rho.to(x.dtype)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.control_and_density(x)[0]
 
 
 @dataclass
