@@ -145,7 +145,13 @@ def test_callback_and_history_report_the_iterations():
     seen = []
     res = nsdmd(G, A, Lam, weighting="paper", check_every=2, callback=seen.append, history=True)
     assert len(seen) >= 1 and res.history is not None and len(res.history) == len(seen)
-    assert all(d["iteration"] % 2 == 0 or d["iteration"] == res.iterations for d in seen)
+    # one report per active-set face solve (iterations 1, 2, ...), strictly increasing, ending at res.iterations
+    its = [d["iteration"] for d in seen]
+    assert its == sorted(set(its)) and its[0] >= 1
+    # FISTA only (no active set): one report every check_every iterations
+    fista = []
+    r2 = nsdmd(G, A, Lam, weighting="paper", check_every=2, polish=False, callback=fista.append)
+    assert all(d["iteration"] % 2 == 0 or d["iteration"] == r2.iterations for d in fista) and len(fista) >= 2
     # the reported objective is the weighted residual of that iterate: the last one equals the result's (outside
     # truth: the residual form nsdmd_objective), and the gap is an upper bound on objective - optimum (cvxpy)
     last = seen[-1]

@@ -46,7 +46,7 @@ class NSDMDResult:
     residual: ``(...,)`` certified optimality measure: the Frank-Wolfe duality gap, an upper bound on
        ``objective - min``; NaN for "pinv" (not an optimiser).
     pg_norm: ``(...,)`` projected-gradient norm ``L ||X - proj(X - grad/L)||_F`` (zero iff optimal).
-    iterations: FISTA iterations used (the largest over the batch).
+    iterations: active-set face solves ("paper" with ``polish``) plus FISTA iterations (largest over the batch).
     converged: ``(...,)`` bool, gap <= rtol * objective + atol.
     """
 
@@ -337,9 +337,13 @@ def nsdmd(
     ``polish``: when the support of the iterate stops changing between two checks, solve the
     equality-constrained QP on that face exactly (KKT system of size ``|support| + K``, skipped when
     ``|support| > max_free``) and keep it if it is feasible and no worse; the certificate decides.
+    For "paper" with ``polish`` (the default) an exact active-set solve runs first (:func:`_active_set_paper`:
+    primal-dual active set with column-batched face solves, a monotone primal active set after a cycle), and
+    FISTA only continues problems it leaves uncertified.
     Everything is float64 on the inputs' device.
 
-    ``callback(info)``: called at every check (every ``check_every`` iterations, after the polish) with
+    ``callback(info)``: called at every check (each active-set face solve, then every ``check_every`` FISTA
+    iterations, after the polish) with
     ``info = {"iteration": int, "objective": list[float], "gap": list[float], "active": int,
     "weighting": str}`` (lists over the flattened batch; ``objective`` is the expanded quadratic, ``gap`` the
     Frank-Wolfe certificate); e.g. a Lightning module logs it. ``history=True`` also keeps those dicts in
@@ -440,10 +444,27 @@ def nsdmd(
     it0 = 0
     if polish and S is None:
         # "paper": exact active-set solve first (column-separable faces); FISTA only finishes what it leaves.
+        f_cur, gX = obj_grad(X)
+        gap = fw_gap(X, gX)
+        logs: list[list[tuple[int, float, float]]] = []
         for i in range(b):
+            log: list[tuple[int, float, float]] = []
             X[i], n = _active_set_paper(
-                X[i], H[i], B[i], c0[i], lambda f, gap: gap <= rtol * max(f, 0.0) + atol)
+                X[i], H[i], B[i], c0[i], lambda f, gap: gap <= rtol * max(f, 0.0) + atol,
+                report=(lambda n, f, g, log=log: log.append((n, f, g))) if callback is not None or history else None)
+            logs.append(log)
             it0 = max(it0, n)
+        # one check per face solve, reported after the batch is solved (each problem holds its last value)
+        ok = lambda f, g: g <= rtol * max(f, 0.0) + atol  # noqa: E731
+        for r in sorted({n for log in logs for n, _, _ in log if n < it0}):
+            fs, gs, act = f_cur.clone(), gap.clone(), 0
+            for i, log in enumerate(logs):
+                seen_i = [(f, g) for n, f, g in log if n <= r]
+                if seen_i:
+                    fs[i], gs[i] = seen_i[-1]
+                act += not (seen_i and ok(*seen_i[-1]))
+            active = torch.arange(b, device=G.device) < act  # only its count is reported
+            emit(r, fs, gs)
         f_cur, gX = obj_grad(X)
         gap = fw_gap(X, gX)
         active = ~(gap <= rtol * f_cur.clamp_min(0.0) + atol)
