@@ -43,7 +43,8 @@ def test_nsdmd_iterations_reach_the_event_file(tmp_path):
             tag = f"nsdmd_iter/{mode}/{key}"
             assert tag in tags, (tag, tags)
     gaps = [e.value for e in ea.Scalars("nsdmd_iter/zero/gap")]
+    objs = [e.value for e in ea.Scalars("nsdmd_iter/zero/objective")]
     steps = [e.step for e in ea.Scalars("nsdmd_iter/zero/gap")]
-    assert len(gaps) >= 2 and steps == sorted(steps)
-    # the certificate is a duality gap: non-negative, and the last check is smaller than the first
-    assert min(gaps) >= -1e-12 and gaps[-1] < gaps[0]
+    assert len(gaps) >= 1 and len(objs) == len(gaps) and steps == sorted(steps)
+    # the certificate is a duality gap: non-negative, and the last logged check certifies convergence
+    assert min(gaps) >= -1e-12 and gaps[-1] <= 1e-6 * (1.0 + abs(objs[-1]))
