@@ -14,6 +14,7 @@ __all__ = [
     "SolverError",
     "DivergenceError",
     "ArtifactError",
+    "NonFiniteError",
     "SDEOCWarning",
     "ConvergenceWarning",
     "IllConditionedWarning",
@@ -43,6 +44,10 @@ class DivergenceError(SDEOCError):
 
 class ArtifactError(SDEOCError):
     """A saved artifact is corrupt, truncated, foreign, or would execute code when loaded."""
+
+
+class NonFiniteError(SDEOCError, FloatingPointError):
+    """A logged metric or an accumulator of a running stage became NaN or inf (message: stage, tensor, step)."""
 
 
 class SDEOCWarning(UserWarning):

@@ -13,7 +13,7 @@ from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams as _hparams_summary
 
 from .._validation import check_int
-from ..errors import SDEOCError
+from ..errors import NonFiniteError  # noqa: F401 -- re-exported: the guard raises it
 from ..pipelines import Reporter
 
 __all__ = ["TensorBoardReporter", "StageTimer", "NonFiniteError", "NonFiniteGuard"]
@@ -78,10 +78,6 @@ class StageTimer(pl.Callback):
     def on_fit_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         dt = time.perf_counter() - self._t0
         self.timings[self.stage_name] = self.timings.get(self.stage_name, 0.0) + dt
-
-
-class NonFiniteError(SDEOCError, FloatingPointError):
-    """A logged metric or an accumulator of a running stage became NaN or inf (message: stage, tensor, step)."""
 
 
 def _non_finite(value: Any) -> tuple[int, int] | None:
