@@ -52,25 +52,45 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "duffing_pf": dict(basis_half=3.0, per_dim=17, width=None, N=20000, R=200, dt=0.01, delta=0.3, blend_ball=0.6,
                        local_radius=0.3, n_paths=1000, T=15.0, eval_dt=2e-3, collocation=41, constraint="equality",
                        drop_tol=1e-14, gal_ppw=2.5, gal_margin=6.0),
-    # vdp3: 8 per dim has no centre at 0, delta = 0.45 removes the 8 innermost; the coefficient-wise equality was
-    # reported infeasible there, the >= relaxation solves (110 s)
-    "vdp3_pf": dict(basis_half=1.6, per_dim=8, width=None, N=20000, R=100, dt=0.01, delta=0.45, blend_radius=0.3,
-                    local_radius=0.3, n_paths=300, T=10.0, eval_dt=2e-3, collocation=13, constraint="inequality",
-                    drop_tol=1e-8, gal_ppw=2.0, gal_margin=5.0),
+    # vdp3: x3' = x3 - x3^2 + 0.5 u escapes in finite time for x3 << 0, and the reflecting basis box is a free wall
+    # to the program: on [-1.6, 1.6]^3 (8^3) every P-F law diverged; on [-1.5, 1.5]^2 x [-3, 2] (7 x 7 x 11) the
+    # model-based law still pushed x3 to the wall at -3 (17 of 300 diverged). [-4, 2] in x3, odd counts (a centre at
+    # 0), delta = 0.3 (the origin bump only), the >= form, collocation spacing 0.35: model-based 99.67% at T = 20.
+    "vdp3_pf": dict(basis_box=[[-1.5, 1.5], [-1.5, 1.5], [-4.0, 2.0]], per_dim=[7, 7, 13], width=None, N=40000,
+                    R=100, dt=0.01, delta=0.3, blend_ball=0.6, local_radius=0.3, n_paths=300, T=20.0, eval_dt=2e-3,
+                    collocation_h=0.35, constraint="inequality", drop_tol=1e-10, gal_ppw=2.0, gal_margin=5.0,
+                    estimator="gedmd"),
 }
 
 
+def _basis_box(system: Any, cfg: dict[str, Any]) -> list[list[float]]:
+    if "basis_box" in cfg:
+        return [list(map(float, b)) for b in cfg["basis_box"]]
+    return [[-cfg["basis_half"], cfg["basis_half"]]] * system.n
+
+
 def _basis(system: Any, cfg: dict[str, Any]) -> GaussianRBF:
-    half = cfg["basis_half"]
-    box = [[-half, half]] * system.n
-    return GaussianRBF.grid(box, cfg["per_dim"], width=cfg["width"])
+    return GaussianRBF.grid(_basis_box(system, cfg), cfg["per_dim"], width=cfg["width"])
+
+
+def _collocation(basis: GaussianRBF, cfg: dict[str, Any]) -> Any:
+    """An int (points per dimension, DensityOCP's default box) or, with ``collocation_h``, a grid of that spacing on
+    the basis box widened by one width (anisotropic boxes)."""
+    h = cfg.get("collocation_h")
+    if h is None:
+        return cfg["collocation"]
+    c, s = basis.centers.detach(), basis.widths.detach()
+    lo, hi = (c - s).min(0).values, (c + s).max(0).values
+    axes = [torch.linspace(float(a), float(b), int(round(float(b - a) / h)) + 1, dtype=torch.float64)
+            for a, b in zip(lo, hi, strict=True)]
+    return torch.cartesian_prod(*axes).reshape(-1, basis.n)
 
 
 def _program(gen: Any, basis: GaussianRBF, system: Any, cfg: dict[str, Any], **kw: Any) -> Any:
     t0 = time.perf_counter()
     opts = {"constraint": cfg["constraint"], **kw}
-    ocp = DensityOCP(gen, basis, system, delta=cfg["delta"], collocation=cfg["collocation"], drop_tol=cfg["drop_tol"],
-                     **opts)
+    ocp = DensityOCP(gen, basis, system, delta=cfg["delta"], collocation=_collocation(basis, cfg),
+                     drop_tol=cfg["drop_tol"], **opts)
     sol = ocp.solve()
     return ocp, sol, time.perf_counter() - t0
 
@@ -90,7 +110,7 @@ def run(problem: str, quick: bool = False, seed: int = 0) -> dict[str, Any]:
     basis = _basis(system, cfg)
     out: dict[str, Any] = {"problem": problem, "config": cfg, "K": basis.K,
                            "width": float(basis.widths[0, 0]), "timings": {}, "laws": {}}
-    print(f"== {problem}: K = {basis.K} RBF on +-{cfg['basis_half']}, width {float(basis.widths[0, 0]):.4f}, "
+    print(f"== {problem}: K = {basis.K} RBF on {_basis_box(system, cfg)}, width {float(basis.widths[0, 0]):.4f}, "
           f"N = {cfg['N']}, R = {cfg['R']}, dt = {cfg['dt']}, delta = {cfg['delta']}", flush=True)
 
     # local stochastic LQR from data near the origin (fresh noise per input mode: what a plant gives)
@@ -130,13 +150,14 @@ def run(problem: str, quick: bool = False, seed: int = 0) -> dict[str, Any]:
     for cn in (True, False):
         tag = "data_crn" if cn else "data_fresh"
         t0 = time.perf_counter()
-        box = [[-cfg["basis_half"], cfg["basis_half"]]] * system.n
-        gen = estimate_generators(system, basis, cfg["dt"], cfg["N"], cfg["R"], box=box, mass_correction=True,
-                                  common_noise=cn, seed=seed)
+        gen = estimate_generators(system, basis, cfg["dt"], cfg["N"], cfg["R"], box=_basis_box(system, cfg),
+                                  mass_correction=True, common_noise=cn, seed=seed,
+                                  estimator=cfg.get("estimator", "edmd"))
         out["timings"][f"estimate_{tag}"] = time.perf_counter() - t0
         print(f"  estimated {tag} in {out['timings'][f'estimate_{tag}']:.1f}s", flush=True)
         add(tag, gen)
 
+    controllers["local_lqr_alone"] = loc.controller  # sanity check: the data-fitted stochastic LQR everywhere
     controllers.update(baseline_controllers(system))
     # the laws at a few points (1-D: vs the grid HJB, filled after evaluation)
     t0 = time.perf_counter()

@@ -1,4 +1,9 @@
-# duffing_pf, quick: 15 x 15 RBF on a basis box 1.4 x D, reduced data (paper: 225 RBF, N = 2e5, R = 1e3).
+# duffing_pf, quick = the measured recipe (benchmarks/PF_CONTROL.md): 17 x 17 = 289 RBF on [-3, 3]^2 (scale 1.5,
+# s = spacing = 0.375, a centre at the origin), data-driven EDMD generators with the mass correction, fresh noise per
+# input mode (what a plant gives), N = 2e4 states on a grid, R = 200, delta = 0.3, perspective cost on a 41 x 41
+# collocation grid (SOC form). The local stochastic LQR (fitted on |x| <= 0.3) is blended on {x'Px < 1.49^2},
+# which contains the ball |x| <= 0.6 = 2 delta (lambda_max(P) = 6.14): with the region x'Px < 0.3^2 only, the paths
+# stalled at |x| ~ 0.4 next to the removed bumps (33-36% stabilised).
 system:
   class_path: sdeoc_torch.systems.DuffingPF
 method:
@@ -6,12 +11,18 @@ method:
   init_args:
     basis:
       class_path: sdeoc_torch.pipelines.RBFGrid
-      init_args: {num_per_dim: 15, scale: 1.4}
+      init_args: {num_per_dim: 17, scale: 1.5}
     generators: data
+    estimator: edmd
     dt: 0.01
-    n_states: 6000
-    n_realizations: 50
-    delta: 0.5
+    n_states: 20000
+    n_realizations: 200
+    common_noise: false
+    delta: 0.3
+    collocation: 41
+    lqr_radius: 0.3
+    blend_radius: 1.49
+    blend_scale: 1.0e6
     residual_tol: 1.0e-3
-evaluation: {n_paths: 300, T: 10.0, dt: 0.01, hjb_num: [61, 61], plot_paths: 10}
+evaluation: {n_paths: 500, T: 15.0, dt: 0.005, hjb_num: [81, 81], plot_paths: 10}
 trainer: {enable_progress_bar: false}

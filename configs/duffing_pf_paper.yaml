@@ -1,5 +1,8 @@
-# duffing_pf with the paper's data sizes (SPEC): 225 RBF (15 x 15; the paper's sigma_bar 0.14 is the authors'
-# exp(-d^2/sigma^2) convention, i.e. s = 0.14 / sqrt(2) ~ 0.1), N = 2e5, R = 1e3, dt = 0.01.
+# duffing_pf with the paper's data sizes (SPEC): N = 2e5, R = 1e3, dt = 0.01, on the measured basis (17 x 17 = 289
+# RBF on [-3, 3]^2, s = 0.375; the paper's 225 RBF with sigma_bar 0.14, i.e. s ~ 0.1 in exp(-d^2/(2 s^2)), are
+# narrower than their spacing 0.29 and sit on D only). Fresh noise per input mode, mass correction, delta = 0.3,
+# 41 x 41 collocation, stochastic LQR blended on {x'Px < 1.49^2} (contains |x| <= 2 delta). See
+# benchmarks/PF_CONTROL.md.
 system:
   class_path: sdeoc_torch.systems.DuffingPF
 method:
@@ -7,12 +10,18 @@ method:
   init_args:
     basis:
       class_path: sdeoc_torch.pipelines.RBFGrid
-      init_args: {num_per_dim: 15, scale: 1.0, width: 0.099}
+      init_args: {num_per_dim: 17, scale: 1.5}
     generators: data
+    estimator: edmd
     dt: 0.01
     n_states: 200000
     n_realizations: 1000
-    delta: 0.5
+    common_noise: false
+    delta: 0.3
+    collocation: 41
+    lqr_radius: 0.3
+    blend_radius: 1.49
+    blend_scale: 1.0e6
     residual_tol: 1.0e-3
 evaluation: {n_paths: 4000, T: 20.0, dt: 0.005, hjb_num: [121, 121]}
 # Scale-out (the Gram pass; later stages run replicated, rank 0 writes): one GPU --trainer.accelerator gpu;

@@ -1,4 +1,7 @@
-# scalar_pf with the paper's data sizes (SPEC): 75 RBF, N = 5e3, R = 2e3, dt = 0.01 (basis box +-14, SPEC recipe).
+# scalar_pf with the paper's data sizes (SPEC): N = 5e3, R = 2e3, dt = 0.01. Basis: the measured 96 RBF on +-18
+# (the paper's 75 RBF on D lose paths at the box edge; +-14 still let 2 of 1000 diverge, benchmarks/PF_CONTROL.md);
+# common noise across the input modes (a simulator; benchmark J/J* 1.0003, fresh noise 1.049 there and 1.148 through
+# the pipeline at N = 7000 with grid states), mass correction, delta = 0.5, stochastic LQR blended on |x| < 1.
 system:
   class_path: sdeoc_torch.systems.ScalarPF
 method:
@@ -6,12 +9,16 @@ method:
   init_args:
     basis:
       class_path: sdeoc_torch.pipelines.RBFGrid
-      init_args: {num_per_dim: 75, scale: 1.4}
+      init_args: {num_per_dim: 96, scale: 1.8}
     generators: data
     estimator: edmd
     dt: 0.01
     n_states: 5000
     n_realizations: 2000
+    common_noise: true
     delta: 0.5
-evaluation: {n_paths: 4000, T: 20.0, dt: 0.005, hjb_num: 401}
+    lqr_radius: 1.0
+    blend_radius: 1.0
+    blend_scale: 1.0e6
+evaluation: {n_paths: 4000, T: 20.0, dt: 0.005, hjb_num: 4001}
 trainer: {enable_progress_bar: true}
