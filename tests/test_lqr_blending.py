@@ -274,9 +274,9 @@ def test_blending_density_controller_one_basis_pass_matches_formula() -> None:
     psi = np.exp(-((xs[:, None] - c[None, :]) ** 2) / 2.0)  # widths = spacing = 1
     rho, rb = psi @ v.numpy(), psi @ W.numpy()[:, 0]
     q = 2.0 * xs ** 2
-    with np.errstate(divide="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):  # rl = inf at x = 0: there w = 1
         rl = np.where(q < 1.0, 3.0 * (q ** -3.0 - 1.0), 0.0)
-    w = np.where(np.isinf(rl), 1.0, rl / (rl + rho))
+        w = np.where(np.isinf(rl), 1.0, rl / (rl + rho))
     want = np.where(np.isinf(rl), -1.2 * xs, w * (-1.2 * xs) + (1 - w) * rb / rho)
     np.testing.assert_allclose(bl(x).detach().numpy()[:, 0], want, rtol=1e-12, atol=1e-15)
     u, r = dc.control_and_density(x)
