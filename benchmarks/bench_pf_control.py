@@ -10,7 +10,11 @@ Also: the input bound on a dense grid and a state constraint in closed loop (sca
     python benchmarks/bench_pf_control.py --problem scalar_pf [--quick]
 
 Prints the tables and writes ``benchmarks/out/pf_control_<problem>.json``. Sizes are modest on purpose (two shared
-CPU cores); ``--quick`` shrinks them further for a smoke run.
+CPU cores); ``--quick`` shrinks them further for a smoke run. Measured figures: ``benchmarks/PF_CONTROL.md``
+(2 shared vCPUs, torch CPU, one thread). Expect scalar_pf ~9 min (most of it the evaluation and the constraint
+checks), duffing_pf ~3 min, vdp3_pf ~20-30 min (three 637-bump programs of 2-7 min each, the Galerkin and data
+generators, 300 paths x 10^4 steps per controller). vdp3_pf: the model-based blended law met the target at
+T = 20 (99.67%, J 72.1 vs >= 225.1 for the LQR of the linearisation); the data-driven ones did not.
 """
 
 from __future__ import annotations
