@@ -10,6 +10,7 @@
 # collocation: 14 per dimension on the centres' hull + one width (PFControl takes one int; the benchmark used a
 # 0.35-spaced grid, 3024 points). Program: 160-400 s with Clarabel on 2 shared cores,
 # so this config does NOT run in 2 minutes (no 3-D recipe that small was feasible: 5 x 5 x 9 bumps were not).
+# Measured (OMP_NUM_THREADS=1): 320 s, 1.8 GB; 99.33% stabilised, 1 of 300 diverged, J = 99 +- 30 (stochastic LQR 54).
 system:
   class_path: sdeoc_torch.systems.VanDerPol3PF
 method:
