@@ -25,8 +25,9 @@ from dataclasses import dataclass
 
 import torch
 
-from .._validation import check_finite, check_int, check_positive
+from .._validation import check_int, check_positive
 from ..errors import ConvergenceWarning, ValidationError
+from .edmd import _square
 from .simplex import _project_simplex_michelot, project_simplex
 
 __all__ = ["NSDMDResult", "nsdmd", "nsdmd_objective"]
@@ -67,13 +68,6 @@ class NSDMDResult:
         return self.P.transpose(-1, -2)
 
 
-def _check_square(M: torch.Tensor, name: str) -> torch.Tensor:
-    if not isinstance(M, torch.Tensor) or not M.is_floating_point():
-        raise ValidationError(f"{name} must be a floating torch.Tensor of shape (..., K, K), got {type(M).__name__}")
-    if M.dim() < 2 or M.shape[-1] != M.shape[-2] or M.shape[-1] == 0:
-        raise ValidationError(f"{name} must have shape (..., K, K), got {tuple(M.shape)}")
-    check_finite(M.reshape(-1, M.shape[-1]), name)
-    return M.to(torch.float64)
 
 
 def _quadratic_data(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor, weighting: str):
@@ -98,7 +92,7 @@ def nsdmd_objective(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor, P: torc
     keeps its relative accuracy when the fit is good.
     """
     w = "paper" if weighting == "pinv" else weighting
-    G, A, Lam, P = (_check_square(M, nm) for M, nm in ((G, "G"), (A, "A"), (Lam, "Lam"), (P, "P")))
+    G, A, Lam, P = (_square(M, nm) for M, nm in ((G, "G"), (A, "A"), (Lam, "Lam"), (P, "P")))
     Ghat, C, W = _quadratic_data(G, A, Lam, w)
     R = Ghat @ P.transpose(-1, -2)
     if W is not None:
@@ -353,7 +347,7 @@ def nsdmd(
     """
     if weighting not in _WEIGHTINGS:
         raise ValidationError(f"weighting must be one of {_WEIGHTINGS}, got {weighting!r}")
-    G, A, Lam = (_check_square(M, nm) for M, nm in ((G, "G"), (A, "A"), (Lam, "Lam")))
+    G, A, Lam = (_square(M, nm) for M, nm in ((G, "G"), (A, "A"), (Lam, "Lam")))
     K = G.shape[-1]
     if A.shape[-1] != K or Lam.shape[-1] != K:
         raise ValidationError(f"G, A, Lam must share K; got {tuple(G.shape)}, {tuple(A.shape)}, {tuple(Lam.shape)}")
@@ -410,7 +404,7 @@ def nsdmd(
 
     # Starting point.
     if P0 is not None:
-        P0 = _check_square(P0, "P0")
+        P0 = _square(P0, "P0")
         X = project_simplex(P0.expand(*batch, K, K).reshape(b, K, K).transpose(-1, -2))
     else:
         X = eye.expand(b, K, K).clone()
