@@ -242,6 +242,8 @@ class GramAccumulator:
             self.S_xy.addmm_(px.t(), py)
 
     def _basis_key(self, device: torch.device) -> tuple:
+        """Identity of the basis' current centres/widths: plans are rebuilt when it changes (e.g. an optimiser
+        updated trainable centres or widths in place)."""
         b = self.basis
         return (device, b.centers.data_ptr(), b.centers._version, b.raw_widths.data_ptr(), b.raw_widths._version)
 
@@ -252,8 +254,9 @@ class GramAccumulator:
         return self._sep
 
     def _update_separable(self, sep: _SeparablePlan, x: torch.Tensor, y: torch.Tensor) -> None:
-        """Tensor-grid fast path (:class:`_SeparablePlan`): blocks of whole states, or pieces of one state's
-        realisations, so a ``(rows, K)`` feature block stays under ``max_elements``."""
+        """Tensor-grid fast path (:class:`_SeparablePlan`) over blocks of whole states, sized so the block's
+        ``(rows, Rc, K / q_n)`` partial products stay under ``max_elements`` (at least one state per block).
+        Every successor feature is computed (none skipped), so ``evaluated`` grows by ``B * Rc * K``."""
         check_finite(y, "y")
         B, Rc, n = y.shape
         y = y.to(torch.float64)
@@ -261,8 +264,7 @@ class GramAccumulator:
         self._init(K, x.device)
         px = self._features(x.to(torch.float64))
         py = torch.zeros(B, K, dtype=torch.float64, device=x.device)
-        # block of states whose (rows, Rc, K / q_n) partial products stay under max_elements
-        per_state = Rc * max(1, K // int(sep.axes[-1].numel()))
+        per_state = Rc * (K // int(sep.axes[-1].numel()))
         rows = max(1, self.max_elements // per_state)
         for b0 in range(0, B, rows):
             yb = y[b0 : b0 + rows]
@@ -273,11 +275,9 @@ class GramAccumulator:
         self.S_xy.addmm_(px.t(), py)
 
     def _get_plan(self, device: torch.device) -> _RBFPlan:
-        b = self.basis
-        # rebuild when the basis changed in place (trainable centres/widths updated by an optimiser)
-        key = (device, b.centers.data_ptr(), b.centers._version, b.raw_widths.data_ptr(), b.raw_widths._version)
+        key = self._basis_key(device)
         if self._plan is None or self._plan_key != key:
-            self._plan, self._plan_key = _RBFPlan(b, device), key
+            self._plan, self._plan_key = _RBFPlan(self.basis, device), key
         return self._plan
 
     def _update_rbf(self, x: torch.Tensor, y: torch.Tensor) -> None:
