@@ -186,11 +186,11 @@ def solve_stochastic_care(
             Cs = Cs[None]
         if Cs.ndim != 3 or Cs.shape[1:] != (n, n):
             raise ValidationError(f"C must have shape (p, {n}, {n}), got {Cs.shape}")
-    # One implementation of the algorithm (control.lqr.lqr, general noise operator): sum_k C_k'PC_k in row-major
-    # vec form is (sum_k C_k' kron C_k') vec(P). Imported here because control depends on systems.
-    from .control.lqr import lqr
+    # One implementation of the algorithm (control.lqr.lqr, general noise operator Pi with
+    # vec(sum_k C_k'PC_k) = Pi vec(P)). Imported here because control depends on systems.
+    from .control.lqr import lqr, noise_operator_from_matrices
 
-    Pi = sum((np.kron(Ck.T, Ck.T) for Ck in Cs), np.zeros((n * n, n * n))) if len(Cs) else None
+    Pi = noise_operator_from_matrices(Cs) if len(Cs) else None
     K, P = lqr(A_, B_, Q_, R_, noise_operator=Pi, tol=tol, max_iter=max_iter)
     return P, K
 
