@@ -133,9 +133,9 @@ class PolynomialPolicy(nn.Module):
         return int(self.coef.shape[1])
 
     def forward(self, x: Tensor) -> Tensor:
-        """``x: (B, n) -> (B, m)``; computed in the coefficient dtype, returned in ``x``'s dtype."""
+        """``x: (B, n) -> (B, m)``; computed in the coefficient dtype on ``x``'s device, returned in ``x``'s dtype."""
         x = as_states(x, self.n, "x")
-        return (self.basis(x.to(self.coef.dtype)) @ self.coef).to(x.dtype)
+        return (self.basis(x.to(self.coef.dtype)) @ self.coef.to(x.device)).to(x.dtype)
 
     def save(self, path: str | Path, metadata: dict[str, Any] | None = None) -> Path:
         """Save without pickle (:func:`sdeoc_torch.artifacts.save_controller`: basis spec + state_dict, checked by
@@ -168,14 +168,14 @@ class ValueFunction(nn.Module):
         return self.basis.n
 
     def forward(self, x: Tensor) -> Tensor:
-        """``x: (B, n) -> (B,)``."""
+        """``x: (B, n) -> (B,)`` (on ``x``'s device)."""
         x = as_states(x, self.n, "x")
-        return (self.basis(x.to(self.W.dtype)) @ self.W).to(x.dtype)
+        return (self.basis(x.to(self.W.dtype)) @ self.W.to(x.device)).to(x.dtype)
 
     def gradient(self, x: Tensor) -> Tensor:
         """``grad V``: ``x: (B, n) -> (B, n)``."""
         x = as_states(x, self.n, "x")
-        return torch.einsum("bkn,k->bn", self.basis.jacobian(x.to(self.W.dtype)), self.W).to(x.dtype)
+        return torch.einsum("bkn,k->bn", self.basis.jacobian(x.to(self.W.dtype)), self.W.to(x.device)).to(x.dtype)
 
     def save(self, path: str | Path, metadata: dict[str, Any] | None = None) -> Path:
         """Save without pickle (:func:`sdeoc_torch.artifacts.save_value`); load with
@@ -418,9 +418,26 @@ class KoopmanPolicyIteration:
             acc.update(chunk)
             if keep_states and chunk.new_states:
                 xs.append(chunk.x.to(self.dtype))
+        what = inputs if isinstance(inputs, (str, tuple)) else f"policy ({noise_stream or 'common noise'})"
+        bad = [nm for nm, M in (("G", acc.G), ("A", acc.A)) if not bool(torch.isfinite(M).all())]
+        if bad:
+            # finite states whose features overflow (e.g. high-degree monomials on a huge box, or a policy that
+            # throws the one-step successors far out): edmd would only say "G contains NaN", a matrix the
+            # caller never passed
+            raise DivergenceError(
+                f"KPI data for input {what}: the feature moments {' and '.join(bad)} (E[Phi Phi'], E[Phi(x) Phi(y)']) "
+                f"are not finite: the basis features of the one-step data overflow (box {self.system.box}, dt "
+                f"{self.dt}); use a smaller box, a lower-degree basis, or a policy that keeps the successors bounded",
+                diagnosis={"iteration": None, "stage": "data", "inputs": what, "non_finite": bad,
+                           "box": torch.as_tensor(self.system.box).tolist(), "dt": self.dt},
+            )
         L = koopman_generator(edmd(acc.G, acc.A, reg=self.reg), self.dt)  # noqa: N806
         if not bool(torch.isfinite(L).all()):
-            raise DivergenceError(f"EDMD generator for input {inputs!r} is not finite (data blew up?)")
+            raise DivergenceError(
+                f"EDMD generator for input {what} is not finite (data blew up?)",
+                diagnosis={"iteration": None, "stage": "generator", "inputs": what, "non_finite": ["L"],
+                           "box": torch.as_tensor(self.system.box).tolist(), "dt": self.dt},
+            )
         return L, (torch.cat(xs) if keep_states else None)
 
     def identify(self) -> None:
@@ -623,9 +640,9 @@ class KoopmanPolicyIteration:
         sched = 0.0
 
         def fail(msg: str, it: int, spec: Tensor | None, lam: float) -> DivergenceError:
-            err = DivergenceError(msg)
-            err.diagnosis = {  # type: ignore[attr-defined]
+            return DivergenceError(msg, diagnosis={
                 "iteration": it,
+                "stage": "policy iteration",
                 "spectrum": None if spec is None else spec.detach().cpu(),
                 "spectral_abscissa": None if spec is None else float(spec.real.max()),
                 "lambda": lam,
@@ -633,8 +650,7 @@ class KoopmanPolicyIteration:
                 "policies": torch.stack(policies),
                 "lambdas": list(lambdas),
                 "spectral_abscissae": list(abscissae),
-            }
-            return err
+            })
 
         for it in range(self.max_iter):
             Lc = self.closed_loop_generator(coef, it)  # noqa: N806
