@@ -588,14 +588,22 @@ class PFControl(Pipeline):
         estimator: one of :data:`sdeoc_torch.operators.ESTIMATORS` ("edmd": ``K = (G + reg I)^{-1} A``,
             ``P = Lambda^{-1} K' Lambda``; "nsdmd", "nsdmd_edmd": NSDMD weightings; "pinv").
         dt, n_states, n_realizations: one-step data (N initial states on the basis box, R successors).
+        data_margin: the initial states cover the basis box widened by this many (largest) widths on every side
+            (default 0). The fitted Galerkin projection is w.r.t. the sampled measure: with 0 the outermost bumps
+            have about half their mass where no data are, and the estimate there is an extrapolation (on vdp3_pf,
+            gEDMD with common noise: control generator error 140x |Mg| with 0, 2e-4 with 3 widths).
         x0: how the initial states cover the basis box: "grid" (product midpoint grid, N rounded to q^n; default:
             the estimator study measured Mg correlation 0.999 vs 0.727 for "uniform" on scalar_pf at paper size,
             benchmarks/ESTIMATORS.md), "sobol" (scrambled, seeded) or "uniform" (i.i.d.).
         common_noise: the same noise for every input mode (a simulator can, a plant cannot).
+        excitation, step_amplitude: the input design of the data (:func:`~sdeoc_torch.operators.excitation_modes`):
+            "step" (u = 0 and u = a e_j; the paper, a = 1) or "symmetric" (u = +-a e_j). With fresh noise the
+            control generator's noise falls like 1/a (exact for gEDMD on a control-affine system).
         mass_correction: make the generators mass conserving (reflecting basis box; SPEC).
         reg: Tikhonov term of EDMD.
-        delta, constraint, control_cost, input_bound, h0_scale: passed to :class:`DensityOCP`
-            (``h0 = h0_scale * Psi'1`` on the kept centres).
+        delta, constraint, test_functions, control_cost, input_bound, drop_tol: passed to :class:`DensityOCP`
+            (``test_functions="basis"``: the weak form, for data-driven generators on overlapping bumps);
+            h0_scale: ``h0 = h0_scale * Psi'1`` on the kept centres.
         lqr_radius: half-width of the box where the local linear model is fitted; lqr_states, lqr_realizations:
             its data. blend_radius: support of the local density ``{x'Px < blend_radius^2}``; blend_scale its scale.
         solver: cvxpy solver. residual_tol: accepted relative constraint residual of the solution.
@@ -613,13 +621,18 @@ class PFControl(Pipeline):
         n_states: int = 5000,
         n_realizations: int = 200,
         x0: str = "grid",
+        data_margin: float = 0.0,
         common_noise: bool = True,
+        excitation: str = "step",
+        step_amplitude: float = 1.0,
         mass_correction: bool = True,
         reg: float = 0.0,
         delta: float = 0.5,
         constraint: str = "equality",
+        test_functions: str = "coefficients",
         control_cost: str = "perspective",
         input_bound: float | None = None,
+        drop_tol: float = 1e-14,
         h0_scale: float = 1.0,
         collocation: int | None = None,
         lqr_radius: float = 0.5,
@@ -650,12 +663,23 @@ class PFControl(Pipeline):
         if x0 not in ("grid", "sobol", "uniform"):
             raise ValidationError(f"x0 must be one of ('grid', 'sobol', 'uniform'), got {x0!r}")
         self.x0 = x0
+        self.data_margin = check_positive(data_margin, "data_margin", allow_zero=True)
         self.common_noise = bool(common_noise)
+        from .operators import EXCITATIONS
+
+        if excitation not in EXCITATIONS:
+            raise ValidationError(f"excitation must be one of {tuple(EXCITATIONS)}, got {excitation!r}")
+        self.excitation = excitation
+        self.step_amplitude = check_positive(step_amplitude, "step_amplitude")
+        if estimator in ("nsdmd", "nsdmd_edmd") and (excitation != "step" or self.step_amplitude != 1.0):
+            raise ValidationError("NSDMD fits each input mode separately: it needs excitation='step' with "
+                                  "step_amplitude=1")
         self.mass_correction = bool(mass_correction)
         self.reg = check_positive(reg, "reg", allow_zero=True)
         self.ocp_kwargs: dict[str, Any] = {"delta": check_positive(delta, "delta", allow_zero=True),
-                                           "constraint": constraint, "control_cost": control_cost,
-                                           "input_bound": input_bound, "solver": solver}
+                                           "constraint": constraint, "test_functions": test_functions,
+                                           "control_cost": control_cost, "input_bound": input_bound,
+                                           "solver": solver, "drop_tol": drop_tol}
         if collocation is not None:
             self.ocp_kwargs["collocation"] = check_int(collocation, "collocation", minimum=2)
         self.h0_scale = check_positive(h0_scale, "h0_scale")
@@ -675,8 +699,9 @@ class PFControl(Pipeline):
     def hparams(self) -> dict[str, Any]:
         h: dict[str, Any] = {"method": "pf", "generators": self.generators, "estimator": self.estimator,
                              "dt": self.dt, "n_states": self.n_states, "n_realizations": self.n_realizations,
-                             "x0": self.x0, "common_noise": self.common_noise,
-                             "mass_correction": self.mass_correction}
+                             "x0": self.x0, "data_margin": self.data_margin, "common_noise": self.common_noise,
+                             "mass_correction": self.mass_correction, "excitation": self.excitation,
+                             "step_amplitude": self.step_amplitude}
         h.update({k: v for k, v in self.ocp_kwargs.items() if isinstance(v, (int, float, str, bool))})
         return h
 
@@ -711,10 +736,16 @@ class PFControl(Pipeline):
         box = self.basis_spec.basis_box(system) if isinstance(self.basis_spec, RBFGrid) else None
         if box is None and self.basis_spec is None:
             box = RBFGrid(25, scale=1.4).basis_box(system)
+        if self.data_margin > 0:
+            if box is None:
+                box = torch.stack([basis.centers.detach().min(0).values, basis.centers.detach().max(0).values], 1)
+            pad = self.data_margin * float(basis.widths.detach().max())
+            box = box.to(torch.float64) + torch.tensor([-pad, pad], dtype=torch.float64)
         sampler = OneStepSampler(system, self.dt, self.n_states, self.n_realizations, seed=self.seed,
                                  max_chunk_elements=self.max_chunk_elements, box=box, x0=self.x0)
-        modes: dict[str, Any] = {"zero": "zero"}
-        modes.update({f"step{j}": ("step", j) for j in range(system.m)})
+        from .operators import excitation_modes
+
+        modes = excitation_modes(system.m, self.excitation, self.step_amplitude)
         if self.estimator == "gedmd":
             from .operators import GeneratorAccumulator
 
@@ -730,16 +761,22 @@ class PFControl(Pipeline):
         yield StepStage("generators", 1, estimate)
 
     def _estimate(self, system: Any, basis: nn.Module, accs: Mapping[str, Any]) -> dict[str, float]:
-        from .operators import generators_from_grams
+        from .operators import generators_from_grams, unit_step_moments
 
-        keys = ["zero"] + [f"step{j}" for j in range(system.m)]
-        G = torch.stack([accs[k].G for k in keys])  # noqa: N806
+        keys = ["zero"] + [f"step{j}" for j in range(system.m)]  # the modes after unit_step_moments
+        order = list(accs)  # the design's modes, in excitation_modes order
+        G = torch.stack([accs[k].G for k in order])  # noqa: N806
         kw: dict[str, Any] = {}
+
+        def design(X: Tensor) -> Tensor:  # noqa: N803
+            return unit_step_moments(X, self.excitation, self.step_amplitude)
+
+        G = design(G)  # noqa: N806  (the same states for every mode: a no-op up to rounding)
         if self.estimator == "gedmd":  # drift+diffusion moments; the diffusion part is pooled over input modes
-            A = torch.stack([accs[k].E for k in keys])  # noqa: N806
-            kw["diffusion_part"] = torch.stack([accs[k].E_diffusion for k in keys])
+            A = design(torch.stack([accs[k].E for k in order]))  # noqa: N806
+            kw["diffusion_part"] = design(torch.stack([accs[k].E_diffusion for k in order]))
         else:
-            A = torch.stack([accs[k].A for k in keys])  # noqa: N806
+            A = design(torch.stack([accs[k].A for k in order]))  # noqa: N806
         mass = basis.integral() if self.mass_correction else None
         if self.estimator in ("nsdmd", "nsdmd_edmd"):
             def log_nsdmd(info: Mapping[str, Any]) -> None:  # one scalar pair per input mode and check

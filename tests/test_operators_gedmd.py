@@ -14,9 +14,11 @@ from sdeoc_torch.errors import ValidationError
 from sdeoc_torch.operators import (
     GeneratorAccumulator,
     estimate_generators,
+    excitation_modes,
     gedmd,
     generators_from_grams,
     pf_from_koopman,
+    unit_step_moments,
 )
 from sdeoc_torch.systems import LinearSDE, OrnsteinUhlenbeck, get_system
 
@@ -179,6 +181,42 @@ def test_estimate_generators_gedmd_pf_is_dual_of_koopman_and_pools_diffusion():
     a0, a1 = _acc(S, basis, common_noise=False), _acc(S, basis, ("step", 0), common_noise=False)
     Lg = gedmd(a0.G, a1.E_drift - a0.E_drift)
     np.testing.assert_allclose(kp.Mg[0].numpy(), Lg.numpy(), rtol=1e-8, atol=1e-8)
+
+
+def _design_drift(sysm, basis, S, excitation, amplitude, common_noise):
+    modes = excitation_modes(sysm.m, excitation, amplitude)
+    E = torch.stack([_acc(S, basis, spec, common_noise=common_noise).E_drift for spec in modes.values()])
+    return unit_step_moments(E, excitation, amplitude)
+
+
+def test_excitation_designs_recover_the_control_drift():
+    """u-affine drift moments: every design gives E(e_j) - E(0) = (1/N) sum Psi (J g)' exactly with common noise
+    (g from the model, independent of the data), and with fresh noise the error falls like 1/amplitude."""
+    sysm = get_system("scalar_pf")
+    basis = GaussianRBF.grid([[-10, 10]], 21)
+    S = OneStepSampler(sysm, 0.01, 400, 40, x0="grid", seed=5)
+    x = S.initial_states()
+    truth = (basis(x)[:, :, None] * torch.einsum("bkn,bnm->bkm", basis.jacobian(x), sysm.g(x))[:, None, :, 0]).mean(0)
+    for exc, amp in (("step", 1.0), ("step", 7.0), ("symmetric", 3.0)):
+        E = _design_drift(sysm, basis, S, exc, amp, common_noise=True)
+        tol = 1e-9 * float(truth.abs().max())
+        np.testing.assert_allclose((E[1] - E[0]).numpy(), truth.numpy(), rtol=1e-9, atol=tol)
+    err = {}
+    for a in (1.0, 10.0):
+        E = _design_drift(sysm, basis, S, "step", a, common_noise=False)
+        err[a] = float((E[1] - E[0] - truth).norm())
+    assert err[10.0] < err[1.0] / 5  # 1/a: 10x expected
+    assert err[1.0] > 1e-3 * float(truth.norm())  # fresh noise is really there
+
+
+def test_excitation_errors():
+    with pytest.raises(ValidationError, match="excitation"):
+        excitation_modes(1, "ramp")
+    with pytest.raises(ValidationError, match="amplitude"):
+        excitation_modes(1, "step", 0.0)
+    with pytest.raises(ValidationError, match="2 m modes"):
+        unit_step_moments(torch.zeros(3, 2, 2), "symmetric")
+    assert list(excitation_modes(2, "symmetric", 2.0)) == ["plus0", "minus0", "plus1", "minus1"]
 
 
 def test_gedmd_errors():

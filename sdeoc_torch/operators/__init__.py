@@ -2,7 +2,16 @@
 
 from .edmd import edmd, koopman_generator, pf_from_koopman
 from .gedmd import GeneratorAccumulator, gedmd
-from .generators import ESTIMATORS, TransferGenerators, estimate_generators, generators_from_grams, mass_correct
+from .generators import (
+    ESTIMATORS,
+    EXCITATIONS,
+    TransferGenerators,
+    estimate_generators,
+    excitation_modes,
+    generators_from_grams,
+    mass_correct,
+    unit_step_moments,
+)
 from .gram import GramAccumulator
 from .nsdmd import NSDMDResult, nsdmd, nsdmd_objective
 from .simplex import project_simplex
@@ -23,4 +32,7 @@ __all__ = [
     "generators_from_grams",
     "mass_correct",
     "ESTIMATORS",
+    "EXCITATIONS",
+    "excitation_modes",
+    "unit_step_moments",
 ]

@@ -23,7 +23,16 @@ from .gedmd import GeneratorAccumulator, gedmd
 from .gram import GramAccumulator
 from .nsdmd import nsdmd
 
-__all__ = ["TransferGenerators", "estimate_generators", "generators_from_grams", "mass_correct", "ESTIMATORS"]
+__all__ = [
+    "ESTIMATORS",
+    "EXCITATIONS",
+    "TransferGenerators",
+    "estimate_generators",
+    "excitation_modes",
+    "generators_from_grams",
+    "mass_correct",
+    "unit_step_moments",
+]
 
 #: estimator name -> description
 ESTIMATORS = {
@@ -33,8 +42,64 @@ ESTIMATORS = {
     "nsdmd_edmd": "NSDMD, EDMD weighting ||G Lam^-1 P_hat Lam - A||",
     "pinv": "row-normalised pinv(G) A projected onto the simplex (read as P')",
 }
+#: input designs of the one-step data: name -> description
+EXCITATIONS = {
+    "step": "u = 0 and u = a e_j per input (the paper: a = 1)",
+    "symmetric": "u = +a e_j and u = -a e_j per input (no u = 0 mode)",
+}
 _FORMAT = "sdeoc_torch.TransferGenerators"
 _VERSION = 1
+
+
+def excitation_modes(m: int, excitation: str = "step", amplitude: float = 1.0) -> dict[str, Any]:
+    """The input modes of the one-step data, ``key -> input spec`` for :meth:`OneStepSampler.chunk`, in the order
+    :func:`unit_step_moments` expects.
+
+    "step": ``{"zero": "zero", "step0": ("step", 0, a), ...}``; "symmetric": ``{"plus0": ("step", 0, a),
+    "minus0": ("step", 0, -a), ...}``.
+
+    Why an amplitude: with independent noise per input mode (a real plant) the control generator is a difference
+    of two noisy estimates divided by ``a``; its noise falls like ``1/a``. For gEDMD on a control-affine system the
+    drift moments are exactly linear in u, so any ``a`` is unbiased; for EDMD (one step of the flow) the one-sided
+    difference has an ``O(a dt)`` bias and the symmetric one ``O((a dt)^2)``. The symmetric design uses all its
+    data for both ``M0`` (the mean) and ``Mg`` (the difference): for the same number of pairs, half the noise
+    variance of ``M0`` and a quarter of that of ``Mg`` compared with "step".
+    """
+    m = check_int(m, "m")
+    a = check_positive(amplitude, "amplitude")
+    if excitation == "step":
+        return {"zero": "zero", **{f"step{j}": ("step", j, a) for j in range(m)}}
+    if excitation == "symmetric":
+        out: dict[str, Any] = {}
+        for j in range(m):
+            out[f"plus{j}"] = ("step", j, a)
+            out[f"minus{j}"] = ("step", j, -a)
+        return out
+    raise ValidationError(f"excitation must be one of {sorted(EXCITATIONS)}, got {excitation!r}")
+
+
+def unit_step_moments(X: torch.Tensor, excitation: str = "step", amplitude: float = 1.0) -> torch.Tensor:
+    """Data moments of the :func:`excitation_modes` ``(n_modes, ...)`` -> those of u = 0 and the unit steps
+    ``(1 + m, ...)``, by the linear combination that is exact for moments affine in u.
+
+    "step": ``X0``, ``X0 + (Xa_j - X0) / a``. "symmetric": ``X0 = mean_j (X+_j + X-_j) / 2`` and
+    ``X0 + (X+_j - X-_j) / (2 a)``. The EDMD and gEDMD estimates (and so ``M0``, ``Mg``) are linear in these
+    moments (``A`` or ``E``), so passing the result to :func:`generators_from_grams` gives the generators of the
+    design. Not for NSDMD (a constrained fit of each mode separately).
+    """
+    a = check_positive(amplitude, "amplitude")
+    if not isinstance(X, torch.Tensor) or X.dim() < 1:
+        raise ValidationError(f"X must be a (n_modes, ...) tensor, got {type(X).__name__}")
+    if excitation == "step":
+        X0 = X[0]
+        return torch.cat([X0.unsqueeze(0), X0 + (X[1:] - X0) / a], dim=0)
+    if excitation == "symmetric":
+        if X.shape[0] % 2:
+            raise ValidationError(f"the symmetric design has 2 m modes, got {X.shape[0]}")
+        plus, minus = X[0::2], X[1::2]
+        X0 = 0.5 * (plus + minus).mean(dim=0)
+        return torch.cat([X0.unsqueeze(0), X0 + (plus - minus) / (2 * a)], dim=0)
+    raise ValidationError(f"excitation must be one of {sorted(EXCITATIONS)}, got {excitation!r}")
 
 
 def mass_correct(M: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
