@@ -9,15 +9,31 @@ import torch
 
 from .errors import ValidationError
 
-__all__ = ["as_states", "as_box", "check_positive", "check_int", "check_finite"]
+__all__ = ["as_states", "as_box", "check_positive", "check_int", "check_finite", "check_device"]
 
 
 def check_finite(t: torch.Tensor, name: str) -> None:
-    """Raise if ``t`` holds NaN or inf; the message counts the bad rows (first dim)."""
+    """Raise if ``t`` holds NaN or inf; the message counts the bad rows (first dim).
+
+    A tensor on the ``meta`` device has no values, so there is nothing to check (shape-only tracing passes)."""
+    if t.device.type == "meta":
+        return
     if t.is_floating_point() and not bool(torch.isfinite(t).all()):
         bad = ~torch.isfinite(t)
         rows = int(bad.reshape(bad.shape[0], -1).any(dim=1).sum()) if t.dim() > 0 else 1
         raise ValidationError(f"{name} contains NaN or inf in {rows} of {t.shape[0] if t.dim() else 1} rows")
+
+
+def check_device(t: torch.Tensor, device: torch.device, name: str, where: str) -> None:
+    """Raise if ``t`` is not on ``device``; ``where`` says what lives there (e.g. "the accumulator's sums").
+
+    Used where inputs are combined with state that cannot follow them (running sums, a second matrix), so the
+    caller gets the argument and both devices instead of a kernel's "Expected all tensors to be on the same
+    device"."""
+    if t.device != torch.device(device):
+        raise ValidationError(
+            f"{name} is on device {t.device}, {where} on {device}: move it first ({name}.to({str(device)!r}))"
+        )
 
 
 def as_states(

@@ -4,18 +4,31 @@ entry point with one bad argument and checks the library's error (class and the 
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 import torch
+from torch.overrides import TorchFunctionMode
+from torch.utils._pytree import tree_flatten
 
 from sdeoc_torch.artifacts import load_controller
 from sdeoc_torch.bases import GaussianRBF, Monomials
-from sdeoc_torch.control.density_ocp import DensityOCP
-from sdeoc_torch.control.kpi import KoopmanPolicyIteration
+from sdeoc_torch.control.blending import BlendedController, LocalDensity
+from sdeoc_torch.control.density_ocp import DensityController, DensityOCP
+from sdeoc_torch.control.kpi import KoopmanPolicyIteration, PolynomialPolicy, ValueFunction
+from sdeoc_torch.control.lqr import LinearFeedback
 from sdeoc_torch.data import OneStepSampler, simulate
 from sdeoc_torch.errors import ArtifactError, ValidationError
 from sdeoc_torch.evaluation import evaluate_controllers
-from sdeoc_torch.operators import GramAccumulator, edmd, estimate_generators, nsdmd
+from sdeoc_torch.operators import (
+    GeneratorAccumulator,
+    GramAccumulator,
+    edmd,
+    estimate_generators,
+    nsdmd,
+    nsdmd_objective,
+    pf_from_koopman,
+)
 from sdeoc_torch.reference import solve_hjb_grid
 from sdeoc_torch.systems import LinearSDE, ScalarKPI, ScalarPF, get_system
 
@@ -151,6 +164,95 @@ def test_bad_input_row(row, call, err, match):
         call()
 
 
+# ---- devices (docs/BAD_INPUT.md "Devices"). CI has no GPU: tensors on the "meta" device (shapes, no data) stand in
+# for a second device. Meta kernels do not all check their operands' devices (a meta @ cpu matmul returns meta), so
+# the "follows the input" cases run under _SameDevice, which refuses any torch call whose tensor operands (other
+# than 0-dim scalars, which CUDA also accepts from the CPU) lie on more than one device -- what a GPU kernel does.
+META = torch.device("meta")
+XM, YM = X.to(META), Y.to(META)
+
+
+class _SameDevice(TorchFunctionMode):
+    _MOVES = {torch.Tensor.to, torch.Tensor.copy_, torch.Tensor.cpu, torch.Tensor.cuda, torch.Tensor.new_tensor}
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func not in self._MOVES:
+            flat, _ = tree_flatten((args, kwargs))
+            devices = {t.device for t in flat if isinstance(t, torch.Tensor) and t.dim() > 0}
+            if len(devices) > 1:
+                raise RuntimeError(f"{getattr(func, '__name__', func)} mixes devices {sorted(map(str, devices))}")
+        return func(*args, **kwargs)
+
+
+def test_same_device_mode_catches_what_meta_kernels_let_through():
+    coef = torch.ones(2, 1, dtype=F64)
+    assert (XM.expand(4, 2) @ coef).device.type == "meta"  # the meta kernel alone does not object
+    with _SameDevice(), pytest.raises(RuntimeError, match="mixes devices"):
+        XM.expand(4, 2) @ coef
+
+
+def _after_cpu_chunk(acc):
+    acc.update_xy(X + 0.1, Y + 0.2)
+    return acc
+
+
+DEVICE_CASES = [
+    ("gram y on another device than x", lambda: GramAccumulator(RBF).update_xy(X, YM), "y", "x"),
+    ("gram chunk on another device than the sums", lambda: _after_cpu_chunk(GramAccumulator(RBF)).update_xy(XM, YM),
+     "x", "this accumulator's sums"),
+    ("gram (generic basis) chunk on another device than the sums",
+     lambda: _after_cpu_chunk(GramAccumulator(Monomials(1, (1, 2)))).update_xy(XM, YM), "x", "this accumulator's sums"),
+    ("generator accumulator y on another device than x",
+     lambda: GeneratorAccumulator(RBF, dt=0.01).update_xy(X, YM), "y", "x"),
+    ("generator accumulator chunk on another device than the sums",
+     lambda: _after_cpu_chunk(GeneratorAccumulator(RBF, dt=0.01)).update_xy(XM, YM), "x", "this accumulator's sums"),
+    ("edmd A on another device than G", lambda: edmd(EYE, EYE.to(META)), "A", "G"),
+    ("pf_from_koopman Lam on another device than K", lambda: pf_from_koopman(EYE, EYE.to(META)), "Lam", "K"),
+    ("nsdmd A on another device than G", lambda: nsdmd(EYE, EYE.to(META), EYE), "A", "G"),
+    ("nsdmd Lam on another device than G", lambda: nsdmd(EYE, EYE, EYE.to(META)), "Lam", "G"),
+    ("nsdmd P0 on another device than G", lambda: nsdmd(EYE, EYE, EYE, P0=EYE.to(META)), "P0", "G"),
+    ("nsdmd_objective P on another device than G", lambda: nsdmd_objective(EYE, EYE, EYE, EYE.to(META)), "P", "G"),
+]
+
+
+@pytest.mark.parametrize(("row", "call", "arg", "where"), DEVICE_CASES, ids=[c[0] for c in DEVICE_CASES])
+def test_device_mismatch_row(row, call, arg, where):
+    with pytest.raises(ValidationError, match=rf"^{arg} is on device meta, {re.escape(where)}.* on cpu: move it"):
+        call()
+
+
+def _modules_following_the_input():
+    mono = Monomials(1, (1, 2))
+    dc = DensityController(RBF, torch.ones(RBF.K, dtype=F64), torch.ones(RBF.K, 1, dtype=F64))
+    fb = LinearFeedback(torch.ones(1, 1, dtype=F64))
+    loc = LocalDensity.from_radius(torch.eye(1, dtype=F64), 1.0)
+    vf = ValueFunction(mono, torch.ones(2, dtype=F64))
+    return [
+        ("GaussianRBF forward", RBF, (4, RBF.K)),
+        ("GaussianRBF jacobian", RBF.jacobian, (4, RBF.K, 1)),
+        ("GaussianRBF hessian", RBF.hessian, (4, RBF.K, 1, 1)),
+        ("GaussianRBF float32 input", lambda x: RBF(x.float()), (4, RBF.K)),
+        ("Monomials forward", mono, (4, 2)),
+        ("PolynomialPolicy", PolynomialPolicy(mono, torch.ones(2, 1, dtype=F64)), (4, 1)),
+        ("ValueFunction", vf, (4,)),
+        ("ValueFunction gradient", vf.gradient, (4, 1)),
+        ("LinearFeedback", fb, (4, 1)),
+        ("DensityController", dc, (4, 1)),
+        ("LocalDensity", loc, (4,)),
+        ("BlendedController", BlendedController(dc, fb, loc), (4, 1)),
+    ]
+
+
+@pytest.mark.parametrize("case", range(len(_modules_following_the_input())),
+                         ids=[c[0] for c in _modules_following_the_input()])
+def test_modules_follow_the_input_device(case):
+    _, module, shape = _modules_following_the_input()[case]
+    with _SameDevice():
+        out = module(XM)  # parameters/buffers on the CPU, input on another device
+    assert out.device.type == "meta" and tuple(out.shape) == shape
+
+
 def test_artifact_bad_files(tmp_path):
     with pytest.raises(ArtifactError, match="does not exist"):
         load_controller(tmp_path / "missing.pt")
@@ -185,18 +287,11 @@ _TRAIN_BAD = [
 
 
 @pytest.mark.parametrize(("row", "extra", "match"), _TRAIN_BAD, ids=[r[0] for r in _TRAIN_BAD])
-def test_train_config_errors_name_the_key(tmp_path, capsys, row, extra, match):
-    import re
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    import train
-
+def test_train_config_errors_name_the_key(tmp_path, capsys, train_module, row, extra, match):
     cfg = tmp_path / "c.yaml"
     cfg.write_text("system: {class_path: sdeoc_torch.systems.ScalarPF}\n"
                    "method:\n  class_path: sdeoc_torch.pipelines.PFControl\n  init_args: {n_states: 10}\n")
     with pytest.raises(SystemExit) as ei:
-        train.main(["--config", str(cfg), "--out", str(tmp_path / "o"), *extra])
+        train_module.main(["--config", str(cfg), "--out", str(tmp_path / "o"), *extra])
     assert ei.value.code != 0
     assert re.search(match, capsys.readouterr().err)

@@ -6,17 +6,20 @@ import warnings
 
 import torch
 
-from .._validation import check_finite, check_positive
+from .._validation import check_device, check_finite, check_positive
 from ..errors import IllConditionedWarning, ValidationError
 
 __all__ = ["edmd", "koopman_generator", "pf_from_koopman"]
 
 
-def _square(M: torch.Tensor, name: str) -> torch.Tensor:
+def _square(M: torch.Tensor, name: str, like: tuple[torch.Tensor, str] | None = None) -> torch.Tensor:
+    """Check a ``(..., K, K)`` floating, finite matrix; ``like = (other, its name)``: must share its device."""
     if not isinstance(M, torch.Tensor) or not M.is_floating_point():
         raise ValidationError(f"{name} must be a floating torch.Tensor of shape (..., K, K), got {type(M).__name__}")
     if M.dim() < 2 or M.shape[-1] != M.shape[-2] or M.shape[-1] == 0:
         raise ValidationError(f"{name} must have shape (..., K, K), got {tuple(M.shape)}")
+    if like is not None:
+        check_device(M, like[0].device, name, like[1])
     check_finite(M.reshape(-1, M.shape[-1]), name)
     return M.to(torch.float64)
 
@@ -31,7 +34,8 @@ def edmd(G: torch.Tensor, A: torch.Tensor, reg: float = 0.0, warn_cond: float = 
     ``max_cond`` (or not positive definite) a ridge is added so that the condition number is
     ``max_cond``, and the warning states that ridge.
     """
-    G, A = _square(G, "G"), _square(A, "A")
+    G = _square(G, "G")
+    A = _square(A, "A", (G, "G"))
     if A.shape[-1] != G.shape[-1]:
         raise ValidationError(f"A must have K = {G.shape[-1]}, got {tuple(A.shape)}")
     reg = check_positive(reg, "reg", allow_zero=True)
@@ -75,7 +79,8 @@ def pf_from_koopman(K: torch.Tensor, Lam: torch.Tensor) -> torch.Tensor:
     From the duality ``<U phi, rho> = <phi, P rho>`` with ``phi = Psi'c``, ``rho = Psi'v`` and
     ``<Psi'c, Psi'v> = c' Lam v``. Lam: ``(K, K)`` symmetric positive definite ``∫ Psi Psi'``.
     """
-    K, Lam = _square(K, "K"), _square(Lam, "Lam")
+    K = _square(K, "K")
+    Lam = _square(Lam, "Lam", (K, "K"))
     if Lam.shape[-1] != K.shape[-1]:
         raise ValidationError(f"Lam must have K = {K.shape[-1]}, got {tuple(Lam.shape)}")
     L, info = torch.linalg.cholesky_ex(Lam)

@@ -28,7 +28,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from .._validation import check_finite, check_int, check_positive
+from .._validation import check_device, check_finite, check_int, check_positive
 from ..errors import ValidationError
 from .edmd import edmd
 
@@ -101,6 +101,9 @@ class GeneratorAccumulator:
             raise ValidationError(f"x must have n = {self.n} columns, got {tuple(x.shape)}")
         if x.shape[0] == 0 or y.shape[1] == 0:
             raise ValidationError(f"empty chunk: x {tuple(x.shape)}, y {tuple(y.shape)}")
+        check_device(y, x.device, "y", "x")
+        if self.S_xx is not None:
+            check_device(x, self.S_xx.device, "x", "this accumulator's sums (kept on the device of its first chunk)")
         check_finite(x, "x")
         check_finite(y.reshape(-1, y.shape[-1]), "y")
 

@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .._validation import check_finite, check_int
+from .._validation import check_device, check_finite, check_int
 from ..errors import ValidationError
 
 __all__ = ["GramAccumulator"]
@@ -204,6 +204,9 @@ class GramAccumulator:
         B, Rc, n = y.shape
         if B == 0 or Rc == 0:
             raise ValidationError(f"empty chunk: x {tuple(x.shape)}, y {tuple(y.shape)}")
+        check_device(y, x.device, "y", "x")
+        if self.S_xx is not None:
+            check_device(x, self.S_xx.device, "x", "this accumulator's sums (kept on the device of its first chunk)")
         check_finite(x, "x")
         if self.fast and self.dtype == torch.float64 and _is_plain_rbf(self.basis):
             sep = self._get_separable(x.device)

@@ -92,7 +92,8 @@ def nsdmd_objective(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor, P: torc
     keeps its relative accuracy when the fit is good.
     """
     w = "paper" if weighting == "pinv" else weighting
-    G, A, Lam, P = (_square(M, nm) for M, nm in ((G, "G"), (A, "A"), (Lam, "Lam"), (P, "P")))
+    G = _square(G, "G")
+    A, Lam, P = (_square(M, nm, (G, "G")) for M, nm in ((A, "A"), (Lam, "Lam"), (P, "P")))
     Ghat, C, W = _quadratic_data(G, A, Lam, w)
     R = Ghat @ P.transpose(-1, -2)
     if W is not None:
@@ -347,7 +348,8 @@ def nsdmd(
     """
     if weighting not in _WEIGHTINGS:
         raise ValidationError(f"weighting must be one of {_WEIGHTINGS}, got {weighting!r}")
-    G, A, Lam = (_square(M, nm) for M, nm in ((G, "G"), (A, "A"), (Lam, "Lam")))
+    G = _square(G, "G")
+    A, Lam = (_square(M, nm, (G, "G")) for M, nm in ((A, "A"), (Lam, "Lam")))
     K = G.shape[-1]
     if A.shape[-1] != K or Lam.shape[-1] != K:
         raise ValidationError(f"G, A, Lam must share K; got {tuple(G.shape)}, {tuple(A.shape)}, {tuple(Lam.shape)}")
@@ -404,7 +406,7 @@ def nsdmd(
 
     # Starting point.
     if P0 is not None:
-        P0 = _square(P0, "P0")
+        P0 = _square(P0, "P0", (G, "G"))
         X = project_simplex(P0.expand(*batch, K, K).reshape(b, K, K).transpose(-1, -2))
     else:
         X = eye.expand(b, K, K).clone()
