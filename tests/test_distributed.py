@@ -31,9 +31,6 @@ from sdeoc_torch.errors import ValidationError
 from sdeoc_torch.operators import GeneratorAccumulator, GramAccumulator
 from sdeoc_torch.systems import DuffingPF, ScalarPF
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
 N_STATES, N_REAL, CHUNK = 1025, 24, 64 * 24  # 513 / 512 states per rank -> 9 / 8 chunks: rank 1 gets padding
 
 
@@ -245,30 +242,28 @@ def _controller_values(out: Path) -> torch.Tensor:
     return load_controller(out / "controller.pt")(torch.linspace(-10.0, 10.0, 201).reshape(-1, 1))
 
 
-def test_two_process_gloo_run_equals_one_process(tmp_path, monkeypatch):
+def test_two_process_gloo_run_equals_one_process(tmp_path, monkeypatch, train_module, repo_root):
     """train.py --trainer.devices 2 (Lightning launches the 2nd process; gloo on CPU) against one process."""
     (tmp_path / "ddp_capture.py").write_text(CAPTURE)
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text(CONFIG.format(dump=tmp_path, n=N_STATES, r=N_REAL, chunk=CHUNK))
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)]), "MASTER_PORT": str(_free_port()),
-           "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(repo_root)]),
+           "MASTER_PORT": str(_free_port()), "OMP_NUM_THREADS": "1"}
     for k in ("RANK", "LOCAL_RANK", "NODE_RANK", "WORLD_SIZE", "GROUP_RANK"):
         env.pop(k, None)
-    proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), "--config", str(cfg), "--out",
+    proc = subprocess.Popen([sys.executable, str(repo_root / "train.py"), "--config", str(cfg), "--out",
                              str(tmp_path / "ddp"), "--threads", "1", "--trainer.devices", "2"], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=str(tmp_path))
     try:
         # meanwhile: the same run in this process (one process), and the plain references
-        import train
-
         monkeypatch.syspath_prepend(str(tmp_path))
         args = ["--config", str(cfg), "--out", str(tmp_path / "one"), "--threads", "1"]
-        train.main(args)
+        train_module.main(args)
         first = torch.load(tmp_path / "grams_w1_r0.pt")
         u_first = _controller_values(tmp_path / "one")
         # resuming the finished run: the stream stage replays its checkpointed sums (no chunk counted twice),
         # the step stages without a checkpointable state are recomputed (the same controller up to the solver)
-        train.main([*args, "--trainer.resume", "true"])
+        train_module.main([*args, "--trainer.resume", "true"])
         again = torch.load(tmp_path / "grams_w1_r0.pt")
         for k in first["grams"]:
             assert torch.equal(again["grams"][k]["S_xy"], first["grams"][k]["S_xy"])
@@ -321,16 +316,16 @@ def test_two_process_gloo_run_equals_one_process(tmp_path, monkeypatch):
     assert len(list((tmp_path / "ddp" / "tensorboard").glob("events.out.tfevents.*"))) == 1
 
 
-def test_cli_rejects_ddp_with_plain_runner(tmp_path):
-    import train
-
+def test_cli_rejects_ddp_with_plain_runner(tmp_path, train_module):
     cfg = tmp_path / "c.yaml"
     cfg.write_text(textwrap.dedent("""
         system: {class_path: sdeoc_torch.systems.ScalarPF}
         method: {class_path: sdeoc_torch.pipelines.PFControl}
     """))
     with pytest.raises(SystemExit):
-        train.main(["--config", str(cfg), "--out", str(tmp_path / "o"), "--runner", "plain", "--trainer.devices", "2"])
+        train_module.main(
+            ["--config", str(cfg), "--out", str(tmp_path / "o"), "--runner", "plain", "--trainer.devices", "2"]
+        )
 
 
 # ------------------------------------------------------------------------------------------------- GPU bench

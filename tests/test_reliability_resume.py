@@ -19,10 +19,6 @@ import torch
 
 from sdeoc_torch.artifacts import load_controller
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-import train  # noqa: E402
-
 # scalar_pf, P-F method with data-driven EDMD generators; 320 chunks x 2 input modes, a checkpoint after every
 # 20 chunks, so the data pass lasts a few seconds and the kill lands inside it
 TINY_PF = """
@@ -68,7 +64,7 @@ def _same(a: dict, b: dict) -> None:
     assert not diff, f"metrics differ: {diff}"
 
 
-def _run(cfg: Path, out: Path, *extra: str) -> dict:
+def _run(train, cfg: Path, out: Path, *extra: str) -> dict:
     # one thread everywhere: the killed subprocess ran on one, and a GEMM's reduction order (hence the last bits
     # of the Gram sums) depends on the thread count
     threads = torch.get_num_threads()
@@ -79,7 +75,7 @@ def _run(cfg: Path, out: Path, *extra: str) -> dict:
     return json.loads((out / "metrics.json").read_text())
 
 
-def test_same_seed_same_numbers_and_sigkill_resume(tmp_path):
+def test_same_seed_same_numbers_and_sigkill_resume(tmp_path, train_module, repo_root):
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text(textwrap.dedent(TINY_PF))
     probe = torch.linspace(-10, 10, 201, dtype=torch.float64)[:, None]
@@ -87,8 +83,8 @@ def test_same_seed_same_numbers_and_sigkill_resume(tmp_path):
     # a run killed with SIGKILL once the data pass has written its first checkpoints
     killed = tmp_path / "killed"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), "--config", str(cfg), "--out", str(killed),
-                             "--evaluate", "false", "--threads", "1"], cwd=ROOT, env=env,
+    proc = subprocess.Popen([sys.executable, str(repo_root / "train.py"), "--config", str(cfg), "--out", str(killed),
+                             "--evaluate", "false", "--threads", "1"], cwd=repo_root, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     data_ckpt = killed / "checkpoints" / "00_data" / "last.ckpt"
     try:
@@ -112,10 +108,10 @@ def test_same_seed_same_numbers_and_sigkill_resume(tmp_path):
     assert 0 < n_done < N_ITEMS, n_done  # really interrupted mid-pass
 
     # resumed from the checkpoint
-    resumed = _numbers(_run(cfg, killed, "--trainer.resume", "true"))
+    resumed = _numbers(_run(train_module, cfg, killed, "--trainer.resume", "true"))
     # two uninterrupted runs with the same seed
-    ref = _numbers(_run(cfg, tmp_path / "ref", "--trainer.checkpoint_every_n_steps", "0"))
-    again = _numbers(_run(cfg, tmp_path / "again"))
+    ref = _numbers(_run(train_module, cfg, tmp_path / "ref", "--trainer.checkpoint_every_n_steps", "0"))
+    again = _numbers(_run(train_module, cfg, tmp_path / "again"))
     assert len(ref) >= 5 and "/program/objective" in ref
     _same(ref, again)
     _same(ref, resumed)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
 import textwrap
 from collections.abc import Iterator
 from pathlib import Path
@@ -15,10 +14,6 @@ from sdeoc_torch.artifacts import load_controller, load_value
 from sdeoc_torch.data import OneStepSampler
 from sdeoc_torch.pipelines import Pipeline, Reporter, Stage, StreamStage
 from sdeoc_torch.systems import ScalarKPI, ScalarPF
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-import train  # noqa: E402
 
 
 # ------------------------------------------------------------------------------------------ Lightning resume
@@ -128,10 +123,10 @@ def _events(out: Path):
     return ea
 
 
-def test_cli_kpi_end_to_end(tmp_path, capsys):
+def test_cli_kpi_end_to_end(tmp_path, capsys, train_module):
     cfg = _write(tmp_path, TINY_KPI)
     out = tmp_path / "run"
-    res = train.main(["--config", str(cfg), "--out", str(out), "--method.init_args.n_states", "100"])
+    res = train_module.main(["--config", str(cfg), "--out", str(out), "--method.init_args.n_states", "100"])
     # artifacts
     for name in ("controller.pt", "value.pt", "metrics.json", "config.yaml"):
         assert (out / name).is_file(), name
@@ -163,33 +158,33 @@ def test_cli_kpi_end_to_end(tmp_path, capsys):
     assert f"tensorboard --logdir {out}" in printed.splitlines()[-1]
 
 
-def test_cli_bad_key_names_the_key(tmp_path, capsys):
+def test_cli_bad_key_names_the_key(tmp_path, capsys, train_module):
     cfg = _write(tmp_path, TINY_KPI.replace("max_iter: 8", "max_itr: 8"))
     with pytest.raises(SystemExit) as e:
-        train.main(["--config", str(cfg), "--out", str(tmp_path / "x")])
+        train_module.main(["--config", str(cfg), "--out", str(tmp_path / "x")])
     assert e.value.code != 0
     assert "max_itr" in capsys.readouterr().err
 
 
-def test_cli_bad_value_names_the_key(tmp_path, capsys):
+def test_cli_bad_value_names_the_key(tmp_path, capsys, train_module):
     cfg = _write(tmp_path, TINY_KPI.replace("n_realizations: 20", "n_realizations: -3"))
     with pytest.raises(SystemExit):
-        train.main(["--config", str(cfg), "--out", str(tmp_path / "x")])
+        train_module.main(["--config", str(cfg), "--out", str(tmp_path / "x")])
     assert "n_realizations" in capsys.readouterr().err
     cfg = _write(tmp_path, TINY_KPI.replace("k0: lqr", "k0: lqq"), "c2.yaml")
     with pytest.raises(SystemExit):
-        train.main(["--config", str(cfg), "--out", str(tmp_path / "x")])
+        train_module.main(["--config", str(cfg), "--out", str(tmp_path / "x")])
     assert "k0" in capsys.readouterr().err
     cfg = _write(tmp_path, TINY_KPI.replace("n_states: 120", "n_states: many"), "c3.yaml")
     with pytest.raises(SystemExit):
-        train.main(["--config", str(cfg), "--out", str(tmp_path / "x")])
+        train_module.main(["--config", str(cfg), "--out", str(tmp_path / "x")])
     assert "n_states" in capsys.readouterr().err
 
 
-def test_print_config(tmp_path, capsys):
+def test_print_config(tmp_path, capsys, train_module):
     cfg = _write(tmp_path, TINY_KPI)
     with pytest.raises(SystemExit) as e:
-        train.main(["--config", str(cfg), "--print_config"])
+        train_module.main(["--config", str(cfg), "--print_config"])
     assert e.value.code in (0, None)
     text = capsys.readouterr().out
     assert "class_path: sdeoc_torch.pipelines.KPIControl" in text and "n_realizations: 20" in text
@@ -218,7 +213,7 @@ class DampedScalar(ControlAffineSDE):
 '''
 
 
-def test_user_defined_system_by_import_path(tmp_path, monkeypatch):
+def test_user_defined_system_by_import_path(tmp_path, monkeypatch, train_module):
     mod_dir = tmp_path / "userpkg"
     mod_dir.mkdir()
     (mod_dir / "my_sde_mod.py").write_text(USER_MODULE)
@@ -227,7 +222,7 @@ def test_user_defined_system_by_import_path(tmp_path, monkeypatch):
     text = text.replace("k0: lqr", "k0: zero")
     cfg = _write(tmp_path, text)
     out = tmp_path / "run"
-    res = train.main(["--config", str(cfg), "--out", str(out), "--evaluate", "false", "--runner", "plain"])
+    res = train_module.main(["--config", str(cfg), "--out", str(out), "--evaluate", "false", "--runner", "plain"])
     sysobj = res["pipeline"].system
     assert type(sysobj).__name__ == "DampedScalar" and sysobj.c == 0.7
     # LQ problem with multiplicative noise: V = P x^2 with 2 (-c) P + s^2 P + 1 - P^2 / r = 0 (scalar Riccati)
@@ -257,12 +252,12 @@ trainer: {enable_progress_bar: false, checkpoint_every_n_steps: 0}
 """
 
 
-def test_cli_pf_model_based_matches_hjb_away_from_origin(tmp_path):
+def test_cli_pf_model_based_matches_hjb_away_from_origin(tmp_path, train_module):
     """Model-based generators: the P-F law agrees with the independent grid-HJB optimum for |x| in [3, 8]."""
     from sdeoc_torch.reference import solve_hjb_grid
 
     out = tmp_path / "pf"
-    train.main(["--config", str(_write(tmp_path, TINY_PF_MODEL)), "--out", str(out), "--evaluate", "false"])
+    train_module.main(["--config", str(_write(tmp_path, TINY_PF_MODEL)), "--out", str(out), "--evaluate", "false"])
     ctrl = load_controller(out / "controller.pt")
     x = torch.tensor([[3.0], [5.0], [8.0], [-3.0], [-8.0]], dtype=torch.float64)
     ref = solve_hjb_grid(ScalarPF(), num=201)

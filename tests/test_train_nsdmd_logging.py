@@ -2,13 +2,7 @@
 
 from __future__ import annotations
 
-import sys
 import textwrap
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-import train  # noqa: E402
 
 TINY_PF_NSDMD = """
 system:
@@ -28,13 +22,13 @@ trainer: {enable_progress_bar: false, checkpoint_every_n_steps: 0}
 """
 
 
-def test_nsdmd_iterations_reach_the_event_file(tmp_path):
+def test_nsdmd_iterations_reach_the_event_file(tmp_path, train_module):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     cfg = tmp_path / "cfg.yaml"
     cfg.write_text(textwrap.dedent(TINY_PF_NSDMD))
     out = tmp_path / "run"
-    train.main(["--config", str(cfg), "--out", str(out)])
+    train_module.main(["--config", str(cfg), "--out", str(out)])
     ea = EventAccumulator(str(out / "tensorboard"), size_guidance={"scalars": 0})
     ea.Reload()
     tags = ea.Tags()["scalars"]
