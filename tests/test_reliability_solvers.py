@@ -150,7 +150,8 @@ def test_mass_conserving_equality_is_infeasible_with_status_and_residuals(tiny):
     # a certified infeasibility is final: no fallback solver is asked
     assert "SCS" not in msg
     # the residuals it reports are the column sums s'M0 computed above
-    lo, hi = (float(t) for t in re.search(r"column sums s'M0 of the reduced generator: min (\S+), max (\S+?) \(",
+    num = r"([-+0-9.]+e[-+][0-9]+)"
+    lo, hi = (float(t) for t in re.search(rf"column sums s'M0 of the reduced generator: min {num}, max {num}",
                                           msg).groups())
     mb = s @ M0
     assert abs(lo - mb.min()) < 1e-12 * scale and abs(hi - mb.max()) < 1e-12 * scale
