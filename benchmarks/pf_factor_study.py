@@ -1,0 +1,414 @@
+"""What matters for the data-driven P-F convex controller on scalar_pf: one factor at a time, judged by J/J*.
+
+Around the recipe of benchmarks/PF_CONTROL.md (scalar_pf section: 96 Gaussian RBF on [-18, 18], width = spacing,
+EDMD on one-step grid data with N = 7000, R = 2000, dt = 0.01, mass correction, delta = 0.5, h0 = Psi'1 on the kept
+centres, perspective cost, the data-fitted stochastic LQR blended in on x'Px < 1) every factor is moved alone:
+
+    estimator  edmd | nsdmd (paper weighting) | nsdmd_edmd (EDMD weighting) | pinv | gedmd
+    noise      fresh noise per input mode (headline: what a plant gives) | common random numbers (a simulator)
+    dt         of the data: 0.005 | 0.01 | 0.05
+    box        basis (and data) box +-10 | +-14 | +-18 | +-22 at the same spacing and centre layout
+    widths     0.75x | 1x | 1.5x the centre spacing
+    delta      0.25 | 0.5 | 0.75 | 1.0 (radius of the removed ball B_delta)
+    h0         Psi'1 on the kept centres | the indicator of D sampled at the kept centres
+    reg        EDMD ridge (G + reg I): 0 | 1e-6 | 1e-4 | 1e-2 x mean(diag G)
+    mass       mass correction on | off
+    blend      local LQR blend on | off (the density law alone)
+
+Two variants: "fresh" (the headline, every factor around the fresh-noise recipe) and "common" (the same factors
+around the common-noise recipe; the noise factor is shared). Every setting is estimated from the same data seeds
+(``--seeds``; the common variant uses ``--common-seeds``), and every controller is judged by
+:func:`sdeoc_torch.evaluation.evaluate_controllers` exactly as bench_pf_control.py does (x0 ~ U(D), Euler-Maruyama
+dt = 2e-3, T = 10, the same x0 and Brownian increments for every controller of every seed, J* from the grid-HJB
+policy with 4001 nodes simulated on the same noise, paired standard error, stabilised = |x_T| < 0.5 and not
+diverged). One evaluate_controllers call per data seed with the same evaluation seed and the same solved reference,
+so all calls share x0, noise and J* (checked).
+
+Reported per setting: J/J* per data seed with its paired standard error, the mean over seeds, the spread over seeds,
+the paired difference to the variant's baseline (same seeds) with its standard error over seeds, stabilised share,
+diverged paths (summed over seeds). A setting whose program is infeasible or fails is reported as such.
+
+    OMP_NUM_THREADS=1 python benchmarks/pf_factor_study.py [--quick] [--seed 0] [--seeds 0 1 2]
+        [--common-seeds 0 1] [--n-paths 1000]
+
+Writes benchmarks/out/pf_factor_study[_quick].json and prints a markdown table. Measured results:
+benchmarks/PF_FACTORS.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from sdeoc_torch.bases import GaussianRBF
+from sdeoc_torch.control.blending import BlendedController, LocalDensity
+from sdeoc_torch.control.density_ocp import DensityOCP
+from sdeoc_torch.control.lqr import design_local_lqr, fit_local_linear_model
+from sdeoc_torch.data import OneStepSampler
+from sdeoc_torch.errors import InfeasibleProblemError, SolverError
+from sdeoc_torch.evaluation import evaluate_controllers
+from sdeoc_torch.operators import GramAccumulator, estimate_generators, generators_from_grams
+from sdeoc_torch.reference import solve_hjb_grid
+from sdeoc_torch.systems import get_system
+
+OUT = Path(__file__).resolve().parent / "out"
+PROBLEM = "scalar_pf"
+
+# the recipe of PF_CONTROL.md's scalar_pf section (CONFIGS["scalar_pf"] of bench_pf_control.py)
+RECIPE: dict[str, Any] = dict(half=18.0, per_dim=96, N=7000, R=2000, dt=0.01, delta=0.5, blend_radius=1.0,
+                              local_radius=1.0, T=10.0, eval_dt=2e-3, drop_tol=1e-14, constraint="equality")
+# NSDMD iteration cap (as estimator_study.py): the EDMD weighting runs FISTA at ~3 ms per iteration for K = 96 and
+# does not converge within it; the paper weighting's active set converges in ~10 face solves
+NSDMD_MAX_ITER = 2000
+SPACING = 2 * RECIPE["half"] / (RECIPE["per_dim"] - 1)  # 0.3789
+
+BASE: dict[str, Any] = dict(estimator="edmd", noise="fresh", dt=0.01, half=18.0, wf=1.0, delta=0.5, h0="psi1",
+                            reg=0.0, mass=True, blend=True)
+FACTORS: list[tuple[str, str, list[Any]]] = [
+    ("estimator", "estimator", ["edmd", "nsdmd", "nsdmd_edmd", "pinv", "gedmd"]),
+    ("noise", "noise", ["fresh", "common"]),
+    ("dt", "dt", [0.005, 0.01, 0.05]),
+    ("box", "half", [10.0, 14.0, 18.0, 22.0]),
+    ("widths", "wf", [0.75, 1.0, 1.5]),
+    ("delta", "delta", [0.25, 0.5, 0.75, 1.0]),
+    ("h0", "h0", ["psi1", "indicator_D"]),
+    ("reg", "reg", [0.0, 1e-6, 1e-4, 1e-2]),
+    ("mass", "mass", [True, False]),
+    ("blend", "blend", [True, False]),
+]
+QUICK_FACTORS = ["estimator", "noise", "delta", "blend"]
+QUICK_LEVELS = {"estimator": ["edmd", "nsdmd_edmd"], "delta": [0.5, 1.0]}
+
+
+def setting_key(s: dict[str, Any]) -> str:
+    return ("{estimator}|{noise}|dt={dt:g}|box={half:g}|w={wf:g}|delta={delta:g}|h0={h0}|reg={reg:g}|"
+            "mass={mass}|blend={blend}").format(**s)
+
+
+def basis_for(half: float, wf: float) -> GaussianRBF:
+    """The RBF grid with the recipe's spacing and centre layout (even K: no centre at 0, the same bumps around the
+    origin) on about [-half, half]; width ``wf`` x spacing. Returns the basis (its centre box is the data box)."""
+    K = int(round(2 * half / SPACING + 1))
+    if K % 2:  # keep the layout of the 96-bump grid (centres at +-(k + 1/2) h)
+        K = K + 1 if abs(K + 1 - (2 * half / SPACING + 1)) < abs(K - 1 - (2 * half / SPACING + 1)) else K - 1
+    h_edge = SPACING * (K - 1) / 2
+    return GaussianRBF.grid([[-h_edge, h_edge]], K, width=wf * SPACING)
+
+
+def data_box(basis: GaussianRBF) -> list[list[float]]:
+    c = basis.centers.detach()[:, 0]
+    return [[float(c.min()), float(c.max())]]
+
+
+class DataCache:
+    """One-step data reduced to EDMD Gram matrices (several bases on the same samples in one pass) and gEDMD
+    generators, cached per (seed, noise, dt, box)."""
+
+    def __init__(self, system: Any, N: int, R: int) -> None:  # noqa: N803
+        self.system, self.N, self.R = system, N, R
+        self.grams: dict[tuple, dict[float, tuple[torch.Tensor, torch.Tensor]]] = {}
+        self.gedmd: dict[tuple, Any] = {}
+        self.timings: dict[str, float] = {}
+
+    def edmd_grams(self, seed: int, noise: str, dt: float, half: float, wf: float,
+                   wfs: list[float]) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(G, A)`` as estimate_generators builds them: G ``(K, K)`` (common noise) or ``(1 + m, K, K)``,
+        A ``(1 + m, K, K)``. All widths in ``wfs`` are accumulated in the same pass over the samples."""
+        key = (seed, noise, dt, half)
+        if key not in self.grams or wf not in self.grams[key]:
+            t0 = time.perf_counter()
+            bases = {w: basis_for(half, w) for w in sorted(set(wfs) | {wf})}
+            box = data_box(bases[wf])
+            sampler = OneStepSampler(self.system, dt, self.N, self.R, x0="grid", seed=seed, box=box)
+            cn = noise == "common"
+            Gs: dict[float, list[torch.Tensor]] = {w: [] for w in bases}
+            As: dict[float, list[torch.Tensor]] = {w: [] for w in bases}
+            for mode in ["zero"] + [("step", j) for j in range(self.system.m)]:
+                accs = {w: GramAccumulator(b) for w, b in bases.items()}
+                for chunk in sampler.chunks(inputs=mode, common_noise=cn):
+                    for acc in accs.values():
+                        acc.update(chunk)
+                for w, acc in accs.items():
+                    Gs[w].append(acc.G)
+                    As[w].append(acc.A)
+            self.grams[key] = {w: (Gs[w][0] if cn else torch.stack(Gs[w]), torch.stack(As[w])) for w in bases}
+            self.timings[f"grams seed={seed} {noise} dt={dt:g} box={half:g}"] = time.perf_counter() - t0
+        return self.grams[key][wf]
+
+    def gedmd_generators(self, seed: int, noise: str, dt: float, half: float, wf: float, mass: bool) -> Any:
+        key = (seed, noise, dt, half, wf, mass)
+        if key not in self.gedmd:
+            t0 = time.perf_counter()
+            basis = basis_for(half, wf)
+            self.gedmd[key] = estimate_generators(self.system, basis, dt, self.N, self.R, estimator="gedmd",
+                                                  common_noise=noise == "common", seed=seed, mass_correction=mass,
+                                                  box=data_box(basis), x0="grid")
+            self.timings[f"gedmd seed={seed} {noise} dt={dt:g} box={half:g} w={wf:g}"] = time.perf_counter() - t0
+        return self.gedmd[key]
+
+
+def indicator_of_D(system: Any) -> Any:
+    box = system.box.to(torch.float64)
+
+    def h0(x: torch.Tensor) -> torch.Tensor:
+        return ((x >= box[:, 0]) & (x <= box[:, 1])).all(dim=1).to(torch.float64)
+
+    return h0
+
+
+def build_controller(s: dict[str, Any], seed: int, data: DataCache, system: Any, wfs: list[float],
+                     local: dict[tuple, Any]) -> tuple[Any, dict[str, Any]]:
+    """The controller of setting ``s`` from data seed ``seed`` (None when the program fails) and diagnostics."""
+    info: dict[str, Any] = {}
+    basis = basis_for(s["half"], s["wf"])
+    info["K"] = basis.K
+    info["basis_box"] = data_box(basis)[0]
+    t0 = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        if s["estimator"] == "gedmd":
+            gen = data.gedmd_generators(seed, s["noise"], s["dt"], s["half"], s["wf"], s["mass"])
+            M0, Mg = gen.M0, gen.Mg
+        else:
+            G, A = data.edmd_grams(seed, s["noise"], s["dt"], s["half"], s["wf"], wfs)
+            reg = s["reg"] * float(G.reshape(-1, G.shape[-1], G.shape[-1])[0].diagonal().mean())
+            info["reg_abs"] = reg
+            Lam = basis.gram().detach().to(torch.float64)
+            mass = basis.integral().detach().to(torch.float64) if s["mass"] else None
+            kw = {"max_iter": NSDMD_MAX_ITER} if s["estimator"].startswith("nsdmd") else {}
+            M0, Mg, diag = generators_from_grams(G, A, Lam, s["dt"], "pf", s["estimator"], reg, mass, **kw)
+            if "converged" in diag:
+                info["nsdmd_converged"] = diag["converged"]
+                info["nsdmd_iterations"] = diag["iterations"]
+        info["estimate_s"] = time.perf_counter() - t0
+        lk = (s["dt"], seed)
+        if lk not in local:  # the stochastic LQR fitted from fresh-noise data near 0 (as the benchmark)
+            lm = fit_local_linear_model(system, s["dt"], radius=RECIPE["local_radius"], n_states=400,
+                                        n_realizations=200, seed=seed + 11)
+            local[lk] = design_local_lqr(lm, system.q_matrix, system.r, method="stochastic")
+        loc = local[lk]
+        info["K_local"] = float(loc.K.reshape(-1)[0])
+        t0 = time.perf_counter()
+        h0 = None if s["h0"] == "psi1" else indicator_of_D(system)
+        try:
+            ocp = DensityOCP((M0, Mg), basis, system, delta=s["delta"], h0=h0, constraint=RECIPE["constraint"],
+                             drop_tol=RECIPE["drop_tol"])
+            sol = ocp.solve()
+        except (InfeasibleProblemError, SolverError) as e:
+            info["program"] = f"{type(e).__name__}: {str(e)[:240]}"
+            info["program_s"] = time.perf_counter() - t0
+            info["warnings"] = sorted({f"{w.category.__name__}: {str(w.message)[:160]}" for w in caught})
+            return None, info
+    info["warnings"] = sorted({f"{w.category.__name__}: {str(w.message)[:160]}" for w in caught})
+    info.update(program=f"{sol.status} ({sol.solver})", program_s=time.perf_counter() - t0, K_kept=ocp.K_kept,
+                objective=sol.objective, residual=sol.residual)
+    xs = torch.tensor([[1.5], [3.0], [5.0], [8.0], [10.0]], dtype=torch.float64)
+    info["law"] = sol.controller(xs)[:, 0].tolist()
+    if not s["blend"]:
+        return sol.controller, info
+    ld = LocalDensity.from_radius(loc.P, RECIPE["blend_radius"], scale=1e6)
+    return BlendedController(sol.controller, loc.controller, ld), info
+
+
+def variant_settings(base: dict[str, Any], factors: list[tuple[str, str, list[Any]]]) -> list[tuple[str, Any, dict]]:
+    """(factor, level, setting) for every factor level around ``base`` (the base itself under every factor)."""
+    out = []
+    for fname, key, levels in factors:
+        for lv in levels:
+            out.append((fname, lv, {**base, key: lv}))
+    return out
+
+
+def summarise(rows: list[dict[str, Any]], base_rows: list[dict[str, Any]] | None) -> dict[str, Any]:
+    """Mean over seeds; the spread; the paired difference to the baseline (same seeds)."""
+    ok = [r for r in rows if r.get("ratio") is not None]
+    out: dict[str, Any] = {"n_seeds": len(rows), "n_failed": len(rows) - len(ok)}
+    if not ok:
+        return out
+    ratios = [r["ratio"] for r in ok]
+    out["ratio_mean"] = statistics.fmean(ratios)
+    out["ratio_sd_seeds"] = statistics.stdev(ratios) if len(ratios) > 1 else float("nan")
+    out["ratio_se_eval"] = statistics.fmean([r["ratio_stderr"] for r in ok])  # mean per-seed paired se
+    out["stabilised_mean"] = statistics.fmean([r["stabilised"] for r in ok])
+    out["n_diverged"] = sum(r["n_diverged"] for r in ok)
+    if base_rows is not None:
+        bmap = {b["seed"]: b for b in base_rows if b.get("ratio") is not None}
+        diffs = [r["ratio"] - bmap[r["seed"]]["ratio"] for r in ok if r["seed"] in bmap]
+        if diffs:
+            out["diff_mean"] = statistics.fmean(diffs)
+            out["diff_se_seeds"] = statistics.stdev(diffs) / math.sqrt(len(diffs)) if len(diffs) > 1 else float("nan")
+    return out
+
+
+def fmt(x: Any, nd: int = 3) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "-"
+    return f"{x:.{nd}f}"
+
+
+def run(quick: bool, seed: int, seeds: list[int], common_seeds: list[int], n_paths: int) -> dict[str, Any]:
+    torch.set_num_threads(1)
+    system = get_system(PROBLEM)
+    N, R, T = (RECIPE["N"], RECIPE["R"], RECIPE["T"]) if not quick else (1000, 200, 10.0)
+    factors = FACTORS
+    if quick:
+        factors = [(f, k, QUICK_LEVELS.get(f, lv)) for f, k, lv in FACTORS if f in QUICK_FACTORS]
+    wfs = next(lv for f, _, lv in factors if f == "widths") if any(f == "widths" for f, _, _ in factors) else [1.0]
+    variants = {"fresh": (BASE, [seed + s for s in seeds]),
+                "common": ({**BASE, "noise": "common"}, [seed + s for s in common_seeds])}
+    # every (seed, setting) to evaluate, deduplicated across variants and factors
+    todo: dict[int, dict[str, dict[str, Any]]] = {}
+    for base, vseeds in variants.values():
+        for _, _, s in variant_settings(base, factors):
+            for sd in vseeds:
+                todo.setdefault(sd, {})[setting_key(s)] = s
+    data = DataCache(system, N, R)
+    local: dict[tuple, Any] = {}
+    print(f"== pf_factor_study on {PROBLEM}: N = {N}, R = {R}, n_paths = {n_paths}, T = {T}, eval dt = "
+          f"{RECIPE['eval_dt']}, fresh seeds {variants['fresh'][1]}, common seeds {variants['common'][1]}, "
+          f"{sum(len(v) for v in todo.values())} controllers", flush=True)
+    t0 = time.perf_counter()
+    reference = solve_hjb_grid(system, num=4001)  # evaluate_controllers' default in 1-D
+    timings: dict[str, float] = {"hjb_grid": time.perf_counter() - t0}
+    eval_seed = seed + 1
+    check: dict[str, Any] = {}
+    results: dict[tuple[int, str], dict[str, Any]] = {}
+    J_star: float | None = None
+    for sd in sorted(todo):
+        ctrls: dict[str, Any] = {}
+        infos: dict[str, dict[str, Any]] = {}
+        tb = time.perf_counter()
+        for key, s in todo[sd].items():
+            tc = time.perf_counter()
+            c, info = build_controller(s, sd, data, system, wfs, local)
+            infos[key] = info
+            print(f"    seed {sd} {key}: {info.get('program')}, {time.perf_counter() - tc:.1f}s", flush=True)
+            if c is not None:
+                ctrls[key] = c
+        timings[f"build seed={sd}"] = time.perf_counter() - tb
+        if sd == sorted(todo)[0]:  # the Gram path reproduces estimate_generators (the library's own estimate)
+            b = basis_for(BASE["half"], 1.0)
+            ref_gen = estimate_generators(system, b, BASE["dt"], N, R, box=data_box(b), mass_correction=True,
+                                          common_noise=False, seed=sd, x0="grid")
+            G, A = data.edmd_grams(sd, "fresh", BASE["dt"], BASE["half"], 1.0, wfs)
+            M0, Mg, _ = generators_from_grams(G, A, b.gram().detach(), BASE["dt"], "pf", "edmd", 0.0,
+                                              b.integral().detach())
+            err = max(float((M0 - ref_gen.M0).abs().max() / ref_gen.M0.abs().max()),
+                      float((Mg - ref_gen.Mg).abs().max() / ref_gen.Mg.abs().max()))
+            check = {"max_rel_diff_vs_estimate_generators": err}
+            print(f"  check: generators from the cached Grams vs estimate_generators: max rel diff {err:.1e}",
+                  flush=True)
+            if err > 1e-10:
+                raise SystemExit(f"cached Gram path differs from estimate_generators by {err:.2e}")
+        te = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", category=UserWarning)
+            res = evaluate_controllers(system, ctrls, n_paths=n_paths, T=T, dt=RECIPE["eval_dt"], seed=eval_seed,
+                                       reference=reference)
+        timings[f"evaluate seed={sd}"] = time.perf_counter() - te
+        assert res.reference is not None
+        if J_star is None:
+            J_star = res.reference.J_star
+            ref_summary = {"J_star": res.reference.J_star, "J_star_stderr": res.reference.J_star_stderr,
+                           "value_mean": res.reference.value_mean}
+        elif res.reference.J_star != J_star:
+            raise SystemExit(f"J* differs between evaluation calls ({res.reference.J_star} vs {J_star}): the calls "
+                             "did not share x0 and noise")
+        for key in todo[sd]:
+            row: dict[str, Any] = {"seed": sd, "info": infos[key]}
+            if key in ctrls:
+                sc = res[key]
+                row.update(J=sc.J, ratio=sc.ratio, ratio_stderr=sc.ratio_stderr, stabilised=sc.stabilised,
+                           n_diverged=sc.n_diverged, J_stderr=sc.J_stderr)
+            results[(sd, key)] = row
+        print(f"  seed {sd}: {len(ctrls)} controllers built in {timings[f'build seed={sd}']:.0f}s, evaluated in "
+              f"{timings[f'evaluate seed={sd}']:.0f}s (J* = {J_star:.4g})", flush=True)
+    timings.update(data.timings)
+    # tables per variant
+    tables: dict[str, list[dict[str, Any]]] = {}
+    for vname, (base, vseeds) in variants.items():
+        base_rows = [results[(sd, setting_key(base))] for sd in vseeds]
+        rows = []
+        for fname, lv, s in variant_settings(base, factors):
+            per = [results[(sd, setting_key(s))] for sd in vseeds]
+            is_base = setting_key(s) == setting_key(base)
+            summ = summarise(per, None if is_base else base_rows)
+            rows.append({"factor": fname, "level": lv, "is_base": is_base, "setting": s, "key": setting_key(s),
+                         "per_seed": per, **summ})
+        tables[vname] = rows
+    return {"problem": PROBLEM, "recipe": RECIPE, "spacing": SPACING, "base": BASE, "quick": quick,
+            "sizes": {"N": N, "R": R, "n_paths": n_paths, "T": T, "eval_dt": RECIPE["eval_dt"],
+                      "eval_seed": eval_seed},
+            "variants": {k: {"base": v[0], "seeds": v[1]} for k, v in variants.items()},
+            "reference": ref_summary, "check": check, "tables": tables, "timings": timings}
+
+
+def markdown(out: dict[str, Any]) -> str:
+    lines = []
+    for vname, rows in out["tables"].items():
+        seeds = out["variants"][vname]["seeds"]
+        lines.append(f"\n### variant: {vname} noise (data seeds {seeds}; baseline rows in bold)\n")
+        lines.append("| factor | level | K | J/J* mean | per seed (paired se) | sd over seeds | diff to baseline "
+                     "(se over seeds) | stab % | diverged |")
+        lines.append("|---|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            K = r["per_seed"][0]["info"].get("K", "-")
+            per = ", ".join(f"{fmt(p['ratio'])} ({fmt(p['ratio_stderr'])})" if p.get("ratio") is not None
+                            else str(p["info"].get("program", "failed")).split(":")[0] for p in r["per_seed"])
+            diff = "-" if r["is_base"] or "diff_mean" not in r else (
+                f"{r['diff_mean']:+.3f} ({fmt(r.get('diff_se_seeds'))})")
+            lvl = f"{r['level']:g}" if isinstance(r["level"], float) else str(r["level"])
+            mean = fmt(r.get("ratio_mean"))
+            if r["is_base"]:
+                mean = f"**{mean}**"
+            stab = fmt(100 * r["stabilised_mean"], 2) if "stabilised_mean" in r else "-"
+            div = r.get("n_diverged", "-")
+            if r["n_failed"]:
+                div = f"{div} ({r['n_failed']} failed)"
+            lines.append(f"| {r['factor']} | {lvl} | {K} | {mean} | {per} | {fmt(r.get('ratio_sd_seeds'))} | {diff} |"
+                         f" {stab} | {div} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes, a few factors (< 2 minutes)")
+    ap.add_argument("--seed", type=int, default=0, help="offset added to every data seed; evaluation seed = seed + 1")
+    ap.add_argument("--seeds", type=int, nargs="+", default=None, help="data seeds, fresh variant (default 0 1 2)")
+    ap.add_argument("--common-seeds", type=int, nargs="+", default=None, help="data seeds, common variant (0 1)")
+    ap.add_argument("--n-paths", type=int, default=None, help="evaluation paths (default 1000; quick 200)")
+    a = ap.parse_args()
+    seeds = a.seeds if a.seeds is not None else ([0] if a.quick else [0, 1, 2])
+    common = a.common_seeds if a.common_seeds is not None else ([0] if a.quick else [0, 1])
+    n_paths = a.n_paths if a.n_paths is not None else (200 if a.quick else 1000)
+    t0 = time.perf_counter()
+    out = run(a.quick, a.seed, seeds, common, n_paths)
+    out["wall_s"] = time.perf_counter() - t0
+    out["machine"] = {"platform": platform.platform(), "python": sys.version.split()[0], "torch": torch.__version__,
+                      "threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
+                      "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")}
+    out["command"] = "python benchmarks/pf_factor_study.py " + " ".join(sys.argv[1:])
+    md = markdown(out)
+    print(f"J* = {out['reference']['J_star']:.4g} +- {out['reference']['J_star_stderr']:.2g}")
+    print(md)
+    OUT.mkdir(parents=True, exist_ok=True)
+    path = OUT / f"pf_factor_study{'_quick' if a.quick else ''}.json"
+    out["markdown"] = md
+    path.write_text(json.dumps(out, indent=2, default=lambda o: None if isinstance(o, float) and math.isnan(o)
+                               else str(o)))
+    print(f"wrote {path} ({out['wall_s']:.0f}s)")
+
+
+if __name__ == "__main__":
+    main()
