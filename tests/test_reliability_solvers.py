@@ -116,9 +116,6 @@ def test_primary_solver_fault_falls_back_to_scs(tiny, reference, monkeypatch, fa
     assert sol.objective == pytest.approx(reference.objective, rel=1e-4)
 
 
-@pytest.mark.xfail(strict=True, raises=RuntimeError,
-                   reason="DensityOCP.solve falls back only on cvxpy.error.SolverError: an exception raised inside "
-                          "the solver library (not wrapped by cvxpy) propagates without trying SCS")
 def test_primary_solver_library_exception_falls_back(tiny, monkeypatch):
     sysc, basis, gen = tiny
 
@@ -157,8 +154,6 @@ def test_mass_conserving_equality_is_infeasible_with_status_and_residuals(tiny):
     assert abs(lo - mb.min()) < 1e-12 * scale and abs(hi - mb.max()) < 1e-12 * scale
 
 
-@pytest.mark.xfail(strict=True, reason="DensityOCP raises InfeasibleProblemError with the facts in the message only; "
-                                       "errors.py now accepts status/attempts/diagnosis (see the report's diff)")
 def test_infeasible_error_carries_structured_facts(tiny):
     sysc, basis, gen = tiny
     with pytest.raises(InfeasibleProblemError) as ei:

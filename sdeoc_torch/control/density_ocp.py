@@ -660,6 +660,9 @@ class DensityOCP:
             except cp.error.SolverError as e:
                 attempts.append((s, f"error: {e}"))
                 continue
+            except (ArithmeticError, RuntimeError, ValueError) as e:  # raised inside the solver library itself
+                attempts.append((s, f"error: {type(e).__name__}: {e}"))
+                continue
             status = str(prob.status)
             attempts.append((s, status))
             if status in (cp.INFEASIBLE, cp.UNBOUNDED):
@@ -688,18 +691,30 @@ class DensityOCP:
         # all failed
         if any(st in (cp.INFEASIBLE_INACCURATE, cp.UNBOUNDED_INACCURATE) for _, st in attempts):
             self._raise_infeasible(attempts[-1][1], attempts)
-        raise SolverError(f"DensityOCP: no solver returned a usable solution; attempts: {attempts}")
+        raise SolverError(f"DensityOCP: no solver returned a usable solution; attempts: {attempts}",
+                          status=attempts[-1][1] if attempts else None, attempts=attempts)
 
     def _raise_infeasible(self, status: str, attempts: list[tuple[str, str]]) -> None:
         mb = self.mass_balance()
+        # a column leaks when its mass defect is above rounding (exactly conserving generators give ~1e-16)
+        tol = 1e-10 * max(float(self.M0.abs().max()), 1e-300) * float(self.basis_kept.integral().abs().max())
+        leaking = int((mb < -tol).sum())
+        diagnosis = {"mass_balance": mb, "leaking_columns": leaking, "K_kept": self.K_kept, "delta": self.delta,
+                     "constraint": self.constraint, "test_functions": self.test_functions}
+        if status.startswith("unbounded"):
+            hint = ("the objective is unbounded below: a negative state_cost, or a user objective/constraint that "
+                    "leaves a feasible ray along which the cost decreases")
+        else:
+            hint = (f"{leaking} leaking columns; none leaking makes the equality with 1'm > 0 infeasible, SPEC "
+                    "error 7. Removing more of B_delta (larger delta), constraint='inequality', "
+                    "test_functions='collocation', a looser input bound or forbidden_tol may restore feasibility")
         raise InfeasibleProblemError(
             f"DensityOCP is {status} (attempts: {attempts}). Diagnostics: K kept = {self.K_kept} of "
             f"{self.basis.K} (delta = {self.delta}); s-weighted column sums s'M0 of the reduced generator: min "
-            f"{float(mb.min()):.3e}, max {float(mb.max()):.3e} ({int((mb < 0).sum())} leaking columns; none leaking "
-            f"makes the equality with 1'm > 0 infeasible, SPEC error 7); constraint = {self.constraint!r}, "
-            f"input_bound = {None if self.input_bound is None else self.input_bound.tolist()}, forbidden set "
-            f"{'given' if self.forbidden is not None else 'none'}. Tried: removing more of B_delta (larger delta), "
-            "constraint='inequality', a looser input bound or forbidden_tol may restore feasibility."
+            f"{float(mb.min()):.3e}, max {float(mb.max()):.3e}; constraint = {self.constraint!r}, test functions "
+            f"{self.test_functions!r}, input_bound = {None if self.input_bound is None else self.input_bound.tolist()}"
+            f", forbidden set {'given' if self.forbidden is not None else 'none'}. {hint}.",
+            status=status, attempts=attempts, diagnosis=diagnosis,
         )
 
     def _solution(
