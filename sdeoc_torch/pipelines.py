@@ -601,8 +601,7 @@ class PFControl(Pipeline):
             control generator's noise falls like 1/a (exact for gEDMD on a control-affine system).
         mass_correction: make the generators mass conserving (reflecting basis box; SPEC).
         reg: Tikhonov term of EDMD.
-        delta, constraint, test_functions, control_cost, input_bound, drop_tol: passed to :class:`DensityOCP`
-            (``test_functions="basis"``: the weak form, for data-driven generators on overlapping bumps);
+        delta, constraint, control_cost, input_bound, drop_tol: passed to :class:`DensityOCP`
             h0_scale: ``h0 = h0_scale * Psi'1`` on the kept centres.
         lqr_radius: half-width of the box where the local linear model is fitted; lqr_states, lqr_realizations:
             its data. blend_radius: support of the local density ``{x'Px < blend_radius^2}``; blend_scale its scale.
@@ -629,12 +628,11 @@ class PFControl(Pipeline):
         reg: float = 0.0,
         delta: float = 0.5,
         constraint: str = "equality",
-        test_functions: str = "coefficients",
         control_cost: str = "perspective",
         input_bound: float | None = None,
         drop_tol: float = 1e-14,
         h0_scale: float = 1.0,
-        collocation: int | None = None,
+        collocation: int | list[int] | None = None,
         lqr_radius: float = 0.5,
         lqr_states: int = 400,
         lqr_realizations: int = 200,
@@ -677,11 +675,12 @@ class PFControl(Pipeline):
         self.mass_correction = bool(mass_correction)
         self.reg = check_positive(reg, "reg", allow_zero=True)
         self.ocp_kwargs: dict[str, Any] = {"delta": check_positive(delta, "delta", allow_zero=True),
-                                           "constraint": constraint, "test_functions": test_functions,
-                                           "control_cost": control_cost, "input_bound": input_bound,
-                                           "solver": solver, "drop_tol": drop_tol}
+                                           "constraint": constraint, "control_cost": control_cost,
+                                           "input_bound": input_bound, "solver": solver, "drop_tol": drop_tol}
         if collocation is not None:
-            self.ocp_kwargs["collocation"] = check_int(collocation, "collocation", minimum=2)
+            per = [collocation] if isinstance(collocation, int) else list(collocation)
+            per = [check_int(k, "collocation", minimum=2) for k in per]
+            self.ocp_kwargs["collocation"] = per[0] if isinstance(collocation, int) else per
         self.h0_scale = check_positive(h0_scale, "h0_scale")
         self.lqr_radius = check_positive(lqr_radius, "lqr_radius")
         self.lqr_states = check_int(lqr_states, "lqr_states")

@@ -89,52 +89,6 @@ def test_inequality_relaxation_is_a_relaxation(tiny) -> None:
     assert float((g - 1.0).min()) > -1e-7
 
 
-@pytest.mark.parametrize("tests", ["basis", "collocation"])
-def test_test_functions_match_independent_formulation(tiny, tests) -> None:
-    """The weak and collocation forms of the generator constraint against a from-scratch cvxpy program: the
-    same objective, and the constraint holds when checked with numpy (closed-form Gaussian Gram matrix)."""
-    sysc, basis, gen = tiny
-    constraint = "inequality" if tests == "collocation" else "equality"
-    ocp = DensityOCP(gen, basis, sysc, delta=0.5, collocation=40, constraint=constraint, test_functions=tests)
-    sol = ocp.solve()
-    c = basis.centers[:, 0].numpy()
-    s = 1.0
-    keep = np.abs(c) > 0.5
-    M0, Mg = gen.M0.numpy(), gen.Mg[0].numpy()
-    Lam = math.sqrt(math.pi) * s * np.exp(-((c[:, None] - c[None, :]) ** 2) / (4 * s * s))  # int psi_i psi_j
-    xs = np.linspace(c.min() - s, c.max() + s, 40)
-    Pk = np.exp(-((xs[:, None] - c[None, keep]) ** 2) / (2 * s * s))
-    if tests == "basis":
-        T, A0, Ag = Lam[np.ix_(keep, keep)], (Lam @ M0)[np.ix_(keep, keep)], (Lam @ Mg)[np.ix_(keep, keep)]
-    else:
-        T, A0, Ag = Pk, Pk @ M0[np.ix_(keep, keep)], Pk @ Mg[np.ix_(keep, keep)]
-    ck = c[keep]
-    d = math.sqrt(2 * math.pi) * s * (s * s + ck * ck)
-    P_S = Pk[np.abs(xs) > 0.5]
-    v, w = cp.Variable(keep.sum(), nonneg=True), cp.Variable(keep.sum())
-    h = xs[1] - xs[0]
-    cost = d @ v + h * sum(cp.quad_over_lin(P_S[i] @ w, P_S[i] @ v) for i in range(P_S.shape[0]))
-    lhs, rhs = -(A0 @ v + Ag @ w), T @ np.ones(keep.sum())
-    prob = cp.Problem(cp.Minimize(cost), [lhs == rhs] if constraint == "equality" else [lhs >= rhs])
-    prob.solve(solver="CLARABEL")
-    assert prob.status == "optimal" and sol.status == "optimal"
-    assert sol.objective == pytest.approx(prob.value, rel=1e-6)
-    g = -(A0 @ sol.v.numpy() + Ag @ sol.W[:, 0].numpy()) - rhs
-    scale = np.abs(rhs).max()
-    assert (np.abs(g).max() if constraint == "equality" else -g.min()) < 1e-6 * scale
-    if tests == "collocation":  # a relaxation of the coefficient-wise >= form
-        coef = DensityOCP(gen, basis, sysc, delta=0.5, collocation=40, constraint="inequality").solve()
-        assert sol.objective <= coef.objective * (1 + 1e-7)
-
-
-def test_collocation_test_functions_need_the_inequality(tiny) -> None:
-    sysc, basis, gen = tiny
-    with pytest.raises(ValidationError, match="constraint='inequality'"):
-        DensityOCP(gen, basis, sysc, test_functions="collocation")
-    with pytest.raises(ValidationError, match="test_functions"):
-        DensityOCP(gen, basis, sysc, test_functions="weak")
-
-
 def test_kappa_repaired_is_bounded_and_the_printed_one_is_not(tiny) -> None:
     sysc, basis, gen = tiny
     kap = DensityOCP(gen, basis, sysc, delta=0.5, collocation=40, control_cost="kappa").solve()
@@ -361,3 +315,19 @@ def test_koopman_generators_are_converted_to_pf(tiny) -> None:
     scale = float(gen.M0.abs().max())
     assert float((ocp.M0_full - gen.M0).abs().max()) < 1e-6 * scale
     assert float((ocp.Mg_full - gen.Mg).abs().max()) < 1e-6 * scale
+
+
+def test_collocation_counts_per_dimension() -> None:
+    basis = GaussianRBF.grid([[-1.0, 1.0], [-2.0, 2.0]], [3, 5])
+    K = basis.K
+    M0, Mg = -torch.eye(K, dtype=torch.float64), torch.zeros(1, K, K, dtype=torch.float64)
+    ocp = DensityOCP(M0=M0, Mg=Mg, basis=basis, r=1.0, state_cost=torch.ones(K), delta=0.1, collocation=[4, 6])
+    X = ocp.collocation_all
+    assert X.shape == (24, 2)
+    assert torch.unique(X[:, 0]).numel() == 4 and torch.unique(X[:, 1]).numel() == 6
+    # cell volume = product of the per-dimension spacings on the centres' hull widened by one width
+    s = basis.widths[0]
+    h = torch.tensor([(2 + 2 * float(s[0])) / 3, (4 + 2 * float(s[1])) / 5], dtype=torch.float64)
+    assert float(ocp.omega[0]) == pytest.approx(float(h.prod()))
+    with pytest.raises(ValidationError, match="one count per dimension"):
+        DensityOCP(M0=M0, Mg=Mg, basis=basis, r=1.0, state_cost=torch.ones(K), collocation=[4, 6, 8])

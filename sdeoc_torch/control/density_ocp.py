@@ -236,21 +236,11 @@ class DensityOCP:
             tensor on the full basis (entries of removed bumps dropped) or ``(K',)`` on the kept one; or a callable
             ``(B, n) -> (B,)`` sampled at the kept centres (``m_k = h0(c_k)``).
         constraint: "equality" or "inequality" (``-(M0 v + Mg W) >= m``).
-        test_functions: how the generator equation is imposed; ``e = -(M0 v + Mg W) - m`` are the coefficients
-            (kept bumps) of the residual density ``Psi'e``. "coefficients" (default, the paper): ``e (=|>=) 0``
-            coefficient by coefficient. "collocation" (with ``constraint="inequality"``): the residual density is
-            ``>= 0`` at the collocation points, ``Psi(x_c)'e >= 0`` -- implied by ``e >= 0`` (a relaxation of it),
-            and robust to estimation noise: a data-driven P-F generator is ``Lam^-1`` times an estimated matrix
-            (``Lam = int Psi Psi'``, condition number ~1e10 for overlapping Gaussians), so its coefficients carry
-            the noise amplified up to ``cond(Lam)``, while the functions they represent carry it about as estimated
-            (vdp3_pf, 637 bumps, gEDMD: error of ``M0 v`` 12x-116x in coefficients, 2-13% in L2;
-            benchmarks/PF_CONTROL.md). "basis" (weak form): ``int psi_i Psi'e (=|>=) 0`` for the kept bumps (all
-            rows of the full generator tested against them); for ``>=`` it lets the residual be negative between
-            bumps, which the program uses as a free sink (measured far too loose on vdp3_pf).
         control_cost: "perspective" (default), "kappa" (the paper's relaxation with error 5 repaired) or "none"
             (feasibility; the objective is then ``d'v + effort * |W|_1`` to keep it bounded).
         perspective_backend: "auto", "quad_over_lin" or "soc".
-        collocation: ``(C, n)`` points, or an int = points per dimension on ``collocation_box``; default
+        collocation: ``(C, n)`` points, or an int (or one int per dimension) = points per dimension on
+            ``collocation_box``; default
             ``3 K^(1/n)`` per dimension (at most 24 per dimension for n = 3), on the centres' hull widened by one
             width.
         collocation_box: ``(n, 2)`` box for the default grid.
@@ -285,10 +275,9 @@ class DensityOCP:
         delta_center: Tensor | Sequence[float] | None = None,
         h0: Tensor | float | Callable[[Tensor], Tensor] | None = None,
         constraint: str = "equality",
-        test_functions: str = "coefficients",
         control_cost: str = "perspective",
         perspective_backend: str = "auto",
-        collocation: Tensor | int | None = None,
+        collocation: Tensor | int | Sequence[int] | None = None,
         collocation_box: Tensor | Sequence | None = None,
         positivity: str = "coefficients",
         input_bound: float | Sequence[float] | Tensor | None = None,
@@ -323,7 +312,6 @@ class DensityOCP:
         # ---- options
         for name, val, allowed in (
             ("constraint", constraint, ("equality", "inequality")),
-            ("test_functions", test_functions, ("coefficients", "basis", "collocation")),
             ("control_cost", control_cost, ("perspective", "kappa", "none")),
             ("perspective_backend", perspective_backend, ("auto", "quad_over_lin", "soc")),
             ("positivity", positivity, ("coefficients", "collocation")),
@@ -336,10 +324,6 @@ class DensityOCP:
         if input_bound is not None and input_bound_mode == "coefficients" and positivity != "coefficients":
             raise ValidationError("input_bound_mode='coefficients' needs positivity='coefficients'")
         self.constraint, self.control_cost = constraint, control_cost
-        if test_functions == "collocation" and constraint != "inequality":
-            raise ValidationError("test_functions='collocation' imposes the residual at more points than unknowns: "
-                                  "use it with constraint='inequality'")
-        self.test_functions = test_functions
         self.perspective_backend, self.positivity = perspective_backend, positivity
         self.input_bound_mode = input_bound_mode
         self.effort = check_positive(effort, "effort")
@@ -403,12 +387,17 @@ class DensityOCP:
                 cbox = as_box(collocation_box, n, "collocation_box")
             if collocation is None:
                 per = int(math.ceil(3 * K ** (1.0 / n)))
-                per = min(per, {1: 2000, 2: 80, 3: 24}.get(n, 10))
+                pers = [min(per, {1: 2000, 2: 80, 3: 24}.get(n, 10))] * n
+            elif isinstance(collocation, int):
+                pers = [check_int(collocation, "collocation", minimum=2)] * n
             else:
-                per = check_int(collocation, "collocation", minimum=2)
-            axes = [torch.linspace(float(cbox[d, 0]), float(cbox[d, 1]), per, dtype=torch.float64) for d in range(n)]
+                pers = [check_int(k, "collocation", minimum=2) for k in collocation]
+                if len(pers) != n:
+                    raise ValidationError(f"collocation must give one count per dimension ({n}), got {len(pers)}")
+            axes = [torch.linspace(float(cbox[d, 0]), float(cbox[d, 1]), pers[d], dtype=torch.float64)
+                    for d in range(n)]
             X = torch.cartesian_prod(*axes).reshape(-1, n)
-            h = (cbox[:, 1] - cbox[:, 0]) / (per - 1)
+            h = (cbox[:, 1] - cbox[:, 0]) / torch.tensor([k - 1 for k in pers], dtype=torch.float64)
             omega = torch.full((X.shape[0],), float(h.prod()), dtype=torch.float64)
         self.collocation_all = X
         self.collocation_box = cbox
@@ -423,19 +412,6 @@ class DensityOCP:
         if self.drop_tol > 0:
             Psi_all = torch.where(Psi_all.abs() < self.drop_tol, torch.zeros_like(Psi_all), Psi_all)
         self.Psi_all = Psi_all
-        # the rows of the generator equation: -(A0 v + Ag W) (=|>=) T_m m with A = T M (T = I, Lam or Psi(x_c))
-        if test_functions == "basis":
-            Lam = basis.gram().detach().to(device="cpu", dtype=torch.float64)
-            self.T_m = Lam[ki][:, ki].contiguous()
-            self.A0 = (Lam @ self.M0_full)[ki][:, ki].contiguous()
-            self.Ag = torch.einsum("ab,jbc->jac", Lam, self.Mg_full)[:, ki][:, :, ki].contiguous()
-        elif test_functions == "collocation":
-            self.T_m = Psi_all
-            self.A0 = Psi_all @ self.M0
-            self.Ag = torch.einsum("ca,jab->jcb", Psi_all, self.Mg)
-        else:
-            self.T_m = torch.eye(Kk, dtype=torch.float64)
-            self.A0, self.Ag = self.M0, self.Mg
         # ---- state cost d = int q Psi (kept)
         if state_cost is not None:
             d = _as_f64(state_cost, "state_cost").reshape(-1)
@@ -517,22 +493,20 @@ class DensityOCP:
 
         Named members: ``self.variables`` {"v": (K',), "w0".."w{m-1}": (K',)} (plus "t" for the SOC epigraph),
         ``self.parameters`` {"m": (K',) h0 coefficients, "r": control weight}, ``self.expressions`` {"rho": rho on
-        the collocation points, "rho_bar": list per channel, "generator": -(M0 v + Mg W), times ``Lam`` for
-        ``test_functions="basis"``}. Users may build ``cp.Problem(p.objective, p.constraints + extra)`` or pass
-        ``extra_constraints`` to :meth:`solve`.
+        the collocation points, "rho_bar": list per channel, "generator": -(M0 v + Mg W)}. Users may build
+        ``cp.Problem(p.objective, p.constraints + extra)`` or pass ``extra_constraints`` to :meth:`solve`.
         """
         if self._problem is not None:
             return self._problem
         Kk, m = self.K_kept, self.m
-        M0 = self.A0.numpy()
-        Mg = self.Ag.numpy()
+        M0 = self.M0.numpy()
+        Mg = self.Mg.numpy()
         v = cp.Variable(Kk, name="v", nonneg=self.positivity == "coefficients")
         ws = [cp.Variable(Kk, name=f"w{j}") for j in range(m)]
         mpar = cp.Parameter(Kk, name="m", value=self.m_vec.numpy())
         rpar = cp.Parameter(name="r", nonneg=True, value=self.r)
         gen = -(M0 @ v + sum(Mg[j] @ ws[j] for j in range(m)))
-        rhs = mpar if self.test_functions == "coefficients" else self.T_m.numpy() @ mpar
-        cons: list[Any] = [gen == rhs] if self.constraint == "equality" else [gen >= rhs]
+        cons: list[Any] = [gen == mpar] if self.constraint == "equality" else [gen >= mpar]
         Psi_all = self.Psi_all.numpy()
         Psi = Psi_all[self.in_S.numpy()]
         omega = self.omega.numpy()[self.in_S.numpy()]
@@ -606,10 +580,10 @@ class DensityOCP:
         return self.m_vec if mpar is None or mpar.value is None else torch.as_tensor(mpar.value, dtype=torch.float64)
 
     def _residual(self, v: Tensor, W: Tensor) -> float:
-        a0 = self.A0 @ v
-        ag = torch.einsum("jab,bj->a", self.Ag, W)
+        a0 = self.M0 @ v
+        ag = torch.einsum("jab,bj->a", self.Mg, W)
         g = -(a0 + ag)
-        mv = self.T_m @ self._m_current()
+        mv = self._m_current()
         # relative to the size of the terms, as the solvers' own tolerances are (data-driven generators are large
         # and ill-conditioned: |M0 v| >> |m| is common)
         scale = max(float(mv.abs().max()) + float(a0.abs().max()) + float(ag.abs().max()), 1e-300)
@@ -700,19 +674,19 @@ class DensityOCP:
         tol = 1e-10 * max(float(self.M0.abs().max()), 1e-300) * float(self.basis_kept.integral().abs().max())
         leaking = int((mb < -tol).sum())
         diagnosis = {"mass_balance": mb, "leaking_columns": leaking, "K_kept": self.K_kept, "delta": self.delta,
-                     "constraint": self.constraint, "test_functions": self.test_functions}
+                     "constraint": self.constraint}
         if status.startswith("unbounded"):
             hint = ("the objective is unbounded below: a negative state_cost, or a user objective/constraint that "
                     "leaves a feasible ray along which the cost decreases")
         else:
             hint = (f"{leaking} leaking columns; none leaking makes the equality with 1'm > 0 infeasible, SPEC "
                     "error 7. Removing more of B_delta (larger delta), constraint='inequality', "
-                    "test_functions='collocation', a looser input bound or forbidden_tol may restore feasibility")
+                    "a looser input bound or forbidden_tol may restore feasibility")
         raise InfeasibleProblemError(
             f"DensityOCP is {status} (attempts: {attempts}). Diagnostics: K kept = {self.K_kept} of "
             f"{self.basis.K} (delta = {self.delta}); s-weighted column sums s'M0 of the reduced generator: min "
-            f"{float(mb.min()):.3e}, max {float(mb.max()):.3e}; constraint = {self.constraint!r}, test functions "
-            f"{self.test_functions!r}, input_bound = {None if self.input_bound is None else self.input_bound.tolist()}"
+            f"{float(mb.min()):.3e}, max {float(mb.max()):.3e}; constraint = {self.constraint!r}, "
+            f"input_bound = {None if self.input_bound is None else self.input_bound.tolist()}"
             f", forbidden set {'given' if self.forbidden is not None else 'none'}. {hint}.",
             status=status, attempts=attempts, diagnosis=diagnosis,
         )
