@@ -1,16 +1,14 @@
-# vdp3_pf, quick: model-based generators (data sizes below unused; paper N = 5e5, R = 1e3) on the measured basis (the paper's 512
-# RBF, 8^3 with sigma_bar 0.14 on D, have no centre at 0 and end where x3' = x3 - x3^2 + 0.5 u escapes in finite
-# time): 7 x 7 x 13 = 637 RBF on [-1.5, 1.5]^2 x [-4, 2] (s = spacing = 0.5, a centre at the origin), x3 reaching
-# far below D because the reflecting box edge is a free wall to the program (at -3 the model-based law still
-# pushed paths there: 17 of 300 diverged). delta = 0.3 (the origin bump), the >= form of the constraint,
-# mass correction, the stochastic LQR blended on {x'Px < 4.92^2} (contains |x| <= 2 delta; lambda_max(P) = 67.3).
-# Generators: model (Galerkin) meets the target at T = 20 (99.67% stabilised, J = 72.1 vs >= 225.1 for the LQR of
-# the linearisation, 300 paths); no data-driven variant did (EDMD fresh noise N = 4e4, R = 200: 141 of 300 diverged;
-# gEDMD with common noise: program infeasible), see benchmarks/PF_CONTROL.md.
-# collocation: 14 per dimension on the centres' hull + one width (PFControl takes one int; the benchmark used a
-# 0.35-spaced grid, 3024 points). Program: 160-400 s with Clarabel on 2 shared cores,
-# so this config does NOT run in 2 minutes (no 3-D recipe that small was feasible: 5 x 5 x 9 bumps were not).
-# Measured (OMP_NUM_THREADS=1): 320 s, 1.8 GB; 99.33% stabilised, 1 of 300 diverged, J = 99 +- 30 (stochastic LQR 54).
+# vdp3_pf: data-driven P-F control from plant-like data (fresh noise per input mode), the recipe measured in
+# benchmarks/PF_CONTROL.md (vdp3 section):
+# - basis: 7 x 7 x 13 = 637 RBF on [-1.5, 1.5]^2 x [-4, 2] (s = spacing = 0.5, a centre at 0); x3 reaches far below
+#   D because x3' = x3 - x3^2 + 0.5 u escapes in finite time and the reflecting basis edge is a free wall to the
+#   program (a wall at -3 let 17 of 300 model-based paths diverge).
+# - data: gEDMD (drift/diffusion moments per state: no O(dt) bias), N = 4e4 states on a grid covering the basis box
+#   plus 3 widths (data_margin: without it the outer bumps are half unsampled), R = 1000 successors, inputs
+#   u = +-10 (excitation symmetric, step_amplitude 10: the control generator's noise falls like 1/amplitude).
+# - program: delta = 0.3 (the origin bump), the >= form, mass correction, perspective cost on 12 x 12 x 21
+#   collocation points (spacing ~0.35); the stochastic LQR fitted from data blended on {x'Px < 4.92^2}.
+# Measured: see the README results table. Not a 2-minute config: the 637-bump program alone takes 2-4 min here.
 system:
   class_path: sdeoc_torch.systems.VanDerPol3PF
 method:
@@ -19,17 +17,23 @@ method:
     basis:
       class_path: sdeoc_torch.pipelines.RBFGrid
       init_args: {num_per_dim: [7, 7, 13], box: [[-1.5, 1.5], [-1.5, 1.5], [-4.0, 2.0]], scale: 1.0}
-    generators: model
+    generators: data
+    estimator: gedmd
     dt: 0.01
     n_states: 40000
-    n_realizations: 100
-    common_noise: true
+    n_realizations: 1000
+    data_margin: 3.0
+    common_noise: false
+    excitation: symmetric
+    step_amplitude: 10.0
     delta: 0.3
     constraint: inequality
-    collocation: 14
+    collocation: [12, 12, 21]
+    drop_tol: 1.0e-10
     lqr_radius: 0.3
     blend_radius: 4.92
     blend_scale: 1.0e6
     residual_tol: 1.0e-3
-evaluation: {n_paths: 300, T: 20.0, dt: 0.002, reference: false, baselines: [lqr], plot_paths: 10}
+evaluation: {n_paths: 300, T: 20.0, dt: 0.002, reference: false, baselines: [lqr_linearization, lqr_stochastic],
+             plot_paths: 10}
 trainer: {enable_progress_bar: false}

@@ -45,6 +45,7 @@ __all__ = [
     "BasisFactory",
     "RBFGrid",
     "MonomialBasis",
+    "BASELINES",
     "EvaluationConfig",
     "Pipeline",
     "KPIControl",
@@ -241,6 +242,9 @@ def _build_basis(spec: BasisFactory | nn.Module, system: Any, name: str) -> nn.M
 
 
 # ---------------------------------------------------------------------------------------------------- evaluation
+BASELINES = ("lqr_linearization", "lqr_stochastic", "analytic", "hjb")
+
+
 class EvaluationConfig:
     """How the controller is judged (SPEC): x0 ~ U(D), Monte Carlo on the true SDE with common random numbers,
     J/J* against the grid-HJB optimum (n <= 2), next to the LQR and analytic baselines.
@@ -249,7 +253,9 @@ class EvaluationConfig:
         n_paths: Monte Carlo paths. T: horizon [s]. dt: Euler-Maruyama step [s]. seed: noise seed.
         reference: solve the grid HJB for J* (only for n <= ``reference_max_dim``).
         hjb_num: grid nodes per dimension for the reference.
-        baselines: which baselines to simulate next to the method ("lqr", "analytic", "hjb").
+        baselines: which baselines to simulate next to the method: "lqr_linearization" (SPEC's baseline: the
+            deterministic LQR of the linearisation at 0), "lqr_stochastic" (the model's stochastic LQR, i.e. the
+            local law alone, everywhere), "analytic" (where the system has one) and "hjb" (the grid reference).
         plot_paths: trajectories recorded (and drawn) per controller.
     """
 
@@ -262,7 +268,7 @@ class EvaluationConfig:
         reference: bool = True,
         reference_max_dim: int = 2,
         hjb_num: int | list[int] = 201,
-        baselines: list[str] = ("lqr", "analytic", "hjb"),  # type: ignore[assignment]
+        baselines: list[str] = ("lqr_linearization", "analytic", "hjb"),  # type: ignore[assignment]
         plot_paths: int = 20,
     ) -> None:
         self.n_paths = check_int(n_paths, "evaluation.n_paths")
@@ -272,9 +278,9 @@ class EvaluationConfig:
         self.reference = bool(reference)
         self.reference_max_dim = check_int(reference_max_dim, "evaluation.reference_max_dim", minimum=0)
         self.hjb_num = hjb_num
-        bad = [b for b in baselines if b not in ("lqr", "analytic", "hjb")]
+        bad = [b for b in baselines if b not in BASELINES]
         if bad:
-            raise ValidationError(f"evaluation.baselines must be among 'lqr', 'analytic', 'hjb', got {bad}")
+            raise ValidationError(f"evaluation.baselines must be among {BASELINES}, got {bad}")
         self.baselines = list(baselines)
         self.plot_paths = check_int(plot_paths, "evaluation.plot_paths", minimum=0)
 
@@ -320,14 +326,21 @@ class Pipeline:
 
     def baselines(self, system: Any, names: Sequence[str]) -> dict[str, Callable[[Tensor], Tensor]]:
         out: dict[str, Callable[[Tensor], Tensor]] = {}
-        if "lqr" in names:
+        if "lqr_linearization" in names:
+            try:
+                from .evaluation import lqr_of_linearization
+
+                out["lqr_linearization"] = lqr_of_linearization(system)
+            except Exception as e:  # noqa: BLE001 -- a baseline that cannot be built is reported, not fatal
+                self.metrics.setdefault("notes", []).append(f"lqr_linearization baseline unavailable: {e}")
+        if "lqr_stochastic" in names:
             try:
                 from .control.lqr import LinearFeedback
 
                 K, _ = system.stochastic_lqr()  # noqa: N806
-                out["lqr"] = LinearFeedback(K)
-            except Exception as e:  # noqa: BLE001 -- a baseline that cannot be built is reported, not fatal
-                self.metrics.setdefault("notes", []).append(f"lqr baseline unavailable: {e}")
+                out["lqr_stochastic"] = LinearFeedback(K)
+            except Exception as e:  # noqa: BLE001
+                self.metrics.setdefault("notes", []).append(f"lqr_stochastic baseline unavailable: {e}")
         if "analytic" in names:
             try:
                 system.analytic_policy(torch.zeros(1, system.n, dtype=torch.float64))
