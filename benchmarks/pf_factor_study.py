@@ -14,6 +14,7 @@ centres, perspective cost, the data-fitted stochastic LQR blended in on x'Px < 1
     reg        EDMD ridge (G + reg I): 0 | 1e-6 | 1e-4 | 1e-2 x mean(diag G)
     mass       mass correction on | off
     blend      local LQR blend on | off (the density law alone)
+    x0         initial states of the data: midpoint grid (the library default) | i.i.d. uniform
 
 Two variants: "fresh" (the headline, every factor around the fresh-noise recipe) and "common" (the same factors
 around the common-noise recipe; the noise factor is shared). Every setting is estimated from the same data seeds
@@ -29,7 +30,11 @@ the paired difference to the variant's baseline (same seeds) with its standard e
 diverged paths (summed over seeds). A setting whose program is infeasible or fails is reported as such.
 
     OMP_NUM_THREADS=1 python benchmarks/pf_factor_study.py [--quick] [--seed 0] [--seeds 0 1 2]
-        [--common-seeds 0 1] [--n-paths 1000]
+        [--common-seeds 0 1] [--n-paths 1000] [--factors box widths ...] [--plot FILE.png]
+    python benchmarks/pf_factor_study.py --from-json benchmarks/out/pf_factor_study.json [--plot FILE.png]
+
+Full mode: 3 fresh + 2 common data seeds, 1000 paths, ~110 controllers, about 27 minutes on one shared core
+(measured 1525 s without the x0 factor, +158 s for it); --quick: N = 1000, R = 200, 200 paths, 4 factors, ~70 s.
 
 Writes benchmarks/out/pf_factor_study[_quick].json and prints a markdown table. Measured results:
 benchmarks/PF_FACTORS.md.
@@ -74,7 +79,7 @@ NSDMD_MAX_ITER = 2000
 SPACING = 2 * RECIPE["half"] / (RECIPE["per_dim"] - 1)  # 0.3789
 
 BASE: dict[str, Any] = dict(estimator="edmd", noise="fresh", dt=0.01, half=18.0, wf=1.0, delta=0.5, h0="psi1",
-                            reg=0.0, mass=True, blend=True)
+                            reg=0.0, mass=True, blend=True, x0="grid")
 FACTORS: list[tuple[str, str, list[Any]]] = [
     ("estimator", "estimator", ["edmd", "nsdmd", "nsdmd_edmd", "pinv", "gedmd"]),
     ("noise", "noise", ["fresh", "common"]),
@@ -86,6 +91,7 @@ FACTORS: list[tuple[str, str, list[Any]]] = [
     ("reg", "reg", [0.0, 1e-6, 1e-4, 1e-2]),
     ("mass", "mass", [True, False]),
     ("blend", "blend", [True, False]),
+    ("x0", "x0", ["grid", "uniform"]),
 ]
 QUICK_FACTORS = ["estimator", "noise", "delta", "blend"]
 QUICK_LEVELS = {"estimator": ["edmd", "nsdmd_edmd"], "delta": [0.5, 1.0]}
@@ -93,7 +99,7 @@ QUICK_LEVELS = {"estimator": ["edmd", "nsdmd_edmd"], "delta": [0.5, 1.0]}
 
 def setting_key(s: dict[str, Any]) -> str:
     return ("{estimator}|{noise}|dt={dt:g}|box={half:g}|w={wf:g}|delta={delta:g}|h0={h0}|reg={reg:g}|"
-            "mass={mass}|blend={blend}").format(**s)
+            "mass={mass}|blend={blend}|x0={x0}").format(**s)
 
 
 def basis_for(half: float, wf: float) -> GaussianRBF:
@@ -122,15 +128,15 @@ class DataCache:
         self.timings: dict[str, float] = {}
 
     def edmd_grams(self, seed: int, noise: str, dt: float, half: float, wf: float,
-                   wfs: list[float]) -> tuple[torch.Tensor, torch.Tensor]:
+                   wfs: list[float], x0: str = "grid") -> tuple[torch.Tensor, torch.Tensor]:
         """``(G, A)`` as estimate_generators builds them: G ``(K, K)`` (common noise) or ``(1 + m, K, K)``,
         A ``(1 + m, K, K)``. All widths in ``wfs`` are accumulated in the same pass over the samples."""
-        key = (seed, noise, dt, half)
+        key = (seed, noise, dt, half, x0)
         if key not in self.grams or wf not in self.grams[key]:
             t0 = time.perf_counter()
             bases = {w: basis_for(half, w) for w in sorted(set(wfs) | {wf})}
             box = data_box(bases[wf])
-            sampler = OneStepSampler(self.system, dt, self.N, self.R, x0="grid", seed=seed, box=box)
+            sampler = OneStepSampler(self.system, dt, self.N, self.R, x0=x0, seed=seed, box=box)
             cn = noise == "common"
             Gs: dict[float, list[torch.Tensor]] = {w: [] for w in bases}
             As: dict[float, list[torch.Tensor]] = {w: [] for w in bases}
@@ -143,18 +149,20 @@ class DataCache:
                     Gs[w].append(acc.G)
                     As[w].append(acc.A)
             self.grams[key] = {w: (Gs[w][0] if cn else torch.stack(Gs[w]), torch.stack(As[w])) for w in bases}
-            self.timings[f"grams seed={seed} {noise} dt={dt:g} box={half:g}"] = time.perf_counter() - t0
+            self.timings[f"grams seed={seed} {noise} dt={dt:g} box={half:g} x0={x0}"] = time.perf_counter() - t0
         return self.grams[key][wf]
 
-    def gedmd_generators(self, seed: int, noise: str, dt: float, half: float, wf: float, mass: bool) -> Any:
-        key = (seed, noise, dt, half, wf, mass)
+    def gedmd_generators(self, seed: int, noise: str, dt: float, half: float, wf: float, mass: bool,
+                         x0: str = "grid") -> Any:
+        key = (seed, noise, dt, half, wf, mass, x0)
         if key not in self.gedmd:
             t0 = time.perf_counter()
             basis = basis_for(half, wf)
             self.gedmd[key] = estimate_generators(self.system, basis, dt, self.N, self.R, estimator="gedmd",
                                                   common_noise=noise == "common", seed=seed, mass_correction=mass,
-                                                  box=data_box(basis), x0="grid")
-            self.timings[f"gedmd seed={seed} {noise} dt={dt:g} box={half:g} w={wf:g}"] = time.perf_counter() - t0
+                                                  box=data_box(basis), x0=x0)
+            tag = f"gedmd seed={seed} {noise} dt={dt:g} box={half:g} w={wf:g} x0={x0}"
+            self.timings[tag] = time.perf_counter() - t0
         return self.gedmd[key]
 
 
@@ -178,10 +186,10 @@ def build_controller(s: dict[str, Any], seed: int, data: DataCache, system: Any,
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         if s["estimator"] == "gedmd":
-            gen = data.gedmd_generators(seed, s["noise"], s["dt"], s["half"], s["wf"], s["mass"])
+            gen = data.gedmd_generators(seed, s["noise"], s["dt"], s["half"], s["wf"], s["mass"], s["x0"])
             M0, Mg = gen.M0, gen.Mg
         else:
-            G, A = data.edmd_grams(seed, s["noise"], s["dt"], s["half"], s["wf"], wfs)
+            G, A = data.edmd_grams(seed, s["noise"], s["dt"], s["half"], s["wf"], wfs, s["x0"])
             reg = s["reg"] * float(G.reshape(-1, G.shape[-1], G.shape[-1])[0].diagonal().mean())
             info["reg_abs"] = reg
             Lam = basis.gram().detach().to(torch.float64)
@@ -254,16 +262,21 @@ def summarise(rows: list[dict[str, Any]], base_rows: list[dict[str, Any]] | None
 def fmt(x: Any, nd: int = 3) -> str:
     if x is None or (isinstance(x, float) and math.isnan(x)):
         return "-"
+    if abs(x) >= 1e3:
+        return f"{x:.2e}"
     return f"{x:.{nd}f}"
 
 
-def run(quick: bool, seed: int, seeds: list[int], common_seeds: list[int], n_paths: int) -> dict[str, Any]:
+def run(quick: bool, seed: int, seeds: list[int], common_seeds: list[int], n_paths: int,
+        only: list[str] | None = None) -> dict[str, Any]:
     torch.set_num_threads(1)
     system = get_system(PROBLEM)
     N, R, T = (RECIPE["N"], RECIPE["R"], RECIPE["T"]) if not quick else (1000, 200, 10.0)
     factors = FACTORS
     if quick:
         factors = [(f, k, QUICK_LEVELS.get(f, lv)) for f, k, lv in FACTORS if f in QUICK_FACTORS]
+    if only:
+        factors = [t for t in factors if t[0] in only]
     wfs = next(lv for f, _, lv in factors if f == "widths") if any(f == "widths" for f, _, _ in factors) else [1.0]
     variants = {"fresh": (BASE, [seed + s for s in seeds]),
                 "common": ({**BASE, "noise": "common"}, [seed + s for s in common_seeds])}
@@ -364,21 +377,62 @@ def markdown(out: dict[str, Any]) -> str:
         lines.append("|---|---|---|---|---|---|---|---|---|")
         for r in rows:
             K = r["per_seed"][0]["info"].get("K", "-")
-            per = ", ".join(f"{fmt(p['ratio'])} ({fmt(p['ratio_stderr'])})" if p.get("ratio") is not None
+            per = ", ".join(f"{fmt(p['ratio'], 4)} ({fmt(p['ratio_stderr'], 4)})" if p.get("ratio") is not None
                             else str(p["info"].get("program", "failed")).split(":")[0] for p in r["per_seed"])
             diff = "-" if r["is_base"] or "diff_mean" not in r else (
-                f"{r['diff_mean']:+.3f} ({fmt(r.get('diff_se_seeds'))})")
+                f"{'+' if r['diff_mean'] >= 0 else ''}{fmt(r['diff_mean'], 4)} ({fmt(r.get('diff_se_seeds'), 4)})")
             lvl = f"{r['level']:g}" if isinstance(r["level"], float) else str(r["level"])
-            mean = fmt(r.get("ratio_mean"))
+            mean = fmt(r.get("ratio_mean"), 4)
             if r["is_base"]:
                 mean = f"**{mean}**"
             stab = fmt(100 * r["stabilised_mean"], 2) if "stabilised_mean" in r else "-"
             div = r.get("n_diverged", "-")
             if r["n_failed"]:
                 div = f"{div} ({r['n_failed']} failed)"
-            lines.append(f"| {r['factor']} | {lvl} | {K} | {mean} | {per} | {fmt(r.get('ratio_sd_seeds'))} | {diff} |"
-                         f" {stab} | {div} |")
+            sd = fmt(r.get("ratio_sd_seeds"), 4)
+            lines.append(f"| {r['factor']} | {lvl} | {K} | {mean} | {per} | {sd} | {diff} | {stab} | {div} |")
     return "\n".join(lines)
+
+
+def plot(out: dict[str, Any], path: Path) -> None:
+    """J/J* per factor level (one dot per data seed, bar = mean), one panel per variant, log scale."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tabs = out["tables"]
+    fig, axes = plt.subplots(len(tabs), 1, figsize=(13, 3.6 * len(tabs)), squeeze=False)
+    for ax, (vname, rows) in zip(axes[:, 0], tabs.items(), strict=True):
+        labels = []
+        for i, r in enumerate(rows):
+            lvl = f"{r['level']:g}" if isinstance(r["level"], float) else str(r["level"])
+            labels.append(f"{r['factor']}: {lvl}")
+            vals = [p["ratio"] for p in r["per_seed"] if p.get("ratio") is not None]
+            col = "C3" if r["is_base"] else "C0"
+            top = 30.0  # points above are drawn at the top edge as triangles
+            if vals:
+                inr = [v for v in vals if v <= top]
+                ax.scatter([i] * len(inr), inr, s=14, color=col, zorder=3)
+                n_out = len(vals) - len(inr)
+                if n_out:
+                    ax.scatter([i], [top], marker="^", s=30, color=col, zorder=3)
+                    ax.annotate(f">{top:g} x{n_out}", (i, top), fontsize=6, ha="center", va="top",
+                                xytext=(0, -6), textcoords="offset points")
+                ax.hlines(min(statistics.fmean(vals), top), i - 0.35, i + 0.35, color=col, lw=2)
+            if r["n_failed"]:
+                ax.annotate("infeasible", (i, 1.0), rotation=90, fontsize=7, ha="center", va="bottom")
+        ax.axhline(1.0, color="k", lw=0.6)
+        ax.axhline(1.1, color="k", lw=0.6, ls="--")
+        ax.set_yscale("log")
+        ax.set_ylim(0.95, 34.0)
+        ax.set_xticks(range(len(rows)), labels, rotation=75, fontsize=7)
+        ax.set_ylabel("J / J*")
+        ax.set_title(f"scalar_pf, {vname} noise in the data: one factor at a time (red: the baseline; dots: data "
+                     f"seeds {out['variants'][vname]['seeds']}; dashed: 1.10)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def main() -> None:
@@ -388,12 +442,22 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=None, help="data seeds, fresh variant (default 0 1 2)")
     ap.add_argument("--common-seeds", type=int, nargs="+", default=None, help="data seeds, common variant (0 1)")
     ap.add_argument("--n-paths", type=int, default=None, help="evaluation paths (default 1000; quick 200)")
+    ap.add_argument("--factors", nargs="+", default=None, choices=[f for f, _, _ in FACTORS],
+                    help="run only these factors (and the baselines)")
+    ap.add_argument("--plot", type=Path, default=None, help="also write a figure (PNG) to this path")
+    ap.add_argument("--from-json", type=Path, default=None, help="re-render table/figure of a saved run (no runs)")
     a = ap.parse_args()
+    if a.from_json is not None:
+        out = json.loads(a.from_json.read_text())
+        print(markdown(out))
+        if a.plot is not None:
+            plot(out, a.plot)
+        return
     seeds = a.seeds if a.seeds is not None else ([0] if a.quick else [0, 1, 2])
     common = a.common_seeds if a.common_seeds is not None else ([0] if a.quick else [0, 1])
     n_paths = a.n_paths if a.n_paths is not None else (200 if a.quick else 1000)
     t0 = time.perf_counter()
-    out = run(a.quick, a.seed, seeds, common, n_paths)
+    out = run(a.quick, a.seed, seeds, common, n_paths, a.factors)
     out["wall_s"] = time.perf_counter() - t0
     out["machine"] = {"platform": platform.platform(), "python": sys.version.split()[0], "torch": torch.__version__,
                       "threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
@@ -403,11 +467,14 @@ def main() -> None:
     print(f"J* = {out['reference']['J_star']:.4g} +- {out['reference']['J_star_stderr']:.2g}")
     print(md)
     OUT.mkdir(parents=True, exist_ok=True)
-    path = OUT / f"pf_factor_study{'_quick' if a.quick else ''}.json"
+    tag = ("_quick" if a.quick else "") + ("_" + "_".join(a.factors) if a.factors else "")
+    path = OUT / f"pf_factor_study{tag}.json"
     out["markdown"] = md
     path.write_text(json.dumps(out, indent=2, default=lambda o: None if isinstance(o, float) and math.isnan(o)
                                else str(o)))
     print(f"wrote {path} ({out['wall_s']:.0f}s)")
+    if a.plot is not None:
+        plot(out, a.plot)
 
 
 if __name__ == "__main__":
