@@ -682,9 +682,9 @@ class PFControl(Pipeline):
             raise ValidationError(f"excitation must be one of {tuple(EXCITATIONS)}, got {excitation!r}")
         self.excitation = excitation
         self.step_amplitude = check_positive(step_amplitude, "step_amplitude")
-        if estimator in ("nsdmd", "nsdmd_edmd") and (excitation != "step" or self.step_amplitude != 1.0):
-            raise ValidationError("NSDMD fits each input mode separately: it needs excitation='step' with "
-                                  "step_amplitude=1")
+        if estimator in ("nsdmd", "nsdmd_edmd", "pinv") and (excitation != "step" or self.step_amplitude != 1.0):
+            raise ValidationError(f"estimator {estimator!r} fits each input mode separately: it needs "
+                                  "excitation='step' with step_amplitude=1")
         self.mass_correction = bool(mass_correction)
         self.reg = check_positive(reg, "reg", allow_zero=True)
         self.ocp_kwargs: dict[str, Any] = {"delta": check_positive(delta, "delta", allow_zero=True),

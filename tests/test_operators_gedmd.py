@@ -259,3 +259,18 @@ def test_gedmd_errors():
         generators_from_grams(G, E, None, 0.1, "pf", "gedmd")
     with pytest.raises(ValidationError, match="estimator"):
         estimate_generators(get_system("scalar_pf"), basis, 0.1, 10, 2, estimator="gedmd2")
+
+
+def test_estimate_generators_symmetric_design_equals_unit_steps_with_common_noise():
+    """With common noise the drift moments of u = +-a e_j average to those of u = 0 and differ by 2 a g: the
+    symmetric design reproduces the paper's u = 0 / u = e_j estimate to rounding (gEDMD, control-affine)."""
+    sysm = get_system("scalar_pf")
+    basis = GaussianRBF.grid([[-10, 10]], 15)
+    kw = dict(estimator="gedmd", x0="grid", common_noise=True, seed=2, mass_correction=True)
+    ref = estimate_generators(sysm, basis, 0.01, 300, 30, **kw)
+    sym = estimate_generators(sysm, basis, 0.01, 300, 30, excitation="symmetric", step_amplitude=5.0, **kw)
+    for a, b in ((ref.M0, sym.M0), (ref.Mg, sym.Mg)):
+        np.testing.assert_allclose(b.numpy(), a.numpy(), rtol=1e-7, atol=1e-7 * float(a.abs().max()))
+    assert sym.metadata["excitation"] == "symmetric" and sym.metadata["step_amplitude"] == 5.0
+    with pytest.raises(ValidationError, match="excitation='step'"):
+        estimate_generators(sysm, basis, 0.01, 300, 30, estimator="nsdmd", excitation="symmetric")

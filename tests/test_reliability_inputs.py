@@ -29,6 +29,7 @@ from sdeoc_torch.operators import (
     nsdmd_objective,
     pf_from_koopman,
 )
+from sdeoc_torch.pipelines import EvaluationConfig, PFControl
 from sdeoc_torch.reference import solve_hjb_grid
 from sdeoc_torch.systems import LinearSDE, ScalarKPI, ScalarPF, get_system
 
@@ -128,6 +129,18 @@ CASES = [
      ValidationError, "kind"),
     ("estimate_generators estimator unknown", lambda: estimate_generators(S, RBF, 0.01, 10, 2, estimator="bogus"),
      ValidationError, "estimator"),
+    ("estimate_generators excitation unknown", lambda: estimate_generators(S, RBF, 0.01, 10, 2, excitation="ramp"),
+     ValidationError, "excitation"),
+    ("estimate_generators step_amplitude=0", lambda: estimate_generators(S, RBF, 0.01, 10, 2, step_amplitude=0.0),
+     ValidationError, "amplitude"),
+    ("estimate_generators nsdmd symmetric", lambda: estimate_generators(S, RBF, 0.01, 10, 2, estimator="nsdmd",
+                                                                        excitation="symmetric"),
+     ValidationError, "excitation"),
+    ("PFControl excitation unknown", lambda: PFControl(excitation="ramp"), ValidationError, "excitation"),
+    ("PFControl step_amplitude<0", lambda: PFControl(step_amplitude=-1.0), ValidationError, "step_amplitude"),
+    ("PFControl data_margin<0", lambda: PFControl(data_margin=-1.0), ValidationError, "data_margin"),
+    ("PFControl collocation=[1]", lambda: PFControl(collocation=[8, 1]), ValidationError, "collocation"),
+    ("EvaluationConfig baseline unknown", lambda: EvaluationConfig(baselines=["lqr"]), ValidationError, "baselines"),
     # controller synthesis
     ("DensityOCP r=0", lambda: DensityOCP(M0=-EYE[:5, :5].new_ones(5, 5) * 0 - torch.eye(5, dtype=F64),
                                           Mg=torch.zeros(1, 5, 5, dtype=F64), basis=RBF, r=0.0), ValidationError, "r"),

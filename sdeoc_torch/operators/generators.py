@@ -321,6 +321,8 @@ def estimate_generators(
     max_chunk_elements: int = 2**22,
     device: torch.device | str | None = None,
     x0: Any = "grid",
+    excitation: str = "step",
+    step_amplitude: float = 1.0,
     **nsdmd_kw: Any,
 ) -> TransferGenerators:
     """Sample one-step data for ``u = 0`` and ``u = e_j`` (j < m), reduce to Gram matrices, estimate.
@@ -333,7 +335,8 @@ def estimate_generators(
     noise (common random numbers) or fresh noise per mode (what a real plant gives). ``mass_correction``:
     :func:`mass_correct` with ``s = basis.integral()`` (``∫_{R^n} Psi``). estimator "gedmd": the generator from
     per-state drift/covariance estimates (:class:`GeneratorAccumulator`), diffusion parts pooled over the input
-    modes. Returns :class:`TransferGenerators` (M0 ``(K, K)``, Mg ``(m, K, K)``).
+    modes. ``excitation``, ``step_amplitude``: the input design (:func:`excitation_modes`; default the paper's
+    u = 0 and u = e_j). Returns :class:`TransferGenerators` (M0 ``(K, K)``, Mg ``(m, K, K)``).
 
     Defaults ``estimator="edmd"``, ``x0="grid"``, measured on scalar_pf at paper size (75 RBF, s = 0.34, N = 5e3,
     R = 2e3, dt = 0.01; benchmarks/ESTIMATORS.md; min correlation over three test densities against the exact
@@ -353,7 +356,10 @@ def estimate_generators(
         raise ValidationError(f"estimator must be one of {sorted(ESTIMATORS)}, got {estimator!r}")
     sampler = OneStepSampler(system, dt, n_states, n_realizations, x0=x0, seed=seed,
                              max_chunk_elements=max_chunk_elements, device=device, box=box)
-    modes: list[Any] = ["zero"] + [("step", j) for j in range(system.m)]
+    if estimator in ("nsdmd", "nsdmd_edmd", "pinv") and (excitation != "step" or step_amplitude != 1.0):
+        raise ValidationError(f"estimator {estimator!r} fits each input mode separately: it needs excitation='step' "
+                              "with step_amplitude=1")
+    modes = list(excitation_modes(system.m, excitation, step_amplitude).values())
     Gs, As, Eds = [], [], []
     for mode in modes:
         acc: Any = (GeneratorAccumulator(basis, dt, diffusion="sample" if system.sigma > 0 and n_realizations > 1
@@ -366,16 +372,20 @@ def estimate_generators(
             Eds.append(acc.E_diffusion)
         else:
             As.append(acc.A)
-    G = Gs[0] if common_noise else torch.stack(Gs)  # the states are the same, so G is too
-    A = torch.stack(As)
+    def design(X: torch.Tensor) -> torch.Tensor:  # noqa: N803
+        return unit_step_moments(X, excitation, step_amplitude)
+
+    G = Gs[0] if common_noise else design(torch.stack(Gs))  # the states are the same, so G is too
+    A = design(torch.stack(As))
     Lam = basis.gram().detach().to(torch.float64) if hasattr(basis, "gram") else None
     mass = basis.integral().detach().to(torch.float64) if mass_correction else None
     M0, Mg, diag = generators_from_grams(G, A, Lam, dt, kind, estimator, reg, mass,
-                                         diffusion_part=torch.stack(Eds) if Eds else None, **nsdmd_kw)
+                                         diffusion_part=design(torch.stack(Eds)) if Eds else None, **nsdmd_kw)
     meta = {"system": getattr(system, "name", type(system).__name__), "n_states": sampler.n_states,
             "n_realizations": n_realizations, "common_noise": bool(common_noise), "seed": int(seed), "reg": reg,
             "x0": x0 if isinstance(x0, str) else ("uniform" if x0 is None else "tensor"),
-            "mass_correction": bool(mass_correction), "diagnostics": diag}
+            "mass_correction": bool(mass_correction), "excitation": excitation,
+            "step_amplitude": float(step_amplitude), "diagnostics": diag}
     return TransferGenerators(M0=M0, Mg=Mg, kind=kind, dt=dt,
                               estimator=estimator + ("+mass" if mass_correction else ""),
                               basis_spec=_spec_of(basis), metadata=meta)
