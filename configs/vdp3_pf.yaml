@@ -1,14 +1,16 @@
-# vdp3_pf: data-driven P-F control from plant-like data (fresh noise per input mode), the recipe measured in
-# benchmarks/PF_CONTROL.md (vdp3 section):
+# vdp3_pf, quick: data-driven P-F control from plant-like data (fresh noise per input mode), the recipe measured in
+# benchmarks/PF_CONTROL.md (vdp3 section), at reduced sizes (R = 300, 8 x 8 x 14 collocation points, eval dt 5e-3):
 # - basis: 7 x 7 x 13 = 637 RBF on [-1.5, 1.5]^2 x [-4, 2] (s = spacing = 0.5, a centre at 0); x3 reaches far below
 #   D because x3' = x3 - x3^2 + 0.5 u escapes in finite time and the reflecting basis edge is a free wall to the
 #   program (a wall at -3 let 17 of 300 model-based paths diverge).
 # - data: gEDMD (drift/diffusion moments per state: no O(dt) bias), N = 4e4 states on a grid covering the basis box
-#   plus 3 widths (data_margin: without it the outer bumps are half unsampled), R = 1000 successors, inputs
+#   plus 3 widths (data_margin: without it the outer bumps are half unsampled), R = 300 successors, inputs
 #   u = +-10 (excitation symmetric, step_amplitude 10: the control generator's noise falls like 1/amplitude).
-# - program: delta = 0.3 (the origin bump), the >= form, mass correction, perspective cost on 12 x 12 x 21
-#   collocation points (spacing ~0.35); the stochastic LQR fitted from data blended on {x'Px < 4.92^2}.
-# Measured: see the README results table. Not a 2-minute config: the 637-bump program alone takes 2-4 min here.
+# - program: delta = 0.3 (the origin bump), the >= form, mass correction, perspective cost on 8 x 8 x 14
+#   collocation points (spacing ~0.55); the stochastic LQR fitted from data blended on {x'Px < 4.92^2}.
+# Measured (OMP_NUM_THREADS=1): 99.67% stabilised, 1 of 300 diverged, J = 85.2 vs >= 284.1 for the LQR of the
+# linearisation (95%); 93 s of CPU, 3 min wall with three other jobs on the 2 cores, 1.1 GB. With R = 1000 and
+# 12 x 12 x 21 points (spacing 0.35): 100%, J = 63.1 vs >= 200.9, 4 min 25 s (benchmarks/PF_CONTROL.md).
 system:
   class_path: sdeoc_torch.systems.VanDerPol3PF
 method:
@@ -21,19 +23,19 @@ method:
     estimator: gedmd
     dt: 0.01
     n_states: 40000
-    n_realizations: 1000
+    n_realizations: 300
     data_margin: 3.0
     common_noise: false
     excitation: symmetric
     step_amplitude: 10.0
     delta: 0.3
     constraint: inequality
-    collocation: [12, 12, 21]
+    collocation: [8, 8, 14]
     drop_tol: 1.0e-10
     lqr_radius: 0.3
     blend_radius: 4.92
     blend_scale: 1.0e6
     residual_tol: 1.0e-3
-evaluation: {n_paths: 300, T: 20.0, dt: 0.002, reference: false, baselines: [lqr_linearization, lqr_stochastic],
+evaluation: {n_paths: 300, T: 20.0, dt: 0.005, reference: false, baselines: [lqr_linearization, lqr_stochastic],
              plot_paths: 10}
 trainer: {enable_progress_bar: false}
