@@ -1,8 +1,12 @@
-# scalar_pf, quick (same as default.yaml). P-F convex method with data-driven EDMD generators on
-# 61 Gaussian RBFs over a basis box of +-14 around D = +-10 (SPEC recipe: mass-conserving generators,
-# h0 = Psi'1 on the kept centres, delta = 0.5, local stochastic LQR blended near the origin).
-# Measured (OMP_NUM_THREADS=1 train.py, 500 paths, T = 10): J/J* = 0.999 +- 0.002, 100% stabilised, 8 s. With fresh
-# noise and 96 RBF on +-18 (N = 7000, R = 2000) it scored 1.148 +- 0.028 through the pipeline: not adopted.
+# scalar_pf, quick (same as default.yaml). P-F convex method (data-driven) on
+# 96 Gaussian RBFs over a basis box of +-18 around D = +-10 (s = spacing; +-14 let paths diverge at the edge),
+# gEDMD generators from plant-like data: fresh noise per input mode, inputs u = +-10 (the control generator's noise
+# falls like 1/amplitude), N = 3000 states on a grid over the basis box plus 3 widths, R = 200; SPEC recipe
+# otherwise (mass-conserving generators, h0 = Psi'1 on the kept centres, delta = 0.5, local stochastic LQR blended
+# near the origin).
+# Measured (OMP_NUM_THREADS=1 train.py, 500 paths, T = 10): J/J* = 1.009 +- 0.002, 100% stabilised, 7 s. The
+# previous default (EDMD, 61 RBF on +-14, u in {0, 1}, common noise) scored 0.999 but needs replayable noise; with
+# fresh noise EDMD scored 1.24 (3 seeds, benchmarks/PF_FACTORS.md) where this design scores 1.005.
 system:
   class_path: sdeoc_torch.systems.ScalarPF
 method:
@@ -10,12 +14,16 @@ method:
   init_args:
     basis:
       class_path: sdeoc_torch.pipelines.RBFGrid
-      init_args: {num_per_dim: 61, scale: 1.4}
+      init_args: {num_per_dim: 96, scale: 1.8}
     generators: data
-    estimator: edmd
+    estimator: gedmd
     dt: 0.01
     n_states: 3000
     n_realizations: 200
+    data_margin: 3.0
+    common_noise: false
+    excitation: symmetric
+    step_amplitude: 10.0
     delta: 0.5
     lqr_radius: 0.5
     blend_radius: 1.0
