@@ -92,6 +92,8 @@ FACTORS: list[tuple[str, str, list[Any]]] = [
     ("mass", "mass", [True, False]),
     ("blend", "blend", [True, False]),
     ("x0", "x0", ["grid", "uniform"]),
+    # gEDMD with the symmetric excitation u = +-10 (the vdp3 recipe): the control generator's fresh-noise error / 10
+    ("design", "estimator", ["edmd", "gedmd", "gedmd_sym10"]),
 ]
 QUICK_FACTORS = ["estimator", "noise", "delta", "blend"]
 QUICK_LEVELS = {"estimator": ["edmd", "nsdmd_edmd"], "delta": [0.5, 1.0]}
@@ -153,15 +155,17 @@ class DataCache:
         return self.grams[key][wf]
 
     def gedmd_generators(self, seed: int, noise: str, dt: float, half: float, wf: float, mass: bool,
-                         x0: str = "grid") -> Any:
-        key = (seed, noise, dt, half, wf, mass, x0)
+                         x0: str = "grid", amplitude: float = 1.0) -> Any:
+        key = (seed, noise, dt, half, wf, mass, x0, amplitude)
         if key not in self.gedmd:
             t0 = time.perf_counter()
             basis = basis_for(half, wf)
             self.gedmd[key] = estimate_generators(self.system, basis, dt, self.N, self.R, estimator="gedmd",
                                                   common_noise=noise == "common", seed=seed, mass_correction=mass,
-                                                  box=data_box(basis), x0=x0)
-            tag = f"gedmd seed={seed} {noise} dt={dt:g} box={half:g} w={wf:g} x0={x0}"
+                                                  box=data_box(basis), x0=x0,
+                                                  excitation="step" if amplitude == 1.0 else "symmetric",
+                                                  step_amplitude=amplitude)
+            tag = f"gedmd seed={seed} {noise} dt={dt:g} box={half:g} w={wf:g} x0={x0} a={amplitude:g}"
             self.timings[tag] = time.perf_counter() - t0
         return self.gedmd[key]
 
@@ -185,8 +189,9 @@ def build_controller(s: dict[str, Any], seed: int, data: DataCache, system: Any,
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        if s["estimator"] == "gedmd":
-            gen = data.gedmd_generators(seed, s["noise"], s["dt"], s["half"], s["wf"], s["mass"], s["x0"])
+        if s["estimator"].startswith("gedmd"):
+            amp = 10.0 if s["estimator"] == "gedmd_sym10" else 1.0
+            gen = data.gedmd_generators(seed, s["noise"], s["dt"], s["half"], s["wf"], s["mass"], s["x0"], amp)
             M0, Mg = gen.M0, gen.Mg
         else:
             G, A = data.edmd_grams(seed, s["noise"], s["dt"], s["half"], s["wf"], wfs, s["x0"])
