@@ -15,6 +15,11 @@ CPU cores); ``--quick`` shrinks them further for a smoke run. Measured figures: 
 checks), duffing_pf ~3 min, vdp3_pf ~20-30 min (three 637-bump programs of 2-7 min each, the Galerkin and data
 generators, 300 paths x 10^4 steps per controller). vdp3_pf: the model-based blended law met the target at
 T = 20 (99.67%, J 72.1 vs >= 225.1 for the LQR of the linearisation); the data-driven ones did not.
+
+This script measures the paper's data design (u = 0 and u = e_j, states on the basis box, the estimator in
+CONFIGS). The configs now use the design that works from fresh noise (gEDMD, u = +-10, states on the basis box plus
+3 widths); its numbers come from ``train.py``, ``benchmarks/vdp3_generator_study.py`` and
+``benchmarks/pf_factor_study.py --factors design`` (PF_CONTROL.md, session 2 table).
 """
 
 from __future__ import annotations
