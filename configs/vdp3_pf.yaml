@@ -9,7 +9,8 @@
 # - program: delta = 0.3 (the origin bump), the >= form, mass correction, perspective cost on 8 x 8 x 14
 #   collocation points (spacing ~0.55); the stochastic LQR fitted from data blended on {x'Px < 4.92^2}.
 # Measured (OMP_NUM_THREADS=1): 99.67% stabilised, 1 of 300 diverged, J = 85.2 vs >= 284.1 for the LQR of the
-# linearisation (95%); 93 s of CPU, 3 min wall with three other jobs on the 2 cores, 1.1 GB. With R = 1000 and
+# linearisation (95%); 1 min 16 s wall on the quiet 2-core machine (data 18 s, program 31 s, evaluation 19 s),
+# 1.1 GB peak (3 min with three other jobs running). With R = 1000 and
 # 12 x 12 x 21 points (spacing 0.35): 100%, J = 63.1 vs >= 200.9, 4 min 25 s (benchmarks/PF_CONTROL.md).
 system:
   class_path: sdeoc_torch.systems.VanDerPol3PF
