@@ -1,0 +1,36 @@
+"""PFControl's data stages against the core function: the excitation design and the data margin reach the
+streamed accumulators exactly as :func:`estimate_generators` applies them to a widened box."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from sdeoc_torch.operators import estimate_generators
+from sdeoc_torch.pipelines import PFControl, RBFGrid, Reporter, _run_stage
+from sdeoc_torch.systems import ScalarPF
+
+torch.set_num_threads(1)
+
+
+@pytest.mark.parametrize("estimator,common", [("gedmd", False), ("edmd", True)])
+def test_pipeline_generators_equal_estimate_generators(estimator, common):
+    system = ScalarPF()
+    spec = RBFGrid(15, scale=1.4)
+    pipe = PFControl(basis=spec, estimator=estimator, n_states=200, n_realizations=20, common_noise=common,
+                     excitation="symmetric", step_amplitude=4.0, data_margin=2.0, seed=7, max_chunk_elements=500)
+    reporter = Reporter()
+    pipe.reporter = reporter
+    for stage in pipe.method_stages(system, reporter):
+        _run_stage(stage, reporter)
+        if stage.name == "generators":
+            break
+    basis = spec.build(system)
+    pad = 2.0 * float(basis.widths.max())
+    box = spec.basis_box(system) + torch.tensor([-pad, pad], dtype=torch.float64)
+    ref = estimate_generators(system, basis, 0.01, 200, 20, estimator=estimator, common_noise=common, seed=7,
+                              mass_correction=True, box=box, excitation="symmetric", step_amplitude=4.0)
+    for got, want in ((pipe.M0, ref.M0), (pipe.Mg, ref.Mg)):
+        np.testing.assert_allclose(got.numpy(), want.numpy(), rtol=1e-8, atol=1e-8 * float(want.abs().max()))
+    assert pipe.hparams()["excitation"] == "symmetric" and pipe.hparams()["data_margin"] == 2.0
