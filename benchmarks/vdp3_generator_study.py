@@ -45,6 +45,7 @@ BOX = [[-1.5, 1.5], [-1.5, 1.5], [-4.0, 2.0]]
 # name -> (estimator, N, R, margin in widths, common noise, excitation, amplitude, width factor or None)
 DESIGNS: dict[str, tuple] = {
     "R100_unit_nomargin": ("gedmd", 40000, 100, 0.0, False, "step", 1.0, None),
+    "R100_unit_crn_nomargin": ("gedmd", 40000, 100, 0.0, True, "step", 1.0, None),
     "R100_unit_crn": ("gedmd", 40000, 100, 3.0, True, "step", 1.0, None),
     "R100_unit": ("gedmd", 40000, 100, 3.0, False, "step", 1.0, None),
     "R100_sym10": ("gedmd", 40000, 100, 3.0, False, "symmetric", 10.0, None),
@@ -53,7 +54,7 @@ DESIGNS: dict[str, tuple] = {
     "R1000_sym10_w0.6": ("gedmd", 40000, 1000, 3.0, False, "symmetric", 10.0, 0.6),
     "edmd_R100_unit": ("edmd", 40000, 100, 3.0, False, "step", 1.0, None),
 }
-QUICK = ["R100_unit_crn", "R100_unit", "R100_sym10"]
+QUICK = ["R100_unit_crn_nomargin", "R100_unit_crn", "R100_unit", "R100_sym10"]
 
 
 def basis_for(wf: float | None) -> Any:

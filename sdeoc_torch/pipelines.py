@@ -604,7 +604,7 @@ class PFControl(Pipeline):
         data_margin: the initial states cover the basis box widened by this many (largest) widths on every side
             (default 0). The fitted Galerkin projection is w.r.t. the sampled measure: with 0 the outermost bumps
             have about half their mass where no data are, and the estimate there is an extrapolation (on vdp3_pf,
-            gEDMD with common noise: control generator error 140x |Mg| with 0, 2e-4 with 3 widths).
+            gEDMD with common noise: control generator error 11.8x |Mg| with 0, 2.3e-4 with 3 widths).
         x0: how the initial states cover the basis box: "grid" (product midpoint grid, N rounded to q^n; default:
             the estimator study measured Mg correlation 0.999 vs 0.727 for "uniform" on scalar_pf at paper size,
             benchmarks/ESTIMATORS.md), "sobol" (scrambled, seeded) or "uniform" (i.i.d.).
