@@ -1,10 +1,12 @@
 # scalar_pf, quick (same as default.yaml). P-F convex method (data-driven) on
-# 96 Gaussian RBFs over a basis box of +-18 around D = +-10 (s = spacing; +-14 let paths diverge at the edge),
+# 96 Gaussian RBFs over a basis box of +-18 around D = +-10 (s = 0.75 x spacing; +-14 let paths diverge at the edge),
 # gEDMD generators from plant-like data: fresh noise per input mode, inputs u = +-10 (the control generator's noise
 # falls like 1/amplitude), N = 3000 states on a grid over the basis box plus 3 widths, R = 200; SPEC recipe
 # otherwise (mass-conserving generators, h0 = Psi'1 on the kept centres, delta = 0.5, local stochastic LQR blended
 # near the origin).
-# Measured (OMP_NUM_THREADS=1 train.py, 500 paths, T = 10): J/J* = 1.009 +- 0.002, 100% stabilised, 7 s. The
+# Measured (OMP_NUM_THREADS=1 train.py, 500 paths, T = 10): J/J* = 1.0008 +- 0.0006, 100% stabilised, 7 s
+# (data seeds 1, 2 with other evaluation seeds: 1.0011, 1.0020; with s = spacing 1.009, 1.0087, 1.0072; with
+# s = 1.25 x spacing 1.22 and 43% stabilised; the cause of that sensitivity is not isolated). The
 # previous default (EDMD, 61 RBF on +-14, u in {0, 1}, common noise) scored 0.999 but needs replayable noise; with
 # fresh noise EDMD scored 1.24 (3 seeds, benchmarks/PF_FACTORS.md) where this design scores 1.005.
 system:
@@ -14,7 +16,7 @@ method:
   init_args:
     basis:
       class_path: sdeoc_torch.pipelines.RBFGrid
-      init_args: {num_per_dim: 96, scale: 1.8}
+      init_args: {num_per_dim: 96, scale: 1.8, width_factor: 0.75}
     generators: data
     estimator: gedmd
     dt: 0.01

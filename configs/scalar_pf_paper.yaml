@@ -2,7 +2,8 @@
 # (the paper's 75 RBF on D lose paths at the box edge; +-14 still let 2 of 1000 diverge, benchmarks/PF_CONTROL.md);
 # gEDMD on fresh noise per input mode with u = +-10 and the states on the basis box plus 3 widths (as default.yaml;
 # EDMD with fresh noise scored 1.24 at N = 7000, R = 2000, benchmarks/PF_FACTORS.md), mass correction,
-# delta = 0.5, stochastic LQR blended on |x| < 1.
+# delta = 0.5, stochastic LQR blended on |x| < 1. Widths 0.75 x the spacing (J/J* 1.00001 +- 0.00006 vs 1.0051 with
+# s = spacing, 4000 paths; see default.yaml).
 system:
   class_path: sdeoc_torch.systems.ScalarPF
 method:
@@ -10,7 +11,7 @@ method:
   init_args:
     basis:
       class_path: sdeoc_torch.pipelines.RBFGrid
-      init_args: {num_per_dim: 96, scale: 1.8}
+      init_args: {num_per_dim: 96, scale: 1.8, width_factor: 0.75}
     generators: data
     estimator: gedmd
     dt: 0.01
