@@ -1,5 +1,5 @@
 # vdp3_pf with the paper's data sizes (SPEC): N = 5e5, R = 1e3, dt = 0.01; otherwise the recipe of vdp3_pf.yaml
-# (see its comments): 637 RBF on [-1.5, 1.5]^2 x [-4, 2], gEDMD on fresh noise per input mode with u = +-10,
+# (see its comments): 637 RBF on [-1.5, 1.5]^2 x [-4, 2] (s = 0.75 x spacing), gEDMD on fresh noise per input mode with u = +-10,
 # data on the basis box plus 3 widths, delta = 0.3, the >= form, mass correction, the fitted stochastic LQR blended
 # on {x'Px < 4.92^2}. Evaluated on 2000 paths. Wall time and memory: benchmarks/RESULTS.md.
 system:
@@ -9,7 +9,8 @@ method:
   init_args:
     basis:
       class_path: sdeoc_torch.pipelines.RBFGrid
-      init_args: {num_per_dim: [7, 7, 13], box: [[-1.5, 1.5], [-1.5, 1.5], [-4.0, 2.0]], scale: 1.0}
+      init_args: {num_per_dim: [7, 7, 13], box: [[-1.5, 1.5], [-1.5, 1.5], [-4.0, 2.0]], scale: 1.0,
+                 width_factor: 0.75}
     generators: data
     estimator: gedmd
     dt: 0.01
