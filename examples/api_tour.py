@@ -3,14 +3,16 @@ import sdeoc_torch as sc
 from sdeoc_torch.control import BlendedController, LocalDensity, design_local_lqr, fit_local_linear_model
 
 system = sc.ScalarPF()                                      # dx = (0.01 x^3 + u) dt + 0.5 x dW, D = [-10, 10]
-basis = sc.GaussianRBF.grid([[-14.0, 14.0]], 61)            # fixed centres/widths (buffers), s = spacing
+basis = sc.GaussianRBF.grid([[-18.0, 18.0]], 96, width=0.75 * 36 / 95)  # fixed centres/widths (buffers)
 x = torch.linspace(-10, 10, 5, dtype=torch.float64)[:, None]
-print(basis(x).shape)                                       # (5, 61)
+print(basis(x).shape)                                       # (5, 96)
 
-# Operators from one-step data (streamed in bounded chunks, float64, seeded)
-gens = sc.estimate_generators(system, basis, dt=0.01, n_states=3000, n_realizations=200,
-                              kind="pf", estimator="edmd", mass_correction=True, box=[[-14.0, 14.0]], seed=0)
-print(gens.M0.shape, gens.Mg.shape)                         # (61, 61) (1, 61, 61)
+# Operators from one-step data (streamed in bounded chunks, float64, seeded), as a plant gives them: fresh noise
+# per input mode, inputs u = +-10, initial states on the basis box plus 3 widths
+gens = sc.estimate_generators(system, basis, dt=0.01, n_states=3000, n_realizations=200, kind="pf",
+                              estimator="gedmd", common_noise=False, excitation="symmetric", step_amplitude=10.0,
+                              mass_correction=True, box=[[-18.9, 18.9]], seed=0)
+print(gens.M0.shape, gens.Mg.shape)                         # (96, 96) (1, 96, 96)
 
 # The P-F convex program (cvxpy), and the density-ratio law u = Psi'w / Psi'v
 ocp = sc.DensityOCP(gens, basis, system, delta=0.5)
