@@ -241,8 +241,13 @@ class GramAccumulator:
                 for l0 in range(0, Rc, lstep):
                     ys = yb[:, l0 : l0 + lstep]
                     py += self._features(ys.reshape(-1, n)).reshape(bsz, ys.shape[1], K).sum(dim=1)
-            self.S_xx.addmm_(px.t(), px, alpha=float(Rc))
-            self.S_xy.addmm_(px.t(), py)
+            self._add(px, py, Rc)
+
+    def _add(self, px: torch.Tensor, py: torch.Tensor, Rc: int) -> None:  # noqa: N803
+        """Add one block to the sums: ``S_xx += Rc px'px`` (each state stands for its Rc pairs), ``S_xy += px'py``
+        with ``py`` the per-state sums of the successors' features ``(b, K)``."""
+        self.S_xx.addmm_(px.t(), px, alpha=float(Rc))
+        self.S_xy.addmm_(px.t(), py)
 
     def _basis_key(self, device: torch.device) -> tuple:
         """Identity of the basis' current centres/widths: plans are rebuilt when it changes (e.g. an optimiser
@@ -274,8 +279,7 @@ class GramAccumulator:
             py[b0 : b0 + yb.shape[0]] = sep.realisation_sums(yb)
         F.threshold_(py, _SQRT_TINY, 0.0)
         self.evaluated += B * Rc * K
-        self.S_xx.addmm_(px.t(), px, alpha=float(Rc))
-        self.S_xy.addmm_(px.t(), py)
+        self._add(px, py, Rc)
 
     def _get_plan(self, device: torch.device) -> _RBFPlan:
         key = self._basis_key(device)
@@ -375,8 +379,7 @@ class GramAccumulator:
         F.threshold_(py, _SQRT_TINY, 0.0)
         self.evaluated += n_eval
         self.skipped += M * K - n_eval
-        self.S_xx.addmm_(px.t(), px, alpha=float(Rc))
-        self.S_xy.addmm_(px.t(), py)
+        self._add(px, py, Rc)
 
     # -- results
     def _check_ready(self) -> None:
