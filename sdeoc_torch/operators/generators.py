@@ -347,6 +347,11 @@ def estimate_generators(
     full ``sigma x dW / dt`` noise, EDMD's bounded features damp it) and M0 0.872 / 0.906. On duffing_pf (reduced
     size) the two tie on Mg (0.959 CRN, at the basis's Galerkin limit) and M0 (0.71-0.73). NSDMD and pinv were
     worse than EDMD on every line (uniform states).
+
+    For plant-like data (``common_noise=False``) the measured recipe of the P-F configs is ``estimator="gedmd"``,
+    ``excitation="symmetric"``, ``step_amplitude=10`` and a ``box`` 3 widths wider than the centres' box: scalar_pf
+    J/J* 1.24 -> 1.005 (3 data seeds), duffing_pf 1.151 -> 1.015, vdp3_pf 28-53% -> 100% stabilised
+    (benchmarks/PF_CONTROL.md, session 2). The defaults stay the paper's design.
     """
     from ..data import OneStepSampler
 
