@@ -611,7 +611,9 @@ class PFControl(Pipeline):
         common_noise: the same noise for every input mode (a simulator can, a plant cannot).
         excitation, step_amplitude: the input design of the data (:func:`~sdeoc_torch.operators.excitation_modes`):
             "step" (u = 0 and u = a e_j; the paper, a = 1) or "symmetric" (u = +-a e_j). With fresh noise the
-            control generator's noise falls like 1/a (exact for gEDMD on a control-affine system).
+            control generator's noise falls like 1/a (exact for gEDMD on a control-affine system). The P-F
+            configs use ``estimator="gedmd"``, "symmetric", 10 and ``data_margin=3`` (measured:
+            benchmarks/PF_CONTROL.md); the defaults stay the paper's design.
         mass_correction: make the generators mass conserving (reflecting basis box; SPEC).
         reg: Tikhonov term of EDMD.
         delta, constraint, control_cost, input_bound, drop_tol: passed to :class:`DensityOCP`
