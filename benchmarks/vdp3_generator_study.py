@@ -33,9 +33,9 @@ from sdeoc_torch.data import OneStepSampler
 from sdeoc_torch.operators import (
     GeneratorAccumulator,
     GramAccumulator,
+    design_moments,
     excitation_modes,
     generators_from_grams,
-    unit_step_moments,
 )
 from sdeoc_torch.pipelines import RBFGrid
 from sdeoc_torch.systems import VanDerPol3PF
@@ -88,18 +88,9 @@ def run_design(name: str, seed: int) -> dict[str, Any]:
             accs[k].update(ch)
     t_data = time.perf_counter() - t0
 
-    def design(X: torch.Tensor) -> torch.Tensor:  # noqa: N803
-        return unit_step_moments(X, exc, amp)
-
-    G = design(torch.stack([accs[k].G for k in modes]))  # noqa: N806
-    kw: dict[str, Any] = {}
-    if est == "gedmd":
-        A = design(torch.stack([accs[k].E for k in modes]))  # noqa: N806
-        kw["diffusion_part"] = design(torch.stack([accs[k].E_diffusion for k in modes]))
-    else:
-        A = design(torch.stack([accs[k].A for k in modes]))  # noqa: N806
+    G, A, Ed = design_moments(list(accs.values()), exc, amp)  # noqa: N806
     M0, Mg, _ = generators_from_grams(G, A, basis.gram(), 0.01, kind="pf", estimator=est, mass=basis.integral(),
-                                      **kw)
+                                      diffusion_part=Ed)
     Mg, Mgm = Mg[0], Mgm.reshape(-1, basis.K, basis.K)[0]  # noqa: N806
     Lam = basis.gram().to(torch.float64)  # noqa: N806
 

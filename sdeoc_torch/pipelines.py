@@ -661,7 +661,7 @@ class PFControl(Pipeline):
     ) -> None:
         super().__init__()
         self.residual_tol = check_positive(residual_tol, "residual_tol")
-        from .operators import ESTIMATORS
+        from .operators import ESTIMATORS, check_excitation
 
         choices = (("generators", generators, ("data", "model")), ("estimator", estimator, tuple(ESTIMATORS)))
         for nm, v, allowed in choices:
@@ -678,24 +678,17 @@ class PFControl(Pipeline):
         self.x0 = x0
         self.data_margin = check_positive(data_margin, "data_margin", allow_zero=True)
         self.common_noise = bool(common_noise)
-        from .operators import EXCITATIONS
-
-        if excitation not in EXCITATIONS:
-            raise ValidationError(f"excitation must be one of {tuple(EXCITATIONS)}, got {excitation!r}")
+        self.step_amplitude = check_excitation(estimator, excitation, step_amplitude)
         self.excitation = excitation
-        self.step_amplitude = check_positive(step_amplitude, "step_amplitude")
-        if estimator in ("nsdmd", "nsdmd_edmd", "pinv") and (excitation != "step" or self.step_amplitude != 1.0):
-            raise ValidationError(f"estimator {estimator!r} fits each input mode separately: it needs "
-                                  "excitation='step' with step_amplitude=1")
         self.mass_correction = bool(mass_correction)
         self.reg = check_positive(reg, "reg", allow_zero=True)
         self.ocp_kwargs: dict[str, Any] = {"delta": check_positive(delta, "delta", allow_zero=True),
                                            "constraint": constraint, "control_cost": control_cost,
                                            "input_bound": input_bound, "solver": solver, "drop_tol": drop_tol}
         if collocation is not None:
-            per = [collocation] if isinstance(collocation, int) else list(collocation)
-            per = [check_int(k, "collocation", minimum=2) for k in per]
-            self.ocp_kwargs["collocation"] = per[0] if isinstance(collocation, int) else per
+            self.ocp_kwargs["collocation"] = (check_int(collocation, "collocation", minimum=2)
+                                              if isinstance(collocation, int) else
+                                              [check_int(k, "collocation", minimum=2) for k in collocation])
         self.h0_scale = check_positive(h0_scale, "h0_scale")
         self.lqr_radius = check_positive(lqr_radius, "lqr_radius")
         self.lqr_states = check_int(lqr_states, "lqr_states")
@@ -775,22 +768,12 @@ class PFControl(Pipeline):
         yield StepStage("generators", 1, estimate)
 
     def _estimate(self, system: Any, basis: nn.Module, accs: Mapping[str, Any]) -> dict[str, float]:
-        from .operators import generators_from_grams, unit_step_moments
+        from .operators import design_moments, generators_from_grams
 
-        keys = ["zero"] + [f"step{j}" for j in range(system.m)]  # the modes after unit_step_moments
-        order = list(accs)  # the design's modes, in excitation_modes order
-        G = torch.stack([accs[k].G for k in order])  # noqa: N806
-        kw: dict[str, Any] = {}
-
-        def design(X: Tensor) -> Tensor:  # noqa: N803
-            return unit_step_moments(X, self.excitation, self.step_amplitude)
-
-        G = design(G)  # noqa: N806  (the same states for every mode: a no-op up to rounding)
-        if self.estimator == "gedmd":  # drift+diffusion moments; the diffusion part is pooled over input modes
-            A = design(torch.stack([accs[k].E for k in order]))  # noqa: N806
-            kw["diffusion_part"] = design(torch.stack([accs[k].E_diffusion for k in order]))
-        else:
-            A = design(torch.stack([accs[k].A for k in order]))  # noqa: N806
+        keys = ["zero"] + [f"step{j}" for j in range(system.m)]  # the modes after design_moments
+        # accs is in excitation_modes order; gEDMD: drift+diffusion moments, the diffusion part pooled over modes
+        G, A, Ed = design_moments(list(accs.values()), self.excitation, self.step_amplitude)  # noqa: N806
+        kw: dict[str, Any] = {} if Ed is None else {"diffusion_part": Ed}
         mass = basis.integral() if self.mass_correction else None
         if self.estimator in ("nsdmd", "nsdmd_edmd"):
             def log_nsdmd(info: Mapping[str, Any]) -> None:  # one scalar pair per input mode and check

@@ -419,6 +419,7 @@ class KoopmanPolicyIteration:
             if keep_states and chunk.new_states:
                 xs.append(chunk.x.to(self.dtype))
         what = inputs if isinstance(inputs, (str, tuple)) else f"policy ({noise_stream or 'common noise'})"
+        where = {"iteration": None, "inputs": what, "box": torch.as_tensor(self.system.box).tolist(), "dt": self.dt}
         bad = [nm for nm, M in (("G", acc.G), ("A", acc.A)) if not bool(torch.isfinite(M).all())]
         if bad:
             # finite states whose features overflow (e.g. high-degree monomials on a huge box, or a policy that
@@ -428,15 +429,13 @@ class KoopmanPolicyIteration:
                 f"KPI data for input {what}: the feature moments {' and '.join(bad)} (E[Phi Phi'], E[Phi(x) Phi(y)']) "
                 f"are not finite: the basis features of the one-step data overflow (box {self.system.box}, dt "
                 f"{self.dt}); use a smaller box, a lower-degree basis, or a policy that keeps the successors bounded",
-                diagnosis={"iteration": None, "stage": "data", "inputs": what, "non_finite": bad,
-                           "box": torch.as_tensor(self.system.box).tolist(), "dt": self.dt},
+                diagnosis={**where, "stage": "data", "non_finite": bad},
             )
         L = koopman_generator(edmd(acc.G, acc.A, reg=self.reg), self.dt)  # noqa: N806
         if not bool(torch.isfinite(L).all()):
             raise DivergenceError(
                 f"EDMD generator for input {what} is not finite (data blew up?)",
-                diagnosis={"iteration": None, "stage": "generator", "inputs": what, "non_finite": ["L"],
-                           "box": torch.as_tensor(self.system.box).tolist(), "dt": self.dt},
+                diagnosis={**where, "stage": "generator", "non_finite": ["L"]},
             )
         return L, (torch.cat(xs) if keep_states else None)
 

@@ -6,6 +6,8 @@ from .generators import (
     ESTIMATORS,
     EXCITATIONS,
     TransferGenerators,
+    check_excitation,
+    design_moments,
     estimate_generators,
     excitation_modes,
     generators_from_grams,
@@ -33,6 +35,8 @@ __all__ = [
     "mass_correct",
     "ESTIMATORS",
     "EXCITATIONS",
+    "check_excitation",
+    "design_moments",
     "excitation_modes",
     "unit_step_moments",
 ]

@@ -28,6 +28,8 @@ __all__ = [
     "EXCITATIONS",
     "TransferGenerators",
     "estimate_generators",
+    "check_excitation",
+    "design_moments",
     "excitation_modes",
     "generators_from_grams",
     "mass_correct",
@@ -76,6 +78,34 @@ def excitation_modes(m: int, excitation: str = "step", amplitude: float = 1.0) -
             out[f"minus{j}"] = ("step", j, -a)
         return out
     raise ValidationError(f"excitation must be one of {sorted(EXCITATIONS)}, got {excitation!r}")
+
+
+def check_excitation(estimator: str, excitation: str, step_amplitude: float) -> float:
+    """Validate an input design for an estimator; returns the amplitude. NSDMD and pinv fit each input mode
+    separately (a constrained fit, not linear in the moments), so they need the paper's design (step, a = 1)."""
+    if excitation not in EXCITATIONS:
+        raise ValidationError(f"excitation must be one of {sorted(EXCITATIONS)}, got {excitation!r}")
+    a = check_positive(step_amplitude, "step_amplitude")
+    if estimator in ("nsdmd", "nsdmd_edmd", "pinv") and (excitation != "step" or a != 1.0):
+        raise ValidationError(f"estimator {estimator!r} fits each input mode separately: it needs "
+                              "excitation='step' with step_amplitude=1")
+    return a
+
+
+def design_moments(accumulators: list[Any], excitation: str = "step",
+                   amplitude: float = 1.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """``(G, A, diffusion_part)`` for :func:`generators_from_grams` from one accumulator per mode of
+    :func:`excitation_modes` (in its order): :class:`GramAccumulator` s give ``A``, :class:`GeneratorAccumulator` s
+    give ``E`` as ``A`` and ``E_diffusion`` as the diffusion part (None otherwise). Each is stacked
+    ``(n_modes, K, K)`` and mapped by :func:`unit_step_moments` to ``(1 + m, K, K)``."""
+    def design(X: torch.Tensor) -> torch.Tensor:  # noqa: N803
+        return unit_step_moments(X, excitation, amplitude)
+
+    G = design(torch.stack([acc.G for acc in accumulators]))  # noqa: N806
+    if all(isinstance(acc, GeneratorAccumulator) for acc in accumulators):
+        return (G, design(torch.stack([acc.E for acc in accumulators])),
+                design(torch.stack([acc.E_diffusion for acc in accumulators])))
+    return G, design(torch.stack([acc.A for acc in accumulators])), None
 
 
 def unit_step_moments(X: torch.Tensor, excitation: str = "step", amplitude: float = 1.0) -> torch.Tensor:
@@ -361,31 +391,21 @@ def estimate_generators(
         raise ValidationError(f"estimator must be one of {sorted(ESTIMATORS)}, got {estimator!r}")
     sampler = OneStepSampler(system, dt, n_states, n_realizations, x0=x0, seed=seed,
                              max_chunk_elements=max_chunk_elements, device=device, box=box)
-    if estimator in ("nsdmd", "nsdmd_edmd", "pinv") and (excitation != "step" or step_amplitude != 1.0):
-        raise ValidationError(f"estimator {estimator!r} fits each input mode separately: it needs excitation='step' "
-                              "with step_amplitude=1")
-    modes = list(excitation_modes(system.m, excitation, step_amplitude).values())
-    Gs, As, Eds = [], [], []
-    for mode in modes:
+    step_amplitude = check_excitation(estimator, excitation, step_amplitude)
+    accs: list[Any] = []
+    for mode in excitation_modes(system.m, excitation, step_amplitude).values():
         acc: Any = (GeneratorAccumulator(basis, dt, diffusion="sample" if system.sigma > 0 and n_realizations > 1
                                          else "none") if estimator == "gedmd" else GramAccumulator(basis))
         for chunk in sampler.chunks(inputs=mode, common_noise=common_noise):
             acc.update(chunk)
-        Gs.append(acc.G)
-        if estimator == "gedmd":
-            As.append(acc.E)
-            Eds.append(acc.E_diffusion)
-        else:
-            As.append(acc.A)
-    def design(X: torch.Tensor) -> torch.Tensor:  # noqa: N803
-        return unit_step_moments(X, excitation, step_amplitude)
-
-    G = Gs[0] if common_noise else design(torch.stack(Gs))  # the states are the same, so G is too
-    A = design(torch.stack(As))
+        accs.append(acc)
+    G, A, Ed = design_moments(accs, excitation, step_amplitude)  # noqa: N806
+    if common_noise:
+        G = accs[0].G  # noqa: N806  (the states are the same in every mode, so G is too)
     Lam = basis.gram().detach().to(torch.float64) if hasattr(basis, "gram") else None
     mass = basis.integral().detach().to(torch.float64) if mass_correction else None
     M0, Mg, diag = generators_from_grams(G, A, Lam, dt, kind, estimator, reg, mass,
-                                         diffusion_part=design(torch.stack(Eds)) if Eds else None, **nsdmd_kw)
+                                         diffusion_part=Ed, **nsdmd_kw)
     meta = {"system": getattr(system, "name", type(system).__name__), "n_states": sampler.n_states,
             "n_realizations": n_realizations, "common_noise": bool(common_noise), "seed": int(seed), "reg": reg,
             "x0": x0 if isinstance(x0, str) else ("uniform" if x0 is None else "tensor"),
