@@ -1,0 +1,360 @@
+"""Options as frozen dataclasses, shared by the library functions, the pipelines and the YAML configs.
+
+One dataclass per concern, each checked once in ``__post_init__`` (so a bad value fails where it is written, with
+its dotted name):
+
+* :class:`DataDesign` -- how one-step data are generated (step, sizes, initial states, margin, noise, inputs, seed);
+  shared by :func:`~sdeoc_torch.operators.estimate_generators`, the P-F and KPI pipelines and the learned basis.
+* :class:`EstimationOptions` -- which estimator turns the data moments into generators.
+* :class:`ProgramOptions`, :class:`SolverOptions` -- the P-F density program and how it is solved.
+* :class:`LocalLQROptions` -- the local LQR near the origin and the region where it is blended in.
+* :class:`PolicyIterationOptions`, :class:`DiscountOptions`, :class:`MonteCarloCheck` -- Koopman policy iteration.
+
+In YAML each is a nested mapping under its pipeline argument, e.g. ``method.init_args.design.n_states``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from ._validation import check_int, check_positive
+from .errors import ValidationError
+
+__all__ = [
+    "STATE_DESIGNS",
+    "EXCITATIONS",
+    "DataDesign",
+    "EstimationOptions",
+    "ProgramOptions",
+    "SolverOptions",
+    "LocalLQROptions",
+    "PolicyIterationOptions",
+    "DiscountOptions",
+    "MonteCarloCheck",
+    "excitation_modes",
+]
+
+#: initial-state designs of the one-step data (see :class:`~sdeoc_torch.data.OneStepSampler`)
+STATE_DESIGNS = ("grid", "sobol", "uniform")
+#: input designs of the one-step data: name -> description
+EXCITATIONS = {
+    "step": "u = 0 and u = a e_j per input (the paper: a = 1)",
+    "symmetric": "u = +a e_j and u = -a e_j per input (no u = 0 mode)",
+}
+
+
+def _choice(value: Any, allowed: Sequence[str], name: str) -> str:
+    if value not in allowed:
+        raise ValidationError(f"{name} must be one of {tuple(allowed)}, got {value!r}")
+    return str(value)
+
+
+def _set(obj: Any, **values: Any) -> None:
+    """Store checked values on a frozen dataclass (``__post_init__`` normalises types, e.g. list -> tuple)."""
+    for k, v in values.items():
+        object.__setattr__(obj, k, v)
+
+
+def excitation_modes(m: int, excitation: str = "step", amplitude: float = 1.0) -> dict[str, Any]:
+    """The input modes of the one-step data, ``key -> input spec`` for :meth:`OneStepSampler.chunk`, in the order
+    :func:`~sdeoc_torch.operators.unit_step_moments` expects.
+
+    "step": ``{"zero": "zero", "step0": ("step", 0, a), ...}``; "symmetric": ``{"plus0": ("step", 0, a),
+    "minus0": ("step", 0, -a), ...}``.
+
+    Why an amplitude: with independent noise per input mode (a real plant) the control generator is a difference
+    of two noisy estimates divided by ``a``; its noise falls like ``1/a``. For gEDMD on a control-affine system the
+    drift moments are exactly linear in u, so any ``a`` is unbiased; for EDMD (one step of the flow) the one-sided
+    difference has an ``O(a dt)`` bias and the symmetric one ``O((a dt)^2)``. The symmetric design uses all its
+    data for both ``M0`` (the mean) and ``Mg`` (the difference): for the same number of pairs, half the noise
+    variance of ``M0`` and a quarter of that of ``Mg`` compared with "step".
+    """
+    m = check_int(m, "m")
+    a = check_positive(amplitude, "amplitude")
+    _choice(excitation, tuple(EXCITATIONS), "excitation")
+    if excitation == "step":
+        return {"zero": "zero", **{f"step{j}": ("step", j, a) for j in range(m)}}
+    out: dict[str, Any] = {}
+    for j in range(m):
+        out[f"plus{j}"] = ("step", j, a)
+        out[f"minus{j}"] = ("step", j, -a)
+    return out
+
+
+@dataclass(frozen=True)
+class DataDesign:
+    """How one-step Euler-Maruyama data are generated from a simulator.
+
+    Attributes:
+        dt: sampling step [s].
+        n_states: N initial states (for ``states="grid"`` rounded to ``q^n``).
+        n_realizations: R successors per state.
+        states: initial-state design over the sampling box: "grid" (product midpoint grid), "sobol" (scrambled,
+            seeded) or "uniform" (i.i.d.).
+        margin: the sampling box is the basis box widened by this many (largest) basis widths on every side.
+            The fitted Galerkin projection is w.r.t. the sampled measure: with 0 the outermost bumps have about
+            half their mass where no data are.
+        common_noise: the same noise for every input mode (a simulator can; a plant cannot).
+        excitation: the input design, a key of :data:`EXCITATIONS` ("step": u = 0 and u = a e_j; "symmetric":
+            u = +-a e_j).
+        amplitude: the input amplitude ``a`` (with fresh noise the control generator's noise falls like 1/a).
+        seed: seed of all the data (a derived seed is used for the local-LQR data).
+        max_chunk_elements: memory bound of a data chunk (entries of its successor tensor).
+    """
+
+    dt: float = 0.01
+    n_states: int = 5000
+    n_realizations: int = 200
+    states: str = "grid"
+    margin: float = 0.0
+    common_noise: bool = True
+    excitation: str = "step"
+    amplitude: float = 1.0
+    seed: int = 0
+    max_chunk_elements: int = 2**22
+
+    def __post_init__(self) -> None:
+        _set(self, dt=check_positive(self.dt, "design.dt"), n_states=check_int(self.n_states, "design.n_states"),
+             n_realizations=check_int(self.n_realizations, "design.n_realizations"),
+             states=_choice(self.states, STATE_DESIGNS, "design.states"),
+             margin=check_positive(self.margin, "design.margin", allow_zero=True),
+             common_noise=bool(self.common_noise),
+             excitation=_choice(self.excitation, tuple(EXCITATIONS), "design.excitation"),
+             amplitude=check_positive(self.amplitude, "design.amplitude"),
+             seed=check_int(self.seed, "design.seed", minimum=0),
+             max_chunk_elements=check_int(self.max_chunk_elements, "design.max_chunk_elements"))
+
+    def modes(self, m: int) -> dict[str, Any]:
+        """The input modes of this design (:func:`excitation_modes`)."""
+        return excitation_modes(m, self.excitation, self.amplitude)
+
+
+@dataclass(frozen=True)
+class EstimationOptions:
+    """How generators are obtained.
+
+    Attributes:
+        generators: "data" (estimated from one-step data) or "model" (Galerkin generators of the known model:
+            separates estimation error from formulation error).
+        estimator: a key of :data:`sdeoc_torch.operators.ESTIMATORS`.
+        reg: Tikhonov term added to the Gram matrix.
+        mass_correction: make P-F generators mass conserving (a reflecting basis box): without it, leaving the
+            box is a free exit for the control program.
+        nsdmd: keyword options of :func:`~sdeoc_torch.operators.nsdmd` (``max_iter``, ``tol``, ...).
+    """
+
+    generators: str = "data"
+    estimator: str = "edmd"
+    reg: float = 0.0
+    mass_correction: bool = False
+    nsdmd: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        _set(self, generators=_choice(self.generators, ("data", "model"), "estimation.generators"),
+             reg=check_positive(self.reg, "estimation.reg", allow_zero=True),
+             mass_correction=bool(self.mass_correction), nsdmd=dict(self.nsdmd))
+        if not isinstance(self.estimator, str):
+            raise ValidationError(f"estimation.estimator must be a string, got {self.estimator!r}")
+
+
+@dataclass(frozen=True)
+class ProgramOptions:
+    """The P-F density program (:class:`~sdeoc_torch.control.DensityOCP`).
+
+    Attributes:
+        delta: radius of ``B_delta``: bumps with ``|c_k - delta_center| <= delta`` are removed (0 = none); the
+            paper's correction 7 (docs/THEORY.md): an exactly mass-conserving generator makes the equality
+            infeasible otherwise.
+        delta_center: the equilibrium (default the origin).
+        constraint: "equality" or "inequality" (``-(M0 v + Mg W) >= m``).
+        control_cost: "perspective" (default), "kappa" (the paper's relaxation, repaired) or "none" (feasibility).
+        perspective_backend: "auto", "quad_over_lin" or "soc".
+        positivity: "coefficients" (v >= 0) or "collocation" (``Psi(x_c)'v >= 0``).
+        input_bound: None, a float M (all channels) or one per channel: ``|u_j| <= M_j``.
+        input_bound_mode: "coefficients" (``|w_jk| <= M_j v_k``: holds everywhere) or "collocation".
+        collocation: points per dimension of the collocation grid (an int or one per dimension); default
+            ``3 K^(1/n)`` per dimension (capped), on ``collocation_box``.
+        collocation_box: ``(n, 2)`` box of the collocation grid (default the centres' hull widened by one width).
+        effort: weight of ``|W|_1`` when ``control_cost="none"``.
+        h0_scale: the source is ``h0 = h0_scale * Psi'1`` on the kept centres (unless an explicit ``h0`` is given).
+    """
+
+    delta: float = 0.5
+    delta_center: tuple[float, ...] | None = None
+    constraint: str = "equality"
+    control_cost: str = "perspective"
+    perspective_backend: str = "auto"
+    positivity: str = "coefficients"
+    input_bound: float | tuple[float, ...] | None = None
+    input_bound_mode: str = "coefficients"
+    collocation: int | tuple[int, ...] | None = None
+    collocation_box: tuple[tuple[float, float], ...] | None = None
+    effort: float = 1e-6
+    h0_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name, allowed in (("constraint", ("equality", "inequality")),
+                              ("control_cost", ("perspective", "kappa", "none")),
+                              ("perspective_backend", ("auto", "quad_over_lin", "soc")),
+                              ("positivity", ("coefficients", "collocation")),
+                              ("input_bound_mode", ("coefficients", "collocation"))):
+            _choice(getattr(self, name), allowed, f"program.{name}")
+        if self.control_cost == "kappa" and self.positivity != "coefficients":
+            raise ValidationError("control_cost='kappa' needs positivity='coefficients' (rho <= s 1'v needs v >= 0)")
+        if (self.input_bound is not None and self.input_bound_mode == "coefficients"
+                and self.positivity != "coefficients"):
+            raise ValidationError("input_bound_mode='coefficients' needs positivity='coefficients'")
+        col = self.collocation
+        if col is not None:
+            col = (check_int(col, "program.collocation", minimum=2) if isinstance(col, int)
+                   else tuple(check_int(k, "program.collocation", minimum=2) for k in col))
+        _set(self, delta=check_positive(self.delta, "program.delta", allow_zero=True), collocation=col,
+             delta_center=None if self.delta_center is None else tuple(float(v) for v in self.delta_center),
+             input_bound=self.input_bound if not isinstance(self.input_bound, Sequence)
+             else tuple(float(v) for v in self.input_bound),
+             collocation_box=None if self.collocation_box is None
+             else tuple((float(lo), float(hi)) for lo, hi in self.collocation_box),
+             effort=check_positive(self.effort, "program.effort"),
+             h0_scale=check_positive(self.h0_scale, "program.h0_scale"))
+
+
+@dataclass(frozen=True)
+class SolverOptions:
+    """How the P-F program is solved.
+
+    Attributes:
+        name: primary cvxpy solver. fallbacks: tried in order when it errors or is inaccurate.
+        options: ``{solver: {keyword: value}}`` passed to ``cvxpy.Problem.solve``.
+        residual_tol: accepted relative constraint residual of the returned point.
+        drop_tol: entries of the collocation matrix below it are zeroed (sparsity; Gaussians underflow).
+    """
+
+    name: str = "CLARABEL"
+    fallbacks: tuple[str, ...] = ("SCS",)
+    options: dict[str, dict[str, Any]] = field(default_factory=dict)
+    residual_tol: float = 1e-4
+    drop_tol: float = 1e-14
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise ValidationError(f"solver.name must be a cvxpy solver name, got {self.name!r}")
+        _set(self, fallbacks=tuple(self.fallbacks), options=dict(self.options),
+             residual_tol=check_positive(self.residual_tol, "solver.residual_tol"),
+             drop_tol=check_positive(self.drop_tol, "solver.drop_tol", allow_zero=True))
+
+
+@dataclass(frozen=True)
+class LocalLQROptions:
+    """The local LQR near the origin (fitted from data) and where it is blended in.
+
+    Attributes:
+        radius: half-width of the box around the origin where the local linear model is fitted.
+        n_states, n_realizations: its one-step data (the step and noise mode are the :class:`DataDesign`'s).
+        method: "stochastic" (generalised Riccati with the estimated noise), "continuous" or "discrete".
+        blend_radius: support of the local density ``{x'Px < blend_radius^2}`` (P: the local value matrix).
+        blend_scale: its scale against the global density.
+    """
+
+    radius: float = 0.5
+    n_states: int = 400
+    n_realizations: int = 200
+    method: str = "stochastic"
+    blend_radius: float = 1.0
+    blend_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        _set(self, radius=check_positive(self.radius, "local.radius"),
+             n_states=check_int(self.n_states, "local.n_states"),
+             n_realizations=check_int(self.n_realizations, "local.n_realizations"),
+             method=_choice(self.method, ("stochastic", "continuous", "discrete"), "local.method"),
+             blend_radius=check_positive(self.blend_radius, "local.blend_radius"),
+             blend_scale=check_positive(self.blend_scale, "local.blend_scale"))
+
+
+@dataclass(frozen=True)
+class PolicyIterationOptions:
+    """Koopman policy iteration (:class:`~sdeoc_torch.control.KoopmanPolicyIteration`).
+
+    Attributes:
+        closed_loop: "data" (fresh one-step data under each policy) or "projected" (``L0 + sum_j Pi(k_j) Lg_j``).
+        evaluation: "lstsq", "solve" or "series" (the paper's truncated series).
+        series_terms: terms of the series (default ``15 n``).
+        max_iter: iteration budget. tol: convergence test on ``|W_i - W_{i-1}| / max(1, |W_i|)``.
+        reg: Tikhonov term added to Gram matrices (EDMD and projections).
+        q_tol: relative residual above which ``q`` counts as not representable in the basis.
+        zero_gradient: also enforce ``grad V(0) = 0``.
+        strict: without a discount, raise on a non-stabilising policy (False: evaluate it anyway, for studies).
+    """
+
+    closed_loop: str = "data"
+    evaluation: str = "lstsq"
+    series_terms: int | None = None
+    max_iter: int = 30
+    tol: float = 1e-4
+    reg: float = 0.0
+    q_tol: float = 1e-6
+    zero_gradient: bool = True
+    strict: bool = True
+
+    def __post_init__(self) -> None:
+        _set(self, closed_loop=_choice(self.closed_loop, ("data", "projected"), "policy_iteration.closed_loop"),
+             evaluation=_choice(self.evaluation, ("lstsq", "solve", "series"), "policy_iteration.evaluation"),
+             series_terms=None if self.series_terms is None
+             else check_int(self.series_terms, "policy_iteration.series_terms", minimum=0),
+             max_iter=check_int(self.max_iter, "policy_iteration.max_iter"),
+             tol=check_positive(self.tol, "policy_iteration.tol"),
+             reg=check_positive(self.reg, "policy_iteration.reg", allow_zero=True),
+             q_tol=check_positive(self.q_tol, "policy_iteration.q_tol"),
+             zero_gradient=bool(self.zero_gradient), strict=bool(self.strict))
+
+
+@dataclass(frozen=True)
+class DiscountOptions:
+    """The discount continuation of policy iteration: evaluate with ``(Lc - lambda I) W = -b``, lambda -> 0.
+
+    Attributes:
+        mode: "auto" (discount only while the policy is not stabilising), "continuation" (always start
+            discounted) or "none" (plain policy iteration).
+        lambda0: first discount (default ``max(2 s0, s0 + margin)`` for a non-stabilising ``k0`` with spectral
+            abscissa ``s0``; 3.0 for "continuation").
+        decay: factor per iteration (0 < decay < 1). margin: ``lambda >= s + margin`` while ``s >= 0``.
+        floor: a discount below it is set to 0.
+    """
+
+    mode: str = "auto"
+    lambda0: float | None = None
+    decay: float = 0.6
+    margin: float = 0.25
+    floor: float = 1e-3
+
+    def __post_init__(self) -> None:
+        decay = check_positive(self.decay, "discount.decay")
+        if decay >= 1.0:
+            raise ValidationError(f"discount.decay must be in (0, 1), got {self.decay!r}")
+        _set(self, mode=_choice(self.mode, ("auto", "continuation", "none"), "discount.mode"), decay=decay,
+             lambda0=None if self.lambda0 is None else check_positive(self.lambda0, "discount.lambda0",
+                                                                      allow_zero=True),
+             margin=check_positive(self.margin, "discount.margin"),
+             floor=check_positive(self.floor, "discount.floor", allow_zero=True))
+
+
+@dataclass(frozen=True)
+class MonteCarloCheck:
+    """A closed-loop Monte Carlo check of the returned policy on the true SDE (``paths = 0``: off).
+
+    Attributes:
+        paths: paths from ``x0 ~ U(box)``. T: horizon [s]. dt: Euler-Maruyama step (default the data step).
+        max_diverged: a DivergenceError is raised when a larger share of the paths diverges.
+    """
+
+    paths: int = 0
+    T: float = 20.0  # noqa: N815 -- the horizon's usual name
+    dt: float | None = None
+    max_diverged: float = 0.01
+
+    def __post_init__(self) -> None:
+        _set(self, paths=check_int(self.paths, "check.paths", minimum=0), T=check_positive(self.T, "check.T"),
+             dt=None if self.dt is None else check_positive(self.dt, "check.dt"),
+             max_diverged=check_positive(self.max_diverged, "check.max_diverged", allow_zero=True))
