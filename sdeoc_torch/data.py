@@ -140,7 +140,7 @@ def _parse_inputs(inputs: Any, m: int) -> _InputMode:
 
 
 def grid_counts(n_states: int, n: int) -> list[int]:
-    """Per-dimension counts ``q_d = max(1, round(n_states^(1/n)))`` of the ``x0="grid"`` midpoint grid."""
+    """Per-dimension counts ``q_d = max(1, round(n_states^(1/n)))`` of the ``states="grid"`` midpoint grid."""
     q = max(1, int(round(n_states ** (1.0 / n))))
     # guard against floating error in the root (e.g. 125 ** (1/3) = 4.999...)
     for cand in (q - 1, q + 1):
@@ -193,9 +193,9 @@ class OneStepSampler:
     Args:
         system: the SDE.
         dt: time step (> 0).
-        n_states: N (>= 1); may be None when ``x0`` is given.
+        n_states: N (>= 1); may be None when ``states`` is a tensor.
         n_realizations: R (>= 1).
-        x0: the initial states: ``"uniform"`` (default; None means the same): N states i.i.d. uniform in ``box``,
+        states: the initial states: ``"uniform"`` (default; None means the same): N states i.i.d. uniform in ``box``,
             drawn per block of states; ``"grid"``: the product midpoint grid of ``box`` with ``q_d`` points per
             dimension, ``q_d = round(N^(1/n))`` for every d, so **N is rounded to** ``prod q_d`` (exact for n = 1;
             :attr:`n_states` holds the value used), spacing ``(hi_d - lo_d) / q_d``, row-major order (last
@@ -209,7 +209,7 @@ class OneStepSampler:
         seed: integer seed; all randomness derives from it.
         max_chunk_elements: bound on ``B * Rc * n`` (entries of a chunk's ``y``); working memory is a small multiple.
         dtype, device: of the generated tensors (float64 default).
-        box: ``(n, 2)`` sampling box for x0 (default ``system.box``); e.g. a basis box larger than D.
+        box: ``(n, 2)`` sampling box of the initial states (default ``system.box``); e.g. a basis box larger than D.
     """
 
     STATE_BLOCK = 64
@@ -222,7 +222,7 @@ class OneStepSampler:
         dt: float,
         n_states: int | None,
         n_realizations: int,
-        x0: Tensor | str | None = None,
+        states: Tensor | str | None = None,
         seed: int = 0,
         max_chunk_elements: int = 2**22,
         dtype: torch.dtype = torch.float64,
@@ -243,30 +243,32 @@ class OneStepSampler:
         self.seed = seed
         self.max_chunk_elements = check_int(max_chunk_elements, "max_chunk_elements")
         self.box = system.box.clone() if box is None else as_box(box, system.n, "box")
-        if x0 is None or (isinstance(x0, str) and x0 == "uniform"):
-            self.x0_mode = "uniform"
+        x0: Tensor | None
+        if states is None or (isinstance(states, str) and states == "uniform"):
+            self.state_design = "uniform"
             x0 = None
-        elif isinstance(x0, str):
-            if x0 not in ("grid", "sobol"):
-                raise ValidationError(f"x0 must be 'uniform', 'grid', 'sobol' or an (N, n) tensor, got {x0!r}")
+        elif isinstance(states, str):
+            if states not in ("grid", "sobol"):
+                raise ValidationError(f"states must be 'uniform', 'grid', 'sobol' or an (N, n) tensor, got {states!r}")
             if n_states is None:
-                raise ValidationError(f"n_states must be given for x0 = {x0!r}")
+                raise ValidationError(f"n_states must be given for states = {states!r}")
             n_states = check_int(n_states, "n_states")
-            self.x0_mode = x0
-            x0 = (_grid_states(self.box, n_states) if x0 == "grid"
+            self.state_design = states
+            x0 = (_grid_states(self.box, n_states) if states == "grid"
                   else _sobol_states(self.box, n_states, _stream_seed(seed, "x0:sobol")))
             n_states = x0.shape[0]
         else:
-            self.x0_mode = "tensor"
+            self.state_design = "tensor"
+            x0 = states
         if x0 is not None:
-            x0 = as_states(x0, system.n, "x0")
+            x0 = as_states(x0, system.n, "states")
             if n_states is not None and check_int(n_states, "n_states") != x0.shape[0]:
-                raise ValidationError(f"n_states = {n_states} does not match x0 with {x0.shape[0]} rows")
+                raise ValidationError(f"n_states = {n_states} does not match states with {x0.shape[0]} rows")
             self.x0: Tensor | None = x0.to(device=self.device, dtype=dtype)
             self.n_states = x0.shape[0]
         else:
             if n_states is None:
-                raise ValidationError("n_states must be given when x0 is None")
+                raise ValidationError("n_states must be given for uniform states")
             self.n_states = check_int(n_states, "n_states")
             self.x0 = None
         n = system.n
