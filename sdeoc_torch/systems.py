@@ -23,12 +23,12 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
-import numpy as np
 import torch
 from torch import Tensor
 
 from ._validation import as_box, as_states, check_int, check_positive
 from .errors import ValidationError
+from .riccati import solve_stochastic_care
 
 __all__ = [
     "ControlAffineSDE",
@@ -138,63 +138,6 @@ def scalar_cubic_value(x: Tensor, a: float, r: float) -> Tensor:
     return head + tail
 
 
-def solve_stochastic_care(
-    A: Tensor | np.ndarray,
-    B: Tensor | np.ndarray,
-    Q: Tensor | np.ndarray,
-    R: Tensor | np.ndarray | float,
-    C: Tensor | np.ndarray | Sequence | None = None,
-    tol: float = 1e-12,
-    max_iter: int = 500,
-) -> tuple[Tensor, Tensor]:
-    """Stabilising solution of the generalised (stochastic) continuous-time Riccati equation.
-
-    For ``dx = (A x + B u) dt + sum_k C_k x dW_k`` and cost ``E int x'Qx + u'Ru dt`` the value is ``x'Px`` with
-
-        A'P + P A + sum_k C_k' P C_k + Q - P B R^{-1} B' P = 0,      u* = -R^{-1} B' P x
-
-    (Wonham 1968). Scalar check: ``2 a P + s^2 P + q - b^2 P^2 / r = 0``.
-
-    Method: fixed-point iterations ``P <- CARE(A, B, Q + sum C'PC, R)`` (scipy) from the deterministic solution until
-    the feedback is mean-square stabilising, then Newton-Kleinman steps (each a generalised Lyapunov equation solved
-    as an n^2 linear system), which converge quadratically and monotonically from a mean-square stabilising gain.
-
-    Args: A ``(n, n)``, B ``(n, m)``, Q ``(n, n)`` PSD, R ``(m, m)`` PD or a scalar ``r`` (R = r I),
-    C ``(p, n, n)`` (or a list of ``(n, n)``; None = no multiplicative noise).
-    Returns ``(P (n, n), K (m, n))`` float64 with ``u = -K x``.
-    Raises :class:`SolverError` when the pair is not (mean-square) stabilisable.
-    """
-    A_ = np.asarray(torch.as_tensor(A, dtype=torch.float64), dtype=float)
-    B_ = np.asarray(torch.as_tensor(B, dtype=torch.float64), dtype=float)
-    Q_ = np.asarray(torch.as_tensor(Q, dtype=torch.float64), dtype=float)
-    n = A_.shape[0]
-    if A_.shape != (n, n) or B_.ndim != 2 or B_.shape[0] != n or Q_.shape != (n, n):
-        raise ValidationError(
-            f"solve_stochastic_care: need A (n, n), B (n, m), Q (n, n); got {A_.shape}, {B_.shape}, {Q_.shape}"
-        )
-    m = B_.shape[1]
-    R_ = np.asarray(torch.as_tensor(R, dtype=torch.float64), dtype=float)
-    if R_.ndim == 0:
-        R_ = float(R_) * np.eye(m)
-    if R_.shape != (m, m) or np.linalg.eigvalsh(0.5 * (R_ + R_.T)).min() <= 0:
-        raise ValidationError(f"R must be a positive definite ({m}, {m}) matrix or a positive scalar, got {R_}")
-    if C is None:
-        Cs = np.zeros((0, n, n))
-    else:
-        Cs = np.asarray(torch.as_tensor(np.asarray(C, dtype=float) if not isinstance(C, Tensor) else C), dtype=float)
-        if Cs.ndim == 2:
-            Cs = Cs[None]
-        if Cs.ndim != 3 or Cs.shape[1:] != (n, n):
-            raise ValidationError(f"C must have shape (p, {n}, {n}), got {Cs.shape}")
-    # One implementation of the algorithm (control.lqr.lqr, general noise operator Pi with
-    # vec(sum_k C_k'PC_k) = Pi vec(P)). Imported here because control depends on systems.
-    from .control.lqr import lqr, noise_operator_from_matrices
-
-    Pi = noise_operator_from_matrices(Cs) if len(Cs) else None
-    K, P = lqr(A_, B_, Q_, R_, noise_operator=Pi, tol=tol, max_iter=max_iter)
-    return P, K
-
-
 # ----------------------------------------------------------------------------------------------------------------
 # base class
 # ----------------------------------------------------------------------------------------------------------------
@@ -301,8 +244,7 @@ class ControlAffineSDE:
             else:
                 x0 = torch.zeros(self.n, dtype=torch.float64)
                 Q = 0.5 * torch.autograd.functional.hessian(lambda z: self.q(z.unsqueeze(0)).squeeze(0), x0)
-        P, K = solve_stochastic_care(A, B, Q, self.r, self.noise_linearization())
-        return K, P
+        return solve_stochastic_care(A, B, Q, self.r, self.noise_linearization())
 
     @property
     def analytic_exact(self) -> bool:
@@ -627,7 +569,7 @@ class LinearSDE(ControlAffineSDE):
     def _riccati(self) -> tuple[Tensor, Tensor]:
         if self._P is None:
             C = (self.sigma * self.noise_matrix).unsqueeze(0) if self.noise_kind == "multiplicative" else None
-            self._P, self._K = solve_stochastic_care(self.A, self.B, self.q_matrix, self.r, C)
+            self._K, self._P = solve_stochastic_care(self.A, self.B, self.q_matrix, self.r, C)
         return self._P, self._K
 
     @property

@@ -329,7 +329,7 @@ def test_simulate_stochastic_lqr_cost_matches_riccati_value():
     # and the noise-blind gain costs more (same noise: paired comparison)
     from sdeoc_torch.systems import solve_stochastic_care
 
-    _, Kd = solve_stochastic_care(sysm.A, sysm.B, sysm.q_matrix, 1.0)
+    Kd, _ = solve_stochastic_care(sysm.A, sysm.B, sysm.q_matrix, 1.0)
     res_d = simulate(sysm, lambda z: -z @ Kd.T, x0.expand(P, 2), T=6.0, dt=0.01, seed=1)
     diff = res_d.cost - res.cost
     assert float(diff.mean()) > 4 * float(diff.std()) / math.sqrt(P)

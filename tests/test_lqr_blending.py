@@ -72,7 +72,7 @@ def test_lqr_matches_scipy_and_stochastic_care() -> None:
     C = 0.1 * rng.standard_normal((2, 3, 3))
     K1, P1 = lqr(torch.from_numpy(A), torch.from_numpy(B), torch.from_numpy(Q), 2.0,
                  noise_operator=noise_operator_from_matrices(torch.from_numpy(C)))
-    P_ref, K_ref = solve_stochastic_care(A, B, Q, 2.0, C)
+    K_ref, P_ref = solve_stochastic_care(A, B, Q, 2.0, C)
     np.testing.assert_allclose(P1.numpy(), P_ref.numpy(), rtol=1e-8, atol=1e-10)
     # the generalised Riccati residual, written out independently
     res = A.T @ P1.numpy() + P1.numpy() @ A + sum(c.T @ P1.numpy() @ c for c in C) + Q \

@@ -171,7 +171,7 @@ def test_generator_exact_on_quadratics_with_cross_diffusion() -> None:
     A = np.array([[-0.5, 1.0], [-1.0, -0.5]])
     B = np.array([[0.0], [1.0]])
     sys_ = _CorrelatedLinear(A, B, s=0.5, c=0.6)
-    P, K = solve_stochastic_care(A, B, np.eye(2), 1.0, sys_.C)
+    K, P = solve_stochastic_care(A, B, np.eye(2), 1.0, sys_.C)
     Kt = K.clone()
     X, L = grid_generator(sys_, num=(21, 17), margin=0.0, policy=lambda x: -x @ Kt.T)
     Pn = P.numpy()

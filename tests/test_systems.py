@@ -241,7 +241,7 @@ def test_multivariate_stochastic_riccati_solves_stochastic_hjb():
     A = [[0.0, 1.0], [-1.0, 0.5]]
     sys = LinearSDE(A=A, B=[[0.0], [1.0]], Q=[[2.0, 0.3], [0.3, 1.0]], r=0.5, sigma=0.8,
                     noise_matrix=[[1.0, 0.0], [0.5, 1.0]])
-    P_det, _ = solve_stochastic_care(torch.tensor(A), torch.tensor([[0.0], [1.0]]), sys.q_matrix, 0.5)
+    _, P_det = solve_stochastic_care(torch.tensor(A), torch.tensor([[0.0], [1.0]]), sys.q_matrix, 0.5)
     assert (sys.riccati_P - P_det).abs().max() > 0.5
     x = _points(sys, 40).requires_grad_(True)
     V = sys.analytic_value(x)
@@ -310,7 +310,7 @@ def test_user_system_multi_input():
     A, B = s.linearization()
     assert torch.allclose(A, torch.tensor([[0.0, 1.0], [-1.0, 0.0]])) and torch.equal(B, torch.eye(2))
     K, P = s.stochastic_lqr()  # Q from the Hessian of q: diag(0.5, 0.5)
-    P_ref, _ = solve_stochastic_care(A, B, 0.5 * torch.eye(2), 1.0)
+    _, P_ref = solve_stochastic_care(A, B, 0.5 * torch.eye(2), 1.0)
     assert torch.allclose(P, P_ref)
 
 

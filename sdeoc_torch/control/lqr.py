@@ -14,7 +14,7 @@ and ``Pi`` is identifiable from the same one-step data: the conditional covarian
 ``Cov(y | x) = dt * S(x)`` with ``S(x) = sum_k C_k x x' C_k'``, and ``x' Pi(P) x = tr(P S(x))``. We regress the
 sample covariance over the R realisations of each state on the quadratic monomials of x and read ``Pi`` off the
 coefficients (:func:`fit_linear_dmd`). Scalar check (scalar_pf: a = 0, b = 1, s = 0.5, q = r = 1):
-``P = (s^2 + sqrt(s^4 + 4)) / 2 = 1.1328`` instead of 1 (SPEC: the stochastic LQR law near the origin helped).
+``P = (s^2 + sqrt(s^4 + 4)) / 2 = 1.1328`` instead of 1 (why it matters: benchmarks/PF_CONTROL.md).
 
 Conventions: discrete-time model ``(A_d, B_d)`` at step ``dt``; continuous-time generator ``A_c = (A_d - I)/dt``,
 ``B_c = B_d/dt``. Gains are ``u = -K x``. ``vec`` is row-major (``vec(M X N) = (M kron N') vec(X)``).
@@ -26,12 +26,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 import torch
 from torch import Tensor, nn
 
 from .._validation import as_states, check_int, check_positive
+from ..data import OneStepSampler
 from ..errors import SolverError, ValidationError
+from ..riccati import dlqr, lqr, noise_operator_from_matrices, weight_matrices
 
 __all__ = [
     "LocalLinearModel",
@@ -44,54 +45,6 @@ __all__ = [
     "lqr",
     "design_local_lqr",
 ]
-
-
-def _np(t: Tensor | np.ndarray | float | Sequence, name: str, ndim: int | None = None) -> np.ndarray:
-    try:
-        a = np.asarray(t.detach().cpu().numpy() if isinstance(t, Tensor) else t, dtype=float)
-    except (TypeError, ValueError) as e:
-        raise ValidationError(f"{name} must be numeric: {e}") from None
-    if ndim is not None:
-        if a.ndim == 0 and ndim == 2:
-            a = a.reshape(1, 1)
-        if a.ndim != ndim:
-            raise ValidationError(f"{name} must be {ndim}-D, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValidationError(f"{name} contains NaN or inf")
-    return a
-
-
-def _weights(Q: Tensor | np.ndarray | float, R: Tensor | np.ndarray | float, n: int, m: int) -> tuple[np.ndarray, ...]:
-    Q_ = _np(Q, "Q", 2)
-    if Q_.shape != (n, n):
-        raise ValidationError(f"Q must have shape ({n}, {n}), got {Q_.shape}")
-    Q_ = 0.5 * (Q_ + Q_.T)
-    if np.linalg.eigvalsh(Q_).min() < -1e-12 * max(1.0, np.abs(Q_).max()):
-        raise ValidationError("Q must be positive semidefinite")
-    R_ = _np(R, "R")
-    if R_.ndim == 0:
-        if not R_ > 0:
-            raise ValidationError(f"R must be > 0, got {float(R_)}")
-        R_ = float(R_) * np.eye(m)
-    if R_.shape != (m, m):
-        raise ValidationError(f"R must be a positive scalar or a ({m}, {m}) matrix, got shape {R_.shape}")
-    R_ = 0.5 * (R_ + R_.T)
-    if np.linalg.eigvalsh(R_).min() <= 0:
-        raise ValidationError("R must be positive definite")
-    return Q_, R_
-
-
-def _check_AB(A: Tensor | np.ndarray, B: Tensor | np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N802
-    A_ = _np(A, "A", 2)
-    n = A_.shape[0]
-    if A_.shape != (n, n):
-        raise ValidationError(f"A must be square, got shape {A_.shape}")
-    B_ = _np(B, "B")
-    if B_.ndim == 1:
-        B_ = B_.reshape(-1, 1)
-    if B_.ndim != 2 or B_.shape[0] != n:
-        raise ValidationError(f"B must have shape ({n}, m), got {B_.shape}")
-    return A_, B_
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -134,20 +87,6 @@ class LocalLinearModel:
         """``(A_c, B_c) = ((A - I)/dt, B/dt)``: the generator of the fitted one-step map (Euler inverse)."""
         eye = torch.eye(self.n, dtype=self.A.dtype)
         return (self.A - eye) / self.dt, self.B / self.dt
-
-
-def noise_operator_from_matrices(C: Tensor | np.ndarray | Sequence) -> Tensor:
-    """``Pi = sum_k kron(C_k', C_k')`` ``(n*n, n*n)`` for noise ``sum_k C_k x dW_k`` (``C``: ``(p, n, n)``)."""
-    Cs = _np(C, "C")
-    if Cs.ndim == 2:
-        Cs = Cs[None]
-    if Cs.ndim != 3 or Cs.shape[1] != Cs.shape[2]:
-        raise ValidationError(f"C must have shape (p, n, n), got {Cs.shape}")
-    n = Cs.shape[1]
-    Pi = np.zeros((n * n, n * n))
-    for Ck in Cs:
-        Pi += np.kron(Ck.T, Ck.T)
-    return torch.from_numpy(Pi)
 
 
 def fit_linear_dmd(
@@ -257,8 +196,6 @@ def fit_local_linear_model(
         step_amplitude: the step input ``u = a e_j`` used for channel j.
         seed: data seed. common_noise: replay the same noise for every input mode (False = a real plant).
     """
-    from ..data import OneStepSampler  # local import: data imports systems; keep lqr importable standalone
-
     n, m = int(system.n), int(system.m)  # type: ignore[attr-defined]
     rad = [float(radius)] * n if not isinstance(radius, Sequence) else [float(v) for v in radius]
     if len(rad) != n:
@@ -284,104 +221,6 @@ def fit_local_linear_model(
     if y_all.shape[1] != R:
         raise SolverError("fit_local_linear_model: realisations were split across chunks; raise max_chunk_elements")
     return fit_linear_dmd(x_all, y_all, u_all, dt, estimate_noise=estimate_noise)
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# Riccati
-# ----------------------------------------------------------------------------------------------------------------
-
-
-def dlqr(
-    A: Tensor | np.ndarray, B: Tensor | np.ndarray, Q: Tensor | np.ndarray | float, R: Tensor | np.ndarray | float
-) -> tuple[Tensor, Tensor]:
-    """Discrete-time LQR: ``x_{k+1} = A x_k + B u_k``, cost ``sum x'Qx + u'Ru``; ``(K (m, n), P (n, n))``, u = -K x.
-
-    ``P`` solves ``P = A'PA - A'PB (R + B'PB)^{-1} B'PA + Q`` (scipy ``solve_discrete_are``),
-    ``K = (R + B'PB)^{-1} B'PA``. For a sampled continuous problem pass ``Q dt``, ``R dt`` (MATLAB ``lqrd``'s
-    first-order discretisation): then ``P`` approximates the continuous-time value matrix.
-    Raises :class:`SolverError` when no stabilising solution exists.
-    """
-    A_, B_ = _check_AB(A, B)
-    n, m = B_.shape
-    Q_, R_ = _weights(Q, R, n, m)
-    try:
-        P = scipy.linalg.solve_discrete_are(A_, B_, Q_, R_)
-    except (np.linalg.LinAlgError, ValueError) as e:
-        raise SolverError(f"dlqr: no stabilising solution of the discrete Riccati equation ({e})") from e
-    K = np.linalg.solve(R_ + B_.T @ P @ B_, B_.T @ P @ A_)
-    if not np.all(np.isfinite(P)) or np.abs(np.linalg.eigvals(A_ - B_ @ K)).max() >= 1.0:
-        raise SolverError("dlqr: the Riccati solution does not stabilise (A, B)")
-    return torch.from_numpy(K.copy()), torch.from_numpy(0.5 * (P + P.T))
-
-
-def lqr(
-    A: Tensor | np.ndarray,
-    B: Tensor | np.ndarray,
-    Q: Tensor | np.ndarray | float,
-    R: Tensor | np.ndarray | float,
-    noise_operator: Tensor | np.ndarray | None = None,
-    tol: float = 1e-12,
-    max_iter: int = 200,
-) -> tuple[Tensor, Tensor]:
-    """Continuous-time (stochastic) LQR: ``(K (m, n), P (n, n))`` with ``u = -K x`` and value ``x'Px``.
-
-    Solves ``A'P + PA + Pi(P) + Q - P B R^{-1} B' P = 0`` where ``vec(Pi(P)) = noise_operator @ vec(P)``
-    (None: ``Pi = 0``, the ordinary CARE via scipy). With noise: fixed-point iterations
-    ``P <- CARE(A, B, Q + Pi(P), R)`` from the deterministic solution until the gain is mean-square stabilising
-    (the spectrum of ``X -> Acl'X + X Acl + Pi(X)`` in the open left half plane), then Newton-Kleinman steps.
-    Raises :class:`SolverError` when the pair is not (mean-square) stabilisable.
-    """
-    A_, B_ = _check_AB(A, B)
-    n, m = B_.shape
-    Q_, R_ = _weights(Q, R, n, m)
-    Rinv = np.linalg.inv(R_)
-
-    def care(Qe: np.ndarray) -> np.ndarray:
-        try:
-            return scipy.linalg.solve_continuous_are(A_, B_, Qe, R_)
-        except (np.linalg.LinAlgError, ValueError) as e:
-            raise SolverError(f"lqr: (A, B) is not stabilisable / the Riccati equation has no solution ({e})") from e
-
-    P = care(Q_)
-    K = Rinv @ B_.T @ P
-    if noise_operator is not None:
-        Pi = _np(noise_operator, "noise_operator", 2)
-        if Pi.shape != (n * n, n * n):
-            raise ValidationError(f"noise_operator must have shape ({n * n}, {n * n}), got {Pi.shape}")
-        eye = np.eye(n)
-
-        def pi(X: np.ndarray) -> np.ndarray:
-            Y = (Pi @ X.reshape(-1)).reshape(n, n)
-            return 0.5 * (Y + Y.T)
-
-        def op(K_: np.ndarray) -> np.ndarray:
-            Acl = A_ - B_ @ K_
-            return np.kron(Acl.T, eye) + np.kron(eye, Acl.T) + Pi
-
-        def ms_stable(K_: np.ndarray) -> bool:
-            return bool(np.linalg.eigvals(op(K_)).real.max() < 0)
-
-        for _ in range(max_iter):
-            if ms_stable(K):
-                break
-            P = care(Q_ + pi(P))
-            K = Rinv @ B_.T @ P
-            if not np.all(np.isfinite(P)) or np.abs(P).max() > 1e14:
-                break
-        if not ms_stable(K):
-            raise SolverError("lqr: no mean-square stabilising gain (the multiplicative noise is too strong)")
-        for _ in range(max_iter):
-            P_new = np.linalg.solve(op(K), -(Q_ + K.T @ R_ @ K).reshape(-1)).reshape(n, n)
-            P_new = 0.5 * (P_new + P_new.T)
-            K = Rinv @ B_.T @ P_new
-            done = np.abs(P_new - P).max() <= tol * max(1.0, np.abs(P_new).max())
-            P = P_new
-            if done:
-                break
-        res = A_.T @ P + P @ A_ + pi(P) + Q_ - P @ B_ @ Rinv @ B_.T @ P
-        if np.abs(res).max() > 1e-7 * max(1.0, np.abs(P).max()) ** 2:
-            raise SolverError(f"lqr: Riccati residual {np.abs(res).max():.3e} too large")
-    return torch.from_numpy(K.copy()), torch.from_numpy(0.5 * (P + P.T))
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -444,7 +283,7 @@ def design_local_lqr(
     if method not in ("stochastic", "continuous", "discrete"):
         raise ValidationError(f"method must be 'stochastic', 'continuous' or 'discrete', got {method!r}")
     if method == "discrete":
-        Q_, R_ = _weights(Q, r, model.n, model.m)
+        Q_, R_ = weight_matrices(Q, r, model.n, model.m)
         K, P = dlqr(model.A, model.B, Q_ * model.dt, R_ * model.dt)
         return LocalLQR(K=K, P=P, model=model, method=method)
     Ac, Bc = model.continuous()
