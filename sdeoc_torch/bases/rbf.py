@@ -1,82 +1,28 @@
-"""Basis dictionaries ``Psi : R^n -> R^K`` as :class:`torch.nn.Module` s.
+"""Gaussian radial basis functions with closed-form integrals (the Perron-Frobenius / density side).
 
-Two families:
-
-* :class:`GaussianRBF` -- non-negative Gaussian bumps for the Perron-Frobenius (density) side, with closed forms for
-  ``Lambda = int Psi Psi'``, ``int_box Psi`` and ``int_box x'Qx Psi``.
-* :class:`Monomials` -- graded-lex monomials for the Koopman side (policy iteration), with the coefficient vector of
-  a quadratic form.
-
-Every basis maps ``x: (B, n) -> (B, K)``, has analytic :meth:`Basis.jacobian` ``(B, K, n)`` and
-:meth:`Basis.hessian` ``(B, K, n, n)``, and serialises to a JSON-able dict (:meth:`Basis.spec`, rebuilt by
-:meth:`Basis.from_spec` / :func:`basis_from_spec`) so a basis can be saved without pickle.
-
-**Gaussian width convention.** ``psi_k(x) = exp(-sum_d (x_d - c_kd)^2 / (2 s_kd^2))``: ``s`` is a standard deviation.
-The authors' code uses ``exp(-|x - c|^2 / sigma^2)``, i.e. ``sigma_authors = sqrt(2) s``; convert with
-:func:`width_from_authors_sigma`.
+``psi_k(x) = exp(-sum_d (x_d - c_kd)^2 / (2 s_kd^2))``: ``s`` is a standard deviation (the authors' ``sigma`` is
+``sqrt(2) s``; see :func:`~sdeoc_torch.bases.width_from_authors_sigma`).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
-from typing import Any, ClassVar
+from collections.abc import Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ._validation import as_box, as_states, check_int, check_positive
-from .errors import ValidationError
+from .._validation import as_box, check_int, check_positive
+from ..errors import ValidationError
+from .base import Basis, TensorLike, _as_float_tensor, _softplus, inverse_softplus
 
-__all__ = [
-    "Basis",
-    "GaussianRBF",
-    "Monomials",
-    "basis_from_spec",
-    "width_from_authors_sigma",
-    "inverse_softplus",
-]
+__all__ = ["GaussianRBF"]
 
 _SQRT2 = math.sqrt(2.0)
 _SQRT_PI_2 = math.sqrt(math.pi / 2.0)
 _SQRT_2PI = math.sqrt(2.0 * math.pi)
-_SPEC_VERSION = 1
-
-TensorLike = Tensor | float | Sequence
-
-
-def width_from_authors_sigma(sigma: float | Tensor) -> float | Tensor:
-    """Authors' width (``exp(-|x-c|^2/sigma^2)``) to ours (``exp(-|x-c|^2/(2 s^2))``): ``s = sigma / sqrt(2)``."""
-    return sigma / _SQRT2
-
-
-def _softplus(raw: Tensor) -> Tensor:
-    # logaddexp(raw, 0) = log(1 + e^raw) without the threshold shortcut of F.softplus (which is off by up to e^-20)
-    # and with the exact gradient sigmoid(raw) everywhere.
-    return torch.logaddexp(raw, torch.zeros((), dtype=raw.dtype, device=raw.device))
-
-
-def inverse_softplus(s: Tensor) -> Tensor:
-    """``raw`` with ``softplus(raw) = s`` for ``s > 0``: ``s + log(1 - e^-s)``, stable for tiny and large ``s``."""
-    return s + torch.log(-torch.expm1(-s))
-
-
-def _as_float_tensor(value: Any, name: str, dtype: torch.dtype, device: torch.device | None) -> Tensor:
-    if isinstance(value, Tensor):
-        t = value.detach()
-        if t.dtype == torch.bool or t.is_complex():
-            raise ValidationError(f"{name} must be real-valued, got dtype {t.dtype}")
-    else:
-        # parse Python numbers / lists as float64 (torch's default float32 would round them before the cast)
-        try:
-            t = torch.as_tensor(value, dtype=torch.float64)
-        except (TypeError, ValueError, RuntimeError) as e:
-            raise ValidationError(f"{name} must be numeric: {e}") from None
-    t = t.to(dtype=dtype, device=device)
-    if not bool(torch.isfinite(t).all()):
-        raise ValidationError(f"{name} must be finite (no NaN or inf)")
-    return t
 
 
 def _erf_diff(a: Tensor, b: Tensor) -> Tensor:
@@ -93,9 +39,9 @@ def _gauss_of_d2(d2: Tensor) -> Tensor:
     """``exp(-d2/2)`` for ``d2 >= 0`` (negatives from cancellation clamp to 0), exactly 0 below ``sqrt(tiny)``.
 
     Values under ``sqrt(finfo.tiny)`` (1.5e-154 in float64, 1.1e-19 in float32) are returned as 0 so that neither
-    ``exp`` nor the products ``psi_k psi_l`` of a Gram sum ever go subnormal: subnormal arithmetic is 20-170x slower
-    on x86 (a (20000 x 75) Gram product took 225 ms with the subnormals, 13 ms without). The change is below
-    ``1.5e-154`` absolute. In place when no gradient is needed (the Gram hot loop).
+    ``exp`` nor the products ``psi_k psi_l`` of a Gram sum ever go subnormal: subnormal arithmetic is many times
+    slower on x86 (measured: benchmarks/RESULTS.md). The change is below ``1.5e-154`` absolute. In place when no
+    gradient is needed (the Gram hot loop).
     """
     tiny = torch.finfo(d2.dtype).tiny
     # clamp a little past the cut so exp never sees an underflowing argument, then zero everything <= sqrt(tiny)
@@ -106,93 +52,6 @@ def _gauss_of_d2(d2: Tensor) -> Tensor:
     return F.threshold_(d2.clamp_(0.0, lim).mul_(-0.5).exp_(), math.sqrt(tiny), 0.0)
 
 
-class Basis(nn.Module):
-    """Abstract dictionary ``Psi : R^n -> R^K``.
-
-    Subclasses implement :meth:`_features`, :meth:`_jacobian`, :meth:`_hessian` on validated input and
-    :meth:`_spec_args`; the public methods validate ``x`` (floating, ``(B, n)``, finite) first. Outputs follow the
-    dtype and device of ``x``.
-    """
-
-    _registry: ClassVar[dict[str, type[Basis]]] = {}
-
-    def __init_subclass__(cls, **kwargs: Any) -> None:
-        super().__init_subclass__(**kwargs)
-        Basis._registry[cls.__name__] = cls
-
-    @property
-    def n(self) -> int:
-        """Input (state) dimension."""
-        raise NotImplementedError
-
-    @property
-    def K(self) -> int:  # noqa: N802 -- the paper's symbol
-        """Number of features."""
-        raise NotImplementedError
-
-    @property
-    def names(self) -> list[str]:
-        """One human-readable name per feature (for logs and plots)."""
-        return [f"psi{k + 1}" for k in range(self.K)]
-
-    def forward(self, x: Tensor) -> Tensor:
-        """Features. ``x: (B, n) -> (B, K)``."""
-        return self._features(as_states(x, self.n, "x"))
-
-    def jacobian(self, x: Tensor) -> Tensor:
-        """``J[b, k, i] = d psi_k / d x_i`` at ``x[b]``. ``x: (B, n) -> (B, K, n)``."""
-        return self._jacobian(as_states(x, self.n, "x"))
-
-    def hessian(self, x: Tensor) -> Tensor:
-        """``H[b, k, i, j] = d^2 psi_k / d x_i d x_j`` at ``x[b]``. ``x: (B, n) -> (B, K, n, n)``."""
-        return self._hessian(as_states(x, self.n, "x"))
-
-    def _features(self, x: Tensor) -> Tensor:
-        raise NotImplementedError
-
-    def _jacobian(self, x: Tensor) -> Tensor:
-        raise NotImplementedError
-
-    def _hessian(self, x: Tensor) -> Tensor:
-        raise NotImplementedError
-
-    def _spec_args(self) -> dict[str, Any]:
-        raise NotImplementedError
-
-    def spec(self) -> dict[str, Any]:
-        """JSON-able description ``{"class", "version", "args"}`` (tensors as nested lists); see :meth:`from_spec`."""
-        return {"class": type(self).__name__, "version": _SPEC_VERSION, "args": self._spec_args()}
-
-    @classmethod
-    def from_spec(cls, spec: Mapping[str, Any]) -> Basis:
-        """Rebuild a basis from :meth:`spec`. Called on :class:`Basis` it dispatches on ``spec["class"]``."""
-        if not isinstance(spec, Mapping) or "class" not in spec or "args" not in spec:
-            raise ValidationError("spec must be a mapping with keys 'class' and 'args' (as written by Basis.spec())")
-        name = spec["class"]
-        target = Basis._registry.get(name) if isinstance(name, str) else None
-        if target is None:
-            raise ValidationError(f"spec['class'] = {name!r} is not a known basis ({sorted(Basis._registry)})")
-        if cls is not Basis and not issubclass(target, cls):
-            raise ValidationError(f"spec['class'] = {name!r} is not a {cls.__name__}")
-        version = spec.get("version", _SPEC_VERSION)
-        if version != _SPEC_VERSION:
-            raise ValidationError(f"spec['version'] = {version!r} is not supported (expected {_SPEC_VERSION})")
-        args = spec["args"]
-        if not isinstance(args, Mapping):
-            raise ValidationError("spec['args'] must be a mapping")
-        try:
-            return target._from_spec_args(dict(args))
-        except TypeError as e:
-            raise ValidationError(f"spec['args'] do not fit {name}: {e}") from None
-
-    @classmethod
-    def _from_spec_args(cls, args: dict[str, Any]) -> Basis:
-        return cls(**args)
-
-
-def basis_from_spec(spec: Mapping[str, Any]) -> Basis:
-    """Rebuild any basis from its :meth:`Basis.spec` dict (no pickle involved)."""
-    return Basis.from_spec(spec)
 
 
 class GaussianRBF(Basis):
@@ -435,9 +294,8 @@ class GaussianRBF(Basis):
         # is expanded as (x*x) @ w' - 2 x @ (c*w)' + sum_d c_kd^2 w_kd: one (B, 2n) x (2n, K) matmul, no (B, K, n)
         # intermediate, for any width shape. Shifting x and c by a fixed reference point (the centres' midpoint,
         # exact since d2 depends on x - c only) keeps the magnitudes, hence the cancellation error, small.
-        # The absolute error of d2 is about eps * max|x - ref|^2 / s^2 (measured: 3.6e-12 in float64 for centres on
-        # +-14 with s = 0.1), so low-precision inputs accumulate d2 in float64 and round once before the exp (float32
-        # with a float32 expansion was off by 1.5e-3 in that case; with this, by float32 rounding).
+        # The absolute error of d2 is about eps * max|x - ref|^2 / s^2 (tests/test_bases.py bounds it), too large in
+        # float32, so low-precision inputs accumulate d2 in float64 and round once before the exp.
         work = x.dtype if (x.dtype == torch.float64 or x.device.type == "mps") else torch.float64
         xw = x.to(work)
         c = self.centers.to(dtype=work, device=x.device)
@@ -613,165 +471,3 @@ def _per_dim_width(width: TensorLike, K: int, n: int) -> TensorLike:  # noqa: N8
         return w.reshape(1, n)
     return width
 
-
-class Monomials(Basis):
-    """Monomials ``x^e = prod_d x_d^{e_d}`` with total degree in ``[lo, hi]``, in graded lexicographic order.
-
-    Order: by total degree ascending; within a degree, exponent vectors in **descending** lexicographic order
-    (``x1`` before ``x2``). For n = 2, degree (1, 2): ``[x1, x2, x1^2, x1 x2, x2^2]``. For n = 2, degree (1, 4): 14
-    terms. ``include_constant`` prepends the constant ``1`` (the same as ``lo = 0``).
-
-    Args:
-        n: state dimension.
-        degree: ``(lo, hi)`` with ``0 <= lo <= hi``, or an int ``hi`` meaning ``(1, hi)``.
-        include_constant: prepend the degree-0 term (no effect if ``lo = 0``).
-
-    Attributes:
-        exponents: ``(K, n)`` long buffer.
-    """
-
-    exponents: Tensor
-
-    def __init__(self, n: int, degree: int | Sequence[int] = (1, 4), include_constant: bool = False) -> None:
-        super().__init__()
-        self._n = check_int(n, "n", minimum=1)
-        if isinstance(degree, (int, float)) and not isinstance(degree, bool):
-            lo, hi = 1, check_int(degree, "degree", minimum=1)
-        elif isinstance(degree, (str, bytes)):
-            raise ValidationError(f"degree must be an int or a pair (lo, hi), got {degree!r}")
-        else:
-            try:
-                lo_, hi_ = degree  # type: ignore[misc]
-            except (TypeError, ValueError):
-                raise ValidationError(f"degree must be an int or a pair (lo, hi), got {degree!r}") from None
-            lo = check_int(lo_, "degree[0] (lo)", minimum=0)
-            hi = check_int(hi_, "degree[1] (hi)", minimum=0)
-            if hi < lo:
-                raise ValidationError(f"degree must have lo <= hi, got ({lo}, {hi})")
-        self.degree = (lo, hi)
-        self.include_constant = bool(include_constant)
-        degrees = list(range(lo, hi + 1))
-        if self.include_constant and lo > 0:
-            degrees = [0, *degrees]
-        exps = [e for deg in degrees for e in _exponents_of_degree(self._n, deg)]
-        self.register_buffer("exponents", torch.tensor(exps, dtype=torch.long).reshape(-1, self._n))
-        self._index = {e: k for k, e in enumerate(exps)}
-        self._max_deg = hi
-
-    @property
-    def n(self) -> int:
-        return self._n
-
-    @property
-    def K(self) -> int:  # noqa: N802
-        return int(self.exponents.shape[0])
-
-    @property
-    def names(self) -> list[str]:
-        """E.g. ``["x1", "x2", "x1^2", "x1 x2", "x2^2"]``; the constant is ``"1"``."""
-        out = []
-        for e in self._index:
-            parts = [f"x{d + 1}" if p == 1 else f"x{d + 1}^{p}" for d, p in enumerate(e) if p > 0]
-            out.append(" ".join(parts) if parts else "1")
-        return out
-
-    def index_of(self, exponent: Sequence[int]) -> int:
-        """Feature index of the monomial with exponent tuple ``exponent`` (length n), e.g. ``(1, 1)`` -> x1 x2."""
-        try:
-            e = tuple(int(v) for v in exponent)
-        except (TypeError, ValueError):
-            raise ValidationError(f"exponent must be a sequence of n = {self.n} ints, got {exponent!r}") from None
-        if len(e) != self.n:
-            raise ValidationError(f"exponent must have n = {self.n} entries, got {len(e)}")
-        if e not in self._index:
-            raise ValidationError(f"exponent {e} is not in this basis (degree {self.degree}, n = {self.n})")
-        return self._index[e]
-
-    def coefficients_of(
-        self, terms: Mapping[tuple[int, ...], float], dtype: torch.dtype = torch.float64
-    ) -> Tensor:
-        """Coefficient vector ``c`` ``(K,)`` with ``Phi(x)'c = sum_e terms[e] x^e``; ValidationError if a term with a
-        non-zero coefficient is not in the basis."""
-        c = torch.zeros(self.K, dtype=dtype, device=self.exponents.device)
-        for e, v in terms.items():
-            if v == 0:
-                continue
-            key = tuple(int(p) for p in e)
-            if key not in self._index:
-                raise ValidationError(f"basis cannot represent the term with exponent {key} (degree {self.degree})")
-            c[self._index[key]] += float(v)
-        return c
-
-    def coefficients_of_quadratic(self, Q: TensorLike, dtype: torch.dtype = torch.float64) -> Tensor:  # noqa: N803
-        """``c`` ``(K,)`` with ``Phi(x)'c = x'Qx`` for ``Q`` ``(n, n)`` (scalar when n = 1): ``c[x_i^2] = Q_ii``,
-        ``c[x_i x_j] = Q_ij + Q_ji``. ValidationError "basis cannot represent q" without the degree-2 terms."""
-        n = self.n
-        q = _as_float_tensor(Q, "Q", torch.float64, None)
-        if q.dim() == 0 and n == 1:
-            q = q.reshape(1, 1)
-        if q.shape != (n, n):
-            raise ValidationError(f"Q must have shape (n, n) = ({n}, {n}), got {tuple(q.shape)}")
-        terms: dict[tuple[int, ...], float] = {}
-        for i in range(n):
-            for j in range(i, n):
-                e = [0] * n
-                e[i] += 1
-                e[j] += 1
-                v = float(q[i, i]) if i == j else float(q[i, j] + q[j, i])
-                terms[tuple(e)] = terms.get(tuple(e), 0.0) + v
-        missing = [e for e, v in terms.items() if v != 0 and e not in self._index]
-        if missing:
-            raise ValidationError(
-                f"basis cannot represent q = x'Qx: degree-2 terms {missing} are missing (degree {self.degree})"
-            )
-        return self.coefficients_of(terms, dtype=dtype)
-
-    def extra_repr(self) -> str:
-        return f"n={self.n}, degree={self.degree}, include_constant={self.include_constant}, K={self.K}"
-
-    # ------------------------------------------------------------------ evaluation
-    def _powers(self, x: Tensor) -> Tensor:
-        """``P[b, d, p] = x[b, d]^p`` for ``p = 0..hi``, ``(B, n, hi + 1)`` by repeated products (0^0 = 1)."""
-        cols = [torch.ones_like(x)]
-        for _ in range(self._max_deg):
-            cols.append(cols[-1] * x)
-        return torch.stack(cols, dim=-1)
-
-    def _derivative(self, x: Tensor, alpha: Tensor) -> Tensor:
-        """``d^alpha x^e`` for every monomial ``e`` and every multi-index row of ``alpha`` ``(A, n)``: ``(B, K, A)``.
-
-        ``d^alpha x^e = prod_d ff(e_d, alpha_d) x_d^(e_d - alpha_d)`` with the falling factorial ``ff`` (zero when
-        ``alpha_d > e_d``)."""
-        e = self.exponents.to(x.device)[:, None, :]  # (K, 1, n)
-        a = alpha.to(x.device)[None, :, :]  # (1, A, n)
-        coef = torch.ones(e.shape[0], a.shape[1], dtype=x.dtype, device=x.device)
-        for j in range(int(alpha.max()) if alpha.numel() else 0):
-            coef = coef * torch.where(a > j, (e - j).clamp(min=0), torch.ones_like(e)).prod(dim=-1).to(x.dtype)
-        red = (e - a).clamp(min=0)  # (K, A, n)
-        pw = self._powers(x)  # (B, n, P)
-        out = coef[None].expand(x.shape[0], -1, -1).clone()
-        for d in range(self.n):
-            out = out * pw[:, d, :][:, red[..., d]]  # (B, K, A)
-        return out
-
-    def _features(self, x: Tensor) -> Tensor:
-        return self._derivative(x, torch.zeros(1, self.n, dtype=torch.long))[..., 0]
-
-    def _jacobian(self, x: Tensor) -> Tensor:
-        return self._derivative(x, torch.eye(self.n, dtype=torch.long))
-
-    def _hessian(self, x: Tensor) -> Tensor:
-        eye = torch.eye(self.n, dtype=torch.long)
-        alpha = (eye[:, None, :] + eye[None, :, :]).reshape(self.n * self.n, self.n)
-        return self._derivative(x, alpha).reshape(x.shape[0], self.K, self.n, self.n)
-
-    def _spec_args(self) -> dict[str, Any]:
-        return {"n": self.n, "degree": list(self.degree), "include_constant": self.include_constant}
-
-
-def _exponents_of_degree(n: int, deg: int) -> list[tuple[int, ...]]:
-    """All exponent tuples of length n summing to deg, in descending lexicographic order."""
-    if n == 1:
-        return [(deg,)]
-    # first exponent from deg down to 0, the rest recursively: descending lex order, no (deg+1)^n enumeration
-    return [(first, *rest) for first in range(deg, -1, -1) for rest in _exponents_of_degree(n - 1, deg - first)]
