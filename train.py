@@ -2,7 +2,7 @@
 """Train a controller from a YAML config and write it, its metrics and TensorBoard logs to a folder.
 
     python train.py --config configs/default.yaml --out runs/default
-    python train.py --config configs/scalar_kpi.yaml --out runs/kpi --method.init_args.n_states 300
+    python train.py --config configs/scalar_kpi.yaml --out runs/kpi --method.init_args.design.n_states 300
     python train.py --config configs/duffing_pf.yaml --print_config
     python train.py --config configs/vdp3_pf.yaml --out runs/vdp3 --trainer.accelerator gpu --trainer.devices 4
 
@@ -31,12 +31,27 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import yaml
 from jsonargparse import ActionConfigFile, ArgumentParser
 
 from sdeoc_torch.artifacts import save_controller, save_value
 from sdeoc_torch.distributed import env_is_rank_zero
 from sdeoc_torch.errors import SDEOCError, ValidationError
-from sdeoc_torch.pipelines import EvaluationConfig, Pipeline, Reporter, _jsonable, run_pipeline
+from sdeoc_torch.learning import LEARNED_RBF_MOVED_KEYS, LearnedRBF
+from sdeoc_torch.lightning import TensorBoardReporter, run_with_trainer
+from sdeoc_torch.lightning.runner import TrainerOptions
+from sdeoc_torch.pipelines import (
+    KPI_MOVED_KEYS,
+    PF_MOVED_KEYS,
+    EvaluationConfig,
+    KPIControl,
+    PFControl,
+    Pipeline,
+    Reporter,
+    check_moved_keys,
+    jsonable,
+    run_pipeline,
+)
 from sdeoc_torch.systems import ControlAffineSDE
 
 __all__ = ["build_parser", "main"]
@@ -56,9 +71,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--float64", type=bool, default=True, help="set torch's default dtype to float64")
     p.add_subclass_arguments(ControlAffineSDE, "system", required=True, help="the SDE (class_path/init_args)")
     p.add_subclass_arguments(Pipeline, "method", required=True, help="the method (class_path/init_args)")
-    p.add_class_arguments(EvaluationConfig, "evaluation", help="closed-loop judging (SPEC protocol)")
-    from sdeoc_torch.lightning.runner import TrainerOptions
-
+    p.add_class_arguments(EvaluationConfig, "evaluation", help="closed-loop judging (docs/JUDGING.md)")
     p.add_class_arguments(TrainerOptions, "trainer", help="Lightning Trainer options")
     p.add_argument("--evaluate", type=bool, default=True, help="run the closed-loop evaluation stage")
     return p
@@ -77,10 +90,47 @@ def _summary_metrics(pipeline: Pipeline) -> dict[str, float]:
     return out
 
 
+#: class -> (old flat key -> new place), for configs written for version 0.1
+_MOVED_KEYS = {PFControl: PF_MOVED_KEYS, KPIControl: KPI_MOVED_KEYS, LearnedRBF: LEARNED_RBF_MOVED_KEYS}
+
+
+def _check_moved(node: Any, where: str) -> None:
+    """Walk a raw config and name the new place of every 0.1 flat key of a known class (before jsonargparse,
+    whose message would only say "not accepted")."""
+    if isinstance(node, dict):
+        init = node.get("init_args")
+        cls = str(node.get("class_path", "")).rsplit(".", 1)[-1]
+        for klass, moved in _MOVED_KEYS.items():
+            if cls == klass.__name__ and isinstance(init, dict):
+                check_moved_keys(init, moved, f"{where} ({cls})")
+        for k, v in node.items():
+            _check_moved(v, f"{where}.{k}" if where else str(k))
+    elif isinstance(node, list):
+        for v in node:
+            _check_moved(v, where)
+
+
+def _check_old_keys(argv: Sequence[str]) -> None:
+    """Old flat keys in the config files and on the command line (``--method.init_args.n_states``)."""
+    args = list(argv)
+    for i, a in enumerate(args):
+        if a == "--config" and i + 1 < len(args) and Path(args[i + 1]).is_file():
+            _check_moved(yaml.safe_load(Path(args[i + 1]).read_text()), "")
+        elif a.startswith("--") and ".init_args." in a:
+            parts = a[2:].split("=")[0].split(".")
+            moved = {**PF_MOVED_KEYS, **KPI_MOVED_KEYS} if parts[0] == "method" and len(parts) == 3 else {}
+            check_moved_keys({parts[-1]: None}, moved, a.split("=")[0])
+
+
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Parse ``argv``, run, write the artifacts; returns ``{"out": path, "metrics": ..., "pipeline": ...}``."""
     parser = build_parser()
-    cfg = parser.parse_args(list(argv) if argv is not None else None)
+    argv = list(argv) if argv is not None else sys.argv[1:]
+    try:
+        _check_old_keys(argv)
+    except ValidationError as e:
+        parser.error(f"invalid configuration: {e}")
+    cfg = parser.parse_args(argv)
     if cfg.threads and cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     if cfg.float64:
@@ -102,8 +152,6 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
     t_start = time.perf_counter()
     if cfg.runner == "lightning":
-        from sdeoc_torch.lightning import TensorBoardReporter, run_with_trainer
-
         reporter: Reporter = TensorBoardReporter(out) if rank_zero else Reporter(None)
         try:
             run_with_trainer(pipeline, system, out, reporter, evaluation=evaluation, options=init.trainer)
@@ -127,7 +175,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if pipeline.value is not None:
         paths["value"] = save_value(pipeline.value, out / "value.pt", metadata=meta, example_input=probe)
     final = _summary_metrics(pipeline)
-    metrics = {"system": system.name, "method": type(pipeline).__name__, **_jsonable(pipeline.metrics),
+    metrics = {"system": system.name, "method": type(pipeline).__name__, **jsonable(pipeline.metrics),
                "summary": final, "wall_time_s": {**pipeline.timings, "total": total}}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     reporter.hparams({"system": system.name, **pipeline.hparams()}, final)
@@ -135,6 +183,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if hasattr(reporter, "close"):
         reporter.close()
 
+    if pipeline.evaluation_result is not None:
+        print(pipeline.evaluation_result.table())
     print(f"\nfinished in {total:.1f} s")
     for k, v in final.items():
         if k.startswith("final/method/"):

@@ -22,7 +22,7 @@ Objectives (higher is better; each maps ``(basis, x (B, n), y (B, R, n)) -> ()``
 
 :func:`fit_basis` is the plain-PyTorch loop (Adam, seeded minibatches of initial states, projection of centres to a
 box and widths to ``[lo, hi]`` after every step, optional held-out score). :class:`LearnedRBF` is a
-:class:`~sdeoc_torch.pipelines.RBFGrid` that learns its basis on the pipeline's own one-step data before handing it
+:class:`~sdeoc_torch.basis_factories.RBFGrid` that learns its basis on the pipeline's own one-step data before handing it
 over (frozen) -- usable from a YAML config. This module imports neither Lightning nor TensorBoard; the Lightning
 wrapper is :class:`sdeoc_torch.lightning.basis_learning.BasisLearningModule`.
 """
@@ -39,8 +39,11 @@ from torch import Tensor, nn
 
 from ._validation import as_box, as_states, check_int, check_positive
 from .bases import GaussianRBF, inverse_softplus
+from .basis_factories import RBFGrid
+from .data import OneStepChunk, OneStepSampler
 from .errors import SDEOCError, ValidationError
-from .pipelines import RBFGrid
+from .options import DataDesign
+from .sources import design_sampler
 
 __all__ = [
     "vamp2_score",
@@ -56,6 +59,8 @@ __all__ = [
     "fit_basis",
     "frozen_copy",
     "LearnedRBF",
+    "BasisLearningOptions",
+    "LEARNED_RBF_MOVED_KEYS",
 ]
 
 
@@ -252,8 +257,6 @@ def as_one_step_data(data: Any, max_states: int | None = None, inputs: Any = "ze
         max_states: cap on the states taken from a sampler (memory: ``max_states * R * n`` float64).
         inputs, common_noise: passed to :meth:`OneStepSampler.chunk`.
     """
-    from .data import OneStepChunk, OneStepSampler
-
     if isinstance(data, OneStepData):
         x, y = data.x, data.y
     elif isinstance(data, OneStepSampler):
@@ -305,7 +308,8 @@ class ParameterBounds:
         width_min, width_max: ``(n,)`` bounds of the standard deviations per dimension (None: unbounded).
         pinned: ``(K,)`` bool, bumps held at ``pinned_centers`` ``(P, n)`` / ``pinned_widths`` ``(P, n)`` (e.g. the
             bump at the origin, which the density program removes with ``B_delta``: if learning moved every centre
-            out of ``B_delta`` nothing would be removed and the program would be infeasible, SPEC error 7).
+            out of ``B_delta`` nothing would be removed and the program would be infeasible: paper correction 7,
+            docs/THEORY.md#correction-7).
     """
 
     center_box: Tensor | None = None
@@ -546,30 +550,70 @@ def frozen_copy(basis: GaussianRBF) -> GaussianRBF:
 
 
 # ---------------------------------------------------------------------------------------------------- factory
-class LearnedRBF(RBFGrid):
-    """An :class:`~sdeoc_torch.pipelines.RBFGrid` whose centres and widths are learned before use.
+@dataclass(frozen=True)
+class BasisLearningOptions:
+    """How :class:`LearnedRBF` learns (:func:`fit_basis` settings).
 
-    ``build(system)`` makes the grid (same ``num_per_dim``, ``scale``, ``width``/``width_factor``: the initial
-    basis, equal K), draws the learning data with the *same* seed, box, ``dt`` and ``n_realizations`` that
-    :class:`~sdeoc_torch.pipelines.PFControl` uses for its u = 0 data -- the sampler's block seeding makes a datum a
-    function of (seed, state index, realisation index) only, so these are the first ``learn_states`` of the
-    pipeline's own states with all their successors and the learning consumes no extra data -- runs
-    :func:`fit_basis` and returns a frozen copy. Being an ``RBFGrid`` it keeps the pipeline's sampling box
-    (``basis_box``).
+    Attributes:
+        learn_states: how many initial states of the pipeline's design the learning uses (all their successors;
+            minibatches subsample them with ``batch_realizations``).
+        steps, lr, batch_states, batch_realizations, seed: :func:`fit_basis` settings.
+        learn_centers, learn_widths: which parameters are learned.
+        width_bounds: ``(low, high)`` for the widths (default :meth:`ParameterBounds.default`).
+        pin_radius: bumps of the initial grid centred within this distance of the origin are not learned (set it to
+            the program's ``delta`` so that ``B_delta`` removes the same bumps as on the grid; 0: pin none).
+    """
+
+    learn_states: int = 2000
+    steps: int = 200
+    lr: float = 0.02
+    batch_states: int | None = 512
+    batch_realizations: int | None = 32
+    seed: int = 0
+    learn_centers: bool = True
+    learn_widths: bool = True
+    width_bounds: tuple[float, float] | None = None
+    pin_radius: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not (self.learn_centers or self.learn_widths):
+            raise ValidationError("learning.learn_centers and learning.learn_widths are both False: nothing to learn")
+        object.__setattr__(self, "learn_states", check_int(self.learn_states, "learning.learn_states", minimum=2))
+        object.__setattr__(self, "steps", check_int(self.steps, "learning.steps"))
+        object.__setattr__(self, "lr", check_positive(self.lr, "learning.lr"))
+        object.__setattr__(self, "seed", check_int(self.seed, "learning.seed", minimum=0))
+        object.__setattr__(self, "pin_radius", check_positive(self.pin_radius, "learning.pin_radius", allow_zero=True))
+        if self.width_bounds is not None:
+            object.__setattr__(self, "width_bounds", (float(self.width_bounds[0]), float(self.width_bounds[1])))
+
+
+#: the flat keys of version 0.1 and where they live now
+LEARNED_RBF_MOVED_KEYS = {
+    "dt": "the pipeline's design.dt", "n_states": "the pipeline's design.n_states",
+    "n_realizations": "the pipeline's design.n_realizations", "seed": "the pipeline's design.seed",
+    "max_chunk_elements": "the pipeline's design.max_chunk_elements", "learn_states": "learning.learn_states",
+    "steps": "learning.steps", "lr": "learning.lr", "batch_states": "learning.batch_states",
+    "batch_realizations": "learning.batch_realizations", "learn_seed": "learning.seed",
+    "learn_centers": "learning.learn_centers", "learn_widths": "learning.learn_widths",
+    "width_bounds": "learning.width_bounds", "pin_radius": "learning.pin_radius",
+}
+
+
+class LearnedRBF(RBFGrid):
+    """An :class:`~sdeoc_torch.basis_factories.RBFGrid` whose centres and widths are learned before use.
+
+    ``build(system, design)`` makes the grid (same ``num_per_dim``, ``scale``, ``width``/``width_factor``: the
+    initial basis, equal K), draws the learning data from the pipeline's own :class:`~sdeoc_torch.options.DataDesign`
+    (``design``; the default design outside a pipeline) with :func:`~sdeoc_torch.sources.design_sampler` -- the same
+    box (the grid's box plus the design's margin), state design, step, realisations and seed as the pipeline's
+    data, with ``min(learn_states, design.n_states)`` states and u = 0 --, runs :func:`fit_basis` and returns a
+    frozen copy. Being an ``RBFGrid`` it keeps the pipeline's sampling box (``basis_box``).
 
     Args:
         num_per_dim, box, scale, width, width_factor: as :class:`RBFGrid`.
         objective: "vamp2" or "prediction" (observables ``x``, ``x^2`` per dimension and ``q``).
         eps: the VAMP-2 regularisation / prediction ``reg``. mean_free: VAMP-2 on mean-free features.
-        dt, n_states, n_realizations, seed: must match the pipeline's to reuse its data.
-        learn_states: how many of its initial states the learning uses (all their successors; minibatches
-            subsample them with ``batch_realizations``).
-        steps, lr, batch_states, batch_realizations, learn_seed: :func:`fit_basis` settings.
-        learn_centers, learn_widths: which parameters are learned.
-        width_bounds: ``(low, high)`` for the widths (default :meth:`ParameterBounds.default`).
-        pin_radius: bumps of the initial grid centred within this distance of the origin are not learned (set it to
-            the program's ``delta`` so that ``B_delta`` removes the same bumps as on the grid; 0: pin none).
-        max_chunk_elements: the pipeline's sampler setting.
+        learning: :class:`BasisLearningOptions`.
     """
 
     def __init__(
@@ -582,46 +626,16 @@ class LearnedRBF(RBFGrid):
         objective: str = "vamp2",
         eps: float = 1e-8,
         mean_free: bool = False,
-        dt: float = 0.01,
-        n_states: int = 5000,
-        n_realizations: int = 200,
-        seed: int = 0,
-        learn_states: int = 2000,
-        steps: int = 200,
-        lr: float = 0.02,
-        batch_states: int | None = 512,
-        batch_realizations: int | None = 32,
-        learn_seed: int = 0,
-        learn_centers: bool = True,
-        learn_widths: bool = True,
-        width_bounds: tuple[float, float] | None = None,
-        pin_radius: float = 0.5,
-        max_chunk_elements: int = 2**22,
+        learning: BasisLearningOptions = BasisLearningOptions(),  # noqa: B008 -- frozen, shared default
     ) -> None:
         super().__init__(num_per_dim=num_per_dim, box=box, scale=scale, width=width, width_factor=width_factor,
                          trainable=False)
         if objective not in ("vamp2", "prediction"):
             raise ValidationError(f"objective must be 'vamp2' or 'prediction', got {objective!r}")
-        if not (learn_centers or learn_widths):
-            raise ValidationError("learn_centers and learn_widths are both False: nothing to learn")
         self.objective_name = objective
         self.eps = _check_eps(eps)
         self.mean_free = bool(mean_free)
-        self.dt = check_positive(dt, "dt")
-        self.n_states = check_int(n_states, "n_states")
-        self.seed = check_int(seed, "seed", minimum=0)
-        self.learn_states = check_int(learn_states, "learn_states", minimum=2)
-        self.n_realizations = check_int(n_realizations, "n_realizations")
-        self.steps = check_int(steps, "steps")
-        self.lr = check_positive(lr, "lr")
-        self.batch_states = batch_states
-        self.batch_realizations = batch_realizations
-        self.learn_seed = check_int(learn_seed, "learn_seed", minimum=0)
-        self.learn_centers = bool(learn_centers)
-        self.learn_widths = bool(learn_widths)
-        self.width_bounds = None if width_bounds is None else (float(width_bounds[0]), float(width_bounds[1]))
-        self.pin_radius = check_positive(pin_radius, "pin_radius", allow_zero=True)
-        self.max_chunk_elements = check_int(max_chunk_elements, "max_chunk_elements")
+        self.learning = learning
         self.result: FitResult | None = None
         self.initial: GaussianRBF | None = None
 
@@ -634,29 +648,31 @@ class LearnedRBF(RBFGrid):
 
         return PredictionError(observables, reg=self.eps)
 
-    def learning_data(self, system: Any) -> OneStepData:
-        """The first ``learn_states`` states of the pipeline's u = 0 data with all their successors."""
-        from .data import OneStepSampler
+    def learning_sampler(self, system: Any, design: DataDesign | None = None) -> OneStepSampler:
+        """The sampler of the learning data: the pipeline's design on the grid's box (and margin), with
+        ``min(learn_states, design.n_states)`` states."""
+        design = DataDesign() if design is None else design
+        grid = super().build(system)
+        return design_sampler(system, design, grid, self.basis_box(system),
+                              n_states=min(self.learning.learn_states, design.n_states))
 
-        # same seed, box, dt and R: the same (state index, realisation index) -> the same datum, whatever N
-        sampler = OneStepSampler(system, self.dt, min(self.learn_states, self.n_states), self.n_realizations,
-                                 seed=self.seed,
-                                 max_chunk_elements=self.max_chunk_elements, box=self.basis_box(system))
-        return as_one_step_data(sampler)
+    def learning_data(self, system: Any, design: DataDesign | None = None) -> OneStepData:
+        """The u = 0 one-step data of :meth:`learning_sampler` with all their successors."""
+        return as_one_step_data(self.learning_sampler(system, design))
 
-    def build(self, system: Any) -> nn.Module:
+    def build(self, system: Any, design: DataDesign | None = None) -> nn.Module:
         grid = super().build(system)
         self.initial = frozen_copy(grid)  # type: ignore[arg-type]
+        opts = self.learning
         basis = GaussianRBF(grid.centers.detach().clone(), grid.widths.detach().clone(),
-                            trainable_centers=self.learn_centers, trainable_widths=self.learn_widths)
-        data = self.learning_data(system)
-        bounds = ParameterBounds.default(basis, data, center_box=self.basis_box(system), width_bounds=self.width_bounds)
-        if self.pin_radius > 0:
-            mask = basis.centers_within(self.pin_radius)
+                            trainable_centers=opts.learn_centers, trainable_widths=opts.learn_widths)
+        data = self.learning_data(system, design)
+        bounds = ParameterBounds.default(basis, data, center_box=self.basis_box(system), width_bounds=opts.width_bounds)
+        if opts.pin_radius > 0:
+            mask = basis.centers_within(opts.pin_radius)
             if bool(mask.any()):
                 bounds.pin(basis, mask)
-        self.result = fit_basis(basis, data, self.make_objective(system), steps=self.steps, lr=self.lr,
-                                seed=self.learn_seed, batch_states=self.batch_states,
-                                batch_realizations=self.batch_realizations, bounds=bounds)
+        self.result = fit_basis(basis, data, self.make_objective(system), steps=opts.steps, lr=opts.lr,
+                                seed=opts.seed, batch_states=opts.batch_states,
+                                batch_realizations=opts.batch_realizations, bounds=bounds)
         return frozen_copy(basis)
-

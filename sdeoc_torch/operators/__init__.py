@@ -1,16 +1,16 @@
 """Operator estimation: streaming Gram matrices, EDMD, NSDMD, and control generators."""
 
+from ..options import EXCITATIONS, excitation_modes
 from .edmd import edmd, koopman_generator, pf_from_koopman
+from .estimators import ESTIMATORS, Estimator, check_contract, get_estimator, register_estimator
 from .gedmd import GeneratorAccumulator, gedmd
 from .generators import (
-    ESTIMATORS,
-    EXCITATIONS,
     TransferGenerators,
-    check_excitation,
     design_moments,
     estimate_generators,
-    excitation_modes,
+    generators_from_accumulators,
     generators_from_grams,
+    make_accumulators,
     mass_correct,
     unit_step_moments,
 )
@@ -35,7 +35,12 @@ __all__ = [
     "mass_correct",
     "ESTIMATORS",
     "EXCITATIONS",
-    "check_excitation",
+    "Estimator",
+    "check_contract",
+    "get_estimator",
+    "register_estimator",
+    "generators_from_accumulators",
+    "make_accumulators",
     "design_moments",
     "excitation_modes",
     "unit_step_moments",

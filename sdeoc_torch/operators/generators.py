@@ -3,7 +3,8 @@
 Convention (the whole library): a density is ``rho = Psi'v``; under ``u = sum_j u_j e_j`` the
 closed-loop P-F generator acts on coefficients as ``M0 v + sum_j Mg_j w_j`` with ``Psi'w_j = u_j rho``.
 ``M1_j = (P1_j - I)/dt`` is estimated from data with the unit step ``u = e_j`` and ``Mg_j = M1_j - M0``
-(SPEC error 4: the program needs ``M1 - M0``). Koopman: observables ``phi = Psi'c``, ``L0 = (K0 - I)/dt``,
+(paper correction 4, docs/THEORY.md#correction-4: the program needs ``M1 - M0``).
+Koopman: observables ``phi = Psi'c``, ``L0 = (K0 - I)/dt``,
 ``Lg_j = L1_j - L0``.
 """
 
@@ -16,80 +17,29 @@ from typing import Any
 
 import torch
 
-from .._validation import check_int, check_positive
+from .._validation import check_positive
+from ..bases import basis_from_spec
 from ..errors import ArtifactError, ValidationError
-from .edmd import edmd, pf_from_koopman
-from .gedmd import GeneratorAccumulator, gedmd
+from ..options import EXCITATIONS, DataDesign, EstimationOptions
+from ..sources import design_sampler
+from .estimators import ESTIMATORS, Estimator, check_contract, get_estimator
+from .gedmd import GeneratorAccumulator
 from .gram import GramAccumulator
-from .nsdmd import nsdmd
 
 __all__ = [
     "ESTIMATORS",
-    "EXCITATIONS",
     "TransferGenerators",
     "estimate_generators",
-    "check_excitation",
     "design_moments",
-    "excitation_modes",
+    "generators_from_accumulators",
     "generators_from_grams",
+    "make_accumulators",
     "mass_correct",
     "unit_step_moments",
 ]
 
-#: estimator name -> description
-ESTIMATORS = {
-    "gedmd": "gEDMD Koopman generator (G + reg I)^-1 E from drift/diffusion estimates; P-F by duality Lam^-1 L' Lam",
-    "edmd": "EDMD Koopman matrix (G + reg I)^-1 A; P-F by duality Lam^-1 K' Lam",
-    "nsdmd": "NSDMD, paper weighting ||G Lam^-1 P_hat - A Lam^-1||",
-    "nsdmd_edmd": "NSDMD, EDMD weighting ||G Lam^-1 P_hat Lam - A||",
-    "pinv": "row-normalised pinv(G) A projected onto the simplex (read as P')",
-}
-#: input designs of the one-step data: name -> description
-EXCITATIONS = {
-    "step": "u = 0 and u = a e_j per input (the paper: a = 1)",
-    "symmetric": "u = +a e_j and u = -a e_j per input (no u = 0 mode)",
-}
 _FORMAT = "sdeoc_torch.TransferGenerators"
 _VERSION = 1
-
-
-def excitation_modes(m: int, excitation: str = "step", amplitude: float = 1.0) -> dict[str, Any]:
-    """The input modes of the one-step data, ``key -> input spec`` for :meth:`OneStepSampler.chunk`, in the order
-    :func:`unit_step_moments` expects.
-
-    "step": ``{"zero": "zero", "step0": ("step", 0, a), ...}``; "symmetric": ``{"plus0": ("step", 0, a),
-    "minus0": ("step", 0, -a), ...}``.
-
-    Why an amplitude: with independent noise per input mode (a real plant) the control generator is a difference
-    of two noisy estimates divided by ``a``; its noise falls like ``1/a``. For gEDMD on a control-affine system the
-    drift moments are exactly linear in u, so any ``a`` is unbiased; for EDMD (one step of the flow) the one-sided
-    difference has an ``O(a dt)`` bias and the symmetric one ``O((a dt)^2)``. The symmetric design uses all its
-    data for both ``M0`` (the mean) and ``Mg`` (the difference): for the same number of pairs, half the noise
-    variance of ``M0`` and a quarter of that of ``Mg`` compared with "step".
-    """
-    m = check_int(m, "m")
-    a = check_positive(amplitude, "amplitude")
-    if excitation == "step":
-        return {"zero": "zero", **{f"step{j}": ("step", j, a) for j in range(m)}}
-    if excitation == "symmetric":
-        out: dict[str, Any] = {}
-        for j in range(m):
-            out[f"plus{j}"] = ("step", j, a)
-            out[f"minus{j}"] = ("step", j, -a)
-        return out
-    raise ValidationError(f"excitation must be one of {sorted(EXCITATIONS)}, got {excitation!r}")
-
-
-def check_excitation(estimator: str, excitation: str, step_amplitude: float) -> float:
-    """Validate an input design for an estimator; returns the amplitude. NSDMD and pinv fit each input mode
-    separately (a constrained fit, not linear in the moments), so they need the paper's design (step, a = 1)."""
-    if excitation not in EXCITATIONS:
-        raise ValidationError(f"excitation must be one of {sorted(EXCITATIONS)}, got {excitation!r}")
-    a = check_positive(step_amplitude, "step_amplitude")
-    if estimator in ("nsdmd", "nsdmd_edmd", "pinv") and (excitation != "step" or a != 1.0):
-        raise ValidationError(f"estimator {estimator!r} fits each input mode separately: it needs "
-                              "excitation='step' with step_amplitude=1")
-    return a
 
 
 def design_moments(accumulators: list[Any], excitation: str = "step",
@@ -143,7 +93,7 @@ def mass_correct(M: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
     matrix). The correction moves each column's defect onto its own diagonal entry: mass that the
     estimate lets leave from ``psi_j`` (e.g. through the boundary of the sampled box, where no data
     says where it goes) stays at ``psi_j`` -- a reflecting boundary -- instead of vanishing (a free
-    exit the control program would exploit; SPEC measured facts). Off-diagonal entries are untouched.
+    exit the control program would exploit; docs/THEORY.md, measured facts). Off-diagonal entries are untouched.
     With ``s = ∫_{R^n} Psi`` (:meth:`GaussianRBF.integral` with no box) it is the whole-space mass.
     """
     if not isinstance(M, torch.Tensor) or M.dim() < 2 or M.shape[-1] != M.shape[-2]:
@@ -229,8 +179,6 @@ class TransferGenerators:
         """Rebuild the basis from ``basis_spec`` (no pickle)."""
         if self.basis_spec is None:
             raise ValidationError("these generators carry no basis_spec")
-        from ..bases import basis_from_spec
-
         return basis_from_spec(self.basis_spec)
 
     def save(self, path: str | os.PathLike) -> None:
@@ -284,48 +232,23 @@ def generators_from_grams(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor | 
     diffusion does not depend on u, and it removes the diffusion estimates' noise from ``Mg`` when the input modes
     had independent noise.
     """
-    if estimator not in ESTIMATORS:
-        raise ValidationError(f"estimator must be one of {sorted(ESTIMATORS)}, got {estimator!r}")
+    est = get_estimator(estimator)
     if kind not in ("pf", "koopman"):
         raise ValidationError(f"kind must be 'pf' or 'koopman', got {kind!r}")
     dt = check_positive(dt, "dt")
-    K = A.shape[-1]
-    eye = torch.eye(K, dtype=torch.float64, device=A.device)
     diag: dict[str, Any] = {}
-    if diffusion_part is not None and estimator != "gedmd":
-        raise ValidationError("diffusion_part applies to estimator 'gedmd' only")
-    if estimator == "gedmd":
-        E = A.to(torch.float64)
-        if diffusion_part is not None:
-            Ed = diffusion_part.to(E)
-            if Ed.shape != E.shape:
-                raise ValidationError(f"diffusion_part must have shape {tuple(E.shape)}, got {tuple(Ed.shape)}")
-            E = E - Ed + Ed.mean(dim=0, keepdim=True)
-            diag["pooled_diffusion"] = True
-        gens = gedmd(G, E, reg=reg)
-        if kind == "pf":
-            if Lam is None:
-                raise ValidationError("Lam (the basis Gram matrix) is required for P-F generators")
-            gens = pf_from_koopman(gens, Lam)
-    elif estimator == "edmd":
-        Kmat = edmd(G, A, reg=reg)
-        if kind == "koopman":
-            gens = (Kmat - eye) / dt
-        else:
-            if Lam is None:
-                raise ValidationError("Lam (the basis Gram matrix) is required for P-F generators")
-            gens = (pf_from_koopman(Kmat, Lam) - eye) / dt
-    else:
-        if Lam is None:
-            raise ValidationError("Lam (the basis Gram matrix) is required for NSDMD")
-        weighting = {"nsdmd": "paper", "nsdmd_edmd": "edmd", "pinv": "pinv"}[estimator]
-        res = nsdmd(G, A, Lam, weighting=weighting, **nsdmd_kw)
-        diag.update(objective=res.objective.tolist(), gap=res.residual.tolist(), iterations=res.iterations,
-                    converged=res.converged.tolist())
-        P = res.P
-        if kind == "koopman":  # K = Lam^-1 P' Lam (duality, inverse of pf_from_koopman)
-            P = torch.linalg.solve(Lam, P.transpose(-1, -2) @ Lam)
-        gens = (P - eye) / dt
+    if est.accumulator == "generator":
+        A = A.to(torch.float64)  # noqa: N806
+    if diffusion_part is not None:
+        if est.accumulator != "generator":
+            raise ValidationError("diffusion_part applies to the generator-moment estimators (gedmd) only")
+        Ed = diffusion_part.to(A)  # noqa: N806
+        if Ed.shape != A.shape:
+            raise ValidationError(f"diffusion_part must have shape {tuple(A.shape)}, got {tuple(Ed.shape)}")
+        A = A - Ed + Ed.mean(dim=0, keepdim=True)  # noqa: N806
+        diag["pooled_diffusion"] = True
+    gens, fit_diag = est.fit(G, A, Lam, dt, kind, reg, nsdmd_kw)
+    diag.update(fit_diag)
     M0, Mg = gens[0], gens[1:] - gens[0]
     if mass is not None:
         if kind != "pf":
@@ -335,82 +258,76 @@ def generators_from_grams(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor | 
     return M0, Mg, diag
 
 
+def make_accumulators(system: Any, basis: Any, design: DataDesign, estimator: Estimator) -> dict[str, Any]:
+    """One empty accumulator per input mode of ``design`` (key -> accumulator), of the kind ``estimator`` reads."""
+    modes = design.modes(system.m)
+    if estimator.accumulator == "generator":
+        diffusion = "sample" if system.sigma > 0 and design.n_realizations > 1 else "none"
+        return {k: GeneratorAccumulator(basis, design.dt, diffusion=diffusion) for k in modes}
+    return {k: GramAccumulator(basis) for k in modes}
+
+
+def generators_from_accumulators(accumulators: dict[str, Any], basis: Any, design: DataDesign,
+                                 estimation: EstimationOptions, kind: str = "pf",
+                                 callback: Any = None) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
+    """``(M0, Mg, diagnostics)`` from the filled :func:`make_accumulators` of ``design`` (in its mode order).
+
+    The modes are recombined to u = 0 and the unit steps (:func:`design_moments`); with common noise the states
+    and so ``G`` are the same in every mode and the first mode's ``G`` is used. ``callback``: NSDMD's
+    per-iteration callback."""
+    G, A, Ed = design_moments(list(accumulators.values()), design.excitation, design.amplitude)  # noqa: N806
+    if design.common_noise:
+        G = next(iter(accumulators.values())).G  # noqa: N806
+    Lam = basis.gram().detach().to(torch.float64) if hasattr(basis, "gram") else None  # noqa: N806
+    mass = basis.integral().detach().to(torch.float64) if estimation.mass_correction else None
+    kw = dict(estimation.nsdmd) if callback is None else {**estimation.nsdmd, "callback": callback}
+    return generators_from_grams(G, A, Lam, design.dt, kind, estimation.estimator, estimation.reg, mass,
+                                 diffusion_part=Ed, **kw)
+
+
 def estimate_generators(
     system: Any,
     basis: Any,
-    dt: float,
-    n_states: int,
-    n_realizations: int,
+    design: DataDesign | None = None,
+    estimation: EstimationOptions | None = None,
+    *,
     kind: str = "pf",
-    estimator: str = "edmd",
-    common_noise: bool = True,
-    seed: int = 0,
-    reg: float = 0.0,
-    mass_correction: bool = False,
     box: Any = None,
-    max_chunk_elements: int = 2**22,
+    states: torch.Tensor | None = None,
     device: torch.device | str | None = None,
-    x0: Any = "grid",
-    excitation: str = "step",
-    step_amplitude: float = 1.0,
-    **nsdmd_kw: Any,
+    callback: Any = None,
 ) -> TransferGenerators:
-    """Sample one-step data for ``u = 0`` and ``u = e_j`` (j < m), reduce to Gram matrices, estimate.
+    """Sample the one-step data of ``design`` from a simulator, reduce them to moments per input mode, estimate.
 
     system: a ControlAffineSDE; basis: ``(B, n) -> (B, K)`` module (``gram()`` needed for P-F and NSDMD,
-    ``integral()`` for ``mass_correction``, ``jacobian``/``hessian`` for "gedmd"); ``x0``: the initial-state
-    design of :class:`~sdeoc_torch.data.OneStepSampler` over ``box`` (default the system's box): "grid" (product
-    midpoint grid; N is rounded to ``q^n``, ``metadata["n_states"]`` holds the value used), "sobol", "uniform"
-    or an ``(N, n)`` tensor; the states are the same for every input mode. ``common_noise``: also the same
-    noise (common random numbers) or fresh noise per mode (what a real plant gives). ``mass_correction``:
-    :func:`mass_correct` with ``s = basis.integral()`` (``∫_{R^n} Psi``). estimator "gedmd": the generator from
-    per-state drift/covariance estimates (:class:`GeneratorAccumulator`), diffusion parts pooled over the input
-    modes. ``excitation``, ``step_amplitude``: the input design (:func:`excitation_modes`; default the paper's
-    u = 0 and u = e_j). Returns :class:`TransferGenerators` (M0 ``(K, K)``, Mg ``(m, K, K)``).
+    ``integral()`` for the mass correction, ``jacobian``/``hessian`` for "gedmd"). ``design``: the data
+    (:class:`~sdeoc_torch.options.DataDesign`: step, N x R, initial-state design over ``box`` -- default the
+    system's box, widened by ``design.margin`` basis widths --, noise mode, input design, seed). ``estimation``:
+    estimator, ridge, mass correction (:class:`~sdeoc_torch.options.EstimationOptions`). ``states``: an explicit
+    ``(N, n)`` tensor of initial states instead of the design's. ``callback``: NSDMD's per-iteration callback.
+    Returns :class:`TransferGenerators` (M0 ``(K, K)``, Mg ``(m, K, K)``; ``metadata["n_states"]`` holds the N
+    used, e.g. a grid rounded to ``q^n``).
 
-    Defaults ``estimator="edmd"``, ``x0="grid"``, measured on scalar_pf at paper size (75 RBF, s = 0.34, N = 5e3,
-    R = 2e3, dt = 0.01; benchmarks/ESTIMATORS.md; min correlation over three test densities against the exact
-    generators): the error is dominated by the Monte Carlo error of uniform random initial states. With the grid,
-    EDMD's Mg correlation is 0.999 with common noise / 0.873 without (uniform: 0.727 / 0.688) and M0's 0.953 /
-    0.949 (uniform: 0.235 / 0.226). gEDMD on the grid makes Mg exact with common noise (1.0000, gain 1.000 vs
-    EDMD's 0.992) but is worse elsewhere: Mg 0.664 without common noise (its linear drift estimate carries the
-    full ``sigma x dW / dt`` noise, EDMD's bounded features damp it) and M0 0.872 / 0.906. On duffing_pf (reduced
-    size) the two tie on Mg (0.959 CRN, at the basis's Galerkin limit) and M0 (0.71-0.73). NSDMD and pinv were
-    worse than EDMD on every line (uniform states).
-
-    For plant-like data (``common_noise=False``) the measured recipe of the P-F configs is ``estimator="gedmd"``,
-    ``excitation="symmetric"``, ``step_amplitude=10`` and a ``box`` 3 widths wider than the centres' box: scalar_pf
-    J/J* 1.24 -> 1.005 (3 data seeds), duffing_pf 1.151 -> 1.015, vdp3_pf 28-53% -> 100% stabilised
-    (benchmarks/PF_CONTROL.md, session 2). The defaults stay the paper's design.
+    Which design works on plant-like data (fresh noise) is measured in benchmarks/ESTIMATORS.md and
+    benchmarks/PF_CONTROL.md; the defaults are the paper's design.
     """
-    from ..data import OneStepSampler
-
-    n_states = check_int(n_states, "n_states")
-    n_realizations = check_int(n_realizations, "n_realizations")
-    if estimator not in ESTIMATORS:
-        raise ValidationError(f"estimator must be one of {sorted(ESTIMATORS)}, got {estimator!r}")
-    sampler = OneStepSampler(system, dt, n_states, n_realizations, x0=x0, seed=seed,
-                             max_chunk_elements=max_chunk_elements, device=device, box=box)
-    step_amplitude = check_excitation(estimator, excitation, step_amplitude)
-    accs: list[Any] = []
-    for mode in excitation_modes(system.m, excitation, step_amplitude).values():
-        acc: Any = (GeneratorAccumulator(basis, dt, diffusion="sample" if system.sigma > 0 and n_realizations > 1
-                                         else "none") if estimator == "gedmd" else GramAccumulator(basis))
-        for chunk in sampler.chunks(inputs=mode, common_noise=common_noise):
-            acc.update(chunk)
-        accs.append(acc)
-    G, A, Ed = design_moments(accs, excitation, step_amplitude)  # noqa: N806
-    if common_noise:
-        G = accs[0].G  # noqa: N806  (the states are the same in every mode, so G is too)
-    Lam = basis.gram().detach().to(torch.float64) if hasattr(basis, "gram") else None
-    mass = basis.integral().detach().to(torch.float64) if mass_correction else None
-    M0, Mg, diag = generators_from_grams(G, A, Lam, dt, kind, estimator, reg, mass,
-                                         diffusion_part=Ed, **nsdmd_kw)
+    design = DataDesign() if design is None else design
+    estimation = EstimationOptions() if estimation is None else estimation
+    if estimation.generators != "data":
+        raise ValidationError("estimate_generators estimates from data (estimation.generators = 'data'); "
+                              "model generators come from sdeoc_torch.control.galerkin_generators")
+    est = check_contract(estimation.estimator, design)
+    sampler = design_sampler(system, design, basis, box, states=states, device=device)
+    accs = make_accumulators(system, basis, design, est)
+    for key, mode in design.modes(system.m).items():
+        for chunk in sampler.chunks(inputs=mode, common_noise=design.common_noise):
+            accs[key].update(chunk)
+    M0, Mg, diag = generators_from_accumulators(accs, basis, design, estimation, kind, callback)  # noqa: N806
     meta = {"system": getattr(system, "name", type(system).__name__), "n_states": sampler.n_states,
-            "n_realizations": n_realizations, "common_noise": bool(common_noise), "seed": int(seed), "reg": reg,
-            "x0": x0 if isinstance(x0, str) else ("uniform" if x0 is None else "tensor"),
-            "mass_correction": bool(mass_correction), "excitation": excitation,
-            "step_amplitude": float(step_amplitude), "diagnostics": diag}
-    return TransferGenerators(M0=M0, Mg=Mg, kind=kind, dt=dt,
-                              estimator=estimator + ("+mass" if mass_correction else ""),
+            "n_realizations": design.n_realizations, "common_noise": design.common_noise, "seed": design.seed,
+            "reg": estimation.reg, "states": sampler.state_design, "margin": design.margin,
+            "mass_correction": estimation.mass_correction, "excitation": design.excitation,
+            "step_amplitude": design.amplitude, "diagnostics": diag}
+    return TransferGenerators(M0=M0, Mg=Mg, kind=kind, dt=design.dt,
+                              estimator=estimation.estimator + ("+mass" if estimation.mass_correction else ""),
                               basis_spec=_spec_of(basis), metadata=meta)

@@ -1,0 +1,95 @@
+"""Basis factories: YAML-friendly recipes (numbers, not tensors) that build a basis for a given system."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from ._validation import as_box, check_int, check_positive
+from .bases import GaussianRBF, Monomials
+from .errors import ValidationError
+from .options import DataDesign
+
+__all__ = ["BasisFactory", "RBFGrid", "MonomialBasis", "build_basis"]
+
+
+class BasisFactory:
+    """Builds a basis for a system (YAML-friendly: the arguments are numbers, not tensors).
+
+    ``build(system, design)``: ``design`` is the :class:`~sdeoc_torch.options.DataDesign` of the pipeline that asks
+    (None outside a pipeline); a factory that learns from data (:class:`~sdeoc_torch.learning.LearnedRBF`) draws
+    its data with it, the others ignore it."""
+
+    def build(self, system: Any, design: DataDesign | None = None) -> nn.Module:
+        raise NotImplementedError
+
+
+class RBFGrid(BasisFactory):
+    """Gaussian RBFs on a regular grid (:meth:`sdeoc_torch.bases.GaussianRBF.grid`).
+
+    Args:
+        num_per_dim: centres per dimension (int or one per dimension).
+        box: ``(n, 2)`` box of the centres; default the system's box.
+        scale: the box (default or given) is scaled by this factor about its centre (e.g. 1.4: a basis
+            box of +-14 around D = +-10).
+        width: standard deviation ``s`` of the Gaussians; default = the grid spacing (``GaussianRBF.grid``).
+        width_factor: if given, ``s = width_factor * spacing`` (ignored when ``width`` is given).
+        trainable: centres and widths are trainable parameters (see the learned-basis stage).
+    """
+
+    def __init__(
+        self,
+        num_per_dim: int | list[int] = 25,
+        box: list[list[float]] | None = None,
+        scale: float = 1.0,
+        width: float | None = None,
+        width_factor: float | None = None,
+        trainable: bool = False,
+    ) -> None:
+        self.num_per_dim = num_per_dim
+        self.box = box
+        self.scale = check_positive(scale, "scale")
+        self.width = None if width is None else check_positive(width, "width")
+        self.width_factor = None if width_factor is None else check_positive(width_factor, "width_factor")
+        self.trainable = bool(trainable)
+
+    def basis_box(self, system: Any) -> Tensor:
+        b = as_box(system.box if self.box is None else self.box, system.n, "basis.box")
+        mid, half = b.mean(1), 0.5 * (b[:, 1] - b[:, 0]) * self.scale
+        return torch.stack([mid - half, mid + half], dim=1)
+
+    def build(self, system: Any, design: DataDesign | None = None) -> nn.Module:
+        box = self.basis_box(system)
+        nums = [self.num_per_dim] * system.n if isinstance(self.num_per_dim, int) else list(self.num_per_dim)
+        if len(nums) != system.n:
+            raise ValidationError(f"basis.num_per_dim must be an int or have {system.n} entries, got {nums}")
+        nums = [check_int(k, "basis.num_per_dim", minimum=2) for k in nums]
+        width = self.width
+        if width is None and self.width_factor is not None:
+            spacing = (box[:, 1] - box[:, 0]) / torch.tensor([k - 1 for k in nums], dtype=torch.float64)
+            width = spacing * self.width_factor  # per dimension
+            width = width.reshape(1, -1)
+        kw = {"trainable_centers": True, "trainable_widths": True} if self.trainable else {}
+        return GaussianRBF.grid(box, nums if system.n > 1 else nums[0], width=width, **kw)
+
+
+class MonomialBasis(BasisFactory):
+    """Monomials ``x^a`` with total degree in ``degree`` (:class:`sdeoc_torch.bases.Monomials`)."""
+
+    def __init__(self, degree: int | list[int] = (1, 4), include_constant: bool = False) -> None:  # type: ignore[assignment]
+        self.degree = tuple(degree) if isinstance(degree, (list, tuple)) else degree
+        self.include_constant = bool(include_constant)
+
+    def build(self, system: Any, design: DataDesign | None = None) -> nn.Module:
+        return Monomials(system.n, degree=self.degree, include_constant=self.include_constant)
+
+
+def build_basis(spec: BasisFactory | nn.Module, system: Any, name: str = "basis",
+                design: DataDesign | None = None) -> nn.Module:
+    """``spec.build(system, design)`` for a factory, ``spec`` itself for a basis; checks that it lives on R^n."""
+    basis = spec.build(system, design) if isinstance(spec, BasisFactory) else spec
+    if not isinstance(basis, nn.Module) or getattr(basis, "n", None) != system.n:
+        raise ValidationError(f"{name} must be a basis on R^{system.n}, got {basis!r}")
+    return basis

@@ -1,0 +1,127 @@
+"""One library function per method: the recipes, written once.
+
+The pipelines (``train.py``), the benchmarks and the API tour all call these, so a recipe cannot drift between
+copies:
+
+* :func:`local_lqr_from_data` -- the local (stochastic) LQR fitted from one-step data near the origin;
+* :func:`pf_controller` -- the P-F convex program on given generators, blended with a local LQR;
+* :func:`pf_control` -- the whole P-F method from a simulator: generators (data or model), local LQR, program;
+* :func:`initial_policy`, :func:`kpi_controller` -- Koopman policy iteration from a named initial policy.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from .control.blending import BlendedController, LocalDensity
+from .control.density_ocp import DensityOCP, DensityOCPSolution
+from .control.kpi import KoopmanPolicyIteration, KPIResult
+from .control.lqr import LinearFeedback, LocalLQR, design_local_lqr, fit_local_linear_model
+from .control.model_based import galerkin_generators
+from .errors import ValidationError
+from .operators import estimate_generators
+from .options import (
+    DataDesign,
+    DiscountOptions,
+    EstimationOptions,
+    LocalLQROptions,
+    MonteCarloCheck,
+    PolicyIterationOptions,
+    ProgramOptions,
+    SolverOptions,
+)
+
+__all__ = ["PFResult", "INITIAL_POLICIES", "local_lqr_from_data", "pf_controller", "pf_control", "pf_generators",
+           "initial_policy", "kpi_controller"]
+
+#: names of the initial policies of :func:`initial_policy`
+INITIAL_POLICIES = ("zero", "lqr", "analytic")
+
+
+@dataclass
+class PFResult:
+    """What :func:`pf_controller` returns: the blended law, the program's solution, the program, the local LQR."""
+
+    controller: BlendedController
+    solution: DensityOCPSolution
+    ocp: DensityOCP
+    local: LocalLQR
+
+
+def local_lqr_from_data(system: Any, design: DataDesign, options: LocalLQROptions | None = None) -> LocalLQR:
+    """Fit a local linear model (with its noise operator) from one-step data in ``[-radius, radius]^n`` and design
+    the local LQR (``options.method``). The data use the design's step and noise mode and the seed
+    ``design.seed + 1`` (independent of the generators' data). ``Q`` is ``system.q_matrix`` (identity when q is not
+    quadratic)."""
+    options = LocalLQROptions() if options is None else options
+    model = fit_local_linear_model(system, design.dt, options.radius, n_states=options.n_states,
+                                   n_realizations=options.n_realizations, seed=design.seed + 1,
+                                   common_noise=design.common_noise)
+    Q = system.q_matrix if system.q_matrix is not None else torch.eye(system.n, dtype=torch.float64)  # noqa: N806
+    return design_local_lqr(model, Q, system.r, method=options.method)
+
+
+def pf_controller(generators: Any, basis: nn.Module, system: Any, local: LocalLQR,
+                  program: ProgramOptions | None = None, solver: SolverOptions | None = None,
+                  blend: LocalLQROptions | None = None) -> PFResult:
+    """Solve the P-F program (:class:`DensityOCP`) on ``generators`` and blend its law with ``local``'s on the
+    region ``{x'Px < blend.blend_radius^2}`` (``P``: the local value matrix) with scale ``blend.blend_scale``.
+    Raises what :meth:`DensityOCP.solve` raises (infeasible, solver failure)."""
+    blend = LocalLQROptions() if blend is None else blend
+    ocp = DensityOCP(generators, basis, system, program, solver)
+    sol = ocp.solve()
+    density = LocalDensity.from_radius(local.P, blend.blend_radius, scale=blend.blend_scale)
+    return PFResult(controller=BlendedController(sol.controller, local.controller, density), solution=sol, ocp=ocp,
+                    local=local)
+
+
+def pf_generators(system: Any, basis: nn.Module, design: DataDesign, estimation: EstimationOptions,
+                  box: Any = None) -> Any:
+    """The generators of the P-F method: Galerkin generators of the model (``estimation.generators="model"``) or
+    :func:`estimate_generators` on the design's data (``box``: the sampling box before the margin)."""
+    if estimation.generators == "model":
+        return galerkin_generators(system, basis, mass_correction=estimation.mass_correction)
+    return estimate_generators(system, basis, design, estimation, kind="pf", box=box)
+
+
+def pf_control(system: Any, basis: nn.Module, design: DataDesign | None = None,
+               estimation: EstimationOptions | None = None, program: ProgramOptions | None = None,
+               solver: SolverOptions | None = None, local: LocalLQROptions | None = None,
+               box: Any = None) -> PFResult:
+    """The whole P-F method from a simulator: generators (:func:`pf_generators`), local LQR
+    (:func:`local_lqr_from_data`), program and blended law (:func:`pf_controller`)."""
+    design = DataDesign() if design is None else design
+    estimation = EstimationOptions(mass_correction=True) if estimation is None else estimation
+    generators = pf_generators(system, basis, design, estimation, box)
+    return pf_controller(generators, basis, system, local_lqr_from_data(system, design, local), program, solver,
+                         local)
+
+
+def initial_policy(system: Any, k0: str | Tensor | Callable[[Tensor], Tensor] | None) -> Any:
+    """``k0`` for :meth:`KoopmanPolicyIteration.fit`: "zero" (None), "lqr" (the stochastic LQR of the
+    linearisation, :meth:`ControlAffineSDE.stochastic_lqr`), "analytic" (the system's closed-form law), or a
+    coefficient tensor / callable passed through."""
+    if not isinstance(k0, str):
+        return k0
+    if k0 not in INITIAL_POLICIES:
+        raise ValidationError(f"k0 must be one of {INITIAL_POLICIES}, a coefficient tensor or a callable, got {k0!r}")
+    if k0 == "zero":
+        return None
+    if k0 == "lqr":
+        return LinearFeedback(system.stochastic_lqr()[0])
+    return system.analytic_policy
+
+
+def kpi_controller(system: Any, basis: nn.Module, design: DataDesign | None = None,
+                   options: PolicyIterationOptions | None = None, discount: DiscountOptions | None = None,
+                   check: MonteCarloCheck | None = None, k0: Any = "zero", *, policy_basis: nn.Module | None = None,
+                   callback: Callable[[dict[str, Any]], None] | None = None) -> KPIResult:
+    """Koopman policy iteration from ``k0`` (:func:`initial_policy`); returns the :class:`KPIResult`
+    (``.policy()``, ``.value_function()``)."""
+    kpi = KoopmanPolicyIteration(system, basis, design, options, discount, check, policy_basis=policy_basis)
+    return kpi.fit(initial_policy(system, k0), callback=callback)

@@ -1,0 +1,258 @@
+"""The base of every method pipeline: the common evaluation stages, the plain runner, config-key migration.
+
+A pipeline (:class:`~sdeoc_torch.pipelines.PFControl`, :class:`~sdeoc_torch.pipelines.KPIControl`, or a user's
+subclass of :class:`Pipeline`) turns a system into a controller. It does no numerics itself: it calls the
+library's recipe functions (:mod:`sdeoc_torch.methods`) and describes the work as stages that a runner drives
+(:func:`run_pipeline` here; the Lightning runner in :mod:`sdeoc_torch.lightning` for ``train.py``). Stages are
+produced lazily (``Pipeline.stages`` is a generator), so a stage can depend on the results of the previous ones.
+
+Every ``__init__`` argument is type-hinted so that ``jsonargparse`` can build a pipeline from YAML
+(``class_path`` / ``init_args``); options are nested dataclasses (:mod:`sdeoc_torch.options`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from .._validation import check_int, check_positive
+from ..data import simulate
+from ..errors import ValidationError
+from ..evaluation import BASELINES, baseline_controllers, evaluate_controllers
+from ..plotting import plot_policy, plot_trajectories, plot_value
+from ..reference import solve_hjb_grid
+from .stages import Reporter, Stage, StepStage, StreamStage
+
+__all__ = ["EvaluationConfig", "Pipeline", "run_pipeline", "flat_options", "check_moved_keys", "jsonable"]
+
+
+class EvaluationConfig:
+    """How the controller is judged (docs/JUDGING.md): x0 ~ U(D), Monte Carlo on the true SDE with common random
+    numbers, J/J* against the grid-HJB optimum (n <= 2), next to the baselines.
+
+    Args:
+        n_paths: Monte Carlo paths. T: horizon [s]. dt: Euler-Maruyama step [s]. seed: noise seed.
+        reference: solve the grid HJB for J* (only for n <= ``reference_max_dim``).
+        hjb_num: grid nodes per dimension for the reference.
+        baselines: which baselines to simulate next to the method (:data:`sdeoc_torch.evaluation.BASELINES`):
+            "lqr_linearization" (the deterministic LQR of the linearisation at 0), "lqr_stochastic" (the model's
+            stochastic LQR everywhere), "analytic" (where the system has one) and "hjb" (the grid reference).
+        plot_paths: trajectories recorded (and drawn) per controller.
+    """
+
+    def __init__(
+        self,
+        n_paths: int = 1000,
+        T: float = 20.0,  # noqa: N803
+        dt: float = 0.005,
+        seed: int = 12345,
+        reference: bool = True,
+        reference_max_dim: int = 2,
+        hjb_num: int | list[int] = 201,
+        baselines: list[str] = ("lqr_linearization", "analytic", "hjb"),  # type: ignore[assignment]
+        plot_paths: int = 20,
+    ) -> None:
+        self.n_paths = check_int(n_paths, "evaluation.n_paths")
+        self.T = check_positive(T, "evaluation.T")
+        self.dt = check_positive(dt, "evaluation.dt")
+        self.seed = check_int(seed, "evaluation.seed", minimum=0)
+        self.reference = bool(reference)
+        self.reference_max_dim = check_int(reference_max_dim, "evaluation.reference_max_dim", minimum=0)
+        self.hjb_num = hjb_num
+        bad = [b for b in baselines if b not in BASELINES]
+        if bad:
+            raise ValidationError(f"evaluation.baselines must be among {BASELINES}, got {bad}")
+        self.baselines = list(baselines)
+        self.plot_paths = check_int(plot_paths, "evaluation.plot_paths", minimum=0)
+
+    def wants_reference(self, system: Any) -> bool:
+        return self.reference and system.n <= self.reference_max_dim
+
+
+class Pipeline:
+    """Base class of a method. Subclasses implement :meth:`method_stages`; the evaluation stages are common.
+
+    After a run: :attr:`controller` (``nn.Module`` ``(B, n) -> (B, m)``), :attr:`value` (``(B, n) -> (B,)``
+    or None), :attr:`metrics` (JSON-able dict), :attr:`timings` (wall seconds per stage).
+    """
+
+    name = "pipeline"
+
+    def __init__(self) -> None:
+        self.controller: nn.Module | None = None
+        self.value: nn.Module | None = None
+        self.metrics: dict[str, Any] = {}
+        self.timings: dict[str, float] = {}
+        self.reference: Any = None
+        self.system: Any = None
+        self.reporter: Reporter = Reporter()
+        self.evaluation_result: Any = None
+
+    # -- to implement
+    def method_stages(self, system: Any, reporter: Reporter) -> Iterator[Stage]:
+        raise NotImplementedError
+
+    def hparams(self) -> dict[str, Any]:
+        """Flat hyper-parameters for the HPARAMS view (numbers and strings)."""
+        return {}
+
+    # -- common
+    def stages(self, system: Any, reporter: Reporter, evaluation: EvaluationConfig | None = None) -> Iterator[Stage]:
+        """All stages: the method's, then (when ``evaluation`` is given) the closed-loop evaluation."""
+        self.system = system
+        self.reporter = reporter
+        yield from self.method_stages(system, reporter)
+        if self.controller is None:
+            raise ValidationError(f"{type(self).__name__} finished its stages without producing a controller")
+        if evaluation is not None:
+            yield from self._evaluation_stages(system, evaluation)
+
+    def _baselines(self, system: Any, cfg: EvaluationConfig, with_hjb: bool) -> dict[str, Callable[[Tensor], Tensor]]:
+        names = [b for b in cfg.baselines if b != "hjb" or (with_hjb and self.reference is not None)]
+        notes = self.metrics.setdefault("notes", [])
+        out = baseline_controllers(system, names, reference=self.reference, notes=notes)
+        if not notes:
+            del self.metrics["notes"]
+        return out
+
+    def _solve_reference(self, system: Any, cfg: EvaluationConfig) -> dict[str, float]:
+        if self.reference is None:
+            self.reference = solve_hjb_grid(system, num=cfg.hjb_num)
+        s = self.reference.summary()
+        self.metrics["reference"] = s
+        return {"reference/residual": float(s["residual"]), "reference/iterations": float(s["iterations"])}
+
+    def _evaluate(self, system: Any, cfg: EvaluationConfig) -> dict[str, float]:
+        ctrls: dict[str, Callable[[Tensor], Tensor]] = {"method": self.controller}  # type: ignore[dict-item]
+        ctrls.update(self._baselines(system, cfg, with_hjb=False))  # the reference is scored by the judge itself
+        res = evaluate_controllers(system, ctrls, n_paths=cfg.n_paths, T=cfg.T, dt=cfg.dt, seed=cfg.seed,
+                                   reference=self.reference, with_reference=self.reference is not None)
+        self.evaluation_result = res
+        self.metrics["evaluation"] = jsonable(res.to_dict())
+        self.reporter.text("evaluation", "<pre>" + res.table() + "</pre>")
+        out: dict[str, float] = {}
+        for label, sc in res.scores.items():
+            out[f"eval/{label}/J"] = sc.J
+            out[f"eval/{label}/stabilised_share"] = sc.stabilised
+            if sc.ratio is not None:
+                out[f"eval/{label}/J_ratio"] = sc.ratio
+        return out
+
+    def _evaluation_stages(self, system: Any, cfg: EvaluationConfig) -> Iterator[Stage]:
+        if cfg.wants_reference(system):
+            yield StepStage("reference", 1, lambda _: self._solve_reference(system, cfg))
+        yield StepStage("evaluate", 1, lambda _: self._evaluate(system, cfg),
+                        finish=lambda: self._evaluation_figures(system, self.reporter, cfg))
+
+    def _evaluation_figures(self, system: Any, reporter: Reporter, cfg: EvaluationConfig) -> dict[str, float]:
+        ctrls: dict[str, Callable[[Tensor], Tensor]] = {"method": self.controller}  # type: ignore[dict-item]
+        ctrls.update(self._baselines(system, cfg, with_hjb=True))
+        reporter.figure("figures/controller", plot_policy(ctrls, system.box, title=f"{system.name}: feedback law u(x)"))
+        if self.value is not None and self.reference is not None:
+            values = {"method": self.value, "grid HJB reference": self.reference.value}
+            title = f"{system.name}: value function V(x)"
+            reporter.figure("figures/value", plot_value(values, system.box, title=title))
+        if cfg.plot_paths > 0:
+            self._trajectory_figure(system, reporter, cfg, ctrls)
+        return {}
+
+    @staticmethod
+    def _trajectory_figure(system: Any, reporter: Reporter, cfg: EvaluationConfig,
+                           ctrls: Mapping[str, Callable[[Tensor], Tensor]]) -> None:
+        gen = torch.Generator().manual_seed(cfg.seed + 1)
+        x0 = system.sample_box(cfg.plot_paths, generator=gen)
+        horizon = min(cfg.T, 10.0)  # enough to see convergence, short enough to read
+        every = max(1, int(round(horizon / cfg.dt / 200)))
+        paths = {label: simulate(system, c, x0, horizon, cfg.dt, seed=cfg.seed + 1, record_every=every).paths
+                 for label, c in ctrls.items()}
+        steps = next(iter(paths.values())).shape[0]
+        t = torch.arange(steps, dtype=torch.float64) * (horizon / max(steps - 1, 1))
+        reporter.figure("figures/trajectories", plot_trajectories(t, paths, box=system.box,
+                                                                 title=f"{system.name}: closed loop"))
+
+
+def jsonable(v: Any) -> Any:
+    """``v`` with tensors as numbers/lists, non-finite floats as strings, other objects as their repr."""
+    if isinstance(v, Tensor):
+        return v.item() if v.numel() == 1 else v.tolist()
+    if isinstance(v, Mapping):
+        return {str(k): jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [jsonable(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return str(v)
+    if isinstance(v, (int, float, str, bool)) or v is None:
+        return v
+    return repr(v)
+
+
+def flat_options(**groups: Any) -> dict[str, Any]:
+    """``{"group.field": value}`` for the scalar fields of option dataclasses (the HPARAMS view)."""
+    out: dict[str, Any] = {}
+    for name, opts in groups.items():
+        for f in dataclasses.fields(opts):
+            v = getattr(opts, f.name)
+            if isinstance(v, (int, float, str, bool)):
+                out[f"{name}.{f.name}"] = v
+    return out
+
+
+def check_moved_keys(init_args: Mapping[str, Any], moved: Mapping[str, str], where: str) -> None:
+    """Raise a ValidationError naming the new place of every old flat key in ``init_args`` (``moved``: old key ->
+    new dotted key)."""
+    # "solver: CLARABEL" (0.1) vs "solver: {name: ...}" (now): a key that is now its own group is old only when
+    # its value is not a mapping
+    old = [k for k in init_args if k in moved
+           and not (moved[k].split(".")[0] == k and (init_args[k] is None or isinstance(init_args[k], Mapping)))]
+    if old:
+        hints = ", ".join(f"{k} -> {moved[k]}" for k in old)
+        raise ValidationError(f"{where}: option(s) moved into nested groups: {hints} (e.g. "
+                              f"'{old[0]}: ...' becomes '{moved[old[0]].split('.')[0]}: {{"
+                              f"{moved[old[0]].split('.', 1)[1]}: ...}}')")
+
+
+def _run_stage(stage: Stage, reporter: Reporter) -> None:
+    if isinstance(stage, StreamStage):
+        for mode, i in stage.items():
+            stage.update(mode, stage.chunk(mode, i))
+    else:
+        for i in range(stage.n_steps):
+            out = dict(stage.step(i))
+            done = bool(out.pop("done", False))
+            for k, v in out.items():
+                reporter.scalar(k, v, i)
+            if done:
+                break
+    for k, v in dict(stage.finish()).items():
+        reporter.scalar(k, v, 0)
+
+
+def run_pipeline(
+    pipeline: Pipeline,
+    system: Any,
+    evaluation: EvaluationConfig | None = None,
+    reporter: Reporter | None = None,
+    out_dir: str | Path | None = None,
+) -> Pipeline:
+    """Run all stages in a plain loop (no Lightning). Returns the pipeline (controller, value, metrics, timings).
+
+    With ``out_dir``, figures are written there as PNG and ``metrics.json`` is written at the end.
+    """
+    reporter = reporter if reporter is not None else Reporter(out_dir)
+    for stage in pipeline.stages(system, reporter, evaluation):
+        t0 = time.perf_counter()
+        _run_stage(stage, reporter)
+        pipeline.timings[stage.name] = time.perf_counter() - t0
+    pipeline.metrics["wall_time_s"] = dict(pipeline.timings)
+    if out_dir is not None:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        (Path(out_dir) / "metrics.json").write_text(json.dumps(jsonable(pipeline.metrics), indent=2))
+    return pipeline

@@ -1,0 +1,170 @@
+"""The P-F convex method as a pipeline: generators -> density program -> blended law (:class:`PFControl`)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from typing import Any
+
+from torch import nn
+
+from ..basis_factories import BasisFactory, RBFGrid, build_basis
+from ..control.model_based import galerkin_generators
+from ..methods import local_lqr_from_data, pf_controller
+from ..operators import check_contract, design_moments, edmd, generators_from_accumulators, make_accumulators
+from ..options import DataDesign, EstimationOptions, LocalLQROptions, ProgramOptions, SolverOptions
+from ..plotting import plot_density
+from ..sources import design_sampler
+from .base import Pipeline, flat_options, jsonable
+from .stages import Reporter, Stage, StepStage, StreamStage
+
+__all__ = ["PFControl", "PF_MOVED_KEYS"]
+
+#: the flat keys of version 0.1 and where they live now
+PF_MOVED_KEYS = {
+    "generators": "estimation.generators", "estimator": "estimation.estimator", "reg": "estimation.reg",
+    "mass_correction": "estimation.mass_correction", "dt": "design.dt", "n_states": "design.n_states",
+    "n_realizations": "design.n_realizations", "x0": "design.states", "data_margin": "design.margin",
+    "common_noise": "design.common_noise", "excitation": "design.excitation", "step_amplitude": "design.amplitude",
+    "seed": "design.seed", "max_chunk_elements": "design.max_chunk_elements", "delta": "program.delta",
+    "constraint": "program.constraint", "control_cost": "program.control_cost", "input_bound": "program.input_bound",
+    "h0_scale": "program.h0_scale", "collocation": "program.collocation", "drop_tol": "solver.drop_tol",
+    "solver": "solver.name", "residual_tol": "solver.residual_tol", "lqr_radius": "local.radius",
+    "lqr_states": "local.n_states", "lqr_realizations": "local.n_realizations", "lqr_method": "local.method",
+    "blend_radius": "local.blend_radius", "blend_scale": "local.blend_scale",
+}
+
+
+def _default_basis() -> RBFGrid:
+    return RBFGrid(25, scale=1.4)
+
+
+class PFControl(Pipeline):
+    """P-F convex method (dual, single shot) as a pipeline.
+
+    Stages: ``data`` (streamed one-step moments per input mode of the design; skipped for model generators),
+    ``generators`` (the estimator, mass correction), ``local_lqr`` (local linear model and LQR from data),
+    ``program`` (:class:`~sdeoc_torch.control.DensityOCP` solve and the blended law, :func:`~sdeoc_torch.methods.
+    pf_controller`), then the common evaluation.
+
+    Args:
+        basis: the RBF basis or a factory (default ``RBFGrid(25, scale=1.4)`` per dimension). With a factory the
+            data cover its box (plus ``design.margin`` widths); with a basis, the system's box (or, with a margin,
+            the centres' hull plus the margin).
+        design: the one-step data (:class:`~sdeoc_torch.options.DataDesign`).
+        estimation: estimator, ridge, mass correction, or model generators (default: EDMD with mass correction).
+        program, solver: the density program and its solve.
+        local: the local LQR and its blend region.
+    """
+
+    name = "pf"
+
+    def __init__(
+        self,
+        basis: BasisFactory | nn.Module | None = None,
+        design: DataDesign = DataDesign(),  # noqa: B008 -- frozen, shared default
+        estimation: EstimationOptions = EstimationOptions(mass_correction=True),  # noqa: B008
+        program: ProgramOptions = ProgramOptions(),  # noqa: B008
+        solver: SolverOptions = SolverOptions(),  # noqa: B008
+        local: LocalLQROptions = LocalLQROptions(),  # noqa: B008
+    ) -> None:
+        super().__init__()
+        self.basis_spec = basis
+        self.design, self.estimation, self.program = design, estimation, program
+        self.solver, self.local_options = solver, local
+        if estimation.generators == "data":
+            check_contract(estimation.estimator, design)
+        self.basis: nn.Module | None = None
+        self.generators: Any = None
+        self.result: Any = None
+        self.local: Any = None
+
+    def hparams(self) -> dict[str, Any]:
+        return {"method": "pf", **flat_options(design=self.design, estimation=self.estimation, program=self.program,
+                                               solver=self.solver, local=self.local_options)}
+
+    def method_stages(self, system: Any, reporter: Reporter) -> Iterator[Stage]:
+        basis = build_basis(self.basis_spec if self.basis_spec is not None else _default_basis(), system,
+                            design=self.design)
+        self.basis = basis
+        reporter.scalar("pf/K", float(basis.K), 0)
+        if self.estimation.generators == "model":
+            yield StepStage("generators", 1, lambda _: self._model_generators(system, basis))
+        else:
+            yield from self._data_stages(system, basis)
+        yield StepStage("local_lqr", 1, lambda _: self._local_lqr(system))
+        yield StepStage("program", 1, lambda _: self._program(system, basis),
+                        finish=lambda: self._figures(system, reporter))
+
+    def _model_generators(self, system: Any, basis: nn.Module) -> dict[str, float]:
+        self.generators = galerkin_generators(system, basis, mass_correction=self.estimation.mass_correction)
+        return {"pf/leak0_max": float(self.generators.leak0.abs().max())}
+
+    def _data_box(self, system: Any) -> Any:
+        spec = self.basis_spec if self.basis_spec is not None else _default_basis()
+        return spec.basis_box(system) if isinstance(spec, RBFGrid) else None
+
+    def _data_stages(self, system: Any, basis: nn.Module) -> Iterator[Stage]:
+        sampler = design_sampler(system, self.design, basis, self._data_box(system))
+        modes = self.design.modes(system.m)
+        accs = make_accumulators(system, basis, self.design, check_contract(self.estimation.estimator, self.design))
+        yield StreamStage("data", sampler, modes, accs, finish=lambda: {}, common_noise=self.design.common_noise)
+        yield StepStage("generators", 1, lambda _: self._estimate(system, basis, accs))
+
+    def _estimate(self, system: Any, basis: nn.Module, accs: Mapping[str, Any]) -> dict[str, float]:
+        keys = ["zero"] + [f"step{j}" for j in range(system.m)]  # the modes after the design's recombination
+
+        def log_nsdmd(info: Mapping[str, Any]) -> None:  # one scalar pair per input mode and check
+            for i, (f, gap) in enumerate(zip(info["objective"], info["gap"], strict=True)):
+                name = keys[i] if i < len(keys) else str(i)
+                self.reporter.scalar(f"nsdmd_iter/{name}/objective", float(f), int(info["iteration"]))
+                self.reporter.scalar(f"nsdmd_iter/{name}/gap", float(gap), int(info["iteration"]))
+
+        callback = log_nsdmd if self.estimation.estimator in ("nsdmd", "nsdmd_edmd") else None
+        M0, Mg, diag = generators_from_accumulators(dict(accs), basis, self.design, self.estimation,  # noqa: N806
+                                                    callback=callback)
+        self.generators = (M0, Mg)
+        self.metrics["generators"] = jsonable(diag)
+        out = self._edmd_residuals(accs, keys) if self.estimation.estimator == "edmd" else {}
+        for key in ("objective", "gap"):
+            if key in diag:
+                for i, v in enumerate(diag[key] if isinstance(diag[key], list) else [diag[key]]):
+                    out[f"nsdmd/{keys[i] if i < len(keys) else i}/{key}"] = float(v)
+        if "mass_defect_before" in diag:
+            out["pf/mass_defect_before"] = float(diag["mass_defect_before"])
+        return out
+
+    def _edmd_residuals(self, accs: Mapping[str, Any], keys: list[str]) -> dict[str, float]:
+        """Relative EDMD residual ``|G K - A| / |A|`` per recombined input mode."""
+        G, A, _ = design_moments(list(accs.values()), self.design.excitation, self.design.amplitude)  # noqa: N806
+        out: dict[str, float] = {}
+        for i, k in enumerate(keys):
+            koopman = edmd(G[i], A[i], reg=self.estimation.reg)
+            out[f"edmd/{k}/residual"] = float((G[i] @ koopman - A[i]).norm() / A[i].norm())
+        return out
+
+    def _local_lqr(self, system: Any) -> dict[str, float]:
+        self.local = local_lqr_from_data(system, self.design, self.local_options)
+        out = {"lqr/model_residual": float(self.local.model.residual)}
+        for i, k in enumerate(self.local.K.reshape(-1).tolist()):
+            out[f"lqr/K{i}"] = float(k)
+        return out
+
+    def _program(self, system: Any, basis: nn.Module) -> dict[str, float]:
+        res = pf_controller(self.generators, basis, system, self.local, self.program, self.solver,
+                            self.local_options)
+        self.result, self.controller = res, res.controller
+        sol = res.solution
+        self.metrics["program"] = {"objective": sol.objective, "state_cost": sol.state_cost,
+                                   "control_cost": sol.control_cost, "status": sol.status, "solver": sol.solver,
+                                   "residual": sol.residual, "min_density": sol.min_density,
+                                   "solve_time_s": sol.solve_time, "K_kept": int(res.ocp.K_kept)}
+        return {"program/objective": sol.objective, "program/state_cost": sol.state_cost,
+                "program/control_cost": sol.control_cost, "program/solve_time_s": sol.solve_time,
+                "program/optimal": float(sol.status == "optimal"), "program/residual": sol.residual,
+                "program/min_density": sol.min_density}
+
+    def _figures(self, system: Any, reporter: Reporter) -> dict[str, float]:
+        density = self.result.solution.controller.density
+        reporter.figure("figures/density", plot_density(density, system.box, log=True,
+                                                        title=f"{system.name}: occupation density rho = Psi'v"))
+        return {}
