@@ -1,4 +1,5 @@
-"""Reference optimum and baselines for the SPEC problems, by the judging protocol.
+"""Reference optimum and baselines for the benchmark problems (docs/BENCHMARKS.md), by the judging protocol
+(docs/JUDGING.md).
 
 For each system: solve the grid HJB (two grids, for a convergence/Richardson check of V at a few points), then
 evaluate the baselines (LQR of the linearisation, the analytic law where one exists), the coarse-grid policy and the

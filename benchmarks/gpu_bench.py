@@ -4,8 +4,9 @@
     python benchmarks/gpu_bench.py                      # device cuda if available, budget 300 s
     python benchmarks/gpu_bench.py --small --device cpu # tiny sizes: checks the script end to end (CI test)
 
-Gram part: vdp3_pf (SPEC), 512 Gaussian RBFs (8^3 grid on [-1, 1]^3, s = 0.099, as configs/vdp3_pf_paper.yaml),
-one-step data N = 5e5 initial states x R = 1e3 realisations, dt = 0.01, u = 0, drawn on the device in chunks
+Gram part: vdp3_pf (docs/BENCHMARKS.md), 512 Gaussian RBFs (8^3 grid on [-1, 1]^3, s = 0.099, as
+configs/vdp3_pf_paper.yaml), one-step data N = 5e5 initial states x R = 1e3 realisations, dt = 0.01, u = 0,
+drawn on the device in chunks
 (:class:`~sdeoc_torch.data.OneStepSampler`) and reduced into a float64
 :class:`~sdeoc_torch.operators.GramAccumulator` on the device. Chunks are processed until the Gram time budget
 is spent; the JSON reports the fraction of the N states done and the extrapolated full-size time. The first

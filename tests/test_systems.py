@@ -1,4 +1,5 @@
-"""Systems: SPEC definitions re-derived by hand, closed forms against quadrature and the HJB equation, Riccati."""
+"""Systems: the benchmark definitions (docs/BENCHMARKS.md) re-derived by hand, closed forms against quadrature and
+the HJB equation, Riccati."""
 
 from __future__ import annotations
 
@@ -42,10 +43,10 @@ def _points(system: ControlAffineSDE, k: int = 64) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# definitions: an independent numpy transcription of the SPEC table
+# definitions: an independent numpy transcription of the table in docs/BENCHMARKS.md
 # ---------------------------------------------------------------------------------------------------------------
 
-SPEC_TABLE = {
+BENCHMARK_TABLE = {
     # name: (f, g, noise column, sigma, r, box)
     "scalar_pf": (lambda x: [0.01 * x[0] ** 3], lambda x: [1.0], lambda x: [x[0]], 0.5, 1.0, [[-10, 10]]),
     "duffing_pf": (
@@ -64,9 +65,9 @@ SPEC_TABLE = {
 }
 
 
-@pytest.mark.parametrize("name", sorted(SPEC_TABLE))
-def test_spec_table_definitions(name):
-    f, g, nz, sigma, r, box = SPEC_TABLE[name]
+@pytest.mark.parametrize("name", sorted(BENCHMARK_TABLE))
+def test_benchmark_table_definitions(name):
+    f, g, nz, sigma, r, box = BENCHMARK_TABLE[name]
     s = get_system(name)
     assert s.name == name and s.sigma == sigma and s.r == r and s.m == 1 and s.p == 1
     assert s.box.tolist() == [[float(a), float(b)] for a, b in box]
@@ -189,7 +190,8 @@ def test_luo2d_closed_form_solves_hjb_and_g_matters():
     res = s.q(x) + (dV * s.drift(x, u)).sum(1) + s.r * (u**2).sum(1)
     assert res.abs().max() < 1e-12
     # with g = (0, 1) (the paper) V* is not the value: q + V'f = x1^2 x2^2 is no longer cancelled by
-    # -(1/4r)|g'V'|^2 = -x1^2 x2^2; the minimised residual is x1^2 x2^2 - x2^2 (SPEC error 2)
+    # -(1/4r)|g'V'|^2 = -x1^2 x2^2; the minimised residual is x1^2 x2^2 - x2^2
+    # (paper correction 2, docs/THEORY.md#correction-2)
     f = s.f(x)
     assert torch.allclose(s.q(x) + (dV * f).sum(1), x[:, 0] ** 2 * x[:, 1] ** 2, atol=1e-12)
     u1 = -x[:, 1]  # -(1/2r) g'V' with g = (0, 1)
