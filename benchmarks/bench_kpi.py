@@ -21,6 +21,7 @@ from sdeoc_torch.control import KoopmanPolicyIteration
 from sdeoc_torch.data import simulate
 from sdeoc_torch.errors import DivergenceError
 from sdeoc_torch.evaluation import baseline_controllers, evaluate_controllers
+from sdeoc_torch.options import DataDesign, DiscountOptions, PolicyIterationOptions
 from sdeoc_torch.reference import solve_hjb_grid
 from sdeoc_torch.systems import LinearSDE, get_system
 
@@ -33,10 +34,17 @@ def riccati_p(a: float, b: float, s: float, q: float, r: float) -> float:
     return r * (c + math.sqrt(c * c + 4 * q * b * b / r)) / (2 * b * b)
 
 
-def run_kpi(system: Any, basis: Monomials, n: int, r: int, k0: Any = None, **kw: Any) -> dict[str, Any]:
+def run_kpi(system: Any, basis: Monomials, n: int, r: int, k0: Any = None, policy_basis: Monomials | None = None,
+            discount: str = "auto", **kw: Any) -> dict[str, Any]:
+    """KPI on ``n`` i.i.d. uniform states x ``r`` realisations (the library default design); ``kw``: ``dt``,
+    ``common_noise``, ``seed`` (the data design) and :class:`PolicyIterationOptions` fields."""
     t = time.perf_counter()
+    design = DataDesign(dt=kw.pop("dt", DT), n_states=n, n_realizations=r, states="uniform",
+                        **{k: kw.pop(k) for k in ("common_noise", "seed") if k in kw})
     try:
-        res = KoopmanPolicyIteration(system, basis, DT if "dt" not in kw else kw.pop("dt"), n, r, **kw).fit(k0)
+        kpi = KoopmanPolicyIteration(system, basis, design, PolicyIterationOptions(**kw),
+                                     DiscountOptions(mode=discount), policy_basis=policy_basis)
+        res = kpi.fit(k0)
     except DivergenceError as e:
         d = getattr(e, "diagnosis", {})
         return {"error": str(e), "iteration": d.get("iteration"), "spectral_abscissa": d.get("spectral_abscissa"),
@@ -50,8 +58,9 @@ def run_kpi(system: Any, basis: Monomials, n: int, r: int, k0: Any = None, **kw:
 
 def judge(system: Any, controllers: dict[str, Any], ref: Any, n_paths: int, T: float, dt: float,  # noqa: N803
           seed: int = 1) -> dict[str, Any]:
-    """SPEC judging protocol (sdeoc_torch.evaluation): x0 ~ U(D), common random numbers, J/J* against the grid-HJB
-    policy simulated on the same noise, stabilised share; baselines (LQR of the linearisation, analytic law)."""
+    """The judging protocol (docs/JUDGING.md; sdeoc_torch.evaluation): x0 ~ U(D), common random numbers, J/J*
+    against the grid-HJB policy simulated on the same noise, stabilised share; baselines (LQR of the linearisation,
+    analytic law)."""
     allc = dict(controllers)
     try:
         allc.update(baseline_controllers(system))
@@ -78,8 +87,8 @@ def _plain(obj: Any) -> Any:
 
 class Richardson:
     """Value reference from two grid-HJB solves on the same box with spacings h and h/2. The upwind scheme is first
-    order where the drift dominates (measured on luo2d: V_grid(0.5, 0) = 0.150 at h = 0.04, 0.137 at h = 0.02, while
-    Monte Carlo of u* = -x1 x2 gives 0.126), so V_0 ~ 2 V_{h/2} - V_h removes the leading error."""
+    order where the drift dominates (measured on luo2d against Monte Carlo of u* = -x1 x2: benchmarks/KPI.md), so
+    V_0 ~ 2 V_{h/2} - V_h removes the leading error."""
 
     def __init__(self, system: Any, num: int | tuple[int, ...], margin: float) -> None:
         fine = tuple(2 * k - 1 for k in num) if isinstance(num, tuple) else 2 * num - 1
@@ -245,12 +254,13 @@ def section_luo2d() -> dict[str, Any]:
 
 
 SCALAR_DEFAULT = {"degree": (0, 4), "n_states": 5000, "n_realizations": 100, "dt": 0.0025}  # configs/scalar_kpi.yaml
-SCALAR_PAPER = {"degree": (0, 3), "n_states": 500, "n_realizations": 100, "dt": 0.01}  # the paper's (SPEC)
+SCALAR_PAPER = {"degree": (0, 3), "n_states": 500, "n_realizations": 100, "dt": 0.01}  # the paper's
 
 
 def scalar_reference_check(system: Any, xs: torch.Tensor) -> dict[str, Any]:
     """Accuracy of the grid value reference on ``xs``: grids with h = 0.01, 0.005, 0.0025 on [-10, 10], the two
-    Richardson pairs, and at sigma = 0 the closed form V* (SPEC error 1, r = 0.1) as outside truth."""
+    Richardson pairs, and at sigma = 0 the closed form V* (paper correction 1, docs/THEORY.md#correction-1:
+    r = 0.1) as outside truth."""
     out: dict[str, Any] = {}
     for name, sysm in (("sigma=0.1", system), ("sigma=0", get_system("scalar_kpi", sigma=0.0))):
         v = {num: solve_hjb_grid(sysm, num=num, margin=1.0).value(xs) for num in (2001, 4001, 8001)}
@@ -271,6 +281,23 @@ def scalar_reference_check(system: Any, xs: torch.Tensor) -> dict[str, Any]:
     return out
 
 
+def scalar_reference_shape(ref: Richardson) -> dict[str, Any]:
+    """The reference's shape: V/x^2 on a few points and its L2 projections onto a few monomial sets (is the value a
+    cubic? benchmarks/KPI.md)."""
+    xg = torch.linspace(-5, 5, 2001, dtype=torch.float64)[:, None]
+    vg = ref.value(xg)
+    out: dict[str, Any] = {"x": [0.5, 1.0, 2.0, 3.0, 4.0, 5.0]}
+    px = torch.tensor(out["x"], dtype=torch.float64)[:, None]
+    out["V_over_x2"] = (ref.value(px) / px[:, 0] ** 2).tolist()
+    for powers in ((2, 3), (2, 3, 4), (2, 4, 6)):
+        P = torch.stack([xg[:, 0] ** k for k in powers], 1)  # noqa: N806
+        w = torch.linalg.lstsq(P, vg[:, None]).solution[:, 0]
+        rel = ((P @ w - vg).abs() / vg.abs())[xg[:, 0].abs() >= 0.5]
+        out[f"L2_fit_x^{powers}"] = {"coef": w.tolist(), "max_rel": float(rel.max())}
+    print("scalar reference shape", out)
+    return out
+
+
 def section_scalar() -> dict[str, Any]:
     system = get_system("scalar_kpi")
     xs = torch.linspace(-5, 5, 2001, dtype=torch.float64)[:, None]
@@ -278,19 +305,7 @@ def section_scalar() -> dict[str, Any]:
     out: dict[str, Any] = {"reference_accuracy": scalar_reference_check(system, xs)}
     ref = Richardson(system, 2001, margin=1.0)  # h = 0.01 and 0.005 on [-10, 10]
     out["hjb"] = ref.summary()
-    # the reference's shape: V/x^2 is not constant, and its L2 projection onto {x^2, x^4} (or x^2..x^6) is exact to
-    # 0.04% (0.01%) on the test set, while onto {x^2, x^3} it is 2.9% off: the value is not a cubic
-    xg = torch.linspace(-5, 5, 2001, dtype=torch.float64)[:, None]
-    vg = ref.value(xg)
-    out["reference_shape"] = {"x": [0.5, 1.0, 2.0, 3.0, 4.0, 5.0]}
-    px = torch.tensor(out["reference_shape"]["x"], dtype=torch.float64)[:, None]
-    out["reference_shape"]["V_over_x2"] = (ref.value(px) / px[:, 0] ** 2).tolist()
-    for powers in ((2, 3), (2, 3, 4), (2, 4, 6)):
-        P = torch.stack([xg[:, 0] ** k for k in powers], 1)  # noqa: N806
-        w = torch.linalg.lstsq(P, vg[:, None]).solution[:, 0]
-        rel = ((P @ w - vg).abs() / vg.abs())[xg[:, 0].abs() >= 0.5]
-        out["reference_shape"][f"L2_fit_x^{powers}"] = {"coef": w.tolist(), "max_rel": float(rel.max())}
-    print("scalar reference shape", out["reference_shape"])
+    out["reference_shape"] = scalar_reference_shape(ref)
     gain = math.sqrt(1.0 / 0.1)  # LQR(Q = 1, R = 0.1) of x' = u: u = -sqrt(Q/R) x
 
     def k0(x: torch.Tensor) -> torch.Tensor:

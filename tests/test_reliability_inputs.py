@@ -29,6 +29,7 @@ from sdeoc_torch.operators import (
     nsdmd_objective,
     pf_from_koopman,
 )
+from sdeoc_torch.options import DataDesign
 from sdeoc_torch.pipelines import EvaluationConfig, PFControl
 from sdeoc_torch.reference import solve_hjb_grid
 from sdeoc_torch.systems import LinearSDE, ScalarKPI, ScalarPF, get_system
@@ -150,12 +151,17 @@ CASES = [
                                              basis=RBF, r=1.0), ValidationError, "M0"),
     ("DensityOCP delta<0", lambda: DensityOCP(M0=-torch.eye(5, dtype=F64), Mg=torch.zeros(1, 5, 5, dtype=F64),
                                               basis=RBF, r=1.0, delta=-1.0), ValidationError, "delta"),
-    ("KPI dt=0", lambda: KoopmanPolicyIteration(ScalarKPI(), Monomials(1, (1, 2)), 0.0, 10, 2), ValidationError,
-     "dt"),
-    ("KPI n_states=0", lambda: KoopmanPolicyIteration(ScalarKPI(), Monomials(1, (1, 2)), 0.01, 0, 2),
-     ValidationError, "n_states"),
-    ("KPI basis wrong n", lambda: KoopmanPolicyIteration(ScalarKPI(), Monomials(2, (1, 2)), 0.01, 10, 2),
+    ("KPI dt=0", lambda: KoopmanPolicyIteration(ScalarKPI(), Monomials(1, (1, 2)),
+                                                DataDesign(dt=0.0, n_states=10, n_realizations=2)),
+     ValidationError, "design.dt"),
+    ("KPI n_states=0", lambda: KoopmanPolicyIteration(ScalarKPI(), Monomials(1, (1, 2)),
+                                                      DataDesign(n_states=0, n_realizations=2)),
+     ValidationError, "design.n_states"),
+    ("KPI basis wrong n", lambda: KoopmanPolicyIteration(ScalarKPI(), Monomials(2, (1, 2)),
+                                                         DataDesign(n_states=10, n_realizations=2)),
      ValidationError, "basis"),
+    ("KPI design not a DataDesign", lambda: KoopmanPolicyIteration(ScalarKPI(), Monomials(1, (1, 2)), {"dt": 0.01}),
+     ValidationError, "design"),
     # reference and judging
     ("hjb num too small", lambda: solve_hjb_grid(S, num=2), ValidationError, "num"),
     ("hjb inverted box", lambda: solve_hjb_grid(S, num=11, box=[[1, -1]]), ValidationError, "box"),

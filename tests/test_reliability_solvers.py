@@ -39,6 +39,7 @@ from sdeoc_torch.errors import (
     SolverInaccurateWarning,
 )
 from sdeoc_torch.operators import nsdmd
+from sdeoc_torch.options import DataDesign, DiscountOptions, PolicyIterationOptions
 from sdeoc_torch.systems import LinearSDE, ScalarCubic
 
 F64 = torch.float64
@@ -235,7 +236,8 @@ def test_kpi_destabilising_k0_without_discount_stops_with_spectrum():
     a, s = 0.5, 0.3
     system = LinearSDE(A=a, B=1.0, Q=1.0, r=1.0, sigma=s, box=[[-1.0, 1.0]])
     k0 = torch.tensor([[1.0], [0.0]], dtype=F64)  # u = +x on {x, x^2}: closed loop dx = (a + 1) x dt + s x dW
-    kpi = KoopmanPolicyIteration(system, Monomials(1, (1, 2)), 0.01, 2000, 100, discount="none")
+    kpi = KoopmanPolicyIteration(system, Monomials(1, (1, 2)), DataDesign(n_states=2000, n_realizations=100,
+                                 states="uniform"), discount=DiscountOptions(mode="none"))
     with pytest.raises(DivergenceError, match="not stabilising.*discount='auto'") as ei:
         kpi.fit(k0)
     d = ei.value.diagnosis
@@ -250,7 +252,8 @@ def test_kpi_destabilising_k0_without_discount_stops_with_spectrum():
 def test_kpi_uncontrollable_unstable_system_exhausts_continuation():
     a, s = 0.4, 0.3
     system = LinearSDE(A=a, B=0.0, Q=1.0, r=1.0, sigma=s, box=[[-1.0, 1.0]])
-    kpi = KoopmanPolicyIteration(system, Monomials(1, (1, 2)), 0.01, 2000, 100, zero_gradient=False, max_iter=4)
+    kpi = KoopmanPolicyIteration(system, Monomials(1, (1, 2)), DataDesign(n_states=2000, n_realizations=100,
+                                 states="uniform"), PolicyIterationOptions(zero_gradient=False, max_iter=4))
     with pytest.raises(DivergenceError, match="did not reach a stabilising undiscounted policy") as ei:
         kpi.fit()
     d = ei.value.diagnosis
@@ -261,7 +264,8 @@ def test_kpi_uncontrollable_unstable_system_exhausts_continuation():
 def test_kpi_overflowing_data_is_a_divergence_not_a_matrix_error():
     # finite states whose quartic features overflow float64 (1e90^4): the Gram sums become inf
     system = LinearSDE(A=0.5, B=1.0, Q=1.0, r=1.0, sigma=0.3, box=[[-1e90, 1e90]])
-    kpi = KoopmanPolicyIteration(system, Monomials(1, (1, 4)), 0.01, 50, 5)
+    kpi = KoopmanPolicyIteration(system, Monomials(1, (1, 4)), DataDesign(n_states=50, n_realizations=5,
+                                 states="uniform"))
     with pytest.raises(DivergenceError, match="not finite.*overflow") as ei:
         kpi.fit()
     d = ei.value.diagnosis

@@ -5,7 +5,8 @@ Each submodule appends its own import line and ``__all__`` entries below.
 
 __all__: list[str] = []
 
-from .kpi import KoopmanPolicyIteration, KPIResult, PolynomialPolicy, ValueFunction  # noqa: E402
+from .kpi import KoopmanPolicyIteration  # noqa: E402
+from .kpi_result import KPIResult, PolynomialPolicy, ValueFunction  # noqa: E402
 
 __all__ += ["KoopmanPolicyIteration", "KPIResult", "PolynomialPolicy", "ValueFunction"]
 

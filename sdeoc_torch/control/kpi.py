@@ -8,10 +8,13 @@ into policy evaluation and improvement (paper, Sec. V-B and VI-C):
 
 Finite-dimensional version on a polynomial basis ``Phi`` ``(K,)`` (:class:`~sdeoc_torch.bases.Monomials`):
 ``V = Phi'W``, ``q + r|k|^2 ~ Phi'b`` (least squares on the sample states), and EDMD generators estimated from
-one-step Euler-Maruyama data:
+one-step Euler-Maruyama data (a :class:`~sdeoc_torch.options.DataDesign`):
 
 * ``L0`` from zero-input data, ``L1_j`` from unit-step data on input ``j``, ``Lg_j = L1_j - L0`` (the generator of
-  the vector field ``g_j``: ``Phi' Lg_j c ~ g_j . grad (Phi'c)``);
+  the vector field ``g_j``: ``Phi' Lg_j c ~ g_j . grad (Phi'c)``). With another input design (``design.excitation
+  = "symmetric"`` or an amplitude ``a != 1``) the per-mode generators are combined into those of ``u = 0`` and the
+  unit steps as :func:`~sdeoc_torch.operators.unit_step_moments` combines moments; this is exact because EDMD
+  generators on common sample states are affine in the data moments and the combination weights sum to 1;
 * the closed-loop generator ``Lc`` either from fresh data under the current policy (``closed_loop="data"``, the
   paper's main algorithm) or **projected** (``closed_loop="projected"``, the paper's remark: only the part
   ``g k`` changes). With data-driven ``Lg_j`` the closed loop is *not* ``L0 + sum_j k_j Lg_j`` in coefficient space:
@@ -29,17 +32,16 @@ minimum at the origin; it keeps constant and linear terms, which sample asymmetr
 * ``"solve"``: exact solve when there are no constraints (``Phi(0) = 0`` and no gradient rows), otherwise least
   squares in coefficient space (the basis-dependent weighting of the paper's ``Lc W = -b``);
 * ``"series"``: the paper's truncated Neumann series ``W = dt sum_{l=0}^{M} Kc^l b`` with
-  ``Kc = I + dt (Lc - lambda I)`` and ``M = 15 n`` by default, then projected onto the constraints. SPEC error 8:
-  with ``dt = 0.01`` this covers a horizon of ``0.16 n`` seconds, not an infinite horizon; it is kept for
-  reproduction and is not the default.
+  ``Kc = I + dt (Lc - lambda I)`` and ``M = 15 n`` by default, then projected onto the constraints. Paper
+  correction 8 (docs/THEORY.md#correction-8): with ``dt = 0.01`` this covers a horizon of ``0.16 n`` seconds, not
+  an infinite horizon; it is kept for reproduction and is not the default.
 
-Measured (``benchmarks/KPI.md``): on ``scalar_kpi`` with the paper's basis ``x^0..x^3`` "lstsq" gave a value within
-7.6% of the (Richardson-extrapolated) grid HJB optimum where "solve" was 25% off (it fits a spurious ``x^3``); on
-``luo2d_kpi`` and the LQ check both agree to 4 digits; "series" is 50-83% low. The 7.6% is the basis: the optimum
-is ``V ~ 0.3166 x^2 + 5.2e-4 x^4`` on ``[-5, 5]`` (its L2 projection onto ``{x^2, x^3}`` alone is already 2.9% off).
-With ``x^0..x^4`` what remains is the Euler-Maruyama one-step bias of ``(K - I)/dt``: for ``V = p x^2`` under
-``u = a_c x`` it estimates ``A x^2`` as ``(2 a_c + s^2 + a_c^2 dt) x^2``, so V comes out ``a_c^2 dt / |2 a_c + s^2|``
-too large (1.6% at ``dt = 0.01``, measured 1.56%). ``x^0..x^4``, N = 5000, ``dt = 0.0025`` is within 1.1% on 9 seeds.
+"lstsq" weights the residual by the sample distribution; "solve" weights it by the basis coefficients and, on a
+basis that cannot represent the value, can fit spurious terms; "series" is a finite-horizon value (how far each
+is from the grid HJB optimum on the benchmark problems: benchmarks/KPI.md). With a basis that represents the value
+what remains is the Euler-Maruyama one-step bias of ``(K - I)/dt``: for ``V = p x^2`` under ``u = a_c x`` it
+estimates ``A x^2`` as ``(2 a_c + s^2 + a_c^2 dt) x^2``, so V comes out ``a_c^2 dt / |2 a_c + s^2|`` too large
+(measured: benchmarks/KPI.md).
 
 Improvement: ``k_j = -(1/2r) Phi' Lg_j W``. This lies in the value basis, so by default the policy basis *is* the
 value basis and the policy coefficients are exactly ``C[:, j] = -(1/2r) Lg_j W`` ``(K, m)``. A different policy basis
@@ -47,25 +49,26 @@ value basis and the policy coefficients are exactly ``C[:, j] = -(1/2r) Lg_j W``
 on the sample states: ``C_p = G_p^{-1} E[Phi_p Phi'] C``.
 
 **Robustness (discount continuation).** The paper needs a stabilising initial policy; for ``luo2d_kpi`` its
-``k0 = 0`` does not stabilise the whole box (SPEC error 9), the closed-loop EDMD generator has eigenvalues with
-positive real part, the undiscounted evaluation returns an indefinite "value", and plain policy iteration wanders.
-Each iteration computes the spectrum of ``Lc`` (the trivial eigenvalue 0 of the constant function removed). If the
-policy is not stabilising (spectral abscissa ``s >= 0``) the evaluation is discounted, ``(Lc - lambda I) W = -b``,
-which is the value ``E int e^{-lambda t} (q + r|k|^2) dt`` and is well posed for ``lambda > s``. ``lambda`` starts
-above ``s`` and is multiplied by ``discount_decay`` (0.6) per iteration, but never below ``s + lambda_margin``
-while the policy is not stabilising, and is set to 0 once under ``lambda_floor``. Only undiscounted iterations can
-declare convergence.
+``k0 = 0`` does not stabilise the whole box (paper correction 9, docs/THEORY.md#correction-9), the closed-loop EDMD
+generator has eigenvalues with positive real part, the undiscounted evaluation returns an indefinite "value", and
+plain policy iteration wanders. Each iteration computes the spectrum of ``Lc`` (the trivial eigenvalue 0 of the
+constant function removed). If the policy is not stabilising (spectral abscissa ``s >= 0``) the evaluation is
+discounted, ``(Lc - lambda I) W = -b``, which is the value ``E int e^{-lambda t} (q + r|k|^2) dt`` and is well posed
+for ``lambda > s``. ``lambda`` starts above ``s`` and is multiplied by ``discount.decay`` per iteration, but never
+below ``s + discount.margin`` while the policy is not stabilising, and is set to 0 once under ``discount.floor``.
+Only undiscounted iterations can declare convergence.
 
 What the algorithm guarantees: every returned policy has finite coefficients; the last evaluated policy had a
 closed-loop generator with spectral abscissa ``< 0`` and the evaluation was undiscounted (``lambda = 0``); the
-returned (improved) policy's projected generator is stable too; with ``mc_paths > 0`` at most ``mc_max_diverged``
-of Monte Carlo paths from ``x0 ~ U(box)`` blew up. Otherwise :class:`~sdeoc_torch.errors.DivergenceError` is raised
-with a diagnosis (``err.diagnosis``: iteration, spectrum, spectral abscissa, lambda, history) -- never a NaN
-controller. What it does **not** guarantee: a stable finite-dimensional generator is a projection on the data
-distribution, not a proof of stochastic stability of the true closed loop (the box edge and the region outside the
-box are only weakly constrained); convergence of policy iteration itself is only known for exact evaluation, not for
-EDMD-projected evaluation; the discounted iterations are policy iteration for a different (discounted) problem, and
-nothing guarantees that they reach a stabilising policy -- if they do not by ``max_iter`` the run raises.
+returned (improved) policy's projected generator is stable too; with ``check.paths > 0`` at most
+``check.max_diverged`` of Monte Carlo paths from ``x0 ~ U(box)`` blew up. Otherwise
+:class:`~sdeoc_torch.errors.DivergenceError` is raised with a diagnosis (``err.diagnosis``: iteration, spectrum,
+spectral abscissa, lambda, history) -- never a NaN controller. What it does **not** guarantee: a stable
+finite-dimensional generator is a projection on the data distribution, not a proof of stochastic stability of the
+true closed loop (the box edge and the region outside the box are only weakly constrained); convergence of policy
+iteration itself is only known for exact evaluation, not for EDMD-projected evaluation; the discounted iterations
+are policy iteration for a different (discounted) problem, and nothing guarantees that they reach a stabilising
+policy -- if they do not by ``max_iter`` the run raises.
 """
 
 from __future__ import annotations
@@ -74,192 +77,93 @@ import math
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 from torch import Tensor, nn
 
-from .._validation import as_states, check_int, check_positive
+from .._validation import check_positive
 from ..bases import Basis
+from ..data import simulate
 from ..errors import ConvergenceWarning, DivergenceError, ValidationError
+from ..operators import GramAccumulator, edmd, koopman_generator, unit_step_moments
+from ..options import DataDesign, DiscountOptions, MonteCarloCheck, PolicyIterationOptions
+from ..sources import design_sampler
+from .kpi_result import KPIResult, PolynomialPolicy, ValueFunction
 
 __all__ = [
     "KoopmanPolicyIteration",
+    # re-exported: their home was this module before kpi_result.py
     "KPIResult",
     "PolynomialPolicy",
     "ValueFunction",
 ]
 
-_EVALUATIONS = ("solve", "lstsq", "series")
-_CLOSED_LOOP = ("data", "projected")
-_DISCOUNTS = ("auto", "continuation", "none")
 _BATCH = 65536  # rows of Phi(X) evaluated at once when forming moments (memory bound, not a tuning knob)
+_W_MAX = 1e12  # value coefficients above this count as blown up
 
 InfoCallback = Callable[[dict[str, Any]], None]
+_Option = TypeVar("_Option")
 
 
-# ---------------------------------------------------------------------------------------------------- modules
-class PolynomialPolicy(nn.Module):
-    """Feedback law ``u = Phi(x)' C``: ``x: (B, n) -> (B, m)``.
-
-    Holds the basis (an ``nn.Module``) and the coefficient buffer ``coef`` ``(K, m)``. Saved without pickle by
-    :meth:`save` (basis spec + state_dict through :mod:`sdeoc_torch.artifacts`).
-    """
-
-    coef: Tensor
-
-    def __init__(self, basis: Basis, coef: Tensor) -> None:
-        super().__init__()
-        if not isinstance(basis, Basis):
-            raise ValidationError(f"basis must be a sdeoc_torch Basis, got {type(basis).__name__}")
-        if not isinstance(coef, Tensor) or not coef.is_floating_point():
-            raise ValidationError("coef must be a floating tensor of shape (K, m)")
-        if coef.dim() == 1:
-            coef = coef[:, None]
-        if coef.dim() != 2 or coef.shape[0] != basis.K:
-            raise ValidationError(f"coef must have shape (K, m) with K = {basis.K}, got {tuple(coef.shape)}")
-        if not bool(torch.isfinite(coef).all()):
-            raise ValidationError("coef contains NaN or inf")
-        self.basis = basis
-        self.register_buffer("coef", coef.detach().clone())
-
-    @property
-    def n(self) -> int:
-        return self.basis.n
-
-    @property
-    def m(self) -> int:
-        return int(self.coef.shape[1])
-
-    def forward(self, x: Tensor) -> Tensor:
-        """``x: (B, n) -> (B, m)``; computed in the coefficient dtype on ``x``'s device, returned in ``x``'s dtype."""
-        x = as_states(x, self.n, "x")
-        return (self.basis(x.to(self.coef.dtype)) @ self.coef.to(x.device)).to(x.dtype)
-
-    def save(self, path: str | Path, metadata: dict[str, Any] | None = None) -> Path:
-        """Save without pickle (:func:`sdeoc_torch.artifacts.save_controller`: basis spec + state_dict, checked by
-        a reload); load with :func:`sdeoc_torch.artifacts.load_controller`."""
-        from ..artifacts import save_controller
-
-        x = torch.zeros(2, self.n, dtype=self.coef.dtype, device=self.coef.device)
-        x[1] = 0.5
-        return save_controller(self, path, metadata=metadata, example_input=x)
+def _option(value: Any, cls: type[_Option], name: str, default: _Option | None = None) -> _Option:
+    """``value``, checked to be a ``cls`` (None: ``default``, or ``cls()``)."""
+    if value is None:
+        return cls() if default is None else default
+    if not isinstance(value, cls):
+        raise ValidationError(f"{name} must be a sdeoc_torch.options.{cls.__name__}, got {type(value).__name__}")
+    return value
 
 
-class ValueFunction(nn.Module):
-    """Value function ``V(x) = Phi(x)' W``: ``x: (B, n) -> (B,)``; buffer ``W`` ``(K,)``. Saved like the policy."""
-
-    W: Tensor
-
-    def __init__(self, basis: Basis, W: Tensor) -> None:  # noqa: N803 -- the paper's symbol
-        super().__init__()
-        if not isinstance(basis, Basis):
-            raise ValidationError(f"basis must be a sdeoc_torch Basis, got {type(basis).__name__}")
-        if not isinstance(W, Tensor) or not W.is_floating_point() or W.shape != (basis.K,):
-            raise ValidationError(f"W must be a floating tensor of shape (K,) = ({basis.K},)")
-        if not bool(torch.isfinite(W).all()):
-            raise ValidationError("W contains NaN or inf")
-        self.basis = basis
-        self.register_buffer("W", W.detach().clone())
-
-    @property
-    def n(self) -> int:
-        return self.basis.n
-
-    def forward(self, x: Tensor) -> Tensor:
-        """``x: (B, n) -> (B,)`` (on ``x``'s device)."""
-        x = as_states(x, self.n, "x")
-        return (self.basis(x.to(self.W.dtype)) @ self.W.to(x.device)).to(x.dtype)
-
-    def gradient(self, x: Tensor) -> Tensor:
-        """``grad V``: ``x: (B, n) -> (B, n)``."""
-        x = as_states(x, self.n, "x")
-        return torch.einsum("bkn,k->bn", self.basis.jacobian(x.to(self.W.dtype)), self.W.to(x.device)).to(x.dtype)
-
-    def save(self, path: str | Path, metadata: dict[str, Any] | None = None) -> Path:
-        """Save without pickle (:func:`sdeoc_torch.artifacts.save_value`); load with
-        :func:`sdeoc_torch.artifacts.load_value`."""
-        from ..artifacts import save_value
-
-        x = torch.zeros(2, self.n, dtype=self.W.dtype, device=self.W.device)
-        x[1] = 0.5
-        return save_value(self, path, metadata=metadata, example_input=x)
+def _check_bases(system: Any, basis: Any, policy_basis: Any) -> None:
+    for attr in ("n", "m", "r", "box", "q"):
+        if not hasattr(system, attr):
+            raise ValidationError(f"system must be a ControlAffineSDE (missing attribute {attr!r})")
+    for name, b in (("basis", basis), ("policy_basis", policy_basis)):
+        if b is None and name == "policy_basis":
+            continue
+        if not isinstance(b, Basis):
+            raise ValidationError(f"{name} must be a sdeoc_torch Basis, got {type(b).__name__}")
+        if b.n != system.n:
+            raise ValidationError(f"{name}.n = {b.n} does not match system.n = {system.n}")
 
 
-# ---------------------------------------------------------------------------------------------------- result
 @dataclass
-class KPIResult:
-    """Outcome of :meth:`KoopmanPolicyIteration.fit`; ``I`` = number of iterations run.
+class _History:
+    """The iterates of one :meth:`KoopmanPolicyIteration.fit`, and the DivergenceError that reports them."""
 
-    Attributes:
-        W: ``(K,)`` value coefficients of the last evaluated policy.
-        policy_coef: ``(Kp, m)`` coefficients of the returned (last improved) policy.
-        values: ``(I, K)`` ``W_i``, the value of policy ``k_i`` (discounted while ``lambdas[i] > 0``).
-        policies: ``(I + 1, Kp, m)`` ``k_0 .. k_I`` (``k_0`` = the projected initial policy).
-        lambdas, spectral_abscissa, changes, residuals: ``(I,)`` per-iteration discount, max real part of the
-            closed-loop spectrum (trivial constant mode removed), relative change of ``W``, relative evaluation
-            residual ``|(Lc - lambda I) W + b| / |b|``.
-        spectra: list of ``I`` complex tensors, the closed-loop spectrum per iteration.
-        converged: the convergence test passed (``lambda = 0`` and ``change < tol``).
-        final_spectral_abscissa: of the returned policy's projected closed-loop generator.
-        mc: Monte Carlo check of the returned policy (``None`` when ``mc_paths = 0``).
-    """
+    policies: list[Tensor]
+    values: list[Tensor] = field(default_factory=list)
+    lambdas: list[float] = field(default_factory=list)
+    abscissae: list[float] = field(default_factory=list)
+    changes: list[float] = field(default_factory=list)
+    residuals: list[float] = field(default_factory=list)
+    spectra: list[Tensor] = field(default_factory=list)
 
-    basis: Basis
-    policy_basis: Basis
-    W: Tensor
-    policy_coef: Tensor
-    values: Tensor
-    policies: Tensor
-    lambdas: Tensor
-    spectral_abscissa: Tensor
-    changes: Tensor
-    residuals: Tensor
-    spectra: list[Tensor]
-    converged: bool
-    final_spectral_abscissa: float
-    mc: dict[str, float] | None = None
-    meta: dict[str, Any] = field(default_factory=dict)
+    def record(self, W: Tensor, coef: Tensor, lam: float, s: float, change: float, res: float,  # noqa: N803
+               spec: Tensor) -> None:
+        self.values.append(W)
+        self.policies.append(coef)
+        self.lambdas.append(lam)
+        self.abscissae.append(s)
+        self.changes.append(change)
+        self.residuals.append(res)
+        self.spectra.append(spec.detach().cpu())
 
-    @property
-    def iterations(self) -> int:
-        return int(self.values.shape[0])
-
-    def policy(self, i: int = -1) -> PolynomialPolicy:
-        """Policy ``k_i`` as an ``nn.Module`` ``(B, n) -> (B, m)`` (default: the returned policy)."""
-        return PolynomialPolicy(self.policy_basis, self.policies[i])
-
-    def value_function(self, i: int = -1) -> ValueFunction:
-        """Value ``V_i`` as an ``nn.Module`` ``(B, n) -> (B,)`` (default: the last evaluated)."""
-        return ValueFunction(self.basis, self.values[i])
-
-    def history_on(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """Per-iteration values and policies on states ``x`` ``(B, n)``: ``(V (I, B), U (I + 1, B, m))``."""
-        x = as_states(x, self.basis.n, "x").to(self.values.dtype)
-        phi = self.basis(x)
-        phi_p = self.policy_basis(x)
-        return self.values @ phi.T, torch.einsum("bk,ikm->ibm", phi_p, self.policies)
-
-    def summary(self) -> dict[str, Any]:
-        """JSON-able summary (lists of floats)."""
-        return {
-            "iterations": self.iterations,
-            "converged": self.converged,
-            "W": self.W.tolist(),
-            "policy_coef": self.policy_coef.tolist(),
-            "lambdas": self.lambdas.tolist(),
-            "spectral_abscissa": self.spectral_abscissa.tolist(),
-            "changes": self.changes.tolist(),
-            "residuals": self.residuals.tolist(),
-            "final_spectral_abscissa": self.final_spectral_abscissa,
-            "mc": self.mc,
-            "value_names": self.basis.names,
-            "policy_names": self.policy_basis.names,
-        }
+    def fail(self, msg: str, it: int, spec: Tensor | None, lam: float) -> DivergenceError:
+        return DivergenceError(msg, diagnosis={
+            "iteration": it,
+            "stage": "policy iteration",
+            "spectrum": None if spec is None else spec.detach().cpu(),
+            "spectral_abscissa": None if spec is None else float(spec.real.max()),
+            "lambda": lam,
+            "values": torch.stack(self.values) if self.values else None,
+            "policies": torch.stack(self.policies),
+            "lambdas": list(self.lambdas),
+            "spectral_abscissae": list(self.abscissae),
+        })
 
 
-# ---------------------------------------------------------------------------------------------------- algorithm
 class KoopmanPolicyIteration:
     """Data-driven Koopman policy iteration (see the module docstring for the algorithm and its guarantees).
 
@@ -267,154 +171,70 @@ class KoopmanPolicyIteration:
         system: a :class:`~sdeoc_torch.systems.ControlAffineSDE` (``n``, ``m``, ``r``, ``box``, ``q``); only used
             as a simulator (data) and for the cost ``q``, ``r`` -- never its ``f``/``g`` directly.
         basis: value basis ``Phi`` with ``K`` features; must represent ``q`` (ValidationError otherwise).
-        dt: sampling step of the one-step data (> 0).
-        n_states, n_realizations: ``N`` initial states ``x ~ U(box)`` and ``R`` EM successors per state and input.
+        design: the one-step data (:class:`~sdeoc_torch.options.DataDesign`; default ``DataDesign(states=
+            "uniform")``: ``N`` i.i.d. uniform states on ``system.box``, ``R`` successors per state and input
+            mode, u = 0 and u = e_j, common noise). ``common_noise`` also holds for every policy's fresh data
+            (False: fresh noise per input mode and per iteration); the initial states are the same sample either
+            way. A positive ``design.margin`` needs a basis with widths (ValidationError for monomials).
+        options: :class:`~sdeoc_torch.options.PolicyIterationOptions` (closed loop, evaluation, iteration budget,
+            tolerances, ``zero_gradient``, ``strict``).
+        discount: :class:`~sdeoc_torch.options.DiscountOptions`: "auto" (continuation only if ``k0`` is not
+            stabilising), "continuation" (always start at ``lambda0``), "none" (plain policy iteration; a
+            non-stabilising policy raises DivergenceError when ``options.strict``, otherwise it is evaluated as is).
+        check: :class:`~sdeoc_torch.options.MonteCarloCheck` of the returned policy (default off).
         policy_basis: basis of the policy (default: ``basis``, in which the improved policy is exact).
-        closed_loop: ``"data"`` (fresh one-step data under each policy, the paper) or ``"projected"``
-            (``Lc = L0 + sum_j Pi(k_j) Lg_j``, no new data).
-        evaluation: ``"lstsq"`` (default) | ``"solve"`` | ``"series"`` (see module docstring).
-        series_terms: ``M`` of the truncated series (default ``15 n``, the paper's).
-        discount: ``"auto"`` (continuation only if ``k0`` is not stabilising), ``"continuation"`` (always start at
-            ``lambda0``), ``"none"`` (plain policy iteration; a non-stabilising policy raises DivergenceError when
-            ``strict``, otherwise it is evaluated as is).
-        lambda0: first discount (default: ``max(2 s0, s0 + lambda_margin)`` for a non-stabilising ``k0`` with
-            spectral abscissa ``s0``; 3.0 for ``"continuation"``).
-        discount_decay: factor per iteration (0 < . < 1). lambda_margin: ``lambda >= s + margin`` while ``s >= 0``.
-        lambda_floor: a discount below it is set to 0.
-        max_iter: iteration budget. tol: convergence test on ``|W_i - W_{i-1}| / max(1, |W_i|)``.
-        reg: Tikhonov term added to Gram matrices (EDMD and projections).
-        common_noise: same Wiener increments for every input mode and every policy (common random numbers; a
-            simulator can do this, a real plant cannot). False: fresh noise per input mode and per iteration. The
-            initial states are the same fixed sample either way.
-        seed: seed of all data. q_tol: relative residual above which ``q`` counts as not representable.
-        zero_gradient: also enforce ``grad V(0) = 0`` (default True; see module docstring).
-        strict: with ``discount="none"``, raise on a non-stabilising policy (False: evaluate it anyway, for studies).
-        mc_paths: Monte Carlo paths for the final check (0 = off), horizon ``mc_T``, step ``mc_dt`` (default
-            ``dt``); DivergenceError if more than ``mc_max_diverged`` of them diverge.
         callbacks: callables ``info -> None`` called after every iteration with ``iteration``, ``W`` ``(K,)``,
             ``k`` ``(Kp, m)`` (the improved policy), ``change``, ``spectral_abscissa``, ``lambda``, ``stabilising``,
             ``residual``.
-        max_chunk_elements, device: passed to the data sampler.
+        device: of the data and the fit (default CPU).
     """
 
     def __init__(
         self,
         system: Any,
         basis: Basis,
-        dt: float,
-        n_states: int,
-        n_realizations: int,
+        design: DataDesign | None = None,
+        options: PolicyIterationOptions | None = None,
+        discount: DiscountOptions | None = None,
+        check: MonteCarloCheck | None = None,
         *,
         policy_basis: Basis | None = None,
-        closed_loop: str = "data",
-        evaluation: str = "lstsq",
-        series_terms: int | None = None,
-        discount: str = "auto",
-        lambda0: float | None = None,
-        discount_decay: float = 0.6,
-        lambda_margin: float = 0.25,
-        lambda_floor: float = 1e-3,
-        max_iter: int = 30,
-        tol: float = 1e-4,
-        reg: float = 0.0,
-        common_noise: bool = True,
-        seed: int = 0,
-        q_tol: float = 1e-6,
-        zero_gradient: bool = True,
-        strict: bool = True,
-        mc_paths: int = 0,
-        mc_T: float = 20.0,  # noqa: N803
-        mc_dt: float | None = None,
-        mc_max_diverged: float = 0.01,
         callbacks: Sequence[InfoCallback] = (),
-        max_chunk_elements: int = 2**22,
         device: torch.device | str | None = None,
     ) -> None:
-        for attr in ("n", "m", "r", "box", "q"):
-            if not hasattr(system, attr):
-                raise ValidationError(f"system must be a ControlAffineSDE (missing attribute {attr!r})")
-        if not isinstance(basis, Basis):
-            raise ValidationError(f"basis must be a sdeoc_torch Basis, got {type(basis).__name__}")
-        if basis.n != system.n:
-            raise ValidationError(f"basis.n = {basis.n} does not match system.n = {system.n}")
-        if policy_basis is not None:
-            if not isinstance(policy_basis, Basis):
-                raise ValidationError(f"policy_basis must be a sdeoc_torch Basis, got {type(policy_basis).__name__}")
-            if policy_basis.n != system.n:
-                raise ValidationError(f"policy_basis.n = {policy_basis.n} does not match system.n = {system.n}")
+        _check_bases(system, basis, policy_basis)
         self.system = system
         self.r = check_positive(system.r, "system.r")
         self.basis = basis
         self.policy_basis = basis if policy_basis is None else policy_basis
         self._same_basis = policy_basis is None or policy_basis is basis or policy_basis.spec() == basis.spec()
-        self.dt = check_positive(dt, "dt")
-        self.n_states = check_int(n_states, "n_states")
-        self.n_realizations = check_int(n_realizations, "n_realizations")
-        if closed_loop not in _CLOSED_LOOP:
-            raise ValidationError(f"closed_loop must be one of {_CLOSED_LOOP}, got {closed_loop!r}")
-        if evaluation not in _EVALUATIONS:
-            raise ValidationError(f"evaluation must be one of {_EVALUATIONS}, got {evaluation!r}")
-        if discount not in _DISCOUNTS:
-            raise ValidationError(f"discount must be one of {_DISCOUNTS}, got {discount!r}")
-        self.closed_loop = closed_loop
-        self.evaluation = evaluation
-        self.series_terms = 15 * system.n if series_terms is None else check_int(series_terms, "series_terms", 0)
-        self.discount = discount
-        self.lambda0 = None if lambda0 is None else check_positive(lambda0, "lambda0", allow_zero=True)
-        self.discount_decay = check_positive(discount_decay, "discount_decay")
-        if self.discount_decay >= 1.0:
-            raise ValidationError(f"discount_decay must be in (0, 1), got {discount_decay!r}")
-        self.lambda_margin = check_positive(lambda_margin, "lambda_margin")
-        self.lambda_floor = check_positive(lambda_floor, "lambda_floor", allow_zero=True)
-        self.max_iter = check_int(max_iter, "max_iter")
-        self.tol = check_positive(tol, "tol")
-        self.reg = check_positive(reg, "reg", allow_zero=True)
-        self.common_noise = bool(common_noise)
-        self.seed = check_int(seed, "seed", minimum=0)
-        self.q_tol = check_positive(q_tol, "q_tol")
-        self.zero_gradient = bool(zero_gradient)
-        self.strict = bool(strict)
-        self.mc_paths = check_int(mc_paths, "mc_paths", minimum=0)
-        self.mc_T = check_positive(mc_T, "mc_T")
-        self.mc_dt = self.dt if mc_dt is None else check_positive(mc_dt, "mc_dt")
-        self.mc_max_diverged = check_positive(mc_max_diverged, "mc_max_diverged", allow_zero=True)
+        self.design = _option(design, DataDesign, "design", DataDesign(states="uniform"))
+        self.options = _option(options, PolicyIterationOptions, "options")
+        self.discount = _option(discount, DiscountOptions, "discount")
+        self.check = _option(check, MonteCarloCheck, "check")
+        self.dt = self.design.dt
+        self.series_terms = 15 * system.n if self.options.series_terms is None else self.options.series_terms
         for cb in callbacks:
             if not callable(cb):
                 raise ValidationError(f"callbacks must be callables, got {type(cb).__name__}")
         self.callbacks = list(callbacks)
-        self.max_chunk_elements = check_int(max_chunk_elements, "max_chunk_elements")
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = torch.float64
+        # the initial states are fixed by the design's seed: every input mode and policy sees the same ones
+        self.sampler = design_sampler(system, self.design, basis, device=self.device, dtype=self.dtype)
         self._identified = False
 
     # ------------------------------------------------------------------ data and generators
-    def _sampler(self, seed: int) -> Any:  # the states x0 ~ U(box) are fixed by the seed
-        from ..data import OneStepSampler  # local import: data.py is a sibling module written in parallel
-
-        return OneStepSampler(
-            self.system,
-            self.dt,
-            self.n_states,
-            self.n_realizations,
-            seed=seed,
-            max_chunk_elements=self.max_chunk_elements,
-            dtype=self.dtype,
-            device=self.device,
-        )
-
     def _generator_from(
         self, inputs: Any, noise_stream: str | None = None, keep_states: bool = False
     ) -> tuple[Tensor, Tensor | None]:
         """EDMD generator ``(K, K)`` from one pass of one-step data with the given input mode (same initial states
         for every mode; noise common to all modes, or the named fresh stream when ``common_noise`` is False)."""
-        from ..operators import GramAccumulator, edmd, koopman_generator
-
+        common = self.design.common_noise
         acc = GramAccumulator(self.basis, dtype=self.dtype)
         xs: list[Tensor] = []
-        chunks = self._sampler(self.seed).chunks(
-            inputs=inputs, common_noise=self.common_noise, noise_stream=None if self.common_noise else noise_stream
-        )
-        for chunk in chunks:
+        for chunk in self.sampler.chunks(inputs=inputs, common_noise=common,
+                                         noise_stream=None if common else noise_stream):
             acc.update(chunk)
             if keep_states and chunk.new_states:
                 xs.append(chunk.x.to(self.dtype))
@@ -431,7 +251,7 @@ class KoopmanPolicyIteration:
                 f"{self.dt}); use a smaller box, a lower-degree basis, or a policy that keeps the successors bounded",
                 diagnosis={**where, "stage": "data", "non_finite": bad},
             )
-        L = koopman_generator(edmd(acc.G, acc.A, reg=self.reg), self.dt)  # noqa: N806
+        L = koopman_generator(edmd(acc.G, acc.A, reg=self.options.reg), self.dt)  # noqa: N806
         if not bool(torch.isfinite(L).all()):
             raise DivergenceError(
                 f"EDMD generator for input {what} is not finite (data blew up?)",
@@ -439,48 +259,69 @@ class KoopmanPolicyIteration:
             )
         return L, (torch.cat(xs) if keep_states else None)
 
+    def _design_generators(self) -> tuple[Tensor, Tensor, Tensor]:
+        """``(L0 (K, K), Lg (m, K, K), X (N, n))``: one generator per input mode of the design, combined into those
+        of u = 0 and the unit steps; the sample states from the first pass."""
+        per_mode: list[Tensor] = []
+        X: Tensor | None = None  # noqa: N806
+        for i, inputs in enumerate(self.design.modes(self.system.m).values()):
+            L, xs = self._generator_from(inputs, keep_states=i == 0)  # noqa: N806
+            per_mode.append(L)
+            X = xs if i == 0 else X  # noqa: N806
+        assert X is not None
+        d = self.design
+        if d.excitation == "step" and d.amplitude == 1.0:
+            # the paper's design, without recombination: Lg_j = L_{e_j} - L0 (recombining would round)
+            L0 = per_mode[0]  # noqa: N806
+            return L0, torch.stack([L1 - L0 for L1 in per_mode[1:]]), X
+        unit = unit_step_moments(torch.stack(per_mode), d.excitation, d.amplitude)
+        return unit[0], unit[1:] - unit[0], X
+
     def identify(self) -> None:
         """Estimate ``L0`` ``(K, K)``, ``Lg`` ``(m, K, K)`` and the sample moments. Called by :meth:`fit`."""
-        L0, X = self._generator_from("zero", keep_states=True)  # noqa: N806
-        assert X is not None
-        Lg = [self._generator_from(("step", j))[0] - L0 for j in range(self.system.m)]  # noqa: N806
-        self.L0, self.Lg, self.X = L0, torch.stack(Lg), X
-        K = self.basis.K  # noqa: N806
-        eye = torch.eye(K, dtype=self.dtype, device=X.device)
+        self.L0, self.Lg, self.X = self._design_generators()
+        K, reg = self.basis.K, self.options.reg  # noqa: N806
+        eye = torch.eye(K, dtype=self.dtype, device=self.X.device)
         # moments over the fixed sample states (the paper's "fixed data set uniformly distributed")
-        self.G = self._moment(lambda phi, x: phi.T @ phi) + self.reg * eye
+        self.G = self._moment(lambda phi, x: phi.T @ phi) + reg * eye
         self._G_chol = _cholesky(self.G, "G = E[Phi Phi'] over the sample states")
         self._check_q()
         if not self._same_basis:
             Kp = self.policy_basis.K  # noqa: N806
             gp = self._moment(lambda phi, x: self.policy_basis(x).T @ self.policy_basis(x))
-            self.Gp = gp + self.reg * torch.eye(Kp, dtype=self.dtype, device=X.device)
+            self.Gp = gp + reg * torch.eye(Kp, dtype=self.dtype, device=self.X.device)
             self._Gp_chol = _cholesky(self.Gp, "G_p = E[Phi_p Phi_p'] over the sample states")
             self.Cpv = self._moment(lambda phi, x: self.policy_basis(x).T @ phi)  # (Kp, K)
-        # V(0) = Phi(0)'W = 0 and (zero_gradient) grad V(0) = J(0)'W = 0: W = N z with N an orthonormal basis of the
-        # null space of the constraint rows (N = None when the rows vanish, e.g. monomials of degree >= 2)
-        zero = torch.zeros(1, self.system.n, dtype=self.dtype, device=X.device)
+        self._null = self._constraint_null_space()
+        self._deflate = self._constant_mode()
+        self._identified = True
+
+    def _constraint_null_space(self) -> Tensor | None:
+        """``V(0) = Phi(0)'W = 0`` and (zero_gradient) ``grad V(0) = J(0)'W = 0``: ``W = N z`` with ``N`` ``(K, K -
+        rank)`` an orthonormal basis of the null space of the constraint rows (None when the rows vanish, e.g.
+        monomials of degree >= 2)."""
+        zero = torch.zeros(1, self.system.n, dtype=self.dtype, device=self.X.device)
         rows = [self.basis(zero)]
-        if self.zero_gradient:
+        if self.options.zero_gradient:
             rows.append(self.basis.jacobian(zero)[0].T)  # (n, K)
         C = torch.cat(rows)  # noqa: N806
         self._constraints = C
         if float(C.abs().max()) > 0:
-            _, S, Vh = torch.linalg.svd(C)
+            _, S, Vh = torch.linalg.svd(C)  # noqa: N806
             rank = int((S > 1e-12 * S.max()).sum())
-            self._null = Vh[rank:].T.contiguous()  # (K, K - rank)
-        else:
-            self._null = None
-        # the constant function, if representable, is an exact zero mode of every EDMD generator; remove it from
-        # stability tests (it says nothing about the closed loop)
+            return Vh[rank:].T.contiguous()
+        return None
+
+    def _constant_mode(self) -> Tensor | None:
+        """The constant function, if representable, is an exact zero mode of every EDMD generator: an orthonormal
+        ``Q`` ``(K, K)`` whose first column is its coefficient direction, so that stability tests can remove it
+        (it says nothing about the closed loop); None otherwise."""
         c1 = torch.cholesky_solve(self._moment(lambda phi, x: phi.sum(0, keepdim=True).T), self._G_chol)[:, 0]
         res = self._moment(lambda phi, x: ((phi @ c1 - 1.0) ** 2).sum().reshape(1, 1))[0, 0].sqrt()
         if float(res) < 1e-8:
             Q, _ = torch.linalg.qr((c1 / c1.norm())[:, None], mode="complete")  # noqa: N806
-            self._deflate = Q
-        else:
-            self._deflate = None
-        self._identified = True
+            return Q
+        return None
 
     def _moment(self, fn: Callable[[Tensor, Tensor], Tensor]) -> Tensor:
         """``(1/N) sum_batches fn(Phi(x_b), x_b)`` over the sample states."""
@@ -498,9 +339,10 @@ class KoopmanPolicyIteration:
         num = self._moment(lambda phi, x: ((phi @ bq - self.system.q(x)) ** 2).sum().reshape(1, 1))[0, 0]
         den = self._moment(lambda phi, x: (self.system.q(x) ** 2).sum().reshape(1, 1))[0, 0]
         rel = float((num / den.clamp_min(1e-300)).sqrt())
-        if not rel <= self.q_tol:
+        q_tol = self.options.q_tol
+        if not rel <= q_tol:
             raise ValidationError(
-                f"basis cannot represent q: relative least-squares residual {rel:.3g} > q_tol = {self.q_tol:g} "
+                f"basis cannot represent q: relative least-squares residual {rel:.3g} > q_tol = {q_tol:g} "
                 f"on the sample states (a quadratic cost needs the degree-2 terms)"
             )
 
@@ -534,7 +376,7 @@ class KoopmanPolicyIteration:
             bad = int((~torch.isfinite(u)).any(dim=1).sum())
             raise ValidationError(f"k0 returned NaN or inf at {bad} of {u.shape[0]} sample states")
         phi_p = torch.cat([self.policy_basis(self.X[s : s + _BATCH]) for s in range(0, self.X.shape[0], _BATCH)])
-        gp = phi_p.T @ phi_p / u.shape[0] + self.reg * torch.eye(Kp, dtype=self.dtype, device=u.device)
+        gp = phi_p.T @ phi_p / u.shape[0] + self.options.reg * torch.eye(Kp, dtype=self.dtype, device=u.device)
         c = torch.linalg.solve(gp, phi_p.T @ u / u.shape[0])
         rel = float((phi_p @ c - u).norm() / u.norm().clamp_min(1e-300))
         if rel > 1e-3:
@@ -566,7 +408,7 @@ class KoopmanPolicyIteration:
 
     def closed_loop_generator(self, coef: Tensor, iteration: int) -> Tensor:
         """Closed-loop generator ``(K, K)`` of ``u = Phi_p' coef``: fresh data or projection (``closed_loop``)."""
-        if self.closed_loop == "projected":
+        if self.options.closed_loop == "projected":
             return self.projected_generator(coef)
         policy = PolynomialPolicy(self.policy_basis, coef)
         return self._generator_from(policy, noise_stream=f"kpi-policy-{iteration}")[0]
@@ -584,12 +426,13 @@ class KoopmanPolicyIteration:
         K = Lc.shape[0]  # noqa: N806
         M = Lc - lam * torch.eye(K, dtype=Lc.dtype, device=Lc.device)  # noqa: N806
         N = self._null  # noqa: N806
-        if self.evaluation == "solve":
+        evaluation = self.options.evaluation
+        if evaluation == "solve":
             if N is None:
                 W = _solve(M, -b)  # noqa: N806
             else:
                 W = N @ torch.linalg.lstsq(M @ N, -b[:, None]).solution[:, 0]  # noqa: N806
-        elif self.evaluation == "lstsq":
+        elif evaluation == "lstsq":
             R = self._G_chol.T  # noqa: N806 -- G = R'R, so (MW + b)'G(MW + b) = |R(MW + b)|^2
             A = R @ M if N is None else R @ M @ N  # noqa: N806
             z = torch.linalg.lstsq(A, -(R @ b)[:, None]).solution[:, 0]
@@ -627,170 +470,147 @@ class KoopmanPolicyIteration:
         if not self._identified:
             self.identify()
         callbacks = self.callbacks + ([callback] if callback is not None else [])
-        coef = self.initial_policy(k0)
-        values: list[Tensor] = []
-        policies = [coef]
-        lambdas: list[float] = []
-        abscissae: list[float] = []
-        changes: list[float] = []
-        residuals: list[float] = []
-        spectra: list[Tensor] = []
-        converged = False
-        sched = 0.0
-
-        def fail(msg: str, it: int, spec: Tensor | None, lam: float) -> DivergenceError:
-            return DivergenceError(msg, diagnosis={
-                "iteration": it,
-                "stage": "policy iteration",
-                "spectrum": None if spec is None else spec.detach().cpu(),
-                "spectral_abscissa": None if spec is None else float(spec.real.max()),
-                "lambda": lam,
-                "values": torch.stack(values) if values else None,
-                "policies": torch.stack(policies),
-                "lambdas": list(lambdas),
-                "spectral_abscissae": list(abscissae),
-            })
-
-        for it in range(self.max_iter):
-            Lc = self.closed_loop_generator(coef, it)  # noqa: N806
-            if not bool(torch.isfinite(Lc).all()):
-                raise fail(f"KPI iteration {it}: closed-loop generator is not finite", it, None, sched)
-            spec = self.spectrum(Lc)
-            s = float(spec.real.max())
-            stabilising = s < 0.0
-            if self.discount == "none":
-                lam = 0.0
-                if not stabilising and self.strict:
-                    raise fail(
-                        f"KPI iteration {it}: policy is not stabilising (closed-loop generator spectral abscissa "
-                        f"{s:.4g} >= 0); plain policy iteration needs a stabilising policy. Use discount='auto'.",
-                        it,
-                        spec,
-                        lam,
-                    )
-            else:
-                if it == 0:
-                    if self.lambda0 is not None:
-                        sched = self.lambda0 if (self.discount == "continuation" or not stabilising) else 0.0
-                    elif self.discount == "continuation":
-                        sched = 3.0
-                    else:
-                        sched = 0.0 if stabilising else max(2.0 * s, s + self.lambda_margin)
-                lam = max(sched, s + self.lambda_margin) if not stabilising else sched
-            b = self.cost_coefficients(coef)
-            W, res = self.evaluate(Lc, b, lam)  # noqa: N806
-            if not bool(torch.isfinite(W).all()) or float(W.abs().max()) > 1e12:
-                wmax = float(W.abs().max())
-                raise fail(f"KPI iteration {it}: value coefficients blew up (|W|max = {wmax:.3g})", it, spec, lam)
-            new_coef = self.improve(W)
-            if not bool(torch.isfinite(new_coef).all()):
-                raise fail(f"KPI iteration {it}: improved policy is not finite", it, spec, lam)
-            change = math.inf if not values else float((W - values[-1]).norm() / max(1.0, float(W.norm())))
-            values.append(W)
-            policies.append(new_coef)
-            lambdas.append(lam)
-            abscissae.append(s)
-            changes.append(change)
-            residuals.append(res)
-            spectra.append(spec.detach().cpu())
-            info = {
-                "iteration": it,
-                "W": W,
-                "k": new_coef,
-                "change": change,
-                "spectral_abscissa": s,
-                "lambda": lam,
-                "stabilising": stabilising,
-                "residual": res,
-            }
-            for cb in callbacks:
-                cb(info)
-            coef = new_coef
-            if lam == 0.0 and stabilising and change < self.tol:
-                converged = True
-                break
-            sched = self.discount_decay * lam
-            if sched < self.lambda_floor:
-                sched = 0.0
-
+        hist = _History(policies=[self.initial_policy(k0)])
+        converged = self._iterate(hist, callbacks)
         if not converged:
-            if lambdas[-1] > 0.0 or abscissae[-1] >= 0.0:
-                raise fail(
-                    f"KPI did not reach a stabilising undiscounted policy in {self.max_iter} iterations "
-                    f"(last lambda {lambdas[-1]:.4g}, spectral abscissa {abscissae[-1]:.4g})",
-                    len(values) - 1,
-                    spectra[-1],
-                    lambdas[-1],
-                )
-            warnings.warn(
-                f"KPI stopped at max_iter = {self.max_iter} with change {changes[-1]:.3g} >= tol = {self.tol:g}",
-                ConvergenceWarning,
-                stacklevel=2,
-            )
+            self._stop_unconverged(hist)
+        coef = hist.policies[-1]
         final_spec = self.spectrum(self.projected_generator(coef))
         final_s = float(final_spec.real.max())
         if final_s >= 0.0:
-            raise fail(
+            raise hist.fail(
                 f"KPI: the returned policy's projected closed-loop generator is not stable (abscissa {final_s:.4g})",
-                len(values),
-                final_spec,
-                0.0,
+                len(hist.values), final_spec, 0.0,
             )
-        result = KPIResult(
-            basis=self.basis,
-            policy_basis=self.policy_basis,
-            W=values[-1],
-            policy_coef=coef,
-            values=torch.stack(values),
-            policies=torch.stack(policies),
-            lambdas=torch.tensor(lambdas, dtype=self.dtype),
-            spectral_abscissa=torch.tensor(abscissae, dtype=self.dtype),
-            changes=torch.tensor(changes, dtype=self.dtype),
-            residuals=torch.tensor(residuals, dtype=self.dtype),
-            spectra=spectra,
-            converged=converged,
-            final_spectral_abscissa=final_s,
-            meta={
-                "closed_loop": self.closed_loop,
-                "evaluation": self.evaluation,
-                "discount": self.discount,
-                "n_states": self.n_states,
-                "n_realizations": self.n_realizations,
-                "dt": self.dt,
-                "common_noise": self.common_noise,
-                "seed": self.seed,
-            },
-        )
-        if self.mc_paths > 0:
+        result = self._result(hist, converged, final_s)
+        if self.check.paths > 0:
             result.mc = self.monte_carlo_check(result.policy())
-            if result.mc["diverged_share"] > self.mc_max_diverged:
-                raise fail(
-                    f"KPI: Monte Carlo check failed, {100 * result.mc['diverged_share']:.2f}% of {self.mc_paths} "
-                    f"closed-loop paths diverged (allowed {100 * self.mc_max_diverged:.2f}%)",
-                    len(values),
-                    final_spec,
-                    0.0,
+            if result.mc["diverged_share"] > self.check.max_diverged:
+                raise hist.fail(
+                    f"KPI: Monte Carlo check failed, {100 * result.mc['diverged_share']:.2f}% of {self.check.paths} "
+                    f"closed-loop paths diverged (allowed {100 * self.check.max_diverged:.2f}%)",
+                    len(hist.values), final_spec, 0.0,
                 )
         return result
 
-    def monte_carlo_check(self, policy: nn.Module) -> dict[str, float]:
-        """Simulate the closed loop on the true SDE from ``x0 ~ U(box)`` (``mc_paths`` paths, horizon ``mc_T``):
-        share of diverged paths, share ending within 5% of the box size of the origin, mean cost."""
-        from ..data import simulate
+    def _iterate(self, hist: _History, callbacks: list[InfoCallback]) -> bool:
+        """Policy iteration from ``hist.policies[-1]``, recording into ``hist``; True when it converged."""
+        coef = hist.policies[-1]
+        sched = 0.0
+        for it in range(self.options.max_iter):
+            Lc = self.closed_loop_generator(coef, it)  # noqa: N806
+            if not bool(torch.isfinite(Lc).all()):
+                raise hist.fail(f"KPI iteration {it}: closed-loop generator is not finite", it, None, sched)
+            spec = self.spectrum(Lc)
+            s = float(spec.real.max())
+            stabilising = s < 0.0
+            lam, sched = self._discount_for(it, s, sched, hist, spec)
+            W, res, new_coef = self._evaluate_and_improve(Lc, coef, lam, it, hist, spec)  # noqa: N806
+            change = math.inf if not hist.values else float((W - hist.values[-1]).norm() / max(1.0, float(W.norm())))
+            hist.record(W, new_coef, lam, s, change, res, spec)
+            info = {"iteration": it, "W": W, "k": new_coef, "change": change, "spectral_abscissa": s, "lambda": lam,
+                    "stabilising": stabilising, "residual": res}
+            for cb in callbacks:
+                cb(info)
+            coef = new_coef
+            if lam == 0.0 and stabilising and change < self.options.tol:
+                return True
+            sched = self.discount.decay * lam
+            if sched < self.discount.floor:
+                sched = 0.0
+        return False
 
-        gen = torch.Generator(device="cpu").manual_seed(self.seed + 7919)
+    def _discount_for(self, it: int, s: float, sched: float, hist: _History, spec: Tensor) -> tuple[float, float]:
+        """``(lambda, schedule)`` of iteration ``it`` with spectral abscissa ``s`` (see the module docstring)."""
+        d = self.discount
+        stabilising = s < 0.0
+        if d.mode == "none":
+            if not stabilising and self.options.strict:
+                raise hist.fail(
+                    f"KPI iteration {it}: policy is not stabilising (closed-loop generator spectral abscissa "
+                    f"{s:.4g} >= 0); plain policy iteration needs a stabilising policy. Use discount='auto'.",
+                    it, spec, 0.0,
+                )
+            return 0.0, sched
+        if it == 0:
+            if d.lambda0 is not None:
+                sched = d.lambda0 if (d.mode == "continuation" or not stabilising) else 0.0
+            elif d.mode == "continuation":
+                sched = 3.0
+            else:
+                sched = 0.0 if stabilising else max(2.0 * s, s + d.margin)
+        lam = max(sched, s + d.margin) if not stabilising else sched
+        return lam, sched
+
+    def _evaluate_and_improve(self, Lc: Tensor, coef: Tensor, lam: float, it: int, hist: _History,  # noqa: N803
+                              spec: Tensor) -> tuple[Tensor, float, Tensor]:
+        """``(W, relative residual, improved policy)`` of the policy ``coef`` with closed loop ``Lc``."""
+        b = self.cost_coefficients(coef)
+        W, res = self.evaluate(Lc, b, lam)  # noqa: N806
+        if not bool(torch.isfinite(W).all()) or float(W.abs().max()) > _W_MAX:
+            wmax = float(W.abs().max())
+            raise hist.fail(f"KPI iteration {it}: value coefficients blew up (|W|max = {wmax:.3g})", it, spec, lam)
+        new_coef = self.improve(W)
+        if not bool(torch.isfinite(new_coef).all()):
+            raise hist.fail(f"KPI iteration {it}: improved policy is not finite", it, spec, lam)
+        return W, res, new_coef
+
+    def _stop_unconverged(self, hist: _History) -> None:
+        """After ``max_iter`` without convergence: raise unless the last iteration was undiscounted and
+        stabilising, then warn."""
+        max_iter = self.options.max_iter
+        if hist.lambdas[-1] > 0.0 or hist.abscissae[-1] >= 0.0:
+            raise hist.fail(
+                f"KPI did not reach a stabilising undiscounted policy in {max_iter} iterations "
+                f"(last lambda {hist.lambdas[-1]:.4g}, spectral abscissa {hist.abscissae[-1]:.4g})",
+                len(hist.values) - 1, hist.spectra[-1], hist.lambdas[-1],
+            )
+        warnings.warn(
+            f"KPI stopped at max_iter = {max_iter} with change {hist.changes[-1]:.3g} >= tol = {self.options.tol:g}",
+            ConvergenceWarning,
+            stacklevel=3,  # the caller of fit
+        )
+
+    def _result(self, hist: _History, converged: bool, final_s: float) -> KPIResult:
+        d = self.design
+        return KPIResult(
+            basis=self.basis,
+            policy_basis=self.policy_basis,
+            W=hist.values[-1],
+            policy_coef=hist.policies[-1],
+            values=torch.stack(hist.values),
+            policies=torch.stack(hist.policies),
+            lambdas=torch.tensor(hist.lambdas, dtype=self.dtype),
+            spectral_abscissa=torch.tensor(hist.abscissae, dtype=self.dtype),
+            changes=torch.tensor(hist.changes, dtype=self.dtype),
+            residuals=torch.tensor(hist.residuals, dtype=self.dtype),
+            spectra=hist.spectra,
+            converged=converged,
+            final_spectral_abscissa=final_s,
+            meta={"closed_loop": self.options.closed_loop, "evaluation": self.options.evaluation,
+                  "discount": self.discount.mode, "n_states": int(self.X.shape[0]), "n_realizations": d.n_realizations,
+                  "dt": d.dt, "common_noise": d.common_noise, "seed": d.seed, "states": d.states,
+                  "excitation": d.excitation, "amplitude": d.amplitude},
+        )
+
+    def monte_carlo_check(self, policy: nn.Module) -> dict[str, float]:
+        """Simulate the closed loop on the true SDE from ``x0 ~ U(box)`` (``check.paths`` paths, horizon
+        ``check.T``, step ``check.dt`` or the data step): share of diverged paths, share ending within 5% of the
+        box size of the origin, mean cost."""
+        paths, seed = self.check.paths, self.design.seed + 7919
+        gen = torch.Generator(device="cpu").manual_seed(seed)
         box = torch.as_tensor(self.system.box, dtype=self.dtype)
-        u = torch.rand(self.mc_paths, self.system.n, generator=gen, dtype=self.dtype)
+        u = torch.rand(paths, self.system.n, generator=gen, dtype=self.dtype)
         x0 = (box[:, 0] + u * (box[:, 1] - box[:, 0])).to(self.device)
         with torch.no_grad():
-            sim = simulate(self.system, policy, x0, self.mc_T, self.mc_dt, seed=self.seed + 7919)
+            sim = simulate(self.system, policy, x0, self.check.T, self.check.dt or self.dt, seed=seed)
         diverged = sim.diverged.to(torch.bool)
         radius = 0.05 * float((box[:, 1] - box[:, 0]).max())
         xf = torch.nan_to_num(sim.x_final, nan=math.inf)
         near = (xf.norm(dim=1) < radius) & ~diverged
         cost = sim.cost[~diverged]
         return {
-            "paths": float(self.mc_paths),
+            "paths": float(paths),
             "diverged_share": float(diverged.double().mean()),
             "near_origin_share": float(near.double().mean()),
             "mean_cost": float(cost.mean()) if cost.numel() else math.inf,
