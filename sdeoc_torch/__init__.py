@@ -5,12 +5,16 @@ Lightning nor TensorBoard; those live in :mod:`sdeoc_torch.lightning` and ``trai
 
 Sub-packages and modules, one concept each:
 
+- :mod:`sdeoc_torch.options`: the option dataclasses (data design, estimation, program, solver, local LQR, KPI).
+- :mod:`sdeoc_torch.riccati`: (stochastic) LQR, one implementation returning ``(K, P)``.
 - :mod:`sdeoc_torch.systems`: control-affine SDEs and the benchmark problems.
 - :mod:`sdeoc_torch.data`: one-step Euler-Maruyama data in bounded chunks, closed-loop simulation.
 - :mod:`sdeoc_torch.bases`: ``GaussianRBF`` and ``Monomials`` dictionaries (``nn.Module``).
 - :mod:`sdeoc_torch.operators`: Gram accumulation, ``edmd``, ``nsdmd``, transfer generators.
 - :mod:`sdeoc_torch.control`: ``DensityOCP`` (P-F convex method), ``KoopmanPolicyIteration``, local LQR, blending.
 - :mod:`sdeoc_torch.reference`, :mod:`sdeoc_torch.evaluation`: grid HJB reference and the judging protocol.
+- :mod:`sdeoc_torch.methods`: one function per method (the recipes the pipelines, benchmarks and examples share).
+- :mod:`sdeoc_torch.pipelines`: the methods as stages for ``train.py`` (``PFControl``, ``KPIControl``).
 - :mod:`sdeoc_torch.artifacts`: pickle-free saving and loading of controllers.
 """
 
@@ -46,8 +50,20 @@ from .errors import (
     ValidationError,
 )
 from .evaluation import EvaluationResult, baseline_controllers, evaluate_controllers, lqr_of_linearization
-from .learning import VAMP2, FitResult, LearnedRBF, ParameterBounds, PredictionError, fit_basis, vamp2_score
+from .learning import (
+    VAMP2,
+    BasisLearningOptions,
+    FitResult,
+    LearnedRBF,
+    ParameterBounds,
+    PredictionError,
+    fit_basis,
+    vamp2_score,
+)
+from .methods import PFResult, initial_policy, kpi_controller, local_lqr_from_data, pf_control, pf_controller
 from .operators import (
+    ESTIMATORS,
+    Estimator,
     GeneratorAccumulator,
     GramAccumulator,
     NSDMDResult,
@@ -60,8 +76,21 @@ from .operators import (
     nsdmd,
     pf_from_koopman,
     project_simplex,
+    register_estimator,
+)
+from .options import (
+    DataDesign,
+    DiscountOptions,
+    EstimationOptions,
+    LocalLQROptions,
+    MonteCarloCheck,
+    PolicyIterationOptions,
+    ProgramOptions,
+    SolverOptions,
 )
 from .reference import HJBSolution, grid_generator, solve_hjb_grid
+from .riccati import dlqr, lqr, solve_stochastic_care
+from .sources import design_sampler
 from .systems import (
     ControlAffineSDE,
     DuffingPF,
@@ -73,7 +102,6 @@ from .systems import (
     ScalarPF,
     VanDerPol3PF,
     get_system,
-    solve_stochastic_care,
 )
 
 __version__ = "0.1.0"
@@ -103,6 +131,25 @@ __all__ = [
     "OrnsteinUhlenbeck",
     "get_system",
     "solve_stochastic_care",
+    "lqr",
+    "dlqr",
+    "design_sampler",
+    # options
+    "DataDesign",
+    "EstimationOptions",
+    "ProgramOptions",
+    "SolverOptions",
+    "LocalLQROptions",
+    "PolicyIterationOptions",
+    "DiscountOptions",
+    "MonteCarloCheck",
+    # recipes
+    "PFResult",
+    "pf_control",
+    "pf_controller",
+    "local_lqr_from_data",
+    "initial_policy",
+    "kpi_controller",
     "OneStepChunk",
     "OneStepSampler",
     "SimulationResult",
@@ -126,6 +173,9 @@ __all__ = [
     "TransferGenerators",
     "estimate_generators",
     "mass_correct",
+    "ESTIMATORS",
+    "Estimator",
+    "register_estimator",
     # control
     "DensityOCP",
     "DensityController",
@@ -151,6 +201,7 @@ __all__ = [
     "VAMP2",
     "PredictionError",
     "LearnedRBF",
+    "BasisLearningOptions",
     "ParameterBounds",
     "FitResult",
     "fit_basis",

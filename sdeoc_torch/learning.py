@@ -22,9 +22,9 @@ Objectives (higher is better; each maps ``(basis, x (B, n), y (B, R, n)) -> ()``
 
 :func:`fit_basis` is the plain-PyTorch loop (Adam, seeded minibatches of initial states, projection of centres to a
 box and widths to ``[lo, hi]`` after every step, optional held-out score). :class:`LearnedRBF` is a
-:class:`~sdeoc_torch.basis_factories.RBFGrid` that learns its basis on the pipeline's own one-step data before handing it
-over (frozen) -- usable from a YAML config. This module imports neither Lightning nor TensorBoard; the Lightning
-wrapper is :class:`sdeoc_torch.lightning.basis_learning.BasisLearningModule`.
+:class:`~sdeoc_torch.basis_factories.RBFGrid` that learns its basis on the pipeline's own one-step data before
+handing it over (frozen) -- usable from a YAML config. This module imports neither Lightning nor TensorBoard; the
+Lightning wrapper is :class:`sdeoc_torch.lightning.basis_learning.BasisLearningModule`.
 """
 
 from __future__ import annotations
@@ -471,8 +471,6 @@ def fit_basis(
     validation: Any = None,
     eval_every: int = 25,
     bounds: ParameterBounds | None = None,
-    center_box: Any = None,
-    width_bounds: tuple[float, float] | None = None,
 ) -> FitResult:
     """Maximise ``objective`` over the trainable centres/widths of ``basis`` by Adam on seeded minibatches.
 
@@ -486,7 +484,8 @@ def fit_basis(
             True stops the loop.
         batch_states, batch_realizations: minibatch size (None: all).
         validation: held-out one-step pairs scored every ``eval_every`` steps and at the end (full batch, no grad).
-        bounds: feasible set; default :meth:`ParameterBounds.default` with ``center_box`` and ``width_bounds``.
+        bounds: feasible set; default :meth:`ParameterBounds.default` on ``data`` (pass
+            ``ParameterBounds.default(basis, data, center_box=..., width_bounds=...)`` for other limits).
 
     Returns:
         :class:`FitResult` with the score histories.
@@ -510,7 +509,7 @@ def fit_basis(
     if held is not None and held.x.shape[1] != basis.n:
         raise ValidationError(f"validation has n = {held.x.shape[1]} columns, the basis n = {basis.n}")
     if bounds is None:
-        bounds = ParameterBounds.default(basis, train, center_box=center_box, width_bounds=width_bounds)
+        bounds = ParameterBounds.default(basis, train)
     project_basis_(basis, bounds)
     opt = basis_optimizer(basis, lr)
     result = FitResult(basis=basis)

@@ -64,7 +64,7 @@ class BasisLearningModule(pl.LightningModule):
         objective: score to maximise (default :class:`~sdeoc_torch.learning.VAMP2`).
         steps, lr, seed, batch_states, batch_realizations: as :func:`fit_basis`.
         validation, eval_every: held-out pairs scored every ``eval_every`` steps (logged, kept in ``history``).
-        bounds, center_box, width_bounds: the feasible set (default :meth:`ParameterBounds.default`).
+        bounds: the feasible set (default :meth:`ParameterBounds.default` on ``data``).
     """
 
     def __init__(
@@ -80,8 +80,6 @@ class BasisLearningModule(pl.LightningModule):
         validation: Any = None,
         eval_every: int = 25,
         bounds: ParameterBounds | None = None,
-        center_box: Any = None,
-        width_bounds: tuple[float, float] | None = None,
     ) -> None:
         super().__init__()
         self.basis = _check_basis(basis)
@@ -96,7 +94,7 @@ class BasisLearningModule(pl.LightningModule):
         self.data = as_one_step_data(data)
         self.held = None if validation is None else as_one_step_data(validation)
         self.bounds = bounds if bounds is not None else ParameterBounds.default(
-            basis, self.data, center_box=center_box, width_bounds=width_bounds)
+            basis, self.data)
         self.tag = f"basis/{getattr(self.objective, 'name', 'objective')}"
         self.history: dict[str, list[tuple[int, float]]] = {"train": [], "validation": []}
         project_basis_(self.basis, self.bounds)
