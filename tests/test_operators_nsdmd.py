@@ -11,6 +11,8 @@ from hypothesis import strategies as st
 
 from sdeoc_torch import ConvergenceWarning, ValidationError
 from sdeoc_torch.operators import nsdmd, nsdmd_objective, project_simplex
+from sdeoc_torch.operators.nsdmd import _active_set_paper, _column_face_solve
+from sdeoc_torch.operators.simplex import _project_simplex_michelot
 
 _TIGHT = dict(tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)  # Clarabel defaults are ~1e-8
 
@@ -32,8 +34,9 @@ def test_projection_properties_and_cvxpy(K, seed, scale):
     # Optimality (variational inequality): <v - p, q - p> <= 0 for every vertex q = e_j of the simplex.
     gapv = (V - P) - ((V - P) * P).sum(-1, keepdim=True)
     assert float(gapv.max()) <= 1e-10 * (1 + scale)
-    # Clarabel's own error grows with the scale of V (seen: 2.7e-8 at scale 32 where the exact value is 0)
-    np.testing.assert_allclose(P.numpy(), _cvx_projection(V.numpy()), atol=1e-9 * (1 + scale))
+    # Clarabel's own error grows with the scale of V (seen: 4.0e-8 at scale 32, K = 10, seed 1053, where the
+    # variational inequality above certifies P to 1e-10 (1 + scale))
+    np.testing.assert_allclose(P.numpy(), _cvx_projection(V.numpy()), atol=3e-9 * (1 + scale))
 
 
 def test_projection_batched_and_bad_input():
@@ -168,8 +171,6 @@ def test_callback_and_history_report_the_iterations():
 
 
 def test_michelot_projection_equals_sort_projection():
-    from sdeoc_torch.operators.simplex import _project_simplex_michelot
-
     g = torch.Generator().manual_seed(0)
     for K in (1, 2, 7, 60):
         V = 3 * torch.randn(5, K, K, generator=g, dtype=torch.float64)
@@ -183,8 +184,6 @@ def _paper_qp(G, A, Lam):
 
 
 def test_column_face_solve_equals_dense_kkt():
-    from sdeoc_torch.operators.nsdmd import _column_face_solve
-
     G, A, Lam = _instance(7, 11)
     H, B, _ = _paper_qp(G, A, Lam)
     g = torch.Generator().manual_seed(1)
@@ -208,8 +207,6 @@ def test_column_face_solve_equals_dense_kkt():
 
 @pytest.mark.parametrize("max_pdas", [50, 0])  # 0: only the monotone primal active set (the cycle fallback)
 def test_active_set_phases_match_cvxpy(max_pdas):
-    from sdeoc_torch.operators.nsdmd import _active_set_paper
-
     for seed in (4, 9):
         G, A, Lam = _instance(8, seed, noise=0.2)
         H, B, c0 = _paper_qp(G, A, Lam)

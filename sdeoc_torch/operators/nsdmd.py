@@ -145,6 +145,33 @@ def _column_face_solve(F: torch.Tensor, H: torch.Tensor, B: torch.Tensor) -> tor
     return X if bool(torch.isfinite(X).all()) else None
 
 
+class _BestIterate:
+    """Best feasible iterate (by objective) of one "paper" problem ``<X, HX> - 2<B, X> + c0``, and the face-solve
+    count ``n`` that :func:`_active_set_paper` reports and returns."""
+
+    def __init__(self, X: torch.Tensor, H: torch.Tensor, B: torch.Tensor, c0: torch.Tensor, tol: Callable,
+                 report: Callable[[int, float, float], None] | None) -> None:
+        self.H, self.B, self.c0, self.tol, self.report = H, B, c0, tol, report
+        self.best = X
+        self.fbest, self.gbest = self.fgap(X)
+        self.n = 0
+
+    def fgap(self, Z: torch.Tensor) -> tuple[float, float]:
+        g = 2.0 * (self.H @ Z - self.B)
+        f = float((Z * (0.5 * g - self.B)).sum() + self.c0)  # <Z, HZ> - 2<B, Z> + c0
+        gap = float(((g * Z).sum() - g.min(dim=-1).values.sum()).clamp_min(0.0))
+        return f, gap
+
+    def consider(self, Z: torch.Tensor) -> bool:
+        """Keep ``Z`` when it is no worse; True when it passes the caller's stopping test."""
+        f, gap = self.fgap(Z)
+        if self.report is not None:
+            self.report(self.n, f, gap)
+        if f <= self.fbest:
+            self.best, self.fbest, self.gbest = Z, f, gap
+        return self.tol(f, gap)
+
+
 def _active_set_paper(X: torch.Tensor, H: torch.Tensor, B: torch.Tensor, c0: torch.Tensor, tol: Callable,
                       max_pdas: int = 50, max_classic: int = 200,
                       report: Callable[[int, float, float], None] | None = None
@@ -161,36 +188,27 @@ def _active_set_paper(X: torch.Tensor, H: torch.Tensor, B: torch.Tensor, c0: tor
     Every candidate is made feasible (clamp + simplex projection) and the best by objective is returned; the
     caller certifies it with the Frank-Wolfe gap (``tol(f, gap) -> bool`` stops early).
     """
-    def fgap(Z: torch.Tensor) -> tuple[float, float]:
-        g = 2.0 * (H @ Z - B)
-        f = float((Z * (0.5 * g - B)).sum() + c0)  # <Z, HZ> - 2<B, Z> + c0
-        gap = float(((g * Z).sum() - g.min(dim=-1).values.sum()).clamp_min(0.0))
-        return f, gap
+    run = _BestIterate(X, H, B, c0, tol, report)
+    last = _pdas(run, X, max_pdas)
+    if last is not None:
+        _primal_active_set(run, last, max_classic)
+    return run.best, run.n
 
-    best = X
-    fbest, gbest = fgap(X)
-    n = 0
 
-    def consider(Z: torch.Tensor) -> bool:
-        nonlocal best, fbest, gbest
-        f, gap = fgap(Z)
-        if report is not None:
-            report(n, f, gap)
-        if f <= fbest:
-            best, fbest, gbest = Z, f, gap
-        return tol(f, gap)
-
+def _pdas(run: _BestIterate, X: torch.Tensor, max_pdas: int) -> torch.Tensor | None:
+    """Phase 1 of :func:`_active_set_paper`; returns the last PDAS point for phase 2, or None when it is done."""
+    H, B = run.H, run.B
     F = X > 0
     seen: set[bytes] = set()
     Xp = X
     for _ in range(max_pdas):
         Xf = _column_face_solve(F, H, B)
-        n += 1
+        run.n += 1
         if Xf is None:
-            return best, n
+            return None
         Xp = project_simplex(Xf.clamp_min(0.0))
-        if consider(Xp):
-            return best, n
+        if run.consider(Xp):
+            return None
         g = 2.0 * (H @ Xf - B)
         nu2 = torch.where(F, g, 0.0).sum(dim=-1, keepdim=True) / F.sum(dim=-1, keepdim=True)
         Fn = (F & (Xf > 0)) | (~F & (g - nu2 < 0))
@@ -202,17 +220,23 @@ def _active_set_paper(X: torch.Tensor, H: torch.Tensor, B: torch.Tensor, c0: tor
             break
         seen.add(key)
         F = Fn
-    # Phase 2: monotone primal active set from the last PDAS point with its tiny entries removed.
+    return Xp
+
+
+def _primal_active_set(run: _BestIterate, Xp: torch.Tensor, max_classic: int) -> None:
+    """Phase 2 of :func:`_active_set_paper`: monotone primal active set from ``Xp`` with its tiny entries removed."""
+    H, B = run.H, run.B
     Z = torch.where(Xp > 1e-12, Xp, 0.0)
     Z = Z / Z.sum(dim=-1, keepdim=True)
     F = Z > 0
     for _ in range(max_classic):
         Xf = _column_face_solve(F, H, B)
-        n += 1
+        run.n += 1
         if Xf is None:
-            return best, n
+            return
         neg = F & (Xf < 0)
         if bool(neg.any()):
+            # ratio test: step towards Xf until the first free entry hits zero, and fix it
             ratio = torch.where(neg, Z / (Z - Xf), torch.full_like(Z, float("inf")))
             a = ratio.min()
             hit = neg & (ratio <= a * (1 + 1e-12))
@@ -222,17 +246,16 @@ def _active_set_paper(X: torch.Tensor, H: torch.Tensor, B: torch.Tensor, c0: tor
             Z = Z / Z.sum(dim=-1, keepdim=True)
             continue
         Z = project_simplex(Xf.clamp_min(0.0))
-        if consider(Z):
-            return best, n
+        if run.consider(Z):
+            return
         g = 2.0 * (H @ Z - B)
         mu = torch.where(F, g, torch.full_like(g, float("inf"))).min(dim=-1, keepdim=True).values
         red = torch.where(F, torch.zeros_like(g), g - mu)
         w = red.min(dim=-1, keepdim=True).values
         add = (red == w) & (w < 0)
         if not bool(add.any()):
-            return best, n
+            return
         F = F | add
-    return best, n
 
 
 def _face_solve(F: torch.Tensor, H: torch.Tensor, S: torch.Tensor | None, B: torch.Tensor) -> torch.Tensor | None:
@@ -346,6 +369,101 @@ def nsdmd(
 
     Returns :class:`NSDMDResult` with ``P = P_hat'`` of shape ``(..., K, K)``.
     """
+    G, A, Lam, batch = _batched_inputs(G, A, Lam, weighting)
+    cfg = _Settings(check_positive(rtol, "rtol", allow_zero=True), check_positive(atol, "atol", allow_zero=True),
+                    check_int(max_iter, "max_iter", minimum=1), check_int(check_every, "check_every", minimum=1),
+                    polish, max_free)
+    if weighting == "pinv":
+        return _pinv_result(G, A, Lam, batch)
+    q = _quadratic(G, A, Lam, weighting)
+    X = _start(q, G, A, Lam, P0, batch)
+    if callback is not None and not callable(callback):
+        raise ValidationError(f"callback must be callable(info: dict), got {type(callback).__name__}")
+    monitor = _Monitor(callback, history, weighting)
+    active = torch.ones(X.shape[0], dtype=torch.bool, device=G.device)
+    it0 = 0
+    if polish and q.S is None:
+        # "paper": exact active-set solve first (column-separable faces); FISTA only finishes what it leaves.
+        it0, active = _active_set_phase(X, q, cfg, monitor)
+    X, it = _fista(X, q, cfg, it0, active, monitor)
+    res = _result(X, G, A, Lam, q, cfg, weighting, batch, it)
+    res.history = monitor.hist if history else None
+    return res
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the steps of nsdmd
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Settings:
+    """The checked solver arguments of :func:`nsdmd` and its certified stopping test."""
+
+    rtol: float
+    atol: float
+    max_iter: int
+    check_every: int
+    polish: bool
+    max_free: int
+
+    def certified_scalar(self, f: float, gap: float) -> bool:
+        """``gap <= rtol * max(f, 0) + atol`` for one problem (Python floats)."""
+        return gap <= self.rtol * max(f, 0.0) + self.atol
+
+    def certified(self, f: torch.Tensor, gap: torch.Tensor) -> torch.Tensor:
+        """The same test over the batch, ``(b,)`` bool."""
+        return gap <= self.rtol * f.clamp_min(0.0) + self.atol
+
+
+@dataclass
+class _Quadratic:
+    """``f(X) = <X, H X S> - 2 <B, X> + c0`` for ``b`` problems (``S`` None: the identity, "paper") and the exact
+    Lipschitz constant ``Lip`` ``(b, 1, 1)`` of its gradient."""
+
+    H: torch.Tensor
+    S: torch.Tensor | None
+    B: torch.Tensor
+    c0: torch.Tensor
+    Lip: torch.Tensor
+
+    def hxs(self, X: torch.Tensor) -> torch.Tensor:
+        Y = self.H @ X
+        return Y if self.S is None else Y @ self.S
+
+    def obj_grad(self, X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        HXS = self.hxs(X)
+        f = (X * HXS).sum(dim=(-1, -2)) - 2 * (self.B * X).sum(dim=(-1, -2)) + self.c0
+        return f, 2.0 * (HXS - self.B)
+
+
+class _Monitor:
+    """Reports checks to ``callback`` and keeps them when ``history``; with both off it does nothing (no host
+    syncs)."""
+
+    def __init__(self, callback: Callable[[dict], None] | None, history: bool, weighting: str) -> None:
+        self.callback, self.keep, self.weighting = callback, history, weighting
+        self.on = callback is not None or history
+        self.hist: list[dict] = []
+
+    def emit(self, it: int, f_cur: torch.Tensor, gap: torch.Tensor, active: torch.Tensor) -> None:
+        if self.on:
+            info = {"iteration": it, "objective": f_cur.tolist(), "gap": gap.tolist(),
+                    "active": int(active.sum()), "weighting": self.weighting}
+            if self.keep:
+                self.hist.append(info)
+            if self.callback is not None:
+                self.callback(dict(info))
+
+
+def _fw_gap(X: torch.Tensor, gX: torch.Tensor) -> torch.Tensor:
+    """Frank-Wolfe duality gap ``<g, X> - sum_i min_j g_ij`` (an upper bound on ``f(X) - f*``), ``(b,)``."""
+    return ((gX * X).sum(dim=(-1, -2)) - gX.min(dim=-1).values.sum(dim=-1)).clamp_min(0.0)
+
+
+def _batched_inputs(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor, weighting: str
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Size]:
+    """Checked inputs broadcast and flattened to ``(b, K, K)`` each, and the batch shape."""
     if weighting not in _WEIGHTINGS:
         raise ValidationError(f"weighting must be one of {_WEIGHTINGS}, got {weighting!r}")
     G = _square(G, "G")
@@ -359,25 +477,28 @@ def nsdmd(
         raise ValidationError(
             f"batch dims of G {tuple(G.shape)}, A {tuple(A.shape)}, Lam {tuple(Lam.shape)} do not broadcast"
         ) from None
-    rtol = check_positive(rtol, "rtol", allow_zero=True)
-    atol = check_positive(atol, "atol", allow_zero=True)
-    max_iter = check_int(max_iter, "max_iter", minimum=1)
-    check_every = check_int(check_every, "check_every", minimum=1)
     b = math.prod(batch)
     G, A, Lam = (M.expand(*batch, K, K).reshape(b, K, K) for M in (G, A, Lam))
-    eye = torch.eye(K, dtype=torch.float64, device=G.device)
+    return G, A, Lam, batch
 
-    if weighting == "pinv":
-        Kmat = torch.linalg.pinv(G, hermitian=True) @ A
-        s = Kmat.sum(dim=-1, keepdim=True)
-        s = torch.where(s.abs() > 1e-300, s, torch.ones_like(s))
-        X = project_simplex(Kmat / s)
-        P = X.transpose(-1, -2)
-        obj = nsdmd_objective(G, A, Lam, P, "paper")
-        nan = torch.full((b,), float("nan"), dtype=torch.float64, device=G.device)
-        return NSDMDResult(P.reshape(*batch, K, K), obj.reshape(batch), nan.reshape(batch), nan.reshape(batch), 0,
-                           torch.ones(batch, dtype=torch.bool, device=G.device), weighting)
 
+def _pinv_result(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor, batch: torch.Size) -> NSDMDResult:
+    """The "pinv" heuristic: ``P_hat = proj(rownormalise(pinv(G) A))``; no optimiser, so no certificate."""
+    b, K = G.shape[0], G.shape[-1]
+    Kmat = torch.linalg.pinv(G, hermitian=True) @ A
+    s = Kmat.sum(dim=-1, keepdim=True)
+    s = torch.where(s.abs() > 1e-300, s, torch.ones_like(s))
+    X = project_simplex(Kmat / s)
+    P = X.transpose(-1, -2)
+    obj = nsdmd_objective(G, A, Lam, P, "paper")
+    nan = torch.full((b,), float("nan"), dtype=torch.float64, device=G.device)
+    return NSDMDResult(P.reshape(*batch, K, K), obj.reshape(batch), nan.reshape(batch), nan.reshape(batch), 0,
+                       torch.ones(batch, dtype=torch.bool, device=G.device), "pinv")
+
+
+def _quadratic(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor, weighting: str) -> _Quadratic:
+    """The expanded quadratic of the "paper" or "edmd" objective for ``(b, K, K)`` inputs."""
+    b = G.shape[0]
     Ghat, C, W = _quadratic_data(G, A, Lam, weighting)
     H = Ghat.transpose(-1, -2) @ Ghat  # (b, K, K) symmetric PSD
     H = 0.5 * (H + H.transpose(-1, -2))
@@ -394,86 +515,73 @@ def nsdmd(
     lam_H = torch.linalg.eigvalsh(H)[..., -1]
     # Exact Lipschitz constant of grad f = 2 (H X S - B); a hair above it guards against eigvalsh rounding.
     Lip = (2.0 * lam_H * lam_S * (1 + 1e-10)).clamp_min(1e-300).reshape(b, 1, 1)
+    return _Quadratic(H, S, B, c0, Lip)
 
-    def hxs(X: torch.Tensor) -> torch.Tensor:
-        Y = H @ X
-        return Y if S is None else Y @ S
 
-    def obj_grad(X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        HXS = hxs(X)
-        f = (X * HXS).sum(dim=(-1, -2)) - 2 * (B * X).sum(dim=(-1, -2)) + c0
-        return f, 2.0 * (HXS - B)
-
-    # Starting point.
+def _start(q: _Quadratic, G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor, P0: torch.Tensor | None,
+           batch: torch.Size) -> torch.Tensor:
+    """Feasible starting point ``(b, K, K)``: ``P0'`` projected, else the better of ``I`` and the projected
+    unconstrained least-squares solution ``Lam K Lam^-1``."""
+    b, K = G.shape[0], G.shape[-1]
     if P0 is not None:
         P0 = _square(P0, "P0", (G, "G"))
-        X = project_simplex(P0.expand(*batch, K, K).reshape(b, K, K).transpose(-1, -2))
-    else:
-        X = eye.expand(b, K, K).clone()
-        Lc, info = torch.linalg.cholesky_ex(G)
-        if bool((info == 0).all()):
-            Kmat = torch.cholesky_solve(A, Lc)
-            Lam_c = torch.linalg.cholesky(Lam)
-            Xu = torch.cholesky_solve((Lam @ Kmat).transpose(-1, -2), Lam_c).transpose(-1, -2)  # Lam K Lam^-1
-            if bool(torch.isfinite(Xu).all()):
-                Xu = project_simplex(Xu)
-                better = (obj_grad(Xu)[0] < obj_grad(X)[0]).reshape(b, 1, 1)
-                X = torch.where(better, Xu, X)
+        return project_simplex(P0.expand(*batch, K, K).reshape(b, K, K).transpose(-1, -2))
+    eye = torch.eye(K, dtype=torch.float64, device=G.device)
+    X = eye.expand(b, K, K).clone()
+    Lc, info = torch.linalg.cholesky_ex(G)
+    if bool((info == 0).all()):
+        Kmat = torch.cholesky_solve(A, Lc)
+        Lam_c = torch.linalg.cholesky(Lam)
+        Xu = torch.cholesky_solve((Lam @ Kmat).transpose(-1, -2), Lam_c).transpose(-1, -2)  # Lam K Lam^-1
+        if bool(torch.isfinite(Xu).all()):
+            Xu = project_simplex(Xu)
+            better = (q.obj_grad(Xu)[0] < q.obj_grad(X)[0]).reshape(b, 1, 1)
+            X = torch.where(better, Xu, X)
+    return X
 
-    def fw_gap(X: torch.Tensor, gX: torch.Tensor) -> torch.Tensor:
-        return ((gX * X).sum(dim=(-1, -2)) - gX.min(dim=-1).values.sum(dim=-1)).clamp_min(0.0)
 
-    if callback is not None and not callable(callback):
-        raise ValidationError(f"callback must be callable(info: dict), got {type(callback).__name__}")
-    active = torch.ones(b, dtype=torch.bool, device=G.device)
-    hist: list[dict] = []
-
-    def emit(it: int, f_cur: torch.Tensor, gap: torch.Tensor) -> None:
-        if callback is not None or history:
-            info = {"iteration": it, "objective": f_cur.tolist(), "gap": gap.tolist(),
-                    "active": int(active.sum()), "weighting": weighting}
-            if history:
-                hist.append(info)
-            if callback is not None:
-                callback(dict(info))
-
+def _active_set_phase(X: torch.Tensor, q: _Quadratic, cfg: _Settings, monitor: _Monitor) -> tuple[int, torch.Tensor]:
+    """:func:`_active_set_paper` on every problem of the batch (``X`` is updated in place); returns the largest
+    face-solve count and the mask of problems it leaves uncertified."""
+    b = X.shape[0]
+    f_cur, gX = q.obj_grad(X)
+    gap = _fw_gap(X, gX)
+    logs: list[list[tuple[int, float, float]]] = []
     it0 = 0
-    if polish and S is None:
-        # "paper": exact active-set solve first (column-separable faces); FISTA only finishes what it leaves.
-        f_cur, gX = obj_grad(X)
-        gap = fw_gap(X, gX)
-        logs: list[list[tuple[int, float, float]]] = []
-        for i in range(b):
-            log: list[tuple[int, float, float]] = []
-            X[i], n = _active_set_paper(
-                X[i], H[i], B[i], c0[i], lambda f, gap: gap <= rtol * max(f, 0.0) + atol,
-                report=(lambda n, f, g, log=log: log.append((n, f, g))) if callback is not None or history else None)
-            logs.append(log)
-            it0 = max(it0, n)
-        # one check per face solve, reported after the batch is solved (each problem holds its last value)
-        ok = lambda f, g: g <= rtol * max(f, 0.0) + atol  # noqa: E731
-        for r in sorted({n for log in logs for n, _, _ in log if n < it0}):
-            fs, gs, act = f_cur.clone(), gap.clone(), 0
-            for i, log in enumerate(logs):
-                seen_i = [(f, g) for n, f, g in log if n <= r]
-                if seen_i:
-                    fs[i], gs[i] = seen_i[-1]
-                act += not (seen_i and ok(*seen_i[-1]))
-            active = torch.arange(b, device=G.device) < act  # only its count is reported
-            emit(r, fs, gs)
-        f_cur, gX = obj_grad(X)
-        gap = fw_gap(X, gX)
-        active = ~(gap <= rtol * f_cur.clamp_min(0.0) + atol)
-        emit(it0, f_cur, gap)
+    for i in range(b):
+        log: list[tuple[int, float, float]] = []
+        X[i], n = _active_set_paper(X[i], q.H[i], q.B[i], q.c0[i], cfg.certified_scalar,
+                                    report=(lambda n, f, g, log=log: log.append((n, f, g))) if monitor.on else None)
+        logs.append(log)
+        it0 = max(it0, n)
+    # one check per face solve, reported after the batch is solved (each problem holds its last value)
+    for r in sorted({n for log in logs for n, _, _ in log if n < it0}):
+        fs, gs, act = f_cur.clone(), gap.clone(), 0
+        for i, log in enumerate(logs):
+            seen_i = [(f, g) for n, f, g in log if n <= r]
+            if seen_i:
+                fs[i], gs[i] = seen_i[-1]
+            act += not (seen_i and cfg.certified_scalar(*seen_i[-1]))
+        monitor.emit(r, fs, gs, torch.arange(b, device=X.device) < act)  # only its count is reported
+    f_cur, gX = q.obj_grad(X)
+    gap = _fw_gap(X, gX)
+    active = ~cfg.certified(f_cur, gap)
+    monitor.emit(it0, f_cur, gap, active)
+    return it0, active
 
+
+def _fista(X: torch.Tensor, q: _Quadratic, cfg: _Settings, it0: int, active: torch.Tensor, monitor: _Monitor
+           ) -> tuple[torch.Tensor, int]:
+    """Accelerated projected gradient with adaptive restart on the ``active`` problems for up to ``max_iter``
+    iterations after ``it0``, checked every ``check_every``. Returns the iterate and the last iteration."""
+    b = X.shape[0]
     Y = X.clone()
-    t = torch.ones(b, 1, 1, dtype=torch.float64, device=G.device)
-    polished_support: list[torch.Tensor | None] = [None] * b
-    last_support: list[torch.Tensor | None] = [None] * b
+    t = torch.ones(b, 1, 1, dtype=torch.float64, device=X.device)
+    supports = _Supports(b)
     it = it0
-    for it in range(it0 + 1, it0 + max_iter + 1) if bool(active.any()) else ():
-        gY = 2.0 * (hxs(Y) - B)
-        Xn = _project_simplex_michelot(Y - gY / Lip)
+    for it in range(it0 + 1, it0 + cfg.max_iter + 1) if bool(active.any()) else ():
+        gY = 2.0 * (q.hxs(Y) - q.B)
+        Xn = _project_simplex_michelot(Y - gY / q.Lip)
         # Adaptive restart: momentum points uphill when <Y - Xn, Xn - X> > 0.
         restart = ((Y - Xn) * (Xn - X)).sum(dim=(-1, -2), keepdim=True) > 0
         tn = 0.5 * (1 + torch.sqrt(1 + 4 * t * t))
@@ -481,53 +589,76 @@ def nsdmd(
         tn = torch.where(restart, torch.ones_like(tn), tn)
         a3 = active.reshape(b, 1, 1)
         X, Y, t = torch.where(a3, Xn, X), torch.where(a3, Yn, Y), torch.where(a3, tn, t)
-        if (it - it0) % check_every and it != it0 + max_iter:
+        if (it - it0) % cfg.check_every and it != it0 + cfg.max_iter:
             continue
-        f_cur, gX = obj_grad(X)
-        gap = fw_gap(X, gX)
-        done = gap <= rtol * f_cur.clamp_min(0.0) + atol
-        # Polish: once the support is the same at two checks in a row, jump to the exact minimiser on that face.
-        if polish:
-            for i in (active & ~done).nonzero().flatten().tolist():
-                supp = X[i] > 0
-                # nearly stable support (<= 2% of it changed since the last check): try the exact face solve;
-                # polishing is cheap next to the iterations it saves, and the certificate decides
-                stable = last_support[i] is not None and int((supp ^ last_support[i]).sum()) <= max(
-                    1, int(_POLISH_CHANGE * int(supp.sum())))
-                last_support[i] = supp
-                if not stable or (polished_support[i] is not None and torch.equal(supp, polished_support[i])):
-                    continue
-                polished_support[i] = supp
-                Xp = _polish(X[i], H[i], None if S is None else S[i], B[i], max_free)
-                if Xp is None:
-                    continue
-                fp, gp = obj_grad(Xp.unsqueeze(0))
-                if bool(fp[0] <= f_cur[i]):
-                    X[i], Y[i], t[i] = Xp, Xp, 1.0
-                    gap_p = fw_gap(Xp.unsqueeze(0), gp)[0]
-                    done[i] = bool(gap_p <= rtol * fp[0].clamp_min(0.0) + atol)
-                    f_cur[i], gap[i] = fp[0], gap_p  # what the callback reports is the polished iterate
+        f_cur, gX = q.obj_grad(X)
+        gap = _fw_gap(X, gX)
+        done = cfg.certified(f_cur, gap)
+        if cfg.polish:
+            _polish_stable_supports(X, Y, t, q, cfg, active & ~done, done, f_cur, gap, supports)
         active = active & ~done
-        emit(it, f_cur, gap)
+        monitor.emit(it, f_cur, gap, active)
         if not bool(active.any()):
             break
+    return X, it
 
+
+def _result(X: torch.Tensor, G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor, q: _Quadratic, cfg: _Settings,
+            weighting: str, batch: torch.Size, it: int) -> NSDMDResult:
+    """The result for the final iterate ``X`` (certificate, projected-gradient norm), warning when it is not
+    certified."""
     P = X.transpose(-1, -2)
     obj = nsdmd_objective(G, A, Lam, P, weighting)
-    _, gX = obj_grad(X)
-    gap = fw_gap(X, gX)
-    pg = Lip.reshape(b) * torch.linalg.matrix_norm(X - project_simplex(X - gX / Lip))
-    converged = gap <= rtol * obj + atol
+    _, gX = q.obj_grad(X)
+    gap = _fw_gap(X, gX)
+    pg = q.Lip.reshape(-1) * torch.linalg.matrix_norm(X - project_simplex(X - gX / q.Lip))
+    converged = gap <= cfg.rtol * obj + cfg.atol
     # The check used the expanded quadratic; the final flag uses the residual-form objective.
     if not bool(converged.all()):
         bad = (~converged).nonzero().flatten().tolist()
         rel = (gap / obj.clamp_min(1e-300))[~converged]
         warnings.warn(
-            f"nsdmd ({weighting}) stopped at max_iter = {max_iter} before the optimality test passed for "
-            f"{len(bad)} of {b} problems: duality gap {gap[~converged].max().item():.3e} "
-            f"(relative {rel.max().item():.3e}, rtol {rtol:g}); the iterate is feasible but not optimal",
+            f"nsdmd ({weighting}) stopped at max_iter = {cfg.max_iter} before the optimality test passed for "
+            f"{len(bad)} of {X.shape[0]} problems: duality gap {gap[~converged].max().item():.3e} "
+            f"(relative {rel.max().item():.3e}, rtol {cfg.rtol:g}); the iterate is feasible but not optimal",
             ConvergenceWarning,
-            stacklevel=2,
+            stacklevel=3,  # the caller of nsdmd
         )
+    K = X.shape[-1]
     return NSDMDResult(P.reshape(*batch, K, K), obj.reshape(batch), gap.reshape(batch), pg.reshape(batch), it,
-                       converged.reshape(batch), weighting, hist if history else None)
+                       converged.reshape(batch), weighting)
+
+
+class _Supports:
+    """Per problem: the support seen at the last check and the last support polished."""
+
+    def __init__(self, b: int) -> None:
+        self.last: list[torch.Tensor | None] = [None] * b
+        self.polished: list[torch.Tensor | None] = [None] * b
+
+
+def _polish_stable_supports(X: torch.Tensor, Y: torch.Tensor, t: torch.Tensor, q: _Quadratic, cfg: _Settings,
+                            running: torch.Tensor, done: torch.Tensor, f_cur: torch.Tensor, gap: torch.Tensor,
+                            supports: _Supports) -> None:
+    """Once the support of a ``running`` problem is the same at two checks in a row, jump to the exact minimiser
+    on that face (:func:`_polish`) when it is no worse; ``X, Y, t, done, f_cur, gap`` are updated in place."""
+    for i in running.nonzero().flatten().tolist():
+        supp = X[i] > 0
+        # nearly stable support (at most _POLISH_CHANGE of it changed since the last check): try the exact face
+        # solve; polishing is cheap next to the iterations it saves, and the certificate decides
+        last = supports.last[i]
+        stable = last is not None and int((supp ^ last).sum()) <= max(1, int(_POLISH_CHANGE * int(supp.sum())))
+        supports.last[i] = supp
+        polished = supports.polished[i]
+        if not stable or (polished is not None and torch.equal(supp, polished)):
+            continue
+        supports.polished[i] = supp
+        Xp = _polish(X[i], q.H[i], None if q.S is None else q.S[i], q.B[i], cfg.max_free)
+        if Xp is None:
+            continue
+        fp, gp = q.obj_grad(Xp.unsqueeze(0))
+        if bool(fp[0] <= f_cur[i]):
+            X[i], Y[i], t[i] = Xp, Xp, 1.0
+            gap_p = _fw_gap(Xp.unsqueeze(0), gp)[0]
+            done[i] = bool(gap_p <= cfg.rtol * fp[0].clamp_min(0.0) + cfg.atol)
+            f_cur[i], gap[i] = fp[0], gap_p  # what the callback reports is the polished iterate
