@@ -19,6 +19,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from torch import Tensor
+
 from ._validation import check_int, check_positive
 from .errors import ValidationError
 
@@ -175,10 +177,12 @@ class ProgramOptions:
         input_bound: None, a float M (all channels) or one per channel: ``|u_j| <= M_j``.
         input_bound_mode: "coefficients" (``|w_jk| <= M_j v_k``: holds everywhere) or "collocation".
         collocation: points per dimension of the collocation grid (an int or one per dimension); default
-            ``3 K^(1/n)`` per dimension (capped), on ``collocation_box``.
+            ``3 K^(1/n)`` per dimension (capped), on ``collocation_box``. In Python also an explicit ``(C, n)``
+            Tensor of points (equal weights on their hull; kept as given, checked by the program).
         collocation_box: ``(n, 2)`` box of the collocation grid (default the centres' hull widened by one width).
         effort: weight of ``|W|_1`` when ``control_cost="none"``.
-        h0_scale: the source is ``h0 = h0_scale * Psi'1`` on the kept centres (unless an explicit ``h0`` is given).
+        h0_scale: the source is ``h0 = h0_scale * Psi'1`` on the kept centres (an explicit ``h0`` replaces it;
+            giving both with ``h0_scale != 1`` is refused).
     """
 
     delta: float = 0.5
@@ -189,7 +193,7 @@ class ProgramOptions:
     positivity: str = "coefficients"
     input_bound: float | tuple[float, ...] | None = None
     input_bound_mode: str = "coefficients"
-    collocation: int | tuple[int, ...] | None = None
+    collocation: int | tuple[int, ...] | Tensor | None = None
     collocation_box: tuple[tuple[float, float], ...] | None = None
     effort: float = 1e-6
     h0_scale: float = 1.0
@@ -207,7 +211,7 @@ class ProgramOptions:
                 and self.positivity != "coefficients"):
             raise ValidationError("input_bound_mode='coefficients' needs positivity='coefficients'")
         col = self.collocation
-        if col is not None:
+        if col is not None and not isinstance(col, Tensor):  # explicit points are checked against the basis later
             col = (check_int(col, "program.collocation", minimum=2) if isinstance(col, int)
                    else tuple(check_int(k, "program.collocation", minimum=2) for k in col))
         _set(self, delta=check_positive(self.delta, "program.delta", allow_zero=True), collocation=col,

@@ -12,6 +12,7 @@ from sdeoc_torch.control.density_ocp import DensityOCP
 from sdeoc_torch.control.model_based import galerkin_generators, quadrature_rule
 from sdeoc_torch.errors import ValidationError
 from sdeoc_torch.operators import estimate_generators
+from sdeoc_torch.options import DataDesign, ProgramOptions
 from sdeoc_torch.reference import solve_hjb_grid
 from sdeoc_torch.systems import DuffingPF, get_system
 
@@ -80,7 +81,8 @@ def test_galerkin_agrees_with_data_driven_edmd_in_the_limit() -> None:
     sysp = get_system("scalar_pf")
     basis = GaussianRBF.grid([[-6.0, 6.0]], 25, width=0.6)
     gal = galerkin_generators(sysp, basis, mass_correction=False)
-    dd = estimate_generators(sysp, basis, 0.01, 3000, 400, box=[[-9.0, 9.0]], seed=0)
+    dd = estimate_generators(sysp, basis, DataDesign(dt=0.01, n_states=3000, n_realizations=400, seed=0),
+                             box=[[-9.0, 9.0]])
     c = basis.centers[:, 0]
     v = torch.exp(-((c - 2.0) ** 2) / 2.0)
     # compare the generated functions Psi(x)'(M v) on an interior grid (coefficients of an overlapping basis are
@@ -99,7 +101,7 @@ def test_model_based_scalar_controller_vs_grid_hjb() -> None:
     sysp = get_system("scalar_pf")
     basis = GaussianRBF.grid([[-18.0, 18.0]], 96, width=0.378)
     gen = galerkin_generators(sysp, basis)
-    sol = DensityOCP(gen, basis, sysp, delta=0.5).solve()
+    sol = DensityOCP(gen, basis, sysp, ProgramOptions(delta=0.5)).solve()
     ref = solve_hjb_grid(sysp, num=801)
     x = torch.linspace(1.0, 3.0, 9, dtype=torch.float64).reshape(-1, 1)
     u, us = sol.controller(x)[:, 0], ref.policy(x)[:, 0]

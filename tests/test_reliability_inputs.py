@@ -29,7 +29,7 @@ from sdeoc_torch.operators import (
     nsdmd_objective,
     pf_from_koopman,
 )
-from sdeoc_torch.options import DataDesign
+from sdeoc_torch.options import DataDesign, ProgramOptions
 from sdeoc_torch.pipelines import EvaluationConfig, PFControl
 from sdeoc_torch.reference import solve_hjb_grid
 from sdeoc_torch.systems import LinearSDE, ScalarKPI, ScalarPF, get_system
@@ -150,7 +150,8 @@ CASES = [
     ("DensityOCP M0 NaN", lambda: DensityOCP(M0=_nan(-torch.eye(5, dtype=F64)), Mg=torch.zeros(1, 5, 5, dtype=F64),
                                              basis=RBF, r=1.0), ValidationError, "M0"),
     ("DensityOCP delta<0", lambda: DensityOCP(M0=-torch.eye(5, dtype=F64), Mg=torch.zeros(1, 5, 5, dtype=F64),
-                                              basis=RBF, r=1.0, delta=-1.0), ValidationError, "delta"),
+                                              basis=RBF, r=1.0, program=ProgramOptions(delta=-1.0)), ValidationError,
+     "delta"),
     ("KPI dt=0", lambda: KoopmanPolicyIteration(ScalarKPI(), Monomials(1, (1, 2)),
                                                 DataDesign(dt=0.0, n_states=10, n_realizations=2)),
      ValidationError, "design.dt"),

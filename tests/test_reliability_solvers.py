@@ -39,7 +39,7 @@ from sdeoc_torch.errors import (
     SolverInaccurateWarning,
 )
 from sdeoc_torch.operators import nsdmd
-from sdeoc_torch.options import DataDesign, DiscountOptions, PolicyIterationOptions
+from sdeoc_torch.options import DataDesign, DiscountOptions, PolicyIterationOptions, ProgramOptions, SolverOptions
 from sdeoc_torch.systems import LinearSDE, ScalarCubic
 
 F64 = torch.float64
@@ -66,7 +66,7 @@ def tiny():
 @pytest.fixture(scope="module")
 def reference(tiny):
     sysc, basis, gen = tiny
-    return DensityOCP(gen, basis, sysc, delta=DELTA, collocation=NCOL).solve()
+    return DensityOCP(gen, basis, sysc, ProgramOptions(delta=DELTA, collocation=NCOL)).solve()
 
 
 def _kept(basis, gen, delta=DELTA):
@@ -103,7 +103,7 @@ def test_primary_solver_fault_falls_back_to_scs(tiny, reference, monkeypatch, fa
         monkeypatch.setattr(CLARABEL, "solve_via_data", _raise_solver_error)
     else:
         opts["CLARABEL"] = {"max_iter": 1}
-    ocp = DensityOCP(gen, basis, sysc, delta=DELTA, collocation=NCOL, solver_options=opts)
+    ocp = DensityOCP(gen, basis, sysc, ProgramOptions(delta=DELTA, collocation=NCOL), SolverOptions(options=opts))
     with warnings.catch_warnings(record=True) as rec:
         warnings.simplefilter("always")
         sol = ocp.solve()
@@ -124,7 +124,7 @@ def test_primary_solver_library_exception_falls_back(tiny, monkeypatch):
         raise RuntimeError("solver library crashed")
 
     monkeypatch.setattr(CLARABEL, "solve_via_data", boom)
-    ocp = DensityOCP(gen, basis, sysc, delta=DELTA, collocation=NCOL, solver_options=TIGHT_SCS)
+    ocp = DensityOCP(gen, basis, sysc, ProgramOptions(delta=DELTA, collocation=NCOL), SolverOptions(options=TIGHT_SCS))
     with warnings.catch_warnings(record=True) as rec:
         warnings.simplefilter("always")
         sol = ocp.solve()
@@ -140,11 +140,11 @@ def test_mass_conserving_equality_is_infeasible_with_status_and_residuals(tiny):
     M0, Mg = gen.M0.numpy(), gen.Mg[0].numpy()
     scale = np.abs(M0).max()
     assert np.abs(s @ M0).max() < 1e-12 * scale and np.abs(s @ Mg).max() < 1e-12 * scale and s.sum() > 0
-    ocp = DensityOCP(gen, basis, sysc, delta=0.0, collocation=NCOL)
+    ocp = DensityOCP(gen, basis, sysc, ProgramOptions(delta=0.0, collocation=NCOL))
     with pytest.raises(InfeasibleProblemError) as ei:
         ocp.solve()
     msg = str(ei.value)
-    assert "DensityOCP is infeasible" in msg and "('CLARABEL', 'infeasible')" in msg and "SPEC error 7" in msg
+    assert "DensityOCP is infeasible" in msg and "('CLARABEL', 'infeasible')" in msg and "paper correction 7" in msg
     # a certified infeasibility is final: no fallback solver is asked
     assert "SCS" not in msg
     # the residuals it reports are the column sums s'M0 computed above
@@ -158,14 +158,14 @@ def test_mass_conserving_equality_is_infeasible_with_status_and_residuals(tiny):
 def test_infeasible_error_carries_structured_facts(tiny):
     sysc, basis, gen = tiny
     with pytest.raises(InfeasibleProblemError) as ei:
-        DensityOCP(gen, basis, sysc, delta=0.0, collocation=NCOL).solve()
+        DensityOCP(gen, basis, sysc, ProgramOptions(delta=0.0, collocation=NCOL)).solve()
     assert ei.value.status == "infeasible" and ei.value.attempts == [("CLARABEL", "infeasible")]
     assert "mass_balance" in ei.value.diagnosis
 
 
 def test_user_constraint_contradicting_positivity_is_infeasible(tiny):
     sysc, basis, gen = tiny
-    ocp = DensityOCP(gen, basis, sysc, delta=DELTA, collocation=NCOL)
+    ocp = DensityOCP(gen, basis, sysc, ProgramOptions(delta=DELTA, collocation=NCOL))
     ocp.to_cvxpy()
     v = ocp.variables["v"]  # nonneg: sum(v) <= -1 cannot hold
     with pytest.raises(InfeasibleProblemError, match="infeasible"):
@@ -177,7 +177,7 @@ def test_user_constraint_contradicting_positivity_is_infeasible(tiny):
 # -------------------------------------------------------------------------------------------- (c) unbounded
 def test_negative_state_cost_on_the_inequality_cone_is_unbounded(tiny):
     sysc, basis, gen = tiny
-    feas = DensityOCP(gen, basis, sysc, delta=DELTA, collocation=NCOL, constraint="inequality").solve()
+    feas = DensityOCP(gen, basis, sysc, ProgramOptions(delta=DELTA, collocation=NCOL, constraint="inequality")).solve()
     keep, M0, Mg, _ = _kept(basis, gen)
     v, w = feas.v.numpy(), feas.W[:, 0].numpy()
     ctrl = feas.control_cost
@@ -188,7 +188,7 @@ def test_negative_state_cost_on_the_inequality_cone_is_unbounded(tiny):
     for t in (1.0, 10.0, 1e3):
         assert (-(M0 @ (t * v) + Mg @ (t * w)) >= 1.0 - 1e-6).all() and (t * v >= -1e-9).all()
     assert f(1e3) < f(10.0) < f(1.0) < 0
-    ocp = DensityOCP(gen, basis, sysc, delta=DELTA, collocation=NCOL, constraint="inequality",
+    ocp = DensityOCP(gen, basis, sysc, ProgramOptions(delta=DELTA, collocation=NCOL, constraint="inequality"),
                      state_cost=torch.full((basis.K,), -c, dtype=F64))
     with pytest.raises(InfeasibleProblemError, match=r"DensityOCP is unbounded .*'CLARABEL', 'unbounded'"):
         ocp.solve()
@@ -311,7 +311,7 @@ def test_every_way_all_solvers_fail(tiny, monkeypatch, case):
     else:
         monkeypatch.setattr(cp.Problem, "solve", _fake_status(cp.OPTIMAL))
         pattern = r"\('CLARABEL', 'optimal \(no values\)'\), \('SCS', 'optimal \(no values\)'\)"
-    ocp = DensityOCP(gen, basis, sysc, delta=DELTA, collocation=NCOL, solver_options=opts)
+    ocp = DensityOCP(gen, basis, sysc, ProgramOptions(delta=DELTA, collocation=NCOL), SolverOptions(options=opts))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # cvxpy's own "solution may be inaccurate"
         with pytest.raises(err) as ei:
