@@ -3,7 +3,7 @@
 (a) the primary convex solver (Clarabel) raising or stopping early -> SCS answers, a SolverInaccurateWarning names
     both, and the returned point satisfies the program's constraints (checked here with numpy, from the generator
     matrices, not with the library's residual);
-(b) a truly infeasible program (mass-conserving generators, equality form, no B_delta removal: SPEC error 7; and a
+(b) a truly infeasible program (mass-conserving generators, equality form, no B_delta removal: paper correction 7; and a
     user constraint that contradicts v >= 0) -> InfeasibleProblemError with the status and the mass-balance
     residuals, never a controller;
 (c) an unbounded program (a negative state cost on the inequality form, whose feasible set is a cone) -> raises;

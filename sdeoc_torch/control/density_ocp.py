@@ -152,7 +152,7 @@ class DensityOCPSolution:
     Attributes:
         v: ``(K',)`` density coefficients on the kept basis; W: ``(K', m)``.
         controller: :class:`DensityController` on the kept basis.
-        objective: optimal value; state_cost ``d'v``; control_cost the (discretised) control term.
+        objective: optimal value; state_cost ``d'v``; :attr:`control_cost` the rest (the discretised control term).
         status: cvxpy status; solver: the solver that produced it; attempts: ``[(solver, status or error), ...]``.
         residual: the worst violation of the generator constraint (``|-(M0 v + Mg W) - h|_inf`` for the equality)
             relative to ``|h|_inf + |M0 v|_inf + |Mg W|_inf``, or of any other constraint relative to its size.
@@ -165,7 +165,6 @@ class DensityOCPSolution:
     controller: DensityController
     objective: float
     state_cost: float
-    control_cost: float
     status: str
     solver: str
     attempts: list[tuple[str, str]]
@@ -173,6 +172,11 @@ class DensityOCPSolution:
     min_density: float
     solve_time: float
     info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def control_cost(self) -> float:
+        """``objective - state_cost``: the (discretised) control term."""
+        return self.objective - self.state_cost
 
 
 def _options(value: Any, cls: type, name: str) -> Any:
@@ -512,9 +516,8 @@ class DensityOCP:
             info["forbidden_mass"] = float(self.c_forbidden @ v)
             info["total_mass"] = float(self.basis_kept.integral().detach().cpu().to(torch.float64) @ v)
         return DensityOCPSolution(
-            v=v, W=W, controller=ctrl, objective=obj, state_cost=state_cost, control_cost=obj - state_cost,
-            status=status, solver=solver, attempts=attempts, residual=res, min_density=float(rho.min()),
-            solve_time=elapsed, info=info,
+            v=v, W=W, controller=ctrl, objective=obj, state_cost=state_cost, status=status, solver=solver,
+            attempts=attempts, residual=res, min_density=float(rho.min()), solve_time=elapsed, info=info,
         )
 
 
