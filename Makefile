@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 # CPU build of torch: fast to install, and what CI runs. GPU users: see README "Installing for a GPU".
-TORCH_SPEC ?= torch==2.13.0
+TORCH_REQUIREMENT ?= torch==2.13.0
 CONFIG ?= configs/default.yaml
 OUT ?= runs/default
 
@@ -13,7 +13,7 @@ OUT ?= runs/default
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q "$(TORCH_SPEC)"
+	$(BIN)/python -m pip install -q "$(TORCH_REQUIREMENT)"
 	$(BIN)/python -m pip install -q -e ".[dev]"
 	touch $(STAMP)
 
