@@ -1,4 +1,4 @@
-"""The judging protocol every controller in the project is scored with (SPEC "How a controller is judged").
+"""The judging protocol every controller in the project is scored with (docs/JUDGING.md).
 
 :func:`evaluate_controllers`:
 
@@ -22,14 +22,14 @@ The horizon truncates the infinite-horizon cost: ``J`` is ``E int_0^T``; choose 
 
 Baselines: :func:`lqr_of_linearization` (continuous-time LQR of the linearisation at the origin, Q = Hessian of q / 2,
 R = r I), :func:`analytic_controller` (the system's closed-form law, deterministic optimum where one exists) and
-:func:`baseline_controllers` (both, where they exist).
+:func:`baseline_controllers` (any of :data:`BASELINES`, each where it exists).
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -54,11 +54,18 @@ __all__ = [
     "lqr_of_linearization",
     "analytic_controller",
     "baseline_controllers",
+    "BASELINES",
     "REFERENCE_NAME",
 ]
 
 #: name under which the grid-HJB policy appears in the scores
 REFERENCE_NAME = "hjb_grid"
+
+#: the baselines :func:`baseline_controllers` can build
+BASELINES = ("lqr_linearization", "lqr_stochastic", "analytic", "hjb")
+
+# what a baseline raises when it does not exist for the system (not stabilisable, no closed form, no Riccati root)
+_UNAVAILABLE = (SolverError, NotImplementedError, ValidationError)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -119,17 +126,61 @@ def analytic_controller(system: Any) -> AnalyticController | None:
     return AnalyticController(system)
 
 
-def baseline_controllers(system: Any) -> dict[str, Callable[[Tensor], Tensor]]:
-    """``{"lqr_linearization": ..., "analytic": ...}`` (each only where it exists)."""
+def baseline_controllers(
+    system: Any,
+    names: Sequence[str] = ("lqr_linearization", "analytic"),
+    reference: HJBSolution | None = None,
+    notes: list[str] | None = None,
+) -> dict[str, Callable[[Tensor], Tensor]]:
+    """The baseline controllers ``names`` of ``system``, ``{name: controller}`` in the order of ``names``.
+
+    Names (:data:`BASELINES`): ``"lqr_linearization"`` (:func:`lqr_of_linearization`, the deterministic LQR of the
+    linearisation), ``"lqr_stochastic"`` (``LinearFeedback(K)`` with ``K`` from ``system.stochastic_lqr()``, the
+    LQR of the linearisation with its multiplicative noise), ``"analytic"`` (:func:`analytic_controller`, where the
+    system has a closed form) and ``"hjb"`` (``reference.controller()``, the policy of a grid reference).
+
+    A baseline that does not exist for this system (SolverError, NotImplementedError or ValidationError while
+    building it; ``"hjb"`` without ``reference``) is left out and, when ``notes`` is a list, the line
+    ``"<name> baseline unavailable: <reason>"`` is appended to it.
+
+    Raises: :class:`ValidationError` for a name not in :data:`BASELINES`, a ``reference`` that is not an
+    :class:`HJBSolution` or ``notes`` that is not a list.
+    """
+    names = (names,) if isinstance(names, str) else tuple(names)
+    unknown = [nm for nm in names if nm not in BASELINES]
+    if unknown:
+        raise ValidationError(f"unknown baseline(s) {unknown}; choose from {BASELINES}")
+    if reference is not None and not isinstance(reference, HJBSolution):
+        raise ValidationError(f"reference must be an HJBSolution or None, got {type(reference).__name__}")
+    if notes is not None and not isinstance(notes, list):
+        raise ValidationError(f"notes must be a list (lines are appended to it) or None, got {type(notes).__name__}")
     out: dict[str, Callable[[Tensor], Tensor]] = {}
-    try:
-        out["lqr_linearization"] = lqr_of_linearization(system)
-    except SolverError:
-        pass
-    ac = analytic_controller(system)
-    if ac is not None:
-        out["analytic"] = ac
+    for name in names:
+        if name == "hjb" and reference is None:
+            reason = "no grid reference (HJBSolution) was given"
+        else:
+            try:
+                out[name] = _baseline(system, name, reference)
+                continue
+            except _UNAVAILABLE as e:
+                reason = str(e) or type(e).__name__
+        if notes is not None:
+            notes.append(f"{name} baseline unavailable: {reason}")
     return out
+
+
+def _baseline(system: Any, name: str, reference: HJBSolution | None) -> Callable[[Tensor], Tensor]:
+    """One baseline of :func:`baseline_controllers`; raises one of ``_UNAVAILABLE`` when it does not exist."""
+    if name == "lqr_linearization":
+        return lqr_of_linearization(system)
+    if name == "lqr_stochastic":
+        K, _ = system.stochastic_lqr()  # noqa: N806
+        return LinearFeedback(K)
+    if name == "analytic":
+        system.analytic_policy(torch.zeros(1, system.n, dtype=torch.float64))  # raises where there is no closed form
+        return AnalyticController(system)
+    assert name == "hjb" and reference is not None
+    return reference.controller()
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -271,7 +322,7 @@ def evaluate_controllers(
     divergence_bound: float | None = None,
     device: torch.device | str | None = None,
 ) -> EvaluationResult:
-    """Score controllers by the SPEC judging protocol (see the module docstring).
+    """Score controllers by the judging protocol (docs/JUDGING.md; the module docstring sums it up).
 
     Args:
         system: the true SDE (a ``ControlAffineSDE``).
@@ -294,6 +345,47 @@ def evaluate_controllers(
         :class:`EvaluationResult`; the reference policy's own score is ``result["hjb_grid"]`` (ratio 1).
     """
     t0 = time.perf_counter()
+    _check_controllers(controllers, with_reference)
+    cfg = _Protocol.checked(system, n_paths, T, dt, seed, batch_size, tol, device, divergence_bound)
+    n_paths = cfg.n_paths
+    x0_given = x0 is not None
+    x0 = _initial_states(cfg.box, int(system.n), n_paths, cfg.seed, x0)
+    reference = _solved_reference(system, reference, with_reference, reference_kwargs)
+
+    runs: dict[str, Callable[[Tensor], Tensor]] = {}
+    if with_reference and reference is not None:
+        runs[REFERENCE_NAME] = reference.controller().to(cfg.device)
+    runs.update(controllers)
+    sims = _simulate_all(system, runs, x0, cfg)
+
+    ref_score = None
+    c_ref = None
+    if with_reference and reference is not None:
+        c_ref = sims.cost[REFERENCE_NAME]
+        v0 = reference.value(x0)
+        ref_score = ReferenceScore(
+            J_star=float(c_ref.mean()),
+            J_star_stderr=_stderr(c_ref, n_paths),
+            value_mean=float(v0.mean()),
+            value_stderr=_stderr(v0, n_paths),
+            solver=reference.summary(),
+        )
+    scores = {name: _score(name, sims, c_ref, cfg.tol, n_paths) for name in runs}
+    return EvaluationResult(
+        system=str(getattr(system, "name", type(system).__name__)),
+        settings=cfg.settings(x0_given),
+        scores=scores,
+        reference=ref_score,
+        runtime_s=time.perf_counter() - t0,
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the steps of the protocol
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def _check_controllers(controllers: Any, with_reference: bool) -> None:
     if not isinstance(controllers, Mapping):
         raise ValidationError(f"controllers must be a dict name -> callable, got {type(controllers).__name__}")
     for name, c in controllers.items():
@@ -305,136 +397,160 @@ def evaluate_controllers(
             raise ValidationError(f"controllers[{name!r}] must be callable (B, n) -> (B, m)")
     if not controllers and not with_reference:
         raise ValidationError("controllers is empty and with_reference is False: nothing to evaluate")
-    n_paths = check_int(n_paths, "n_paths")
-    T = check_positive(T, "T")
-    dt = check_positive(dt, "dt")
-    if dt > T:
-        raise ValidationError(f"dt must be <= T, got dt = {dt}, T = {T}")
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise ValidationError(f"seed must be an integer, got {seed!r}")
-    batch_size = check_int(batch_size, "batch_size")
-    n = int(system.n)
-    box = system.box.to(torch.float64)
-    half = 0.5 * (box[:, 1] - box[:, 0])
-    tol = 0.05 * float(half.min()) if tol is None else check_positive(tol, "tol")
-    dev = torch.device("cpu") if device is None else torch.device(device)
-    x0_given = x0 is not None
+
+
+@dataclass(frozen=True)
+class _Protocol:
+    """The checked settings of one :func:`evaluate_controllers` call."""
+
+    n_paths: int
+    T: float
+    dt: float
+    seed: int
+    batch_size: int
+    tol: float
+    box: Tensor
+    device: torch.device
+    divergence_bound: float | None
+
+    @staticmethod
+    def checked(system: Any, n_paths: int, T: float, dt: float, seed: int, batch_size: int,  # noqa: N803
+                tol: float | None, device: torch.device | str | None, divergence_bound: float | None) -> _Protocol:
+        n_paths = check_int(n_paths, "n_paths")
+        T = check_positive(T, "T")
+        dt = check_positive(dt, "dt")
+        if dt > T:
+            raise ValidationError(f"dt must be <= T, got dt = {dt}, T = {T}")
+        if isinstance(seed, bool) or not isinstance(seed, int):
+            raise ValidationError(f"seed must be an integer, got {seed!r}")
+        batch_size = check_int(batch_size, "batch_size")
+        box = system.box.to(torch.float64)
+        half = 0.5 * (box[:, 1] - box[:, 0])
+        tol = 0.05 * float(half.min()) if tol is None else check_positive(tol, "tol")
+        dev = torch.device("cpu") if device is None else torch.device(device)
+        return _Protocol(n_paths, T, dt, seed, batch_size, tol, box, dev, divergence_bound)
+
+    def settings(self, x0_given: bool) -> dict[str, Any]:
+        """The settings as :attr:`EvaluationResult.settings` reports them."""
+        return {
+            "n_paths": self.n_paths,
+            "T": self.T,
+            "dt": self.dt,
+            "seed": self.seed,
+            "tol": self.tol,
+            "batch_size": self.batch_size,
+            "x0": "given" if x0_given else "uniform(D)",
+            "box": self.box.tolist(),
+            "divergence_bound": self.divergence_bound,
+            "device": str(self.device),
+        }
+
+
+def _initial_states(box: Tensor, n: int, n_paths: int, seed: int, x0: Tensor | None) -> Tensor:
+    """The given ``x0`` (checked) or ``n_paths`` states uniform in ``box`` from their own stream of ``seed``."""
     if x0 is None:
         gen = torch.Generator(device="cpu")
         gen.manual_seed(_derived_seed(seed, 0))
-        x0 = box[:, 0] + (box[:, 1] - box[:, 0]) * torch.rand(n_paths, n, generator=gen, dtype=torch.float64)
-    else:
-        x0 = as_states(x0, n, "x0", dtype=torch.float64)
-        if x0.shape[0] != n_paths:
-            raise ValidationError(f"x0 must have n_paths = {n_paths} rows, got {x0.shape[0]}")
+        return box[:, 0] + (box[:, 1] - box[:, 0]) * torch.rand(n_paths, n, generator=gen, dtype=torch.float64)
+    x0 = as_states(x0, n, "x0", dtype=torch.float64)
+    if x0.shape[0] != n_paths:
+        raise ValidationError(f"x0 must have n_paths = {n_paths} rows, got {x0.shape[0]}")
+    return x0
+
+
+def _solved_reference(system: Any, reference: HJBSolution | None, with_reference: bool,
+                      reference_kwargs: Mapping[str, Any] | None) -> HJBSolution | None:
+    """The reference to score against: the given one, or a fresh grid solve when ``with_reference`` asks for it."""
     if reference is not None and not isinstance(reference, HJBSolution):
         raise ValidationError(f"reference must be an HJBSolution or None, got {type(reference).__name__}")
     if with_reference and reference is None:
         kw = dict(reference_kwargs or {})
-        kw.setdefault("num", 4001 if n == 1 else 201)
-        reference = solve_hjb_grid(system, **kw)
-    elif reference_kwargs is not None and reference is not None:
+        kw.setdefault("num", 4001 if int(system.n) == 1 else 201)
+        return solve_hjb_grid(system, **kw)
+    if reference_kwargs is not None and reference is not None:
         raise ValidationError("reference_kwargs is only used when reference is None")
+    return reference
 
-    runs: dict[str, Callable[[Tensor], Tensor]] = {}
-    if with_reference:
-        assert reference is not None
-        runs[REFERENCE_NAME] = reference.controller().to(dev)
-    runs.update(controllers)
 
+@dataclass
+class _Simulations:
+    """Per controller name: costs ``(P,)``, final states ``(P, n)``, divergence flags ``(P,)`` (CPU) and the
+    simulation wall time."""
+
+    cost: dict[str, Tensor]
+    final: dict[str, Tensor]
+    diverged: dict[str, Tensor]
+    times: dict[str, float]
+
+
+def _simulate_all(system: Any, runs: Mapping[str, Callable[[Tensor], Tensor]], x0: Tensor, cfg: _Protocol
+                  ) -> _Simulations:
+    """Every controller on the same batches of ``x0`` and the same noise (one seed per batch)."""
+    n_paths, batch_size, dev = x0.shape[0], cfg.batch_size, cfg.device
     costs: dict[str, list[Tensor]] = {k: [] for k in runs}
     finals: dict[str, list[Tensor]] = {k: [] for k in runs}
     divs: dict[str, list[Tensor]] = {k: [] for k in runs}
     times = dict.fromkeys(runs, 0.0)
     for b, start in enumerate(range(0, n_paths, batch_size)):
         xb = x0[start : start + batch_size].to(dev)
-        sb = _derived_seed(seed, 1, b)
+        sb = _derived_seed(cfg.seed, 1, b)
         for name, ctrl in runs.items():
             ts = time.perf_counter()
-            res = simulate(system, ctrl, xb, T, dt, seed=sb, divergence_bound=divergence_bound)
+            res = simulate(system, ctrl, xb, cfg.T, cfg.dt, seed=sb, divergence_bound=cfg.divergence_bound)
             times[name] += time.perf_counter() - ts
             costs[name].append(res.cost.detach().to("cpu", torch.float64))
             finals[name].append(res.x_final.detach().to("cpu", torch.float64))
             divs[name].append(res.diverged.detach().to("cpu"))
+    return _Simulations(
+        cost={k: torch.cat(v) for k, v in costs.items()},
+        final={k: torch.cat(v) for k, v in finals.items()},
+        diverged={k: torch.cat(v) for k, v in divs.items()},
+        times=times,
+    )
 
-    C = {k: torch.cat(v) for k, v in costs.items()}
-    XF = {k: torch.cat(v) for k, v in finals.items()}
-    DV = {k: torch.cat(v) for k, v in divs.items()}
-    sq = math.sqrt(n_paths)
 
-    def se(t: Tensor) -> float:
-        return float(t.std(unbiased=True) / sq) if t.numel() > 1 else float("nan")
+def _stderr(t: Tensor, n_paths: int) -> float:
+    """Standard error of the mean of ``t`` (``n_paths`` samples); NaN for a single sample."""
+    return float(t.std(unbiased=True) / math.sqrt(n_paths)) if t.numel() > 1 else float("nan")
 
-    ref_score = None
-    c_ref = None
-    if with_reference:
-        assert reference is not None
-        c_ref = C[REFERENCE_NAME]
-        v0 = reference.value(x0)
-        ref_score = ReferenceScore(
-            J_star=float(c_ref.mean()),
-            J_star_stderr=se(c_ref),
-            value_mean=float(v0.mean()),
-            value_stderr=se(v0),
-            solver=reference.summary(),
+
+def _score(name: str, sims: _Simulations, c_ref: Tensor | None, tol: float, n_paths: int) -> ControllerScore:
+    """The score of controller ``name``; ratios and differences are paired with the reference costs ``c_ref``."""
+    c, dv, xf = sims.cost[name], sims.diverged[name], sims.final[name]
+    norm = xf.norm(dim=1)
+    stab = (~dv) & (norm < tol)
+    J = float(c.mean())
+    ratio = ratio_se = diff = diff_se = None
+    if c_ref is not None:
+        js = float(c_ref.mean())
+        ratio = J / js
+        # paired delta method: Var(mean(c) / mean(c*)) ~ Var(c - ratio c*) / (N J*^2)
+        ratio_se = _stderr(c - ratio * c_ref, n_paths) / js
+        diff = J - js
+        diff_se = _stderr(c - c_ref, n_paths)
+    nd = int(dv.sum())
+    notes = []
+    if nd:
+        notes.append(
+            f"{nd} of {n_paths} paths diverged (counted as not stabilised; their cost is counted until divergence, "
+            "so J is a lower bound)"
         )
-
-    scores: dict[str, ControllerScore] = {}
-    for name in runs:
-        c, dv, xf = C[name], DV[name], XF[name]
-        norm = xf.norm(dim=1)
-        stab = (~dv) & (norm < tol)
-        J = float(c.mean())
-        ratio = ratio_se = diff = diff_se = None
-        if c_ref is not None:
-            js = float(c_ref.mean())
-            ratio = J / js
-            # paired delta method: Var(mean(c) / mean(c*)) ~ Var(c - ratio c*) / (N J*^2)
-            ratio_se = se(c - ratio * c_ref) / js
-            diff = J - js
-            diff_se = se(c - c_ref)
-        nd = int(dv.sum())
-        notes = []
-        if nd:
-            notes.append(
-                f"{nd} of {n_paths} paths diverged (counted as not stabilised; their cost is counted until divergence, "
-                "so J is a lower bound)"
-            )
-        if name == REFERENCE_NAME and nd:
-            notes.append("the reference policy itself diverged on some paths: J* is not an optimum there")
-        ok = ~dv
-        scores[name] = ControllerScore(
-            name=name,
-            J=J,
-            J_stderr=se(c),
-            ratio=ratio,
-            ratio_stderr=ratio_se,
-            diff=diff,
-            diff_stderr=diff_se,
-            stabilised=float(stab.double().mean()),
-            n_diverged=nd,
-            n_paths=n_paths,
-            J_non_diverged=float(c[ok].mean()) if bool(ok.any()) else float("nan"),
-            mean_final_norm=float(norm[ok].mean()) if bool(ok.any()) else float("nan"),
-            runtime_s=times[name],
-            notes=notes,
-        )
-    settings = {
-        "n_paths": n_paths,
-        "T": T,
-        "dt": dt,
-        "seed": seed,
-        "tol": tol,
-        "batch_size": batch_size,
-        "x0": "given" if x0_given else "uniform(D)",
-        "box": box.tolist(),
-        "divergence_bound": divergence_bound,
-        "device": str(dev),
-    }
-    return EvaluationResult(
-        system=str(getattr(system, "name", type(system).__name__)),
-        settings=settings,
-        scores=scores,
-        reference=ref_score,
-        runtime_s=time.perf_counter() - t0,
+    if name == REFERENCE_NAME and nd:
+        notes.append("the reference policy itself diverged on some paths: J* is not an optimum there")
+    ok = ~dv
+    return ControllerScore(
+        name=name,
+        J=J,
+        J_stderr=_stderr(c, n_paths),
+        ratio=ratio,
+        ratio_stderr=ratio_se,
+        diff=diff,
+        diff_stderr=diff_se,
+        stabilised=float(stab.double().mean()),
+        n_diverged=nd,
+        n_paths=n_paths,
+        J_non_diverged=float(c[ok].mean()) if bool(ok.any()) else float("nan"),
+        mean_final_norm=float(norm[ok].mean()) if bool(ok.any()) else float("nan"),
+        runtime_s=sims.times[name],
+        notes=notes,
     )

@@ -12,6 +12,7 @@ import torch
 
 from sdeoc_torch.errors import SolverError, ValidationError
 from sdeoc_torch.evaluation import (
+    BASELINES,
     REFERENCE_NAME,
     LinearFeedback,
     analytic_controller,
@@ -173,6 +174,44 @@ def test_baselines_exist_where_they_should() -> None:
     x = torch.tensor([[1.0, 2.0]], dtype=torch.float64)
     assert float(analytic_controller(sys_)(x)) == -2.0  # u* = -x1 x2
     assert baseline_controllers(LinearSDE(A=1.0, B=0.0)) == {}  # neither LQR nor a Riccati law exists
+
+
+def test_baseline_controllers_by_name() -> None:
+    sys_ = get_system("scalar_pf")  # dx = ... + u dt + 0.5 x dW, linearisation A = 0, B = 1; q = x^2, r = 1
+    ref = solve_hjb_grid(sys_, num=101)
+    notes: list[str] = []
+    out = baseline_controllers(sys_, BASELINES, reference=ref, notes=notes)
+    assert list(out) == list(BASELINES) == ["lqr_linearization", "lqr_stochastic", "analytic", "hjb"]
+    assert notes == []
+    x = torch.tensor([[-1.5], [0.5], [2.0]], dtype=torch.float64)
+    # deterministic CARE with A = 0, B = Q = R = 1: P = 1, K = 1
+    torch.testing.assert_close(out["lqr_linearization"](x), -x, rtol=0, atol=1e-12)
+    # stochastic Riccati with C = 0.5: 0.25 P + 1 - P^2 = 0, K = P (hand-solved root)
+    p = (0.25 + math.sqrt(0.25**2 + 4.0)) / 2.0
+    torch.testing.assert_close(out["lqr_stochastic"](x), -p * x, rtol=0, atol=1e-10)
+    torch.testing.assert_close(out["analytic"](x), sys_.analytic_policy(x), rtol=0, atol=0)
+    torch.testing.assert_close(out["hjb"](x), ref.controller()(x), rtol=0, atol=0)
+    # the old call keeps its result
+    assert list(baseline_controllers(sys_)) == ["lqr_linearization", "analytic"]
+
+
+def test_baseline_controllers_notes_what_does_not_exist() -> None:
+    notes: list[str] = []
+    out = baseline_controllers(LinearSDE(A=1.0, B=0.0), ("lqr_linearization", "lqr_stochastic", "hjb"), notes=notes)
+    assert out == {}
+    assert [n.split(":")[0] for n in notes] == [
+        "lqr_linearization baseline unavailable",
+        "lqr_stochastic baseline unavailable",
+        "hjb baseline unavailable",
+    ]
+    assert "not stabilisable" in notes[0] and "grid reference" in notes[2]
+    assert baseline_controllers(get_system("duffing_pf"), ["analytic"]) == {}  # no note without a notes list
+    with pytest.raises(ValidationError, match="unknown baseline"):
+        baseline_controllers(get_system("scalar_pf"), ["lqr", "analytic"])
+    with pytest.raises(ValidationError, match="reference"):
+        baseline_controllers(get_system("scalar_pf"), ["hjb"], reference="grid")
+    with pytest.raises(ValidationError, match="notes"):
+        baseline_controllers(get_system("scalar_pf"), notes="x")
 
 
 def test_argument_errors() -> None:
