@@ -217,14 +217,10 @@ method:
   init_args:
     dump: {dump}
     basis:
-      class_path: sdeoc_torch.pipelines.RBFGrid
+      class_path: sdeoc_torch.basis_factories.RBFGrid
       init_args: {{num_per_dim: 31, scale: 1.4}}
-    n_states: {n}
-    n_realizations: {r}
-    max_chunk_elements: {chunk}
-    seed: 3
-    lqr_states: 100
-    lqr_realizations: 20
+    design: {{n_states: {n}, n_realizations: {r}, max_chunk_elements: {chunk}, seed: 3}}
+    local: {{n_states: 100, n_realizations: 20}}
 evaluate: false
 trainer: {{enable_progress_bar: false, checkpoint_every_n_steps: 5}}
 """

@@ -14,6 +14,7 @@ from sdeoc_torch.data import OneStepSampler
 from sdeoc_torch.errors import SDEOCError, ValidationError
 from sdeoc_torch.learning import (
     VAMP2,
+    BasisLearningOptions,
     LearnedRBF,
     ParameterBounds,
     PredictionError,
@@ -23,6 +24,8 @@ from sdeoc_torch.learning import (
     frozen_copy,
     vamp2_score,
 )
+from sdeoc_torch.options import DataDesign
+from sdeoc_torch.pipelines import PFControl, Reporter, StreamStage
 from sdeoc_torch.systems import OrnsteinUhlenbeck, get_system
 
 
@@ -148,12 +151,17 @@ def _narrow_basis() -> GaussianRBF:
                        trainable_widths=True)
 
 
+def _bounds(basis: GaussianRBF, data, **kw) -> ParameterBounds:
+    """The feasible set fit_basis uses by default, with the given centre box / width bounds."""
+    return ParameterBounds.default(basis, as_one_step_data(data), **kw)
+
+
 def test_fit_basis_increases_held_out_score() -> None:
     train, held = _ou_data(0, n=400), _ou_data(1, n=400)
     basis = _narrow_basis()
     res = fit_basis(basis, train, VAMP2(eps=1e-8), steps=30, lr=0.5, seed=0, batch_states=256,
                     batch_realizations=4, validation=held, eval_every=10,
-                    width_bounds=(0.05, 4.0), center_box=[[-2.0, 2.0]])
+                    bounds=_bounds(basis, train, width_bounds=(0.05, 4.0), center_box=[[-2.0, 2.0]]))
     assert res.steps == 30 and len(res.train) == 30
     assert [s for s, _ in res.validation] == [0, 10, 20, 30]
     # the held-out score (data never used in training) goes up substantially (measured 2.08 -> 4.40 of at most
@@ -172,7 +180,7 @@ def test_fit_basis_is_seeded_and_respects_bounds() -> None:
     for seed in (0, 0, 1):
         b = _narrow_basis()
         fit_basis(b, train, steps=15, lr=2.0, seed=seed, batch_states=64, batch_realizations=2,
-                  width_bounds=(0.1, 0.5), center_box=[[-1.8, 1.8]])
+                  bounds=_bounds(b, train, width_bounds=(0.1, 0.5), center_box=[[-1.8, 1.8]]))
         runs.append(b)
         s = b.widths.detach()
         assert float(s.min()) >= 0.1 - 1e-12 and float(s.max()) <= 0.5 + 1e-12
@@ -209,18 +217,47 @@ def test_frozen_copy_and_widths_only() -> None:
 
 def test_learned_rbf_uses_the_pipelines_own_data_and_returns_a_frozen_basis() -> None:
     sys_ = get_system("scalar_pf")
-    fac = LearnedRBF(9, scale=1.4, n_states=300, n_realizations=20, learn_states=100, steps=3, seed=3,
-                     batch_states=50, batch_realizations=5)
-    d = fac.learning_data(sys_)
+    fac = LearnedRBF(9, scale=1.4, learning=BasisLearningOptions(learn_states=100, steps=3, batch_states=50,
+                                                                 batch_realizations=5))
+    design = DataDesign(dt=0.01, n_states=300, n_realizations=20, seed=3, states="uniform")
+    d = fac.learning_data(sys_, design)
     # what PFControl samples for its u = 0 data with the same settings (seed, box, dt, R, N)
     full = as_one_step_data(OneStepSampler(sys_, 0.01, 300, 20, seed=3, box=fac.basis_box(sys_)))
     assert torch.equal(d.x, full.x[:100]) and torch.equal(d.y, full.y[:100])
-    basis = fac.build(sys_)
+    basis = fac.build(sys_, design)
     assert isinstance(basis, GaussianRBF) and basis.K == 9 and not list(basis.parameters())
     assert fac.result is not None and fac.result.steps == 3
     # the centre at the origin is pinned (default pin_radius 0.5), the others moved
     assert torch.equal(basis.centers[4], fac.initial.centers[4])
     assert not torch.equal(basis.centers, fac.initial.centers)
+
+
+@pytest.mark.parametrize("learn_widths", [False, True])
+@pytest.mark.parametrize("learn_states", [50, 400])
+def test_learned_rbf_learns_on_the_pipelines_actual_data_design(learn_states: int, learn_widths: bool) -> None:
+    """The learning data come from the pipeline's own DataDesign: the same sampling box (the margin included),
+    the same state design and, when all states are used, the same initial states as the pipeline's data stage."""
+    sys_ = get_system("duffing_pf")
+    opts = BasisLearningOptions(learn_states=learn_states, steps=2, batch_states=32, batch_realizations=4,
+                                learn_widths=learn_widths)
+    fac = LearnedRBF(5, scale=1.2, learning=opts)
+    design = DataDesign(dt=0.01, n_states=200, n_realizations=5, states="grid", margin=2.0, seed=11)
+    pipe = PFControl(basis=fac, design=design)
+    stage = next(s for s in pipe.stages(sys_, Reporter()) if isinstance(s, StreamStage))  # builds (learns) the basis
+    assert fac.result is not None and fac.result.steps == 2
+    data_sampler = stage.sampler
+    learn_sampler = fac.learning_sampler(sys_, design)
+    # the margin widens the grid's box on every side
+    assert bool((data_sampler.box[:, 0] < fac.basis_box(sys_)[:, 0]).all())
+    assert torch.equal(learn_sampler.box, data_sampler.box)
+    assert learn_sampler.state_design == data_sampler.state_design == "grid"
+    assert learn_sampler.dt == data_sampler.dt and learn_sampler.seed == data_sampler.seed
+    assert learn_sampler.n_realizations == data_sampler.n_realizations
+    if learn_states >= design.n_states:
+        assert learn_sampler.n_states == data_sampler.n_states
+        assert torch.equal(learn_sampler.x0, data_sampler.x0)
+    else:
+        assert learn_sampler.n_states < data_sampler.n_states
 
 
 # ---------------------------------------------------------------------------------------------------- errors
@@ -249,11 +286,11 @@ def test_error_paths() -> None:
     with pytest.raises(ValidationError, match="n = 2"):
         fit_basis(GaussianRBF(torch.zeros(3, 2), 1.0, trainable_centers=True), train)
     with pytest.raises(ValidationError, match="width_bounds"):
-        fit_basis(good(), train, width_bounds=(0.5, 0.1))
+        fit_basis(good(), train, bounds=_bounds(good(), train, width_bounds=(0.5, 0.1)))
     with pytest.raises(ValidationError, match="width_bounds"):
-        fit_basis(good(), train, width_bounds=(0.0, 1.0))
+        fit_basis(good(), train, bounds=_bounds(good(), train, width_bounds=(0.0, 1.0)))
     with pytest.raises(ValidationError, match="center_box"):
-        fit_basis(good(), train, center_box=[[1.0, -1.0]])
+        fit_basis(good(), train, bounds=_bounds(good(), train, center_box=[[1.0, -1.0]]))
     # data
     x, y = train
     with pytest.raises(ValidationError, match="data"):
@@ -292,9 +329,9 @@ def test_error_paths() -> None:
     with pytest.raises(ValidationError, match="objective"):
         LearnedRBF(5, objective="likelihood")
     with pytest.raises(ValidationError, match="nothing to learn"):
-        LearnedRBF(5, learn_centers=False, learn_widths=False)
+        LearnedRBF(5, learning=BasisLearningOptions(learn_centers=False, learn_widths=False))
     with pytest.raises(ValidationError, match="pin_radius"):
-        LearnedRBF(5, pin_radius=-1.0)
+        LearnedRBF(5, learning=BasisLearningOptions(pin_radius=-1.0))
 
 
 # ---------------------------------------------------------------------------------------------------- Lightning
@@ -305,11 +342,14 @@ def test_lightning_module_matches_fit_basis_and_logs_to_tensorboard(tmp_path) ->
     from sdeoc_torch.lightning.basis_learning import BasisLearningModule, train_basis
 
     train, held = _ou_data(0, n=300), _ou_data(1, n=200)
-    kw = {"steps": 12, "lr": 0.5, "seed": 4, "batch_states": 64, "batch_realizations": 4,
-          "width_bounds": (0.05, 4.0), "center_box": [[-2.0, 2.0]]}
+    kw = {"steps": 12, "lr": 0.5, "seed": 4, "batch_states": 64, "batch_realizations": 4}
+    limits = {"width_bounds": (0.05, 4.0), "center_box": [[-2.0, 2.0]]}
     plain = _narrow_basis()
-    res = fit_basis(plain, train, VAMP2(eps=1e-8), validation=held, eval_every=6, **kw)
-    module = BasisLearningModule(_narrow_basis(), train, VAMP2(eps=1e-8), validation=held, eval_every=6, **kw)
+    res = fit_basis(plain, train, VAMP2(eps=1e-8), validation=held, eval_every=6,
+                    bounds=_bounds(plain, train, **limits), **kw)
+    lbasis = _narrow_basis()
+    module = BasisLearningModule(lbasis, train, VAMP2(eps=1e-8), validation=held, eval_every=6,
+                                 bounds=_bounds(lbasis, train, **limits), **kw)
     train_basis(module, log_dir=tmp_path)
     assert module.basis.centers.dtype == torch.float64
     assert torch.allclose(module.basis.centers.detach(), plain.centers.detach(), rtol=0, atol=1e-10)

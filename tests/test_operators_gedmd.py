@@ -20,6 +20,7 @@ from sdeoc_torch.operators import (
     pf_from_koopman,
     unit_step_moments,
 )
+from sdeoc_torch.options import DataDesign, EstimationOptions
 from sdeoc_torch.systems import LinearSDE, OrnsteinUhlenbeck, get_system
 
 F64 = torch.float64
@@ -169,13 +170,14 @@ def test_split_realisations_chunking_and_merge_equal_the_whole():
 def test_estimate_generators_gedmd_pf_is_dual_of_koopman_and_pools_diffusion():
     sysm = get_system("scalar_pf")
     basis = GaussianRBF.grid([[-10, 10]], 21)
-    kw = dict(estimator="gedmd", x0="grid", common_noise=False, seed=3)
-    pf = estimate_generators(sysm, basis, 0.01, 400, 50, kind="pf", **kw)
-    kp = estimate_generators(sysm, basis, 0.01, 400, 50, kind="koopman", **kw)
+    design = DataDesign(dt=0.01, n_states=400, n_realizations=50, states="grid", common_noise=False, seed=3)
+    est = EstimationOptions(estimator="gedmd")
+    pf = estimate_generators(sysm, basis, design, est, kind="pf")
+    kp = estimate_generators(sysm, basis, design, est, kind="koopman")
     Lam = basis.gram()
     np.testing.assert_allclose(pf.M0.numpy(), pf_from_koopman(kp.M0, Lam).numpy(), rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(pf.Mg.numpy(), pf_from_koopman(kp.Mg, Lam).numpy(), rtol=1e-9, atol=1e-9)
-    assert pf.metadata["x0"] == "grid" and pf.estimator == "gedmd"
+    assert pf.metadata["states"] == "grid" and pf.estimator == "gedmd"
     # the pooled control generator uses the drift parts only
     S = OneStepSampler(sysm, 0.01, 400, 50, x0="grid", seed=3)
     a0, a1 = _acc(S, basis, common_noise=False), _acc(S, basis, ("step", 0), common_noise=False)
@@ -258,7 +260,8 @@ def test_gedmd_errors():
     with pytest.raises(ValidationError, match="Lam"):
         generators_from_grams(G, E, None, 0.1, "pf", "gedmd")
     with pytest.raises(ValidationError, match="estimator"):
-        estimate_generators(get_system("scalar_pf"), basis, 0.1, 10, 2, estimator="gedmd2")
+        estimate_generators(get_system("scalar_pf"), basis, DataDesign(dt=0.1, n_states=10, n_realizations=2),
+                            EstimationOptions(estimator="gedmd2"))
 
 
 def test_estimate_generators_symmetric_design_equals_unit_steps_with_common_noise():
@@ -266,11 +269,13 @@ def test_estimate_generators_symmetric_design_equals_unit_steps_with_common_nois
     symmetric design reproduces the paper's u = 0 / u = e_j estimate to rounding (gEDMD, control-affine)."""
     sysm = get_system("scalar_pf")
     basis = GaussianRBF.grid([[-10, 10]], 15)
-    kw = dict(estimator="gedmd", x0="grid", common_noise=True, seed=2, mass_correction=True)
-    ref = estimate_generators(sysm, basis, 0.01, 300, 30, **kw)
-    sym = estimate_generators(sysm, basis, 0.01, 300, 30, excitation="symmetric", step_amplitude=5.0, **kw)
+    kw = dict(dt=0.01, n_states=300, n_realizations=30, states="grid", common_noise=True, seed=2)
+    est = EstimationOptions(estimator="gedmd", mass_correction=True)
+    ref = estimate_generators(sysm, basis, DataDesign(**kw), est)
+    sym = estimate_generators(sysm, basis, DataDesign(excitation="symmetric", amplitude=5.0, **kw), est)
     for a, b in ((ref.M0, sym.M0), (ref.Mg, sym.Mg)):
         np.testing.assert_allclose(b.numpy(), a.numpy(), rtol=1e-7, atol=1e-7 * float(a.abs().max()))
     assert sym.metadata["excitation"] == "symmetric" and sym.metadata["step_amplitude"] == 5.0
     with pytest.raises(ValidationError, match="excitation='step'"):
-        estimate_generators(sysm, basis, 0.01, 300, 30, estimator="nsdmd", excitation="symmetric")
+        estimate_generators(sysm, basis, DataDesign(dt=0.01, n_states=300, n_realizations=30, excitation="symmetric"),
+                            EstimationOptions(estimator="nsdmd"))

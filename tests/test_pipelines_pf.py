@@ -7,8 +7,11 @@ import numpy as np
 import pytest
 import torch
 
+from sdeoc_torch.basis_factories import RBFGrid
 from sdeoc_torch.operators import estimate_generators
-from sdeoc_torch.pipelines import PFControl, RBFGrid, Reporter, _run_stage
+from sdeoc_torch.options import DataDesign, EstimationOptions
+from sdeoc_torch.pipelines import PFControl, Reporter
+from sdeoc_torch.pipelines.base import _run_stage
 from sdeoc_torch.systems import ScalarPF
 
 torch.set_num_threads(1)
@@ -18,8 +21,9 @@ torch.set_num_threads(1)
 def test_pipeline_generators_equal_estimate_generators(estimator, common):
     system = ScalarPF()
     spec = RBFGrid(15, scale=1.4)
-    pipe = PFControl(basis=spec, estimator=estimator, n_states=200, n_realizations=20, common_noise=common,
-                     excitation="symmetric", step_amplitude=4.0, data_margin=2.0, seed=7, max_chunk_elements=500)
+    design = DataDesign(n_states=200, n_realizations=20, common_noise=common, excitation="symmetric", amplitude=4.0,
+                        margin=2.0, seed=7, max_chunk_elements=500)
+    pipe = PFControl(basis=spec, design=design, estimation=EstimationOptions(estimator=estimator, mass_correction=True))
     reporter = Reporter()
     pipe.reporter = reporter
     for stage in pipe.method_stages(system, reporter):
@@ -29,8 +33,12 @@ def test_pipeline_generators_equal_estimate_generators(estimator, common):
     basis = spec.build(system)
     pad = 2.0 * float(basis.widths.max())
     box = spec.basis_box(system) + torch.tensor([-pad, pad], dtype=torch.float64)
-    ref = estimate_generators(system, basis, 0.01, 200, 20, estimator=estimator, common_noise=common, seed=7,
-                              mass_correction=True, box=box, excitation="symmetric", step_amplitude=4.0)
-    for got, want in ((pipe.M0, ref.M0), (pipe.Mg, ref.Mg)):
+    # the widened box given explicitly (no margin on top): the pipeline's margin must be exactly this box
+    ref = estimate_generators(system, basis,
+                              DataDesign(dt=0.01, n_states=200, n_realizations=20, common_noise=common, seed=7,
+                                         excitation="symmetric", amplitude=4.0),
+                              EstimationOptions(estimator=estimator, mass_correction=True), box=box)
+    M0, Mg = pipe.generators  # noqa: N806
+    for got, want in ((M0, ref.M0), (Mg, ref.Mg)):
         np.testing.assert_allclose(got.numpy(), want.numpy(), rtol=1e-8, atol=1e-8 * float(want.abs().max()))
-    assert pipe.hparams()["excitation"] == "symmetric" and pipe.hparams()["data_margin"] == 2.0
+    assert pipe.hparams()["design.excitation"] == "symmetric" and pipe.hparams()["design.margin"] == 2.0

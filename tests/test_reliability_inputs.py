@@ -29,7 +29,7 @@ from sdeoc_torch.operators import (
     nsdmd_objective,
     pf_from_koopman,
 )
-from sdeoc_torch.options import DataDesign, ProgramOptions
+from sdeoc_torch.options import DataDesign, EstimationOptions, ProgramOptions
 from sdeoc_torch.pipelines import EvaluationConfig, PFControl
 from sdeoc_torch.reference import solve_hjb_grid
 from sdeoc_torch.systems import LinearSDE, ScalarKPI, ScalarPF, get_system
@@ -123,24 +123,34 @@ CASES = [
     ("edmd G zero", lambda: edmd(torch.zeros(3, 3, dtype=F64), EYE), ValidationError, "G"),
     ("nsdmd G NaN", lambda: nsdmd(_nan(EYE), EYE, EYE), ValidationError, "G"),
     ("nsdmd weighting unknown", lambda: nsdmd(EYE, EYE, EYE, weighting="bogus"), ValidationError, "weighting"),
-    ("estimate_generators dt=0", lambda: estimate_generators(S, RBF, 0.0, 10, 2), ValidationError, "dt"),
-    ("estimate_generators n_states=0", lambda: estimate_generators(S, RBF, 0.01, 0, 2), ValidationError,
-     "n_states"),
-    ("estimate_generators kind unknown", lambda: estimate_generators(S, RBF, 0.01, 10, 2, kind="bogus"),
+    ("estimate_generators dt=0", lambda: estimate_generators(S, RBF, DataDesign(dt=0.0, n_states=10,
+                                                                                n_realizations=2)),
+     ValidationError, "design.dt"),
+    ("estimate_generators n_states=0", lambda: estimate_generators(S, RBF, DataDesign(dt=0.01, n_states=0,
+                                                                                      n_realizations=2)),
+     ValidationError, "design.n_states"),
+    ("estimate_generators kind unknown", lambda: estimate_generators(S, RBF, DataDesign(dt=0.01, n_states=10,
+                                                                                        n_realizations=2),
+                                                                     kind="bogus"),
      ValidationError, "kind"),
-    ("estimate_generators estimator unknown", lambda: estimate_generators(S, RBF, 0.01, 10, 2, estimator="bogus"),
+    ("estimate_generators estimator unknown", lambda: estimate_generators(S, RBF, DataDesign(dt=0.01, n_states=10,
+                                                                                             n_realizations=2),
+                                                                          EstimationOptions(estimator="bogus")),
      ValidationError, "estimator"),
-    ("estimate_generators excitation unknown", lambda: estimate_generators(S, RBF, 0.01, 10, 2, excitation="ramp"),
-     ValidationError, "excitation"),
-    ("estimate_generators step_amplitude=0", lambda: estimate_generators(S, RBF, 0.01, 10, 2, step_amplitude=0.0),
-     ValidationError, "amplitude"),
-    ("estimate_generators nsdmd symmetric", lambda: estimate_generators(S, RBF, 0.01, 10, 2, estimator="nsdmd",
-                                                                        excitation="symmetric"),
-     ValidationError, "excitation"),
-    ("PFControl excitation unknown", lambda: PFControl(excitation="ramp"), ValidationError, "excitation"),
-    ("PFControl step_amplitude<0", lambda: PFControl(step_amplitude=-1.0), ValidationError, "step_amplitude"),
-    ("PFControl data_margin<0", lambda: PFControl(data_margin=-1.0), ValidationError, "data_margin"),
-    ("PFControl collocation=[1]", lambda: PFControl(collocation=[8, 1]), ValidationError, "collocation"),
+    ("estimate_generators excitation unknown", lambda: estimate_generators(S, RBF, DataDesign(
+        dt=0.01, n_states=10, n_realizations=2, excitation="ramp")), ValidationError, "design.excitation"),
+    ("estimate_generators step_amplitude=0", lambda: estimate_generators(S, RBF, DataDesign(
+        dt=0.01, n_states=10, n_realizations=2, amplitude=0.0)), ValidationError, "design.amplitude"),
+    ("estimate_generators nsdmd symmetric", lambda: estimate_generators(S, RBF, DataDesign(
+        dt=0.01, n_states=10, n_realizations=2, excitation="symmetric"), EstimationOptions(estimator="nsdmd")),
+     ValidationError, "design.excitation"),
+    ("PFControl excitation unknown", lambda: PFControl(design=DataDesign(excitation="ramp")), ValidationError,
+     "design.excitation"),
+    ("PFControl step_amplitude<0", lambda: PFControl(design=DataDesign(amplitude=-1.0)), ValidationError,
+     "design.amplitude"),
+    ("PFControl data_margin<0", lambda: PFControl(design=DataDesign(margin=-1.0)), ValidationError, "design.margin"),
+    ("PFControl collocation=[1]", lambda: PFControl(program=ProgramOptions(collocation=[8, 1])), ValidationError,
+     "program.collocation"),
     ("EvaluationConfig baseline unknown", lambda: EvaluationConfig(baselines=["lqr"]), ValidationError, "baselines"),
     # controller synthesis
     ("DensityOCP r=0", lambda: DensityOCP(M0=-EYE[:5, :5].new_ones(5, 5) * 0 - torch.eye(5, dtype=F64),
@@ -299,8 +309,9 @@ def test_non_finite_controls_mark_paths_diverged():
 
 _TRAIN_BAD = [
     ("unknown key", ["--method.init_args.n_sates", "10"], "n_sates"),
-    ("non-positive n_states", ["--method.init_args.n_states", "0"], "n_states"),
-    ("non-finite dt", ["--method.init_args.dt", "nan"], "dt"),
+    ("old flat key", ["--method.init_args.n_states", "10"], r"n_states -> design\.n_states"),
+    ("non-positive n_states", ["--method.init_args.design.n_states", "0"], r"design\.n_states"),
+    ("non-finite dt", ["--method.init_args.design.dt", "nan"], r"design\.dt"),
     ("bad trainer strategy", ["--trainer.strategy", "bogus"], "strategy"),
     ("unknown system class", ["--system", "sdeoc_torch.systems.Nope"], "Nope|system"),
 ]
@@ -310,7 +321,7 @@ _TRAIN_BAD = [
 def test_train_config_errors_name_the_key(tmp_path, capsys, train_module, row, extra, match):
     cfg = tmp_path / "c.yaml"
     cfg.write_text("system: {class_path: sdeoc_torch.systems.ScalarPF}\n"
-                   "method:\n  class_path: sdeoc_torch.pipelines.PFControl\n  init_args: {n_states: 10}\n")
+                   "method:\n  class_path: sdeoc_torch.pipelines.PFControl\n  init_args: {design: {n_states: 10}}\n")
     with pytest.raises(SystemExit) as ei:
         train_module.main(["--config", str(cfg), "--out", str(tmp_path / "o"), *extra])
     assert ei.value.code != 0

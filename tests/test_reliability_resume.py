@@ -28,14 +28,10 @@ method:
   class_path: sdeoc_torch.pipelines.PFControl
   init_args:
     basis:
-      class_path: sdeoc_torch.pipelines.RBFGrid
+      class_path: sdeoc_torch.basis_factories.RBFGrid
       init_args: {num_per_dim: 15, scale: 1.4}
-    n_states: 1600
-    n_realizations: 10
-    max_chunk_elements: 50
-    lqr_states: 50
-    lqr_realizations: 20
-    seed: 11
+    design: {n_states: 1600, n_realizations: 10, max_chunk_elements: 50, seed: 11}
+    local: {n_states: 50, n_realizations: 20}
 evaluation: {n_paths: 32, T: 2.0, dt: 0.02, hjb_num: 41, plot_paths: 0}
 trainer: {enable_progress_bar: false, checkpoint_every_n_steps: 20}
 """

@@ -96,12 +96,11 @@ method:
   class_path: sdeoc_torch.pipelines.KPIControl
   init_args:
     basis:
-      class_path: sdeoc_torch.pipelines.MonomialBasis
+      class_path: sdeoc_torch.basis_factories.MonomialBasis
       init_args: {degree: [0, 3], include_constant: true}
     k0: lqr
-    n_states: 120
-    n_realizations: 20
-    max_iter: 8
+    design: {n_states: 120, n_realizations: 20, states: uniform}
+    policy_iteration: {max_iter: 8}
 evaluation: {n_paths: 64, T: 4.0, dt: 0.02, hjb_num: 61, plot_paths: 4}
 trainer: {enable_progress_bar: false, checkpoint_every_n_steps: 0}
 """
@@ -126,7 +125,7 @@ def _events(out: Path):
 def test_cli_kpi_end_to_end(tmp_path, capsys, train_module):
     cfg = _write(tmp_path, TINY_KPI)
     out = tmp_path / "run"
-    res = train_module.main(["--config", str(cfg), "--out", str(out), "--method.init_args.n_states", "100"])
+    res = train_module.main(["--config", str(cfg), "--out", str(out), "--method.init_args.design.n_states", "100"])
     # artifacts
     for name in ("controller.pt", "value.pt", "metrics.json", "config.yaml"):
         assert (out / name).is_file(), name
@@ -164,6 +163,21 @@ def test_cli_bad_key_names_the_key(tmp_path, capsys, train_module):
         train_module.main(["--config", str(cfg), "--out", str(tmp_path / "x")])
     assert e.value.code != 0
     assert "max_itr" in capsys.readouterr().err
+
+
+def test_cli_old_flat_key_names_its_new_place(tmp_path, capsys, train_module):
+    """A 0.1 config (flat keys) fails, and the message says where each key lives now."""
+    old = TINY_KPI.replace("design: {n_states: 120, n_realizations: 20, states: uniform}", "n_states: 120")
+    cfg = _write(tmp_path, old)
+    with pytest.raises(SystemExit) as e:
+        train_module.main(["--config", str(cfg), "--out", str(tmp_path / "x")])
+    assert e.value.code != 0
+    assert "n_states -> design.n_states" in capsys.readouterr().err
+    cfg = _write(tmp_path, TINY_KPI, "c2.yaml")
+    with pytest.raises(SystemExit) as e:
+        train_module.main(["--config", str(cfg), "--out", str(tmp_path / "x"), "--method.init_args.n_states", "100"])
+    assert e.value.code != 0
+    assert "n_states -> design.n_states" in capsys.readouterr().err
 
 
 def test_cli_bad_value_names_the_key(tmp_path, capsys, train_module):
@@ -243,11 +257,10 @@ method:
   class_path: sdeoc_torch.pipelines.PFControl
   init_args:
     basis:
-      class_path: sdeoc_torch.pipelines.RBFGrid
+      class_path: sdeoc_torch.basis_factories.RBFGrid
       init_args: {num_per_dim: 41, scale: 1.4}
-    generators: model
-    lqr_states: 100
-    lqr_realizations: 50
+    estimation: {generators: model}
+    local: {n_states: 100, n_realizations: 50}
 trainer: {enable_progress_bar: false, checkpoint_every_n_steps: 0}
 """
 

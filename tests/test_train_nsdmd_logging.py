@@ -11,12 +11,10 @@ method:
   class_path: sdeoc_torch.pipelines.PFControl
   init_args:
     basis:
-      class_path: sdeoc_torch.pipelines.RBFGrid
+      class_path: sdeoc_torch.basis_factories.RBFGrid
       init_args: {num_per_dim: 15, scale: 1.4}
-    generators: data
-    estimator: nsdmd
-    n_states: 300
-    n_realizations: 20
+    design: {n_states: 300, n_realizations: 20}
+    estimation: {generators: data, estimator: nsdmd}
 evaluate: false
 trainer: {enable_progress_bar: false, checkpoint_every_n_steps: 0}
 """
