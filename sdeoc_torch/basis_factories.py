@@ -61,6 +61,10 @@ class RBFGrid(BasisFactory):
         return torch.stack([mid - half, mid + half], dim=1)
 
     def build(self, system: Any, design: DataDesign | None = None) -> nn.Module:
+        return self.grid(system)
+
+    def grid(self, system: Any) -> GaussianRBF:
+        """The grid itself (for a factory that learns, its starting point: what sizes the data box)."""
         box = self.basis_box(system)
         nums = [self.num_per_dim] * system.n if isinstance(self.num_per_dim, int) else list(self.num_per_dim)
         if len(nums) != system.n:

@@ -651,8 +651,7 @@ class LearnedRBF(RBFGrid):
         """The sampler of the learning data: the pipeline's design on the grid's box (and margin), with
         ``min(learn_states, design.n_states)`` states."""
         design = DataDesign() if design is None else design
-        grid = super().build(system)
-        return design_sampler(system, design, grid, self.basis_box(system),
+        return design_sampler(system, design, self.grid(system), self.basis_box(system),
                               n_states=min(self.learning.learn_states, design.n_states))
 
     def learning_data(self, system: Any, design: DataDesign | None = None) -> OneStepData:
@@ -660,7 +659,7 @@ class LearnedRBF(RBFGrid):
         return as_one_step_data(self.learning_sampler(system, design))
 
     def build(self, system: Any, design: DataDesign | None = None) -> nn.Module:
-        grid = super().build(system)
+        grid = self.grid(system)
         self.initial = frozen_copy(grid)  # type: ignore[arg-type]
         opts = self.learning
         basis = GaussianRBF(grid.centers.detach().clone(), grid.widths.detach().clone(),

@@ -102,7 +102,7 @@ def test_vamp2_of_euler_maruyama_ou_pairs_matches_em_closed_form() -> None:
     v = sigma**2 / (2 * theta)
     x0 = torch.from_numpy(np.random.default_rng(4).normal(0.0, math.sqrt(v), size=(100_000, 1)))
     sys_ = OrnsteinUhlenbeck(theta=theta, sigma=sigma)
-    data = as_one_step_data(OneStepSampler(sys_, dt, None, 1, x0=x0, seed=5))
+    data = as_one_step_data(OneStepSampler(sys_, dt, None, 1, states=x0, seed=5))
     a = 1 - theta * dt
     em = a * a * v / (a * a * v + sigma**2 * dt)
     tol = 5 * 2 * math.sqrt(em) * (1 - em) / math.sqrt(x0.shape[0])

@@ -75,7 +75,7 @@ def test_overflowing_features_in_a_real_gram_pass(tmp_path):
         acc = {"zero": GramAccumulator(basis)}
 
         def stages(system):
-            sampler = OneStepSampler(system, 0.01, 40, 2, x0=x0, seed=1, max_chunk_elements=10 * 2)
+            sampler = OneStepSampler(system, 0.01, 40, 2, states=x0, seed=1, max_chunk_elements=10 * 2)
             yield StreamStage("data", sampler, {"zero": "zero"}, acc, finish=lambda: {})
 
         run_with_trainer(_Stages(stages), ScalarKPI(), tmp_path / str(detect), Reporter(),

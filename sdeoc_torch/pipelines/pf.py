@@ -99,12 +99,16 @@ class PFControl(Pipeline):
         self.generators = galerkin_generators(system, basis, mass_correction=self.estimation.mass_correction)
         return {"pf/leak0_max": float(self.generators.leak0.abs().max())}
 
-    def _data_box(self, system: Any) -> Any:
+    def _sampler(self, system: Any, basis: nn.Module) -> Any:
+        """The data cover a grid factory's box widened by the margin in the *grid's* widths (for a learned basis,
+        the grid it starts from: the data are drawn before the learning); for a given basis, its own widths."""
         spec = self.basis_spec if self.basis_spec is not None else _default_basis()
-        return spec.basis_box(system) if isinstance(spec, RBFGrid) else None
+        if isinstance(spec, RBFGrid):
+            return design_sampler(system, self.design, spec.grid(system), spec.basis_box(system))
+        return design_sampler(system, self.design, basis)
 
     def _data_stages(self, system: Any, basis: nn.Module) -> Iterator[Stage]:
-        sampler = design_sampler(system, self.design, basis, self._data_box(system))
+        sampler = self._sampler(system, basis)
         modes = self.design.modes(system.m)
         accs = make_accumulators(system, basis, self.design, check_contract(self.estimation.estimator, self.design))
         yield StreamStage("data", sampler, modes, accs, finish=lambda: {}, common_noise=self.design.common_noise)
