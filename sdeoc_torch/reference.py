@@ -18,8 +18,8 @@ the generator ``L^u`` of a continuous-time Markov chain replaces the diffusion:
 * cross terms ``a_de`` (d != e) by Kushner's diagonally-dominant scheme: rate ``|a_de| / (2 h_d h_e)`` to the two
   diagonal neighbours along ``sign(a_de)``, the same amount taken off the four axis rates. The scheme is monotone
   only where ``a_dd / h_d^2 >= sum_e |a_de| / (h_d h_e)``; where that fails :class:`ValidationError` is raised
-  (refine/stretch the grid or use another solver). The SPEC problems have noise on one coordinate only, so ``a`` is
-  diagonal and the restriction never binds there.
+  (refine/stretch the grid or use another solver). The benchmark problems (docs/BENCHMARKS.md) have noise on one
+  coordinate only, so ``a`` is diagonal and the restriction never binds there.
 
 All rates are non-negative, so ``lambda I - L^u`` is an M-matrix and the scheme is monotone, stable and
 convergent (first order in ``h`` where the drift dominates, second order where diffusion dominates).
@@ -31,10 +31,8 @@ wall does for nothing what the control would have to pay for, and the upwinded o
 zero, so the computed policy there is too weak (it may even be 0: "let the wall push back"). The error decays
 into the interior over a boundary layer (wider where the diffusion ``a`` is large against the drift); hence
 ``margin``: solve on a box larger than the domain ``D`` of interest (default ``margin = 1``: half-widths doubled)
-and trust only ``D``.
-Measured on scalar_pf (D = [-10, 10], sigma = 0.5 x): with margin 0.25 / 0.5 / 1 / 2 the policy at the edge of D is
-u(10) = -18.9 / -28.4 / -29.2 / -29.2 and at x = 12 it is -2.5 / -32.7 / -45.2 / -45.2; the policy tends to 0 at
-the grid edge itself (Neumann condition V' = 0 of the reflecting wall).
+and trust only ``D``. The policy tends to 0 at the grid edge itself (Neumann condition V' = 0 of the reflecting
+wall); how the policy at the edge of D settles as the margin grows is measured in benchmarks/REFERENCE.md.
 
 Origin: the grid is built to contain ``x = 0`` as a node, which is made *absorbing* with ``V(0) = 0``
 (Dirichlet). Why: the problem is undiscounted with ``q(0) = 0``. For the systems this project targets
@@ -436,6 +434,15 @@ def _nums(num: Any, n: int) -> list[int]:
     return [check_int(k, "num", minimum=5) for k in nums]
 
 
+def _policy_on_grid(chain: _Chain, policy: Callable[[Tensor], Tensor], name: str) -> np.ndarray:
+    """``policy`` at the grid nodes, ``(N, m)`` float64 (ValidationError when not finite)."""
+    with torch.no_grad():
+        U = np.asarray(policy(chain.Xt).detach().cpu().numpy(), dtype=np.float64).reshape(chain.N, chain.m)
+    if not np.isfinite(U).all():
+        raise ValidationError(f"{name} returned NaN or inf on the grid")
+    return U
+
+
 def grid_generator(
     system: Any,
     num: int | Sequence[int] = 201,
@@ -455,13 +462,7 @@ def grid_generator(
     """
     b = _grid_box(system, box, margin)
     chain = _Chain(system, _nums(num, int(system.n)), b, check_int(max_nodes, "max_nodes"))
-    if policy is None:
-        U = np.zeros((chain.N, chain.m))
-    else:
-        with torch.no_grad():
-            U = np.asarray(policy(chain.Xt).detach().cpu().numpy(), dtype=np.float64).reshape(chain.N, chain.m)
-        if not np.isfinite(U).all():
-            raise ValidationError("policy returned NaN or inf on the grid")
+    U = np.zeros((chain.N, chain.m)) if policy is None else _policy_on_grid(chain, policy, "policy")
     off, out = chain.generator(U, absorbing=False)
     return chain.Xt.clone(), (off - sp.diags(out)).tocsr()
 
@@ -525,25 +526,77 @@ def solve_hjb_grid(
     stages.append(lam_final)
     ulo, uhi = _bounds(u_bounds, m)
     chain = _Chain(system, nums, b, check_int(max_nodes, "max_nodes"))
-    N, origin = chain.N, chain.origin
-    if np.abs(chain.F[origin]).max() > 1e-12 or np.abs(chain.a[origin]).max() > 1e-12:
+    if np.abs(chain.F[chain.origin]).max() > 1e-12 or np.abs(chain.a[chain.origin]).max() > 1e-12:
         warnings.warn(
             "f(0) != 0 or noise(0) != 0: the origin is not a fixed point; the absorbing origin node gives the cost "
             "until the chain first reaches it, not an ergodic relative value",
             ConvergenceWarning,
             stacklevel=2,
         )
+    U = _initial_grid_policy(chain, initial_policy, ulo, uhi)
+    run = _policy_iteration(chain, U, stages, max_iter, tol, (ulo, uhi))
+    if not run.converged:
+        warnings.warn(
+            f"policy iteration stopped after {max_iter} steps at discount {lam_final:g} with policy change "
+            f"{run.change:.3g}",
+            ConvergenceWarning,
+            stacklevel=2,
+        )
+    return _solution(system, chain, run, lam_final, (ulo, uhi), t_start)
 
+
+def _initial_grid_policy(chain: _Chain, initial_policy: Callable[[Tensor], Tensor] | None, ulo: np.ndarray,
+                         uhi: np.ndarray) -> np.ndarray:
+    """The starting policy at the nodes, ``(N, m)``: u = 0, or ``initial_policy`` clipped to the bounds and 0 at
+    the origin node."""
     if initial_policy is None:
-        U = np.zeros((N, m))
-    else:
-        with torch.no_grad():
-            U = np.asarray(initial_policy(chain.Xt).detach().cpu().numpy(), dtype=np.float64).reshape(N, m)
-        if not np.isfinite(U).all():
-            raise ValidationError("initial_policy returned NaN or inf on the grid")
-        U = np.clip(U, ulo, uhi)
-        U[origin] = 0.0
+        return np.zeros((chain.N, chain.m))
+    U = np.clip(_policy_on_grid(chain, initial_policy, "initial_policy"), ulo, uhi)
+    U[chain.origin] = 0.0
+    return U
 
+
+def _solution(system: Any, chain: _Chain, run: _PolicyIteration, lam_final: float,
+              u_bounds: tuple[np.ndarray, np.ndarray], t_start: float) -> HJBSolution:
+    """The :class:`HJBSolution` of the policy found, with a final evaluation so that V belongs to the returned U
+    and the residual of the discrete HJB at (V, improved U)."""
+    ulo, uhi = u_bounds
+    U = run.U
+    V = chain.evaluate(U, lam_final)
+    res = chain.hamiltonian(V, chain.improve(V, U, ulo, uhi)) - lam_final * V
+    shape = chain.shape
+    return HJBSolution(
+        grid=tuple(torch.as_tensor(ax) for ax in chain.axes),
+        V=torch.as_tensor(V.reshape(shape)),
+        U=torch.as_tensor(U.reshape(*shape, chain.m)),
+        box=torch.tensor([[ax[0], ax[-1]] for ax in chain.axes], dtype=torch.float64),
+        iterations=run.iterations,
+        policy_change=run.change,
+        residual=float(np.abs(res[chain.not_origin]).max()),
+        converged=run.converged,
+        stages=run.stages,
+        discount=lam_final,
+        runtime_s=time.perf_counter() - t_start,
+        system_name=str(getattr(system, "name", type(system).__name__)),
+    )
+
+
+@dataclass
+class _PolicyIteration:
+    """Outcome of :func:`_policy_iteration`: the last policy ``U`` ``(N, m)``, the steps taken in all, ``(discount,
+    steps)`` per stage, the last policy change and whether the final stage met its tolerance."""
+
+    U: np.ndarray
+    iterations: int
+    stages: list[tuple[float, int]]
+    change: float
+    converged: bool
+
+
+def _policy_iteration(chain: _Chain, U: np.ndarray, stages: Sequence[float], max_iter: int, tol: float,
+                      u_bounds: tuple[np.ndarray, np.ndarray]) -> _PolicyIteration:
+    """Howard policy iteration from ``U`` through the discounts ``stages`` (the last one is the problem's)."""
+    ulo, uhi = u_bounds
     total_iter = 0
     stage_log: list[tuple[float, int]] = []
     change = float("inf")
@@ -564,30 +617,4 @@ def solve_hjb_grid(
                 converged = True
                 break
         stage_log.append((float(lam), it))
-    if not converged:
-        warnings.warn(
-            f"policy iteration stopped after {max_iter} steps at discount {lam_final:g} with policy change "
-            f"{change:.3g}",
-            ConvergenceWarning,
-            stacklevel=2,
-        )
-    # Final evaluation so that V belongs to the returned U; residual of the discrete HJB at (V, improved U).
-    V = chain.evaluate(U, lam_final)
-    res = chain.hamiltonian(V, chain.improve(V, U, ulo, uhi)) - lam_final * V
-    residual = float(np.abs(res[chain.not_origin]).max())
-
-    shape = chain.shape
-    return HJBSolution(
-        grid=tuple(torch.as_tensor(ax) for ax in chain.axes),
-        V=torch.as_tensor(V.reshape(shape)),
-        U=torch.as_tensor(U.reshape(*shape, m)),
-        box=torch.tensor([[ax[0], ax[-1]] for ax in chain.axes], dtype=torch.float64),
-        iterations=total_iter,
-        policy_change=change,
-        residual=residual,
-        converged=converged,
-        stages=stage_log,
-        discount=lam_final,
-        runtime_s=time.perf_counter() - t_start,
-        system_name=str(getattr(system, "name", type(system).__name__)),
-    )
+    return _PolicyIteration(U, total_iter, stage_log, change, converged)

@@ -33,11 +33,12 @@ def cubic_det() -> dict[int, object]:
 
 
 def _cubic_value(x: float, a: float = 0.01, r: float = 1.0) -> float:
-    # V' = -2 r u*, u* = -a x^3 - x sqrt(a^2 x^4 + 1/r) (SPEC error 1), by quadrature (independent of the code)
+    # V' = -2 r u*, u* = -a x^3 - x sqrt(a^2 x^4 + 1/r) (paper correction 1 (docs/THEORY.md#correction-1)), by
+    # quadrature (independent of the code)
     return quad(lambda s: 2 * r * (a * s**3 + s * math.sqrt(a * a * s**4 + 1 / r)), 0.0, x)[0]
 
 
-def test_cubic_quadrature_matches_spec_numbers() -> None:
+def test_cubic_quadrature_matches_correction_1_numbers() -> None:
     for x, v in ((1, 1.00502), (2, 4.08107), (3, 9.41714)):
         assert abs(_cubic_value(x) - v) < 1e-5
 
@@ -101,7 +102,7 @@ def test_input_bounds_closed_form() -> None:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# the stochastic optimum of scalar_pf (SPEC measured fact), checked by Monte Carlo on the true SDE
+# the stochastic optimum of scalar_pf (benchmarks/REFERENCE.md), checked by Monte Carlo on the true SDE
 # ---------------------------------------------------------------------------------------------------------------
 
 
@@ -111,7 +112,7 @@ def test_scalar_pf_stochastic_optimum_at_2() -> None:
     x = _x(2.0)
     v_rich = float(2 * fine.value(x) - coarse.value(x))
     u2 = float(fine.policy(x))
-    # SPEC: V(2) ~ 4.66, u(2) ~ -2.39 (vs the deterministic 4.08 / -2.08); re-measured here
+    # the prototype's V(2) ~ 4.66, u(2) ~ -2.39 (vs the deterministic 4.08 / -2.08; benchmarks/REFERENCE.md)
     assert abs(v_rich - 4.66) < 0.03 and abs(u2 + 2.39) < 0.01
     # Independent check: Monte Carlo cost of the grid policy from x0 = 2, and of the deterministic law on the same
     # noise. The grid policy must cost ~V(2), and less than the deterministic law.
