@@ -547,17 +547,36 @@ def simulate(
         raise ValidationError(f"T / dt must give at least one step, got T = {T}, dt = {dt}")
     if record_every is not None:
         record_every = check_int(record_every, "record_every")
+    bound = _divergence_bound(system, divergence_bound)
+    noise, generator = _noise_source(system, x, n_steps, seed, generator, noise)
+    rec = _Recording.allocate(record_every, record_controls, n_steps, x, system.m)
+    cost, diverged, diverged_step, x = _euler_maruyama(system, controller, x, dt, n_steps, (noise, generator), bound,
+                                                       rec)
+    return SimulationResult(
+        cost=cost, x_final=x, diverged=diverged, diverged_step=diverged_step, paths=rec.paths, controls=rec.controls,
+        times=rec.times(dt, x), dt=dt, n_steps=n_steps,
+    )
+
+
+def _divergence_bound(system: ControlAffineSDE, divergence_bound: float | None) -> float:
+    """The checked bound on ``max_i |x_i|`` (default 100 x the largest |box| coordinate; inf allowed)."""
     if divergence_bound is None:
-        divergence_bound = 100.0 * float(system.box.abs().max())
-    else:
-        try:
-            divergence_bound = float(divergence_bound)
-        except (TypeError, ValueError):
-            raise ValidationError(f"divergence_bound must be a positive number, got {divergence_bound!r}") from None
-        if not divergence_bound > 0:  # inf allowed
-            raise ValidationError(f"divergence_bound must be > 0, got {divergence_bound!r}")
-    P, n, m, p = x.shape[0], system.n, system.m, system.p
-    dev, dtype = x.device, x.dtype
+        return 100.0 * float(system.box.abs().max())
+    try:
+        divergence_bound = float(divergence_bound)
+    except (TypeError, ValueError):
+        raise ValidationError(f"divergence_bound must be a positive number, got {divergence_bound!r}") from None
+    if not divergence_bound > 0:  # inf allowed
+        raise ValidationError(f"divergence_bound must be > 0, got {divergence_bound!r}")
+    return divergence_bound
+
+
+def _noise_source(system: ControlAffineSDE, x: Tensor, n_steps: int, seed: int | None,
+                  generator: torch.Generator | None, noise: Tensor | None
+                  ) -> tuple[Tensor | None, torch.Generator | None]:
+    """The checked explicit increments (on x's device and dtype), or the generator that draws them (a fresh one
+    seeded with ``seed`` unless given; None when nothing is random)."""
+    P, p = x.shape[0], system.p
     if noise is not None:
         if not isinstance(noise, Tensor) or not noise.is_floating_point():
             raise ValidationError("noise must be a floating tensor of shape (n_steps, P, p)")
@@ -567,36 +586,65 @@ def simulate(
             )
         if not bool(torch.isfinite(noise).all()):
             raise ValidationError("noise contains NaN or inf")
-        noise = noise.to(device=dev, dtype=dtype)
-    elif generator is None and system.sigma > 0:
+        return noise.to(device=x.device, dtype=x.dtype), generator
+    if generator is None and system.sigma > 0:
         if seed is None or isinstance(seed, bool) or not isinstance(seed, int):
             raise ValidationError(f"seed must be an integer (or pass generator / noise), got {seed!r}")
-        generator = torch.Generator(device=dev)
+        generator = torch.Generator(device=x.device)
         generator.manual_seed(seed)
     elif generator is not None and not isinstance(generator, torch.Generator):
         raise ValidationError(f"generator must be a torch.Generator, got {type(generator).__name__}")
+    return None, generator
 
+
+@dataclass
+class _Recording:
+    """States (and inputs) every ``every`` steps, t = 0 first; ``every`` None records nothing."""
+
+    every: int | None
+    paths: Tensor | None
+    controls: Tensor | None
+
+    @staticmethod
+    def allocate(every: int | None, with_controls: bool, n_steps: int, x: Tensor, m: int) -> _Recording:
+        n_rec = 0 if every is None else n_steps // every + 1
+        P, n = x.shape
+        paths = torch.empty(n_rec, P, n, dtype=x.dtype, device=x.device) if every is not None else None
+        controls = torch.empty(n_rec, P, m, dtype=x.dtype, device=x.device) if (every and with_controls) else None
+        return _Recording(every, paths, controls)
+
+    def record(self, k: int, x: Tensor, u: Tensor) -> None:
+        if self.every is not None and k % self.every == 0:
+            assert self.paths is not None
+            self.paths[k // self.every] = x
+            if self.controls is not None:
+                self.controls[k // self.every] = u
+
+    def times(self, dt: float, x: Tensor) -> Tensor | None:
+        if self.every is None:
+            return None
+        assert self.paths is not None
+        return torch.arange(self.paths.shape[0], dtype=x.dtype, device=x.device) * (self.every * dt)
+
+
+def _euler_maruyama(system: ControlAffineSDE, controller: Callable[[Tensor], Tensor] | None, x: Tensor, dt: float,
+                    n_steps: int, source: tuple[Tensor | None, torch.Generator | None], bound: float,
+                    rec: _Recording) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The closed loop from ``x`` ``(P, n)``; returns ``(cost, diverged, diverged_step, x_final)``. Diverged paths
+    are frozen (input 0, no more cost), so they never poison the batch with NaN."""
+    noise, generator = source
+    P, m, p = x.shape[0], system.m, system.p
+    dev, dtype = x.device, x.dtype
     sq = math.sqrt(dt)
     cost = torch.zeros(P, dtype=dtype, device=dev)
     diverged = torch.zeros(P, dtype=torch.bool, device=dev)
     diverged_step = torch.full((P,), -1, dtype=torch.long, device=dev)
-    n_rec = 0 if record_every is None else n_steps // record_every + 1
-    paths = torch.empty(n_rec, P, n, dtype=dtype, device=dev) if record_every is not None else None
-    controls = torch.empty(n_rec, P, m, dtype=dtype, device=dev) if (record_every and record_controls) else None
     zero_u = torch.zeros(P, m, dtype=dtype, device=dev)
-
-    def policy(z: Tensor) -> Tensor:
-        return zero_u if controller is None else _call_controller(controller, z, m, "controller")
-
     for k in range(n_steps + 1):
-        u = policy(x)
+        u = zero_u if controller is None else _call_controller(controller, x, m, "controller")
         bad_u = ~torch.isfinite(u).all(dim=1)
         u = torch.where(bad_u.unsqueeze(1) | diverged.unsqueeze(1), zero_u, u)
-        if record_every is not None and k % record_every == 0:
-            assert paths is not None
-            paths[k // record_every] = x
-            if controls is not None:
-                controls[k // record_every] = u
+        rec.record(k, x, u)
         if k == n_steps:
             break
         _flag(diverged, diverged_step, bad_u, k)
@@ -607,16 +655,10 @@ def simulate(
         if system.sigma > 0:
             z = noise[k] if noise is not None else torch.randn(P, p, generator=generator, dtype=dtype, device=dev)
             x_new = x_new + system.sigma * torch.bmm(system.noise(x), (sq * z).unsqueeze(-1)).squeeze(-1)
-        bad = ~torch.isfinite(x_new).all(dim=1) | (x_new.abs().amax(dim=1) > divergence_bound)
+        bad = ~torch.isfinite(x_new).all(dim=1) | (x_new.abs().amax(dim=1) > bound)
         _flag(diverged, diverged_step, bad, k + 1)
         x = torch.where(diverged.unsqueeze(1), x, x_new)
-    times = None
-    if record_every is not None:
-        times = torch.arange(n_rec, dtype=dtype, device=dev) * (record_every * dt)
-    return SimulationResult(
-        cost=cost, x_final=x, diverged=diverged, diverged_step=diverged_step, paths=paths, controls=controls,
-        times=times, dt=dt, n_steps=n_steps,
-    )
+    return cost, diverged, diverged_step, x
 
 
 def _flag(diverged: Tensor, step: Tensor, bad: Tensor, k: int) -> None:

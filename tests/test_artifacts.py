@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import pickle
 import zipfile
@@ -145,8 +146,6 @@ def test_pickle_payload_that_runs_code_is_refused(tmp_path):
 
 def test_spec_naming_foreign_class_is_refused_without_import(tmp_path):
     """A well-formed file whose spec names os.system (or any class off the allow-list) is refused."""
-    import json
-
     spec = {"kind": "controller", "module": {"class": "os.system", "args": {"command": "touch x"}, "state": {}}}
     p = tmp_path / "foreign.pt"
     torch.save({"format": "sdeoc_torch.artifact", "version": 1, "spec": json.dumps(spec), "tensors": {}}, p)

@@ -445,7 +445,7 @@ def test_monomial_order_names_and_counts() -> None:
     assert m.exponents.tolist() == [[1, 0], [0, 1], [2, 0], [1, 1], [0, 2]]
     assert m.exponents.dtype == torch.long
     assert m.names == ["x1", "x2", "x1^2", "x1 x2", "x2^2"]
-    assert Monomials(2, (1, 4)).K == 14  # SPEC error 3: not nine
+    assert Monomials(2, (1, 4)).K == 14  # paper correction 3 (docs/THEORY.md#correction-3): not nine
     assert Monomials(1, (0, 3)).names == ["1", "x1", "x1^2", "x1^3"]
     assert Monomials(2, 3).degree == (1, 3)
     for n, lo, hi in [(1, 1, 5), (2, 0, 4), (3, 1, 4), (3, 2, 2), (4, 0, 3)]:

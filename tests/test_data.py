@@ -10,9 +10,9 @@ import scipy.stats
 import torch
 from torch import nn
 
-from sdeoc_torch.data import OneStepChunk, OneStepSampler, simulate
+from sdeoc_torch.data import OneStepChunk, OneStepSampler, grid_counts, simulate
 from sdeoc_torch.errors import ValidationError
-from sdeoc_torch.systems import DuffingPF, LinearSDE, OrnsteinUhlenbeck, ScalarCubic, get_system
+from sdeoc_torch.systems import DuffingPF, LinearSDE, OrnsteinUhlenbeck, ScalarCubic, get_system, solve_stochastic_care
 
 F64 = torch.float64
 
@@ -51,7 +51,7 @@ def test_em_one_step_vs_em_formula_and_exact_ou():
     theta, s, dt = 1.0, 1.0, 0.2
     o = OrnsteinUhlenbeck(theta=theta, sigma=s)
     x0 = torch.linspace(-2.0, 2.0, 41, dtype=F64).reshape(-1, 1)
-    S = OneStepSampler(o, dt, None, 5000, x0=x0, seed=3)
+    S = OneStepSampler(o, dt, None, 5000, states=x0, seed=3)
     x, y, _ = _full(S)
     res = (y[:, :, 0] - x)  # y - x
     n_tot = res.numel()
@@ -234,12 +234,12 @@ def test_policy_inputs_module_and_callable():
 
 def test_sampler_errors():
     s = DuffingPF()
-    with pytest.raises(ValidationError, match="x0 contains NaN or inf in 1 of 2 rows"):
-        OneStepSampler(s, 0.01, None, 5, x0=_t([[0.0, 0.0], [float("nan"), 1.0]]))
-    with pytest.raises(ValidationError, match="x0 must have n = 2 columns"):
-        OneStepSampler(s, 0.01, None, 5, x0=torch.zeros(4, 3, dtype=F64))
-    with pytest.raises(ValidationError, match="n_states = 3 does not match x0 with 4 rows"):
-        OneStepSampler(s, 0.01, 3, 5, x0=torch.zeros(4, 2, dtype=F64))
+    with pytest.raises(ValidationError, match="states contains NaN or inf in 1 of 2 rows"):
+        OneStepSampler(s, 0.01, None, 5, states=_t([[0.0, 0.0], [float("nan"), 1.0]]))
+    with pytest.raises(ValidationError, match="states must have n = 2 columns"):
+        OneStepSampler(s, 0.01, None, 5, states=torch.zeros(4, 3, dtype=F64))
+    with pytest.raises(ValidationError, match="n_states = 3 does not match states with 4 rows"):
+        OneStepSampler(s, 0.01, 3, 5, states=torch.zeros(4, 2, dtype=F64))
     with pytest.raises(ValidationError, match="n_states must be given"):
         OneStepSampler(s, 0.01, None, 5)
     with pytest.raises(ValidationError, match="n_states must be >= 1"):
@@ -327,8 +327,6 @@ def test_simulate_stochastic_lqr_cost_matches_riccati_value():
     assert abs(mean - V) < 4 * se + 0.01 * V, (mean, se, V)
     assert float(res.x_final.abs().mean()) < 0.01
     # and the noise-blind gain costs more (same noise: paired comparison)
-    from sdeoc_torch.systems import solve_stochastic_care
-
     Kd, _ = solve_stochastic_care(sysm.A, sysm.B, sysm.q_matrix, 1.0)
     res_d = simulate(sysm, lambda z: -z @ Kd.T, x0.expand(P, 2), T=6.0, dt=0.01, seed=1)
     diff = res_d.cost - res.cost
@@ -444,14 +442,14 @@ def test_simulate_errors():
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def test_grid_x0_is_the_midpoint_grid_of_the_box():
-    S = OneStepSampler(get_system("scalar_pf"), 0.01, 50, 2, x0="grid")
+def test_grid_states_are_the_midpoint_grid_of_the_box():
+    S = OneStepSampler(get_system("scalar_pf"), 0.01, 50, 2, states="grid")
     expect = -10.0 + 20.0 * (np.arange(50) + 0.5) / 50  # midpoints, spacing 0.4
     np.testing.assert_allclose(S.initial_states()[:, 0].numpy(), expect, rtol=0, atol=1e-12)
-    assert S.x0_mode == "grid"
+    assert S.state_design == "grid"
     # 2-D, anisotropic box; 103 rounds to 10 x 10 = 100 states
     sys2 = DuffingPF(box=[[-2.0, 2.0], [0.0, 1.0]])
-    S2 = OneStepSampler(sys2, 0.01, 103, 2, x0="grid")
+    S2 = OneStepSampler(sys2, 0.01, 103, 2, states="grid")
     assert S2.n_states == 100
     x = S2.initial_states().numpy()
     for d, (lo, hi) in enumerate([(-2.0, 2.0), (0.0, 1.0)]):
@@ -462,33 +460,31 @@ def test_grid_x0_is_the_midpoint_grid_of_the_box():
     cells = np.floor((x - np.array([-2.0, 0.0])) / np.array([0.4, 0.1])).astype(int)
     assert len({tuple(c) for c in cells}) == 100
     # 125 = 5^3 exactly despite the floating cube root
-    from sdeoc_torch.data import grid_counts
-
     assert grid_counts(125, 3) == [5, 5, 5]
 
 
-def test_sobol_x0_is_seeded_in_the_box_and_stratified():
+def test_sobol_states_are_seeded_in_the_box_and_stratified():
     sysm = get_system("scalar_pf")
-    a = OneStepSampler(sysm, 0.01, 64, 2, x0="sobol", seed=3).initial_states()
-    b = OneStepSampler(sysm, 0.01, 64, 2, x0="sobol", seed=3).initial_states()
-    c = OneStepSampler(sysm, 0.01, 64, 2, x0="sobol", seed=4).initial_states()
+    a = OneStepSampler(sysm, 0.01, 64, 2, states="sobol", seed=3).initial_states()
+    b = OneStepSampler(sysm, 0.01, 64, 2, states="sobol", seed=3).initial_states()
+    c = OneStepSampler(sysm, 0.01, 64, 2, states="sobol", seed=4).initial_states()
     assert torch.equal(a, b) and not torch.equal(a, c)
     assert bool(((a >= -10) & (a <= 10)).all())
     # scrambled Sobol points keep the (0, m, 1)-net property: 2^6 points, one in each of 64 equal intervals
     bins = np.floor((a[:, 0].numpy() + 10) / 20 * 64).astype(int)
     assert sorted(bins.tolist()) == list(range(64))
     # 2-D: chi-square of a 4x4 cell count against uniform is far below the 1e-3 critical value (low discrepancy)
-    x = OneStepSampler(DuffingPF(), 0.01, 1024, 2, x0="sobol", seed=0).initial_states().numpy()
+    x = OneStepSampler(DuffingPF(), 0.01, 1024, 2, states="sobol", seed=0).initial_states().numpy()
     assert ((x >= -2) & (x <= 2)).all()
     counts = np.histogram2d(x[:, 0], x[:, 1], bins=4, range=[[-2, 2], [-2, 2]])[0]
     assert ((counts - 64) ** 2 / 64).sum() < scipy.stats.chi2.ppf(1e-3, 15)
 
 
-@pytest.mark.parametrize("x0", ["grid", "sobol", "uniform"])
-def test_x0_modes_shards_and_chunking_equal_the_full_run(x0):
+@pytest.mark.parametrize("states", ["grid", "sobol", "uniform"])
+def test_state_designs_shards_and_chunking_equal_the_full_run(states):
     sysm = get_system("scalar_pf")
-    full = OneStepSampler(sysm, 0.01, 300, 40, x0=x0, seed=7)
-    small = OneStepSampler(sysm, 0.01, 300, 40, x0=x0, seed=7, max_chunk_elements=50)
+    full = OneStepSampler(sysm, 0.01, 300, 40, states=states, seed=7)
+    small = OneStepSampler(sysm, 0.01, 300, 40, states=states, seed=7, max_chunk_elements=50)
     xf, yf, _ = _full(full)
     xs, ys, _ = _full(small)
     assert torch.equal(xf, xs) and torch.equal(yf, ys)
@@ -502,12 +498,12 @@ def test_x0_modes_shards_and_chunking_equal_the_full_run(x0):
     assert c.n_realizations == 40
 
 
-def test_x0_mode_errors():
+def test_state_design_errors():
     sysm = get_system("scalar_pf")
-    with pytest.raises(ValidationError, match="x0"):
-        OneStepSampler(sysm, 0.01, 10, 2, x0="halton")
+    with pytest.raises(ValidationError, match="states"):
+        OneStepSampler(sysm, 0.01, 10, 2, states="halton")
     with pytest.raises(ValidationError, match="n_states"):
-        OneStepSampler(sysm, 0.01, None, 2, x0="grid")
+        OneStepSampler(sysm, 0.01, None, 2, states="grid")
     with pytest.raises(ValidationError, match="n_states"):
-        OneStepSampler(sysm, 0.01, 0, 2, x0="sobol")
-    assert OneStepSampler(sysm, 0.01, 10, 2, x0="uniform").x0 is None
+        OneStepSampler(sysm, 0.01, 0, 2, states="sobol")
+    assert OneStepSampler(sysm, 0.01, 10, 2, states="uniform").x0 is None
