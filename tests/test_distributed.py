@@ -268,7 +268,7 @@ def test_two_process_gloo_run_equals_one_process(tmp_path, monkeypatch, train_mo
         system = ScalarPF()
         basis = GaussianRBF.grid(torch.tensor([[-14.0, 14.0]]), 31)
         ref = _direct_grams(system, basis, N_STATES, N_REAL, 3, {"zero": "zero", "step0": ("step", 0)},
-                            box=[[-14.0, 14.0]], x0="grid")  # PFControl's default initial states
+                            box=[[-14.0, 14.0]], states="grid")  # PFControl's default initial states
         d = DuffingPF()
         plain_ref = _direct_grams(d, GaussianRBF.grid(d.box, 4), 301, 10, 7,
                                   {"zero": "zero", "step": ("step", 0), "rand": "random"}, chunk=64 * 10 * 2)

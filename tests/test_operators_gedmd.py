@@ -60,7 +60,7 @@ def test_ou_monomial_generator_eigenvalues_from_data():
     theta = 1.0
     sysm = OrnsteinUhlenbeck(theta=theta, sigma=0.5, box=[[-2, 2]])
     basis = Monomials(1, degree=(1, 4), include_constant=True)
-    L = _acc(OneStepSampler(sysm, 0.01, 2000, 2000, x0="grid", seed=0), basis).generator()
+    L = _acc(OneStepSampler(sysm, 0.01, 2000, 2000, states="grid", seed=0), basis).generator()
     ev = torch.linalg.eigvals(L)
     assert float(ev.imag.abs().max()) < 1e-8
     ev = torch.sort(ev.real, descending=True).values
@@ -75,7 +75,7 @@ def test_constant_g_control_generator_is_minus_d_dx_on_a_grid():
     Galerkin matrix of -d/dx (P-F) / d/dx (Koopman). Truth: numpy derivatives of Gaussian sums."""
     sysm = get_system("scalar_pf")
     basis = GaussianRBF.grid([[-10, 10]], 41)
-    S = OneStepSampler(sysm, 0.01, 4000, 8, x0="grid", seed=1)
+    S = OneStepSampler(sysm, 0.01, 4000, 8, states="grid", seed=1)
     a0, a1 = _acc(S, basis), _acc(S, basis, inputs=("step", 0))
     np.testing.assert_allclose((a1.E_drift - a0.E_drift).numpy(),
                                (a1.E - a0.E).numpy(), atol=1e-9)  # same states, same noise: diffusion cancels
@@ -111,12 +111,12 @@ def test_linear_drift_is_exact_with_linear_monomials():
     P = basis(xt).numpy()
     lin = [int(np.argmax(basis.exponents[:, d].numpy() * (basis.exponents.sum(1).numpy() == 1))) for d in range(2)]
     det = LinearSDE(A=A.tolist(), B=Bm.tolist(), sigma=0.0, box=[[-1, 1], [-1, 1]])
-    acc = _acc(OneStepSampler(det, 0.1, 50, 1, x0="sobol"), basis, diffusion="none")
+    acc = _acc(OneStepSampler(det, 0.1, 50, 1, states="sobol"), basis, diffusion="none")
     L = acc.generator().numpy()
     for i, k in enumerate(lin):
         np.testing.assert_allclose(P @ L[:, k], xt.numpy() @ A[i], atol=1e-10)
     noisy = LinearSDE(A=A.tolist(), B=Bm.tolist(), sigma=0.4, box=[[-1, 1], [-1, 1]])
-    S = OneStepSampler(noisy, 0.1, 50, 30, x0="sobol")
+    S = OneStepSampler(noisy, 0.1, 50, 30, states="sobol")
     a0, a1 = _acc(S, basis), _acc(S, basis, inputs=("step", 0))
     _, Lg, _ = generators_from_grams(a0.G, torch.stack([a0.E, a1.E]), None, 0.1, "koopman", "gedmd")
     for i, k in enumerate(lin):
@@ -126,9 +126,9 @@ def test_linear_drift_is_exact_with_linear_monomials():
 def test_split_realisations_chunking_and_merge_equal_the_whole():
     sysm = get_system("scalar_pf")
     basis = GaussianRBF.grid([[-10, 10]], 15)
-    whole = _acc(OneStepSampler(sysm, 0.01, 300, 600, x0="grid", seed=2), basis)
+    whole = _acc(OneStepSampler(sysm, 0.01, 300, 600, states="grid", seed=2), basis)
     # 600 realisations do not fit a 500-element chunk: each state's realisations come in 2+ pieces
-    Ssmall = OneStepSampler(sysm, 0.01, 300, 600, x0="grid", seed=2, max_chunk_elements=500)
+    Ssmall = OneStepSampler(sysm, 0.01, 300, 600, states="grid", seed=2, max_chunk_elements=500)
     assert Ssmall.realizations_per_chunk < 600
     split = GeneratorAccumulator(basis, 0.01)
     chunks = list(Ssmall.chunks())
@@ -150,7 +150,7 @@ def test_split_realisations_chunking_and_merge_equal_the_whole():
     parts = []
     for r in range(3):
         a = GeneratorAccumulator(basis, 0.01)
-        S = OneStepSampler(sysm, 0.01, 300, 600, x0="grid", seed=2)
+        S = OneStepSampler(sysm, 0.01, 300, 600, states="grid", seed=2)
         for ch in S.chunks(state_range=OneStepSampler.shard_range(300, r, 3)):
             a.update(ch)
         parts.append(a)
@@ -179,7 +179,7 @@ def test_estimate_generators_gedmd_pf_is_dual_of_koopman_and_pools_diffusion():
     np.testing.assert_allclose(pf.Mg.numpy(), pf_from_koopman(kp.Mg, Lam).numpy(), rtol=1e-9, atol=1e-9)
     assert pf.metadata["states"] == "grid" and pf.estimator == "gedmd"
     # the pooled control generator uses the drift parts only
-    S = OneStepSampler(sysm, 0.01, 400, 50, x0="grid", seed=3)
+    S = OneStepSampler(sysm, 0.01, 400, 50, states="grid", seed=3)
     a0, a1 = _acc(S, basis, common_noise=False), _acc(S, basis, ("step", 0), common_noise=False)
     Lg = gedmd(a0.G, a1.E_drift - a0.E_drift)
     np.testing.assert_allclose(kp.Mg[0].numpy(), Lg.numpy(), rtol=1e-8, atol=1e-8)
@@ -196,7 +196,7 @@ def test_excitation_designs_recover_the_control_drift():
     (g from the model, independent of the data), and with fresh noise the error falls like 1/amplitude."""
     sysm = get_system("scalar_pf")
     basis = GaussianRBF.grid([[-10, 10]], 21)
-    S = OneStepSampler(sysm, 0.01, 400, 40, x0="grid", seed=5)
+    S = OneStepSampler(sysm, 0.01, 400, 40, states="grid", seed=5)
     x = S.initial_states()
     truth = (basis(x)[:, :, None] * torch.einsum("bkn,bnm->bkm", basis.jacobian(x), sysm.g(x))[:, None, :, 0]).mean(0)
     for exc, amp in (("step", 1.0), ("step", 7.0), ("symmetric", 3.0)):
