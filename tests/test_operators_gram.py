@@ -1,12 +1,17 @@
 """Streaming Gram accumulation: exact formulas, chunking invariance, merging, split realisations, bad input."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
 
 from sdeoc_torch import ValidationError
 from sdeoc_torch.bases import GaussianRBF
+from sdeoc_torch.data import OneStepSampler
 from sdeoc_torch.operators import GramAccumulator
+from sdeoc_torch.operators.gram import _SeparablePlan
+from sdeoc_torch.systems import get_system
 
 
 def _data(N=60, R=7, seed=0):
@@ -71,9 +76,6 @@ def test_merge_of_two_halves_equals_whole_and_state_dict_roundtrip(basis, tmp_pa
 
 
 def test_with_sampler_chunks(basis):
-    from sdeoc_torch.data import OneStepSampler
-    from sdeoc_torch.systems import get_system
-
     system = get_system("duffing_pf")
     # small chunks so realisations are split across chunks
     s = OneStepSampler(system, 0.01, 40, 300, seed=3, max_chunk_elements=200)
@@ -129,10 +131,6 @@ def test_bad_input(basis):
 
 def _numpy_sums(basis, x, y):
     # Outside truth: numpy Gaussians from the stated formula, flushed below sqrt(tiny) as the basis documents.
-    import math
-
-    import numpy as np
-
     c, s = basis.centers.numpy(), basis.widths.numpy()
 
     def feats(z):
@@ -213,11 +211,8 @@ def test_rbf_fast_path_follows_in_place_basis_changes_and_rejects_nan():
 # ------------------------------------------------------------------------------------ tensor-grid (separable) path
 @pytest.mark.parametrize("per_dim, n, R, me", [(6, 2, 40, 2**12), (4, 3, 300, 2**10), (5, 3, 7, 2**17)])
 def test_separable_grid_path_matches_the_generic_path(per_dim, n, R, me):
-    from sdeoc_torch.bases import GaussianRBF as RBF
-    from sdeoc_torch.operators.gram import _SeparablePlan
-
     box = torch.tensor([[-1.0, 1.0], [-2.0, 0.5], [-0.5, 1.5]][:n], dtype=torch.float64)
-    basis = RBF.grid(box, per_dim, width=[0.3, 0.5, 0.2][:n])
+    basis = GaussianRBF.grid(box, per_dim, width=[0.3, 0.5, 0.2][:n])
     assert _SeparablePlan.detect(basis, torch.device("cpu")) is not None
     g = torch.Generator().manual_seed(1)
     x = box[:, 0] + (box[:, 1] - box[:, 0]) * torch.rand(37, n, generator=g, dtype=torch.float64)
@@ -238,17 +233,14 @@ def test_separable_grid_path_matches_the_generic_path(per_dim, n, R, me):
 
 
 def test_separable_path_only_for_tensor_grids_and_rejects_nan():
-    from sdeoc_torch.bases import GaussianRBF as RBF
-    from sdeoc_torch.operators.gram import _SeparablePlan
-
     cpu = torch.device("cpu")
-    grid = RBF.grid(torch.tensor([[-1.0, 1.0], [-1.0, 1.0]]), 4, width=0.4)
+    grid = GaussianRBF.grid(torch.tensor([[-1.0, 1.0], [-1.0, 1.0]]), 4, width=0.4)
     assert _SeparablePlan.detect(grid, cpu) is not None
     # permuted centres, a missing centre, per-centre widths, 1-D: not a tensor product in grid order
-    perm = RBF(grid.centers.flip(0), 0.4)
-    holey = RBF(grid.centers[1:], 0.4)
-    varw = RBF(grid.centers, torch.linspace(0.3, 0.5, grid.K, dtype=torch.float64))
-    one_d = RBF.grid(torch.tensor([[-1.0, 1.0]]), 5)
+    perm = GaussianRBF(grid.centers.flip(0), 0.4)
+    holey = GaussianRBF(grid.centers[1:], 0.4)
+    varw = GaussianRBF(grid.centers, torch.linspace(0.3, 0.5, grid.K, dtype=torch.float64))
+    one_d = GaussianRBF.grid(torch.tensor([[-1.0, 1.0]]), 5)
     for b in (perm, holey, varw, one_d):
         assert _SeparablePlan.detect(b, cpu) is None
     acc = GramAccumulator(grid)

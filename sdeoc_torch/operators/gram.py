@@ -10,6 +10,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .._validation import check_device, check_finite, check_int
+from ..bases import GaussianRBF
 from ..errors import ValidationError
 
 __all__ = ["GramAccumulator"]
@@ -30,7 +31,7 @@ class _RBFPlan:
     Per block the exact range of the exponent over the block's bounding box of ``z`` decides (a) which centres
     cannot reach ``sqrt(tiny)`` anywhere in the block (their features are flushed to 0 by the basis; we skip
     them, which is exact), and (b) whether any exponent can fall below -700 (only then a clamp pass is needed to
-    keep ``exp`` off its 50-100x slower underflow path).
+    keep ``exp`` off its much slower underflow path).
     """
 
     def __init__(self, basis: Any, device: torch.device) -> None:
@@ -58,8 +59,6 @@ class _RBFPlan:
 
 
 def _is_plain_rbf(basis: Any) -> bool:
-    from ..bases import GaussianRBF
-
     return isinstance(basis, GaussianRBF) and type(basis)._features is GaussianRBF._features
 
 
@@ -303,53 +302,26 @@ class GramAccumulator:
         y = y.to(torch.float64)
         plan = self._get_plan(dev)
         K = plan.K
-        cap = self.max_elements
-        if Rc * K <= cap:  # several whole states per block: order the states so a block is spatially compact
-            rows, lstep = min(B, max(1, cap // (Rc * K))), Rc
-            if rows > 1 and B > rows:
-                perm = _locality_order(x, rows)
-                x, y = x[perm], y[perm]
-        else:  # one state per block, its realisations split in (near) equal pieces of at most cap // K
-            rows = 1
-            pieces = -(-Rc // max(1, cap // K))
-            lstep = -(-Rc // pieces)
-        # lhs^T = [z^2; z; 1] with z = y - ref, stored (2n + 1, B Rc) so every row is written contiguously.
-        M = B * Rc
-        lhs_t = torch.empty(2 * n + 1, M, dtype=torch.float64, device=dev)
-        yf = y.reshape(M, n)
-        for d in range(n):
-            torch.sub(yf[:, d], plan.ref[d], out=lhs_t[n + d])
-            torch.mul(lhs_t[n + d], lhs_t[n + d], out=lhs_t[d])
-        lhs_t[2 * n].fill_(1.0)
-        z3 = lhs_t[n : 2 * n].view(n, B, Rc)
-        # Per-block bounding boxes of z (reductions over the realisations, then over states); NaN/inf propagate.
-        if lstep == Rc:
-            lo_s, hi_s = z3.amin(dim=2), z3.amax(dim=2)  # (n, B)
-            pad = (-B) % rows
-            if pad:  # repeat the last state: min/max unchanged
-                lo_s = torch.cat([lo_s, lo_s[:, -1:].expand(n, pad)], dim=1)
-                hi_s = torch.cat([hi_s, hi_s[:, -1:].expand(n, pad)], dim=1)
-            lo, hi = lo_s.view(n, -1, rows).amin(dim=2).t(), hi_s.view(n, -1, rows).amax(dim=2).t()
-            blocks = [(s0, min(B, s0 + rows), 0, Rc) for s0 in range(0, B, rows)]
-        else:
-            per = -(-Rc // lstep)
-            pad = per * lstep - Rc
-            zp = torch.cat([z3, z3[:, :, -1:].expand(n, B, pad)], dim=2) if pad else z3
-            zp = zp.reshape(n, B * per, lstep)
-            lo, hi = zp.amin(dim=2).t(), zp.amax(dim=2).t()
-            blocks = [(s, s + 1, l0, min(Rc, l0 + lstep)) for s in range(B) for l0 in range(0, Rc, lstep)]
+        x, y, rows, lstep = _block_shape(x, y, K, self.max_elements)
+        lhs_t = _exponent_lhs(y, plan)
+        lo, hi, blocks = _block_boxes(lhs_t[n : 2 * n].view(n, B, Rc), rows, lstep)
         if not bool(torch.isfinite(lo).all() and torch.isfinite(hi).all()):
             check_finite(y, "y")  # raises with the row count
         self._init(K, dev)
         px = self._features(x)
-        amax, amin = plan.arg_bounds(lo, hi)  # (nb, K)
-        act = amax > _LOG_SQRT_TINY - 1.0
-        ar = torch.arange(K, device=dev)
-        k_lo = torch.where(act, ar, K).amin(dim=1)
-        k_hi = torch.where(act, ar, -1).amax(dim=1) + 1
-        inrange = (ar >= k_lo[:, None]) & (ar < k_hi[:, None])
-        clamp = ((amin < _ARG_FLOOR) & inrange).any(dim=1)
-        meta = torch.stack([k_lo, k_hi, clamp.long()], dim=1).tolist()  # one host sync per update
+        meta = _centre_ranges(plan, lo, hi)
+        py, n_eval = self._realisation_sums(lhs_t, plan, blocks, meta, (B, Rc, rows, lstep))
+        F.threshold_(py, _SQRT_TINY, 0.0)
+        self.evaluated += n_eval
+        self.skipped += B * Rc * K - n_eval
+        self._add(px, py, Rc)
+
+    def _realisation_sums(self, lhs_t: torch.Tensor, plan: _RBFPlan, blocks: list[tuple[int, int, int, int]],
+                          meta: list[list[int]], shape: tuple[int, int, int, int]) -> tuple[torch.Tensor, int]:
+        """``py`` ``(B, K)``: per state the sum of its successors' features, block by block over the centre range
+        ``[k0, k1)`` each block can reach (``meta`` rows ``(k0, k1, clamp)``); also the features evaluated."""
+        B, Rc, rows, lstep = shape
+        K, dev = plan.K, lhs_t.device
         need = max(((b1 - b0) * (l1 - l0) * (k1 - k0) for (b0, b1, l0, l1), (k0, k1, _) in zip(blocks, meta,
                     strict=True) if k1 > k0), default=1)
         if self._buf is None or self._buf.numel() < need or self._buf.device != dev:
@@ -376,10 +348,7 @@ class GramAccumulator:
             else:  # many short states per block: a strided reduction is cheaper than a large E
                 py[s0:s1, k0:k1] += out.view(s1 - s0, l1 - l0, kk).sum(dim=1)
             n_eval += nr * kk
-        F.threshold_(py, _SQRT_TINY, 0.0)
-        self.evaluated += n_eval
-        self.skipped += M * K - n_eval
-        self._add(px, py, Rc)
+        return py, n_eval
 
     # -- results
     def _check_ready(self) -> None:
@@ -454,3 +423,70 @@ def _locality_order(x: torch.Tensor, rows: int) -> torch.Tensor:
         key = key * q + cell[:, d]
     # within a cell, order by the last coordinate so the blocks that split a cell stay compact too
     return torch.argsort(key.to(torch.float64) * (hi[-1] - lo[-1] + 1.0) + (x[:, -1] - lo[-1]), stable=True)
+
+
+def _block_shape(x: torch.Tensor, y: torch.Tensor, K: int, cap: int  # noqa: N803
+                 ) -> tuple[torch.Tensor, torch.Tensor, int, int]:
+    """Blocks of the fast RBF path: ``rows`` states by ``lstep`` realisations with ``rows * lstep * K <= cap``
+    where possible. Returns ``(x, y, rows, lstep)``; whole states are reordered so a block is spatially compact
+    (only the summation order changes)."""
+    B, Rc, _ = y.shape
+    if Rc * K <= cap:  # several whole states per block
+        rows, lstep = min(B, max(1, cap // (Rc * K))), Rc
+        if rows > 1 and B > rows:
+            perm = _locality_order(x, rows)
+            x, y = x[perm], y[perm]
+    else:  # one state per block, its realisations split in (near) equal pieces of at most cap // K
+        rows = 1
+        pieces = -(-Rc // max(1, cap // K))
+        lstep = -(-Rc // pieces)
+    return x, y, rows, lstep
+
+
+def _exponent_lhs(y: torch.Tensor, plan: _RBFPlan) -> torch.Tensor:
+    """``lhs^T = [z^2; z; 1]`` with ``z = y - ref``, ``(2n + 1, B Rc)``, so every row is written contiguously."""
+    B, Rc, n = y.shape
+    M = B * Rc
+    lhs_t = torch.empty(2 * n + 1, M, dtype=torch.float64, device=y.device)
+    yf = y.reshape(M, n)
+    for d in range(n):
+        torch.sub(yf[:, d], plan.ref[d], out=lhs_t[n + d])
+        torch.mul(lhs_t[n + d], lhs_t[n + d], out=lhs_t[d])
+    lhs_t[2 * n].fill_(1.0)
+    return lhs_t
+
+
+def _block_boxes(z3: torch.Tensor, rows: int, lstep: int
+                 ) -> tuple[torch.Tensor, torch.Tensor, list[tuple[int, int, int, int]]]:
+    """Bounding boxes ``lo, hi`` ``(nb, n)`` of ``z`` ``(n, B, Rc)`` per block (reductions over the realisations,
+    then over states; NaN/inf propagate), and the blocks as ``(s0, s1, l0, l1)`` state and realisation ranges."""
+    n, B, Rc = z3.shape
+    if lstep == Rc:
+        lo_s, hi_s = z3.amin(dim=2), z3.amax(dim=2)  # (n, B)
+        pad = (-B) % rows
+        if pad:  # repeat the last state: min/max unchanged
+            lo_s = torch.cat([lo_s, lo_s[:, -1:].expand(n, pad)], dim=1)
+            hi_s = torch.cat([hi_s, hi_s[:, -1:].expand(n, pad)], dim=1)
+        lo, hi = lo_s.view(n, -1, rows).amin(dim=2).t(), hi_s.view(n, -1, rows).amax(dim=2).t()
+        return lo, hi, [(s0, min(B, s0 + rows), 0, Rc) for s0 in range(0, B, rows)]
+    per = -(-Rc // lstep)
+    pad = per * lstep - Rc
+    zp = torch.cat([z3, z3[:, :, -1:].expand(n, B, pad)], dim=2) if pad else z3
+    zp = zp.reshape(n, B * per, lstep)
+    lo, hi = zp.amin(dim=2).t(), zp.amax(dim=2).t()
+    return lo, hi, [(s, s + 1, l0, min(Rc, l0 + lstep)) for s in range(B) for l0 in range(0, Rc, lstep)]
+
+
+def _centre_ranges(plan: _RBFPlan, lo: torch.Tensor, hi: torch.Tensor) -> list[list[int]]:
+    """Per block ``[k0, k1, clamp]``: the centres ``[k0, k1)`` whose exponent can reach ``log sqrt(tiny) - 1``
+    somewhere in the block (the others are exact zeros), and whether an exponent in that range can fall below
+    the floor -700 (only then the block needs a clamp pass). One host sync for all blocks."""
+    K, dev = plan.K, lo.device
+    amax, amin = plan.arg_bounds(lo, hi)  # (nb, K)
+    act = amax > _LOG_SQRT_TINY - 1.0
+    ar = torch.arange(K, device=dev)
+    k_lo = torch.where(act, ar, K).amin(dim=1)
+    k_hi = torch.where(act, ar, -1).amax(dim=1) + 1
+    inrange = (ar >= k_lo[:, None]) & (ar < k_hi[:, None])
+    clamp = ((amin < _ARG_FLOOR) & inrange).any(dim=1)
+    return torch.stack([k_lo, k_hi, clamp.long()], dim=1).tolist()
