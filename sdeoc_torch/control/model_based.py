@@ -24,12 +24,13 @@ centres) or Monte Carlo (uniform samples, seeded).
 
 **Mass correction (reflecting box).** The true generator conserves mass, ``int L* rho = 0``, i.e. ``s'M = 0`` with
 ``s = int Psi``. The projected one does not: where the basis ends, ``s' Lambda^{-1} Psi`` (the projection of the
-constant 1) falls off and mass leaks out of the represented region. SPEC measured that this leak is fatal for the
-convex program (leaving the basis box is a free exit and the optimiser pushes mass out instead of steering it to the
-origin). :func:`sdeoc_torch.operators.mass_correct` removes it by putting the defect on the diagonal,
-``M <- M - diag(s'M / s)``: mass that would leave through bump j stays in bump j (a reflecting boundary at the edge
-of the basis). Column sums (s-weighted) are then exactly zero; removing the bumps in B_delta afterwards makes the
-reduced matrices sub-stochastic with the only leak into the origin (SPEC error 7).
+constant 1) falls off and mass leaks out of the represented region. This leak is fatal for the convex program
+(leaving the basis box is a free exit and the optimiser pushes mass out instead of steering it to the origin;
+measured: benchmarks/PF_CONTROL.md). :func:`sdeoc_torch.operators.mass_correct` removes it by putting the defect on
+the diagonal, ``M <- M - diag(s'M / s)``: mass that would leave through bump j stays in bump j (a reflecting boundary
+at the edge of the basis). Column sums (s-weighted) are then exactly zero; removing the bumps in B_delta afterwards
+makes the reduced matrices sub-stochastic with the only leak into the origin (paper correction 7
+(docs/THEORY.md#correction-7)).
 """
 
 from __future__ import annotations
@@ -163,15 +164,7 @@ def galerkin_generators(
 
     Returns: :class:`GalerkinGenerators` (float64).
     """
-    for attr in ("f", "g", "noise", "n", "m", "sigma"):
-        if not hasattr(system, attr):
-            raise ValidationError(f"system must be a ControlAffineSDE (missing {attr!r})")
-    for attr in ("jacobian", "hessian", "integral", "centers", "widths"):
-        if not hasattr(basis, attr):
-            raise ValidationError(f"basis must be a GaussianRBF-like basis (missing {attr!r})")
-    n, m = int(system.n), int(system.m)
-    if int(basis.n) != n:
-        raise ValidationError(f"basis is on R^{basis.n} but the system has n = {n}")
+    n, m = _check_model(system, basis)
     check_positive(points_per_width, "points_per_width")
     check_positive(margin_widths, "margin_widths")
     chunk_size = check_int(chunk_size, "chunk_size")
@@ -185,8 +178,51 @@ def galerkin_generators(
         nodes, weights = quadrature_rule(qbox, method="monte_carlo", n_points=n_points, seed=seed)
     else:
         raise ValidationError(f"quadrature must be 'grid' or 'monte_carlo', got {quadrature!r}")
+    gram, B0, Bg = _galerkin_integrals(system, basis, nodes, weights, chunk_size)
     dev = basis.centers.device
-    K = int(basis.K)
+    mass = basis.integral().detach().to(torch.float64).to(dev)
+    # M = Lambda^{-1} B (Cholesky: Lambda is SPD but ill-conditioned on overlapping bases)
+    chol = torch.linalg.cholesky(0.5 * (gram + gram.T))
+    M0 = torch.cholesky_solve(B0, chol)
+    Mg = torch.stack([torch.cholesky_solve(Bg[j], chol) for j in range(m)]) if m else Bg
+    leak0 = mass @ M0
+    leak_g = torch.einsum("i,mij->mj", mass, Mg)
+    if mass_correction:
+        M0 = mass_correct(M0, mass)
+        Mg = mass_correct(Mg, mass)
+    meta = {
+        "quadrature": quadrature,
+        "n_nodes": int(nodes.shape[0]),
+        "box": qbox.tolist(),
+        "points_per_width": float(points_per_width),
+        "gram_rel_error_vs_closed_form": _gram_error(basis, gram),
+    }
+    return GalerkinGenerators(
+        M0=M0, Mg=Mg, gram=gram, mass=mass, leak0=leak0, leak_g=leak_g, mass_corrected=bool(mass_correction),
+        metadata=meta,
+    )
+
+
+def _check_model(system: Any, basis: Any) -> tuple[int, int]:
+    """``(n, m)`` of a system and basis that :func:`galerkin_generators` can use."""
+    for attr in ("f", "g", "noise", "n", "m", "sigma"):
+        if not hasattr(system, attr):
+            raise ValidationError(f"system must be a ControlAffineSDE (missing {attr!r})")
+    for attr in ("jacobian", "hessian", "integral", "centers", "widths"):
+        if not hasattr(basis, attr):
+            raise ValidationError(f"basis must be a GaussianRBF-like basis (missing {attr!r})")
+    n, m = int(system.n), int(system.m)
+    if int(basis.n) != n:
+        raise ValidationError(f"basis is on R^{basis.n} but the system has n = {n}")
+    return n, m
+
+
+def _galerkin_integrals(system: Any, basis: Any, nodes: Tensor, weights: Tensor, chunk_size: int
+                        ) -> tuple[Tensor, Tensor, Tensor]:
+    """By quadrature, ``chunk_size`` nodes at a time: ``Lambda = int Psi Psi'`` ``(K, K)``, ``B0 = int (L Psi) Psi'``
+    ``(K, K)`` (drift + diffusion, u = 0) and ``Bg[j] = int (g_j . grad Psi) Psi'`` ``(m, K, K)``."""
+    dev = basis.centers.device
+    K, m = int(basis.K), int(system.m)
     gram = torch.zeros(K, K, dtype=torch.float64, device=dev)
     B0 = torch.zeros(K, K, dtype=torch.float64, device=dev)
     Bg = torch.zeros(m, K, K, dtype=torch.float64, device=dev)
@@ -210,29 +246,14 @@ def galerkin_generators(
             gram += psi.T @ pw
             B0 += Lpsi.T @ pw  # entry (i, j) = int (L psi_i) psi_j
             Bg += torch.einsum("mbi,bj->mij", Lg, pw)
-    mass = basis.integral().detach().to(torch.float64).to(dev)
-    # M = Lambda^{-1} B (Cholesky: Lambda is SPD but ill-conditioned, cond ~1e6 on overlapping bases)
-    chol = torch.linalg.cholesky(0.5 * (gram + gram.T))
-    M0 = torch.cholesky_solve(B0, chol)
-    Mg = torch.stack([torch.cholesky_solve(Bg[j], chol) for j in range(m)]) if m else Bg
-    leak0 = mass @ M0
-    leak_g = torch.einsum("i,mij->mj", mass, Mg)
-    if mass_correction:
-        M0 = mass_correct(M0, mass)
-        Mg = mass_correct(Mg, mass)
-    meta = {
-        "quadrature": quadrature,
-        "n_nodes": int(nodes.shape[0]),
-        "box": qbox.tolist(),
-        "points_per_width": float(points_per_width),
-        "gram_rel_error_vs_closed_form": None,
-    }
+    return gram, B0, Bg
+
+
+def _gram_error(basis: Any, gram: Tensor) -> float | None:
+    """Largest entry of the quadrature Gram's error against the basis' closed form, relative to its largest
+    entry; None when the basis has no closed form."""
     try:
-        exact = basis.gram().detach().to(torch.float64).to(dev)
-        meta["gram_rel_error_vs_closed_form"] = float((gram - exact).abs().max() / exact.abs().max())
+        exact = basis.gram().detach().to(torch.float64).to(gram.device)
     except (AttributeError, TypeError, NotImplementedError):
-        pass
-    return GalerkinGenerators(
-        M0=M0, Mg=Mg, gram=gram, mass=mass, leak0=leak0, leak_g=leak_g, mass_corrected=bool(mass_correction),
-        metadata=meta,
-    )
+        return None
+    return float((gram - exact).abs().max() / exact.abs().max())
