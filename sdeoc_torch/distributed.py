@@ -11,7 +11,7 @@ This differs from :class:`torch.utils.data.DistributedSampler`, which repeats sa
 Reducible: :class:`~sdeoc_torch.operators.GramAccumulator` (EDMD/NSDMD sums) and
 :class:`~sdeoc_torch.operators.GeneratorAccumulator` (gEDMD sums); other accumulators bring an
 ``all_reduce(group)`` method. The result equals the one-process sums up to float64 rounding of a different
-summation order (measured: relative difference ~1e-16, tests require <= 1e-12), the counts exactly.
+summation order (tests require a relative difference <= 1e-12; measured: benchmarks/RESULTS.md), the counts exactly.
 
 Works with any initialised process group: gloo (CPU tensors) or NCCL (CUDA tensors; the sums are reduced on the
 current CUDA device). The Lightning layer (:mod:`sdeoc_torch.lightning.strategy`) uses the same functions

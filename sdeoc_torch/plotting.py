@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from matplotlib import colormaps
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
@@ -228,9 +229,7 @@ def plot_value_iterations(
     n = box.shape[0]
     names = _names(n, state_names)
     fig = _new_figure(ncols=n, width=4.6)
-    import matplotlib as mpl
-
-    cmap = mpl.colormaps["viridis"]
+    cmap = colormaps["viridis"]
     for d in range(n):
         ax = fig.add_subplot(1, n, d + 1)
         s = torch.linspace(float(box[d, 0]), float(box[d, 1]), num, dtype=torch.float64)
