@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from sdeoc_torch import ConvergenceWarning, ValidationError
 from sdeoc_torch.operators import nsdmd, nsdmd_objective, project_simplex
-from sdeoc_torch.operators.nsdmd import _active_set_paper, _column_face_solve
+from sdeoc_torch.operators.active_set import _active_set_paper, _column_face_solve
 from sdeoc_torch.operators.simplex import _project_simplex_michelot
 
 _TIGHT = dict(tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)  # Clarabel defaults are ~1e-8
