@@ -8,10 +8,12 @@ that start it as a subprocess take ``repo_root`` for its path and for ``PYTHONPA
 from __future__ import annotations
 
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 
 import pytest
+import torch
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -22,6 +24,16 @@ def _ensure_repo_root_on_path() -> None:
 
 
 _ensure_repo_root_on_path()
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _one_torch_thread() -> Iterator[None]:
+    """One intra-op thread for the whole session: the suite runs on 2 shared cores (CI), where torch's default of
+    one thread per core made the solver-heavy tests several times slower (oversubscription with cvxpy's solvers)."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
 
 
 @pytest.fixture(scope="session")

@@ -28,8 +28,6 @@ from sdeoc_torch.operators import TransferGenerators
 from sdeoc_torch.options import ProgramOptions, SolverOptions
 from sdeoc_torch.systems import ScalarCubic
 
-torch.set_num_threads(1)
-
 
 @pytest.fixture(scope="module")
 def tiny() -> tuple[ScalarCubic, GaussianRBF, object]:

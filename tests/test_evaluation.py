@@ -23,8 +23,6 @@ from sdeoc_torch.evaluation import (
 from sdeoc_torch.reference import solve_hjb_grid
 from sdeoc_torch.systems import LinearSDE, ScalarCubic, get_system
 
-torch.set_num_threads(1)
-
 # dx = (a x + b u) dt + s x dW on D = [-L, L], cost q x^2 + r u^2
 A_, B_, S_, Q_, R_, L_ = 0.5, 1.0, 0.6, 1.0, 0.5, 2.0
 

@@ -24,8 +24,6 @@ from sdeoc_torch.control.lqr import (
 from sdeoc_torch.errors import SolverError, ValidationError
 from sdeoc_torch.systems import LinearSDE, get_system, solve_stochastic_care
 
-torch.set_num_threads(1)
-
 
 # ------------------------------------------------------------------------------------------------ Riccati
 def test_dlqr_scalar_closed_form_and_scipy() -> None:

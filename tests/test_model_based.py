@@ -16,8 +16,6 @@ from sdeoc_torch.options import DataDesign, ProgramOptions
 from sdeoc_torch.reference import solve_hjb_grid
 from sdeoc_torch.systems import DuffingPF, get_system
 
-torch.set_num_threads(1)
-
 
 def _rbf_np(x: np.ndarray, c: np.ndarray, s: float) -> np.ndarray:
     return np.exp(-((x[:, None] - c[None, :]) ** 2) / (2 * s * s))

@@ -14,8 +14,6 @@ from sdeoc_torch.pipelines import PFControl, Reporter
 from sdeoc_torch.pipelines.base import _run_stage
 from sdeoc_torch.systems import ScalarPF
 
-torch.set_num_threads(1)
-
 
 @pytest.mark.parametrize("estimator,common", [("gedmd", False), ("edmd", True)])
 def test_pipeline_generators_equal_estimate_generators(estimator, common):

@@ -14,8 +14,6 @@ from sdeoc_torch.errors import DivergenceError, ValidationError
 from sdeoc_torch.reference import GridInterpolant, grid_generator, solve_hjb_grid
 from sdeoc_torch.systems import ControlAffineSDE, LinearSDE, ScalarCubic, get_system, solve_stochastic_care
 
-torch.set_num_threads(1)
-
 
 def _x(*rows: float | tuple[float, ...]) -> torch.Tensor:
     return torch.tensor([r if isinstance(r, tuple) else (r,) for r in rows], dtype=torch.float64)
