@@ -84,6 +84,7 @@ from .options import (
     EstimationOptions,
     LocalLQROptions,
     MonteCarloCheck,
+    NSDMDOptions,
     PolicyIterationOptions,
     ProgramOptions,
     SolverOptions,
@@ -137,6 +138,7 @@ __all__ = [
     # options
     "DataDesign",
     "EstimationOptions",
+    "NSDMDOptions",
     "ProgramOptions",
     "SolverOptions",
     "LocalLQROptions",

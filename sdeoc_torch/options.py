@@ -5,7 +5,8 @@ its dotted name):
 
 * :class:`DataDesign` -- how one-step data are generated (step, sizes, initial states, margin, noise, inputs, seed);
   shared by :func:`~sdeoc_torch.operators.estimate_generators`, the P-F and KPI pipelines and the learned basis.
-* :class:`EstimationOptions` -- which estimator turns the data moments into generators.
+* :class:`EstimationOptions` -- which estimator turns the data moments into generators;
+  :class:`NSDMDOptions` -- how the NSDMD estimators solve their constrained least squares.
 * :class:`ProgramOptions`, :class:`SolverOptions` -- the P-F density program and how it is solved.
 * :class:`LocalLQROptions` -- the local LQR near the origin and the region where it is blended in.
 * :class:`PolicyIterationOptions`, :class:`DiscountOptions`, :class:`MonteCarloCheck` -- Koopman policy iteration.
@@ -29,6 +30,7 @@ __all__ = [
     "EXCITATIONS",
     "DataDesign",
     "EstimationOptions",
+    "NSDMDOptions",
     "ProgramOptions",
     "SolverOptions",
     "LocalLQROptions",
@@ -134,6 +136,36 @@ class DataDesign:
 
 
 @dataclass(frozen=True)
+class NSDMDOptions:
+    """How :func:`~sdeoc_torch.operators.nsdmd` solves its simplex-constrained least squares.
+
+    Attributes:
+        rtol, atol: the certified stop ``gap <= rtol * objective + atol`` (``gap``: the Frank-Wolfe duality gap,
+            an upper bound on ``objective - min``).
+        max_iter: FISTA iteration budget; when it runs out a ConvergenceWarning gives the gap reached.
+        check_every: FISTA iterations between two certificate checks (and callback reports).
+        polish: exact face solves -- for "paper" an active-set solve before FISTA, and for both weightings a KKT
+            solve on a support that stopped changing between two checks (kept only when no worse).
+        max_free: the polish KKT solve is skipped on a support with more than this many free entries (its cost
+            grows like the cube of that count).
+    """
+
+    rtol: float = 1e-9
+    atol: float = 0.0
+    max_iter: int = 20000
+    check_every: int = 10
+    polish: bool = True
+    max_free: int = 4000
+
+    def __post_init__(self) -> None:
+        _set(self, rtol=check_positive(self.rtol, "nsdmd.rtol", allow_zero=True),
+             atol=check_positive(self.atol, "nsdmd.atol", allow_zero=True),
+             max_iter=check_int(self.max_iter, "nsdmd.max_iter"),
+             check_every=check_int(self.check_every, "nsdmd.check_every"),
+             polish=bool(self.polish), max_free=check_int(self.max_free, "nsdmd.max_free", minimum=0))
+
+
+@dataclass(frozen=True)
 class EstimationOptions:
     """How generators are obtained.
 
@@ -144,21 +176,24 @@ class EstimationOptions:
         reg: Tikhonov term added to the Gram matrix.
         mass_correction: make P-F generators mass conserving (a reflecting basis box): without it, leaving the
             box is a free exit for the control program.
-        nsdmd: keyword options of :func:`~sdeoc_torch.operators.nsdmd` (``max_iter``, ``tol``, ...).
+        nsdmd: the solver options of the NSDMD estimators (:class:`NSDMDOptions`; the others ignore it).
     """
 
     generators: str = "data"
     estimator: str = "edmd"
     reg: float = 0.0
     mass_correction: bool = False
-    nsdmd: dict[str, Any] = field(default_factory=dict)
+    nsdmd: NSDMDOptions = field(default_factory=NSDMDOptions)
 
     def __post_init__(self) -> None:
         _set(self, generators=_choice(self.generators, ("data", "model"), "estimation.generators"),
              reg=check_positive(self.reg, "estimation.reg", allow_zero=True),
-             mass_correction=bool(self.mass_correction), nsdmd=dict(self.nsdmd))
+             mass_correction=bool(self.mass_correction))
         if not isinstance(self.estimator, str):
             raise ValidationError(f"estimation.estimator must be a string, got {self.estimator!r}")
+        if not isinstance(self.nsdmd, NSDMDOptions):
+            raise ValidationError(f"estimation.nsdmd must be an NSDMDOptions (e.g. NSDMDOptions(max_iter=2000)), "
+                                  f"got {type(self.nsdmd).__name__}")
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,7 @@ from sdeoc_torch import ConvergenceWarning, ValidationError
 from sdeoc_torch.operators import nsdmd, nsdmd_objective, project_simplex
 from sdeoc_torch.operators.active_set import _active_set_paper, _column_face_solve
 from sdeoc_torch.operators.simplex import _project_simplex_michelot
+from sdeoc_torch.options import NSDMDOptions
 
 _TIGHT = dict(tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)  # Clarabel defaults are ~1e-8
 
@@ -95,11 +96,11 @@ def test_nsdmd_paper_matches_cvxpy(K, seed):
 def test_nsdmd_edmd_weighting_and_batch():
     Gs, As, Lams = zip(*[_instance(6, s) for s in (1, 2)], strict=True)
     G, A, Lam = torch.stack(Gs), torch.stack(As), torch.stack(Lams)
-    res = nsdmd(G, A, Lam, weighting="edmd", max_iter=50000)
+    res = nsdmd(G, A, Lam, "edmd", NSDMDOptions(max_iter=50000))
     for i in range(2):
         ref, _ = _cvx_nsdmd(Gs[i], As[i], Lams[i], "edmd")
         assert abs(float(res.objective[i]) - ref) <= 1e-5 * ref + 1e-12
-        one = nsdmd(Gs[i], As[i], Lams[i], weighting="edmd", max_iter=50000)
+        one = nsdmd(Gs[i], As[i], Lams[i], "edmd", NSDMDOptions(max_iter=50000))
         assert abs(float(one.objective) - float(res.objective[i])) <= 1e-6 * ref + 1e-12
     # nsdmd_objective evaluates the same quantity from P
     torch.testing.assert_close(nsdmd_objective(G, A, Lam, res.P, "edmd"), res.objective)
@@ -116,7 +117,7 @@ def test_pinv_is_rownormalised_projection():
 def test_not_converged_warns_with_residual():
     G, A, Lam = _instance(8, 5)
     with pytest.warns(ConvergenceWarning, match=r"duality gap [0-9.e+-]+ \(relative"):
-        res = nsdmd(G, A, Lam, weighting="edmd", max_iter=3, polish=False)
+        res = nsdmd(G, A, Lam, "edmd", NSDMDOptions(max_iter=3, polish=False))
     assert not bool(res.converged) and float(res.residual) > 0
     assert bool((res.P >= 0).all())  # still feasible
     torch.testing.assert_close(res.P.sum(0), torch.ones(8, dtype=torch.float64), rtol=0, atol=1e-12)
@@ -134,8 +135,14 @@ def test_nsdmd_bad_input():
         nsdmd(G, A[:3, :3], Lam)
     with pytest.raises(ValidationError, match="positive definite"):
         nsdmd(G, A, -Lam)
-    with pytest.raises(ValidationError, match="max_iter"):
-        nsdmd(G, A, Lam, max_iter=0)
+    with pytest.raises(ValidationError, match="nsdmd.max_iter"):
+        nsdmd(G, A, Lam, NSDMDOptions(max_iter=0))
+    with pytest.raises(ValidationError, match="options"):
+        nsdmd(G, A, Lam, "paper", {"max_iter": 10})
+    for bad, word in ((dict(rtol=-1.0), "nsdmd.rtol"), (dict(atol=float("nan")), "nsdmd.atol"),
+                      (dict(check_every=0), "nsdmd.check_every"), (dict(max_free=-1), "nsdmd.max_free")):
+        with pytest.raises(ValidationError, match=word):
+            NSDMDOptions(**bad)
     with pytest.raises(ValidationError, match=r"\(\.\.\., K, K\)"):
         nsdmd(G[0], A, Lam)
     with warnings.catch_warnings():
@@ -146,14 +153,14 @@ def test_nsdmd_bad_input():
 def test_callback_and_history_report_the_iterations():
     G, A, Lam = _instance(6, 3)
     seen = []
-    res = nsdmd(G, A, Lam, weighting="paper", check_every=2, callback=seen.append, history=True)
+    res = nsdmd(G, A, Lam, "paper", NSDMDOptions(check_every=2), callback=seen.append, history=True)
     assert len(seen) >= 1 and res.history is not None and len(res.history) == len(seen)
     # one report per active-set face solve (iterations 1, 2, ...), strictly increasing, ending at res.iterations
     its = [d["iteration"] for d in seen]
     assert its == sorted(set(its)) and its[0] >= 1
     # FISTA only (no active set): one report every check_every iterations
     fista = []
-    r2 = nsdmd(G, A, Lam, weighting="paper", check_every=2, polish=False, callback=fista.append)
+    r2 = nsdmd(G, A, Lam, "paper", NSDMDOptions(check_every=2, polish=False), callback=fista.append)
     assert all(d["iteration"] % 2 == 0 or d["iteration"] == r2.iterations for d in fista) and len(fista) >= 2
     # the reported objective is the weighted residual of that iterate: the last one equals the result's (outside
     # truth: the residual form nsdmd_objective), and the gap is an upper bound on objective - optimum (cvxpy)
@@ -223,7 +230,7 @@ def test_active_set_and_fista_agree_and_batch():
     Gs, As, Lams = zip(*[_instance(10, s, noise=0.1) for s in (5, 6)], strict=True)
     G, A, Lam = torch.stack(Gs), torch.stack(As), torch.stack(Lams)
     fast = nsdmd(G, A, Lam)  # active set first
-    slow = nsdmd(G, A, Lam, polish=False, max_iter=100000)  # FISTA only
+    slow = nsdmd(G, A, Lam, options=NSDMDOptions(polish=False, max_iter=100000))  # FISTA only
     assert bool(fast.converged.all()) and bool(slow.converged.all())
     torch.testing.assert_close(fast.objective, slow.objective, rtol=1e-8, atol=0)
     for i in range(2):

@@ -39,7 +39,14 @@ from sdeoc_torch.errors import (
     SolverInaccurateWarning,
 )
 from sdeoc_torch.operators import nsdmd
-from sdeoc_torch.options import DataDesign, DiscountOptions, PolicyIterationOptions, ProgramOptions, SolverOptions
+from sdeoc_torch.options import (
+    DataDesign,
+    DiscountOptions,
+    NSDMDOptions,
+    PolicyIterationOptions,
+    ProgramOptions,
+    SolverOptions,
+)
 from sdeoc_torch.systems import LinearSDE, ScalarCubic
 
 F64 = torch.float64
@@ -210,7 +217,8 @@ def test_nsdmd_budget_warns_with_the_certified_gap(weighting):
     G, A, Lam = _nsdmd_instance()
     K = G.shape[0]
     with pytest.warns(ConvergenceWarning, match=r"duality gap ([0-9.e+-]+) \(relative") as rec:
-        res = nsdmd(*(torch.from_numpy(M) for M in (G, A, Lam)), weighting=weighting, max_iter=2, polish=False)
+        res = nsdmd(*(torch.from_numpy(M) for M in (G, A, Lam)), weighting,
+                    NSDMDOptions(max_iter=2, polish=False))
     assert not bool(res.converged)
     P = res.P.numpy()
     assert np.isfinite(P).all() and P.min() >= 0 and np.abs(P.sum(0) - 1).max() < 1e-12  # feasible iterate

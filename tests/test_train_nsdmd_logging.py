@@ -40,3 +40,17 @@ def test_nsdmd_iterations_reach_the_event_file(tmp_path, train_module):
     assert len(gaps) >= 1 and len(objs) == len(gaps) and steps == sorted(steps)
     # the certificate is a duality gap: non-negative, and the last logged check certifies convergence
     assert min(gaps) >= -1e-12 and gaps[-1] <= 1e-6 * (1.0 + abs(objs[-1]))
+
+
+def test_nsdmd_options_build_from_yaml(tmp_path, train_module):
+    """``estimation.nsdmd`` is a nested mapping in YAML that becomes an NSDMDOptions (unset fields keep defaults)."""
+    from sdeoc_torch.options import NSDMDOptions
+
+    cfg = tmp_path / "cfg.yaml"
+    yaml = textwrap.dedent(TINY_PF_NSDMD).replace("estimator: nsdmd}", "estimator: nsdmd, nsdmd: {max_iter: 2000}}")
+    assert "max_iter: 2000" in yaml
+    cfg.write_text(yaml)
+    parser = train_module.build_parser()
+    ns = parser.parse_args(["--config", str(cfg)])
+    init = parser.instantiate(ns) if hasattr(parser, "instantiate") else parser.instantiate_classes(ns)
+    assert init.method.estimation.nsdmd == NSDMDOptions(max_iter=2000)

@@ -2,7 +2,9 @@
 
 Each :class:`Estimator` maps the moments of the ``1 + m`` input modes (u = 0 first, then the unit steps) to the
 generators of those modes, ``(1 + m, K, K)``, in the requested form ("pf": acting on density coefficients, or
-"koopman": acting on observable coefficients). :func:`check_contract` holds every check of an estimator against a
+"koopman": acting on observable coefficients). Its last argument, ``solver``, is ``{"options": NSDMDOptions,
+"callback": callable | None}`` (what :func:`~sdeoc_torch.operators.nsdmd` takes besides the data); estimators
+without an iterative solver ignore it. :func:`check_contract` holds every check of an estimator against a
 data design in one place. Users add an estimator with :func:`register_estimator`.
 """
 
@@ -23,7 +25,7 @@ from .nsdmd import nsdmd
 __all__ = ["Estimator", "ESTIMATORS", "get_estimator", "register_estimator", "check_contract"]
 
 Tensor = torch.Tensor
-#: ``fit(G, A, Lam, dt, kind, reg, nsdmd_kw) -> (generators (1 + m, K, K), diagnostics)``
+#: ``fit(G, A, Lam, dt, kind, reg, solver) -> (generators (1 + m, K, K), diagnostics)``
 FitFn = Callable[[Tensor, Tensor, Tensor | None, float, str, float, dict[str, Any]], tuple[Tensor, dict[str, Any]]]
 
 
@@ -56,7 +58,7 @@ def _need_gram(Lam: Tensor | None, what: str) -> Tensor:
 
 
 def _fit_gedmd(G: Tensor, E: Tensor, Lam: Tensor | None, dt: float, kind: str, reg: float,  # noqa: N803
-               kw: dict[str, Any]) -> tuple[Tensor, dict[str, Any]]:
+               solver: dict[str, Any]) -> tuple[Tensor, dict[str, Any]]:
     gens = gedmd(G, E, reg=reg)  # E is already a generator moment: dt is not used
     if kind == "pf":
         gens = pf_from_koopman(gens, _need_gram(Lam, "P-F generators"))
@@ -64,7 +66,7 @@ def _fit_gedmd(G: Tensor, E: Tensor, Lam: Tensor | None, dt: float, kind: str, r
 
 
 def _fit_edmd(G: Tensor, A: Tensor, Lam: Tensor | None, dt: float, kind: str, reg: float,  # noqa: N803
-              kw: dict[str, Any]) -> tuple[Tensor, dict[str, Any]]:
+              solver: dict[str, Any]) -> tuple[Tensor, dict[str, Any]]:
     koopman = edmd(G, A, reg=reg)
     eye = torch.eye(A.shape[-1], dtype=torch.float64, device=A.device)
     if kind == "koopman":
@@ -74,9 +76,9 @@ def _fit_edmd(G: Tensor, A: Tensor, Lam: Tensor | None, dt: float, kind: str, re
 
 def _nsdmd_fit(weighting: str) -> FitFn:
     def fit(G: Tensor, A: Tensor, Lam: Tensor | None, dt: float, kind: str, reg: float,  # noqa: N803
-            kw: dict[str, Any]) -> tuple[Tensor, dict[str, Any]]:
+            solver: dict[str, Any]) -> tuple[Tensor, dict[str, Any]]:
         Lam = _need_gram(Lam, "NSDMD")  # noqa: N806
-        res = nsdmd(G, A, Lam, weighting=weighting, **kw)
+        res = nsdmd(G, A, Lam, weighting, solver["options"], callback=solver["callback"])
         diag = {"objective": res.objective.tolist(), "gap": res.residual.tolist(), "iterations": res.iterations,
                 "converged": res.converged.tolist()}
         P = res.P  # noqa: N806

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,7 +21,7 @@ import torch
 from .._validation import check_positive
 from ..bases import basis_from_spec
 from ..errors import ArtifactError, ValidationError
-from ..options import EXCITATIONS, DataDesign, EstimationOptions
+from ..options import EXCITATIONS, DataDesign, EstimationOptions, NSDMDOptions
 from ..sources import design_sampler
 from .estimators import ESTIMATORS, Estimator, check_contract, get_estimator
 from .gedmd import GeneratorAccumulator
@@ -218,12 +219,15 @@ def _spec_of(basis: Any) -> dict[str, Any] | None:
 
 def generators_from_grams(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor | None, dt: float, kind: str = "pf",
                           estimator: str = "edmd", reg: float = 0.0, mass: torch.Tensor | None = None,
-                          diffusion_part: torch.Tensor | None = None,
-                          **nsdmd_kw: Any) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
+                          diffusion_part: torch.Tensor | None = None, *, nsdmd: NSDMDOptions | None = None,
+                          callback: Callable[[dict], None] | None = None
+                          ) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
     """``(M0, Mg, diagnostics)`` from ``G`` ``(K, K)`` or ``(1 + m, K, K)`` and ``A`` ``(1 + m, K, K)``.
 
     ``A[0]`` is the zero-input data, ``A[1 + j]`` the unit step on input ``j``. ``mass`` ``(K,)``: apply
-    :func:`mass_correct` (kind "pf" only).
+    :func:`mass_correct` (kind "pf" only). ``nsdmd`` (default ``NSDMDOptions()``) and ``callback`` (its
+    per-check callback) are passed to :func:`~sdeoc_torch.operators.nsdmd` by the NSDMD estimators and ignored by
+    the others.
 
     estimator "gedmd": ``G`` and ``A`` are :class:`GeneratorAccumulator` sums (``A[i]`` = its ``E``, already a
     generator, so ``dt`` is not used). ``diffusion_part`` ``(1 + m, K, K)``: the accumulators' ``E_diffusion``;
@@ -247,7 +251,8 @@ def generators_from_grams(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor | 
             raise ValidationError(f"diffusion_part must have shape {tuple(A.shape)}, got {tuple(Ed.shape)}")
         A = A - Ed + Ed.mean(dim=0, keepdim=True)  # noqa: N806
         diag["pooled_diffusion"] = True
-    gens, fit_diag = est.fit(G, A, Lam, dt, kind, reg, nsdmd_kw)
+    solver = {"options": NSDMDOptions() if nsdmd is None else nsdmd, "callback": callback}
+    gens, fit_diag = est.fit(G, A, Lam, dt, kind, reg, solver)
     diag.update(fit_diag)
     M0, Mg = gens[0], gens[1:] - gens[0]
     if mass is not None:
@@ -280,9 +285,8 @@ def generators_from_accumulators(accumulators: dict[str, Any], basis: Any, desig
         G = next(iter(accumulators.values())).G  # noqa: N806
     Lam = basis.gram().detach().to(torch.float64) if hasattr(basis, "gram") else None  # noqa: N806
     mass = basis.integral().detach().to(torch.float64) if estimation.mass_correction else None
-    kw = dict(estimation.nsdmd) if callback is None else {**estimation.nsdmd, "callback": callback}
     return generators_from_grams(G, A, Lam, design.dt, kind, estimation.estimator, estimation.reg, mass,
-                                 diffusion_part=Ed, **kw)
+                                 diffusion_part=Ed, nsdmd=estimation.nsdmd, callback=callback)
 
 
 def estimate_generators(

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 
 import torch
 
-from .._validation import check_int, check_positive
 from ..errors import ConvergenceWarning, ValidationError
+from ..options import NSDMDOptions
 from .active_set import _active_set_paper, _polish
 from .edmd import _square
 from .simplex import _project_simplex_michelot, project_simplex
@@ -107,13 +107,9 @@ def nsdmd(
     A: torch.Tensor,
     Lam: torch.Tensor,
     weighting: str = "paper",
-    rtol: float = 1e-9,
-    atol: float = 0.0,
-    max_iter: int = 20000,
-    check_every: int = 10,
+    options: NSDMDOptions | None = None,
+    *,
     P0: torch.Tensor | None = None,
-    polish: bool = True,
-    max_free: int = 4000,
     callback: Callable[[dict], None] | None = None,
     history: bool = False,
 ) -> NSDMDResult:
@@ -132,6 +128,8 @@ def nsdmd(
         divided by their sums and projected onto the simplex, read directly as ``P'`` (``Lam`` is
         then not used; this is the public-code heuristic, not a least-squares solution).
 
+    ``options`` (:class:`~sdeoc_torch.options.NSDMDOptions`, default ``NSDMDOptions()``): ``rtol``, ``atol``,
+    ``max_iter``, ``check_every``, ``polish``, ``max_free``, each applied to every problem of the batch.
     The optimiser is FISTA with adaptive restart and a certified stop (module docstring):
     it stops when ``gap <= rtol * objective + atol``; at ``max_iter`` it warns ConvergenceWarning
     with the gap reached. Start: ``P0`` if given (projected), else the better (by objective) of the
@@ -154,9 +152,9 @@ def nsdmd(
     Returns :class:`NSDMDResult` with ``P = P_hat'`` of shape ``(..., K, K)``.
     """
     G, A, Lam, batch = _batched_inputs(G, A, Lam, weighting)
-    cfg = _Settings(check_positive(rtol, "rtol", allow_zero=True), check_positive(atol, "atol", allow_zero=True),
-                    check_int(max_iter, "max_iter", minimum=1), check_int(check_every, "check_every", minimum=1),
-                    polish, max_free)
+    cfg = NSDMDOptions() if options is None else options
+    if not isinstance(cfg, NSDMDOptions):
+        raise ValidationError(f"options must be an NSDMDOptions, got {type(cfg).__name__}")
     if weighting == "pinv":
         return _pinv_result(G, A, Lam, batch)
     q = _quadratic(G, A, Lam, weighting)
@@ -166,7 +164,7 @@ def nsdmd(
     monitor = _Monitor(callback, history, weighting)
     active = torch.ones(X.shape[0], dtype=torch.bool, device=G.device)
     it0 = 0
-    if polish and q.S is None:
+    if cfg.polish and q.S is None:
         # "paper": exact active-set solve first (column-separable faces); FISTA only finishes what it leaves.
         it0, active = _active_set_phase(X, q, cfg, monitor)
     X, it = _fista(X, q, cfg, it0, active, monitor)
@@ -180,24 +178,14 @@ def nsdmd(
 # ---------------------------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class _Settings:
-    """The checked solver arguments of :func:`nsdmd` and its certified stopping test."""
+def _certified_scalar(cfg: NSDMDOptions) -> Callable[[float, float], bool]:
+    """The certified stopping test ``gap <= rtol * max(f, 0) + atol`` for one problem (Python floats)."""
+    return lambda f, gap: gap <= cfg.rtol * max(f, 0.0) + cfg.atol
 
-    rtol: float
-    atol: float
-    max_iter: int
-    check_every: int
-    polish: bool
-    max_free: int
 
-    def certified_scalar(self, f: float, gap: float) -> bool:
-        """``gap <= rtol * max(f, 0) + atol`` for one problem (Python floats)."""
-        return gap <= self.rtol * max(f, 0.0) + self.atol
-
-    def certified(self, f: torch.Tensor, gap: torch.Tensor) -> torch.Tensor:
-        """The same test over the batch, ``(b,)`` bool."""
-        return gap <= self.rtol * f.clamp_min(0.0) + self.atol
+def _certified(cfg: NSDMDOptions, f: torch.Tensor, gap: torch.Tensor) -> torch.Tensor:
+    """The same test over the batch, ``(b,)`` bool."""
+    return gap <= cfg.rtol * f.clamp_min(0.0) + cfg.atol
 
 
 @dataclass
@@ -324,7 +312,7 @@ def _start(q: _Quadratic, G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor, P
     return X
 
 
-def _active_set_phase(X: torch.Tensor, q: _Quadratic, cfg: _Settings, monitor: _Monitor) -> tuple[int, torch.Tensor]:
+def _active_set_phase(X: torch.Tensor, q: _Quadratic, cfg: NSDMDOptions, monitor: _Monitor) -> tuple[int, torch.Tensor]:
     """:func:`_active_set_paper` on every problem of the batch (``X`` is updated in place); returns the largest
     face-solve count and the mask of problems it leaves uncertified."""
     b = X.shape[0]
@@ -332,9 +320,10 @@ def _active_set_phase(X: torch.Tensor, q: _Quadratic, cfg: _Settings, monitor: _
     gap = _fw_gap(X, gX)
     logs: list[list[tuple[int, float, float]]] = []
     it0 = 0
+    certified = _certified_scalar(cfg)
     for i in range(b):
         log: list[tuple[int, float, float]] = []
-        X[i], n = _active_set_paper(X[i], q.H[i], q.B[i], q.c0[i], cfg.certified_scalar,
+        X[i], n = _active_set_paper(X[i], q.H[i], q.B[i], q.c0[i], certified,
                                     report=(lambda n, f, g, log=log: log.append((n, f, g))) if monitor.on else None)
         logs.append(log)
         it0 = max(it0, n)
@@ -345,16 +334,16 @@ def _active_set_phase(X: torch.Tensor, q: _Quadratic, cfg: _Settings, monitor: _
             seen_i = [(f, g) for n, f, g in log if n <= r]
             if seen_i:
                 fs[i], gs[i] = seen_i[-1]
-            act += not (seen_i and cfg.certified_scalar(*seen_i[-1]))
+            act += not (seen_i and certified(*seen_i[-1]))
         monitor.emit(r, fs, gs, torch.arange(b, device=X.device) < act)  # only its count is reported
     f_cur, gX = q.obj_grad(X)
     gap = _fw_gap(X, gX)
-    active = ~cfg.certified(f_cur, gap)
+    active = ~_certified(cfg, f_cur, gap)
     monitor.emit(it0, f_cur, gap, active)
     return it0, active
 
 
-def _fista(X: torch.Tensor, q: _Quadratic, cfg: _Settings, it0: int, active: torch.Tensor, monitor: _Monitor
+def _fista(X: torch.Tensor, q: _Quadratic, cfg: NSDMDOptions, it0: int, active: torch.Tensor, monitor: _Monitor
            ) -> tuple[torch.Tensor, int]:
     """Accelerated projected gradient with adaptive restart on the ``active`` problems for up to ``max_iter``
     iterations after ``it0``, checked every ``check_every``. Returns the iterate and the last iteration."""
@@ -377,7 +366,7 @@ def _fista(X: torch.Tensor, q: _Quadratic, cfg: _Settings, it0: int, active: tor
             continue
         f_cur, gX = q.obj_grad(X)
         gap = _fw_gap(X, gX)
-        done = cfg.certified(f_cur, gap)
+        done = _certified(cfg, f_cur, gap)
         if cfg.polish:
             _polish_stable_supports(X, Y, t, q, cfg, active & ~done, done, f_cur, gap, supports)
         active = active & ~done
@@ -387,7 +376,7 @@ def _fista(X: torch.Tensor, q: _Quadratic, cfg: _Settings, it0: int, active: tor
     return X, it
 
 
-def _result(X: torch.Tensor, G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor, q: _Quadratic, cfg: _Settings,
+def _result(X: torch.Tensor, G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor, q: _Quadratic, cfg: NSDMDOptions,
             weighting: str, batch: torch.Size, it: int) -> NSDMDResult:
     """The result for the final iterate ``X`` (certificate, projected-gradient norm), warning when it is not
     certified."""
@@ -421,7 +410,7 @@ class _Supports:
         self.polished: list[torch.Tensor | None] = [None] * b
 
 
-def _polish_stable_supports(X: torch.Tensor, Y: torch.Tensor, t: torch.Tensor, q: _Quadratic, cfg: _Settings,
+def _polish_stable_supports(X: torch.Tensor, Y: torch.Tensor, t: torch.Tensor, q: _Quadratic, cfg: NSDMDOptions,
                             running: torch.Tensor, done: torch.Tensor, f_cur: torch.Tensor, gap: torch.Tensor,
                             supports: _Supports) -> None:
     """Once the support of a ``running`` problem is the same at two checks in a row, jump to the exact minimiser
