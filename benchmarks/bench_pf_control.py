@@ -1,8 +1,9 @@
-"""P-F convex optimal control: data-driven and model-based, judged by the SPEC protocol.
+"""P-F convex optimal control: data-driven and model-based, judged by the protocol of docs/JUDGING.md.
 
 For each problem: a Gaussian RBF basis on a box wider than D, generators either from one-step data (EDMD, the mass
 correction, unit-step control data with or without common random numbers) or from the model (Galerkin), the density
-program (B_delta removed, perspective cost), a local stochastic LQR fitted from data near the origin, the blended law,
+program (B_delta removed, perspective cost), a local stochastic LQR fitted from data near the origin, the blended law
+(the library's recipe: :func:`sdeoc_torch.methods.local_lqr_from_data` and :func:`sdeoc_torch.methods.pf_controller`),
 and :func:`sdeoc_torch.evaluation.evaluate_controllers` (x0 ~ U(D), common random numbers, J/J* against the grid-HJB
 policy, share stabilised) next to the baselines (LQR of the linearisation, the analytic law where one exists).
 Also: the input bound on a dense grid and a state constraint in closed loop (scalar_pf).
@@ -32,20 +33,22 @@ import platform
 import sys
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from sdeoc_torch.bases import GaussianRBF
-from sdeoc_torch.control.blending import BlendedController, LocalDensity
 from sdeoc_torch.control.density_ocp import DensityOCP
-from sdeoc_torch.control.lqr import design_local_lqr, fit_local_linear_model
 from sdeoc_torch.control.model_based import galerkin_generators
 from sdeoc_torch.data import simulate
 from sdeoc_torch.errors import InfeasibleProblemError
 from sdeoc_torch.evaluation import baseline_controllers, evaluate_controllers
+from sdeoc_torch.methods import local_lqr_from_data, pf_controller
 from sdeoc_torch.operators import estimate_generators
+from sdeoc_torch.options import DataDesign, EstimationOptions, LocalLQROptions, ProgramOptions, SolverOptions
+from sdeoc_torch.reference import solve_hjb_grid
 from sdeoc_torch.systems import get_system
 
 OUT = Path(__file__).resolve().parent / "out"
@@ -90,24 +93,112 @@ def _collocation(basis: GaussianRBF, cfg: dict[str, Any]) -> Any:
         return cfg["collocation"]
     c, s = basis.centers.detach(), basis.widths.detach()
     lo, hi = (c - s).min(0).values, (c + s).max(0).values
-    axes = [torch.linspace(float(a), float(b), int(round(float(b - a) / h)) + 1, dtype=torch.float64)
+    axes = [torch.linspace(float(a), float(b), round(float(b - a) / h) + 1, dtype=torch.float64)
             for a, b in zip(lo, hi, strict=True)]
     return torch.cartesian_prod(*axes).reshape(-1, basis.n)
 
 
-def _program(gen: Any, basis: GaussianRBF, system: Any, cfg: dict[str, Any], **kw: Any) -> Any:
+def _program_options(basis: GaussianRBF, cfg: dict[str, Any]) -> tuple[ProgramOptions, SolverOptions]:
+    """The density program of ``cfg`` (B_delta, constraint form, collocation) and its solve (``drop_tol``)."""
+    return (ProgramOptions(delta=cfg["delta"], constraint=cfg["constraint"], collocation=_collocation(basis, cfg)),
+            SolverOptions(drop_tol=cfg["drop_tol"]))
+
+
+def _program(gen: Any, basis: GaussianRBF, system: Any, cfg: dict[str, Any], forbidden: Any = None,
+             forbidden_tol: float = 0.0, **program: Any) -> Any:
+    """The unblended program alone (the constraint checks): ``program`` overrides fields of the ProgramOptions;
+    the forbidden set is a DensityOCP argument that :func:`pf_controller` does not take."""
     t0 = time.perf_counter()
-    opts = {"constraint": cfg["constraint"], **kw}
-    ocp = DensityOCP(gen, basis, system, delta=cfg["delta"], collocation=_collocation(basis, cfg),
-                     drop_tol=cfg["drop_tol"], **opts)
+    prog, solver = _program_options(basis, cfg)
+    ocp = DensityOCP(gen, basis, system, replace(prog, **program), solver, forbidden=forbidden,
+                     forbidden_tol=forbidden_tol)
     sol = ocp.solve()
     return ocp, sol, time.perf_counter() - t0
+
+
+def _local_lqr(system: Any, cfg: dict[str, Any], seed: int, out: dict[str, Any]) -> Any:
+    """The local stochastic LQR from data near the origin (fresh noise per input mode: what a plant gives).
+    local_lqr_from_data draws its data with ``design.seed + 1``: the design seed ``seed + 10`` keeps the data seed
+    ``seed + 11`` of the earlier runs."""
+    t0 = time.perf_counter()
+    design = DataDesign(dt=cfg["dt"], seed=seed + 10, common_noise=False)
+    loc = local_lqr_from_data(system, design, LocalLQROptions(radius=cfg["local_radius"], n_states=400,
+                                                              n_realizations=200))
+    K_model, _ = system.stochastic_lqr()
+    out["local_lqr"] = {"K_data": loc.K.tolist(), "P_data": loc.P.tolist(), "K_model": K_model.tolist()}
+    out["timings"]["local_lqr"] = time.perf_counter() - t0
+    print(f"local stochastic LQR from data: K = {loc.K.numpy().round(4).tolist()} (model: "
+          f"{K_model.numpy().round(4).tolist()})", flush=True)
+    return loc
+
+
+def _blend(loc: Any, cfg: dict[str, Any]) -> LocalLQROptions:
+    """Where the local law is blended in: the support {x'Px < c} contains the ball |x| <= blend_ball, or is
+    {x'Px < blend_radius^2}; scale 1e6 (the local law dominates inside its support)."""
+    if "blend_ball" in cfg:
+        radius = cfg["blend_ball"] * float(torch.linalg.eigvalsh(loc.P).max()) ** 0.5
+    else:
+        radius = cfg["blend_radius"]
+    return LocalLQROptions(blend_radius=radius, blend_scale=1e6)
 
 
 def _score_row(res: Any, name: str) -> dict[str, Any]:
     sc = res[name]
     return {"J": sc.J, "J_stderr": sc.J_stderr, "ratio": sc.ratio, "ratio_stderr": sc.ratio_stderr,
             "stabilised": sc.stabilised, "n_diverged": sc.n_diverged}
+
+
+def _laws(system: Any, sols: dict[str, Any], out: dict[str, Any]) -> None:
+    """1-D: the unblended laws at a few points next to the grid HJB policy."""
+    ref = solve_hjb_grid(system, num=2001)
+    xs = torch.tensor([[1.5], [3.0], [5.0], [8.0], [10.0]], dtype=torch.float64)
+    out["laws"]["x"] = xs[:, 0].tolist()
+    out["laws"]["hjb"] = ref.policy(xs)[:, 0].tolist()
+    for name, sol in sols.items():
+        out["laws"][name] = sol.controller(xs)[:, 0].tolist()
+    print("laws at x =", out["laws"]["x"])
+    for k, v in out["laws"].items():
+        if k != "x":
+            print(f"  {k:<12}", [round(a, 3) for a in v])
+
+
+def _pf_laws(system: Any, basis: GaussianRBF, cfg: dict[str, Any], seed: int, loc: Any,
+             out: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any], Any]:
+    """The blended and unblended P-F laws from the model's and the data's generators: (controllers, solutions,
+    Galerkin generators)."""
+    controllers: dict[str, Any] = {}
+    sols: dict[str, Any] = {}
+    program, solver = _program_options(basis, cfg)
+    blend = _blend(loc, cfg)
+
+    def add(name: str, gen: Any) -> None:
+        t0 = time.perf_counter()
+        res = pf_controller(gen, basis, system, loc, program, solver, blend)
+        ts = out["timings"][f"program_{name}"] = time.perf_counter() - t0
+        sol = res.solution
+        print(f"  program[{name}]: {sol.status} by {sol.solver} in {ts:.1f}s, objective {sol.objective:.5g}, "
+              f"residual {sol.residual:.1e}, K kept {res.ocp.K_kept}", flush=True)
+        controllers[f"pf_{name}"] = res.controller
+        controllers[f"pf_{name}_raw"] = sol.controller
+        sols[name] = sol
+
+    # model-based (Galerkin) generators
+    t0 = time.perf_counter()
+    gal = galerkin_generators(system, basis, points_per_width=cfg["gal_ppw"], margin_widths=cfg["gal_margin"])
+    out["timings"]["galerkin"] = time.perf_counter() - t0
+    add("model", gal)
+    # data-driven EDMD + mass correction, with and without common random numbers across the input modes
+    estimation = EstimationOptions(estimator=cfg.get("estimator", "edmd"), mass_correction=True)
+    for cn in (True, False):
+        tag = "data_crn" if cn else "data_fresh"
+        t0 = time.perf_counter()
+        design = DataDesign(dt=cfg["dt"], n_states=cfg["N"], n_realizations=cfg["R"], states="grid",
+                            common_noise=cn, seed=seed)
+        gen = estimate_generators(system, basis, design, estimation, box=_basis_box(system, cfg))
+        out["timings"][f"estimate_{tag}"] = time.perf_counter() - t0
+        print(f"  estimated {tag} in {out['timings'][f'estimate_{tag}']:.1f}s", flush=True)
+        add(tag, gen)
+    return controllers, sols, gal
 
 
 def run(problem: str, quick: bool = False, seed: int = 0) -> dict[str, Any]:
@@ -121,54 +212,10 @@ def run(problem: str, quick: bool = False, seed: int = 0) -> dict[str, Any]:
                            "width": float(basis.widths[0, 0]), "timings": {}, "laws": {}}
     print(f"== {problem}: K = {basis.K} RBF on {_basis_box(system, cfg)}, width {float(basis.widths[0, 0]):.4f}, "
           f"N = {cfg['N']}, R = {cfg['R']}, dt = {cfg['dt']}, delta = {cfg['delta']}", flush=True)
-
-    # local stochastic LQR from data near the origin (fresh noise per input mode: what a plant gives)
-    t0 = time.perf_counter()
-    lm = fit_local_linear_model(system, cfg["dt"], radius=cfg["local_radius"], n_states=400, n_realizations=200,
-                                seed=seed + 11)
-    loc = design_local_lqr(lm, system.q_matrix, system.r, method="stochastic")
-    K_model, _ = system.stochastic_lqr()
-    out["local_lqr"] = {"K_data": loc.K.tolist(), "P_data": loc.P.tolist(), "K_model": K_model.tolist()}
-    out["timings"]["local_lqr"] = time.perf_counter() - t0
-    print(f"local stochastic LQR from data: K = {loc.K.numpy().round(4).tolist()} (model: "
-          f"{K_model.numpy().round(4).tolist()})", flush=True)
-
-    controllers: dict[str, Any] = {}
-    sols: dict[str, Any] = {}
-
-    def add(name: str, gen: Any) -> None:
-        ocp, sol, ts = _program(gen, basis, system, cfg)
-        out["timings"][f"program_{name}"] = ts
-        print(f"  program[{name}]: {sol.status} by {sol.solver} in {ts:.1f}s, objective {sol.objective:.5g}, "
-              f"residual {sol.residual:.1e}, K kept {ocp.K_kept}", flush=True)
-        if "blend_ball" in cfg:  # support {x'Px < c} containing the ball |x| <= blend_ball
-            radius = cfg["blend_ball"] * float(torch.linalg.eigvalsh(loc.P).max()) ** 0.5
-        else:  # support {x'Px < blend_radius^2}
-            radius = cfg["blend_radius"]
-        ld = LocalDensity.from_radius(loc.P, radius, scale=1e6)
-        controllers[f"pf_{name}"] = BlendedController(sol.controller, loc.controller, ld)
-        controllers[f"pf_{name}_raw"] = sol.controller
-        sols[name] = sol
-
-    # model-based (Galerkin) generators
-    t0 = time.perf_counter()
-    gal = galerkin_generators(system, basis, points_per_width=cfg["gal_ppw"], margin_widths=cfg["gal_margin"])
-    out["timings"]["galerkin"] = time.perf_counter() - t0
-    add("model", gal)
-    # data-driven EDMD + mass correction, with and without common random numbers across the input modes
-    for cn in (True, False):
-        tag = "data_crn" if cn else "data_fresh"
-        t0 = time.perf_counter()
-        gen = estimate_generators(system, basis, cfg["dt"], cfg["N"], cfg["R"], box=_basis_box(system, cfg),
-                                  mass_correction=True, common_noise=cn, seed=seed,
-                                  estimator=cfg.get("estimator", "edmd"))
-        out["timings"][f"estimate_{tag}"] = time.perf_counter() - t0
-        print(f"  estimated {tag} in {out['timings'][f'estimate_{tag}']:.1f}s", flush=True)
-        add(tag, gen)
-
+    loc = _local_lqr(system, cfg, seed, out)
+    controllers, sols, gal = _pf_laws(system, basis, cfg, seed, loc, out)
     controllers["local_lqr_alone"] = loc.controller  # sanity check: the data-fitted stochastic LQR everywhere
-    controllers.update(baseline_controllers(system))
-    # the laws at a few points (1-D: vs the grid HJB, filled after evaluation)
+    controllers.update(baseline_controllers(system, ("lqr_linearization", "analytic")))
     t0 = time.perf_counter()
     warnings.simplefilter("ignore", category=UserWarning)
     res = evaluate_controllers(system, controllers, n_paths=cfg["n_paths"], T=cfg["T"], dt=cfg["eval_dt"],
@@ -178,27 +225,15 @@ def run(problem: str, quick: bool = False, seed: int = 0) -> dict[str, Any]:
     out["evaluation"] = res.to_dict()
     out["scores"] = {name: _score_row(res, name) for name in res.scores}
     if system.n == 1:
-        from sdeoc_torch.reference import solve_hjb_grid
-
-        ref = solve_hjb_grid(system, num=2001)
-        xs = torch.tensor([[1.5], [3.0], [5.0], [8.0], [10.0]], dtype=torch.float64)
-        out["laws"]["x"] = xs[:, 0].tolist()
-        out["laws"]["hjb"] = ref.policy(xs)[:, 0].tolist()
-        for name, sol in sols.items():
-            out["laws"][name] = sol.controller(xs)[:, 0].tolist()
-        print("laws at x =", out["laws"]["x"])
-        for k, v in out["laws"].items():
-            if k != "x":
-                print(f"  {k:<12}", [round(a, 3) for a in v])
-
-    # input bound and state constraint (scalar_pf; model-based and data-driven generators)
+        _laws(system, sols, out)
+    # input bound and state constraint (scalar_pf; model-based generators)
     if problem == "scalar_pf":
         out["constraints"] = constraint_checks(system, basis, cfg, gal, seed)
     return out
 
 
-def constraint_checks(system: Any, basis: GaussianRBF, cfg: dict[str, Any], gal: Any, seed: int) -> dict[str, Any]:
-    res: dict[str, Any] = {}
+def _input_bound_checks(system: Any, basis: GaussianRBF, cfg: dict[str, Any], gal: Any, seed: int,
+                        res: dict[str, Any]) -> None:
     xs = torch.linspace(-cfg["basis_half"], cfg["basis_half"], 20001, dtype=torch.float64).reshape(-1, 1)
     # |u| <= 20 is reported infeasible (the drift 0.01 x^3 exceeds 20 for |x| > 12.6, inside the basis box, so no
     # bounded law brings that mass back); 60 exceeds the drift on the whole basis box and binds near its edge.
@@ -219,6 +254,11 @@ def constraint_checks(system: Any, basis: GaussianRBF, cfg: dict[str, Any], gal:
             print(f"  input bound |u| <= {M} ({mode}): max |u| on 20001 points of the basis box = {umax:.6g}; "
                   f"J/J* = {ev['pf_bounded'].ratio:.4f}, stabilised {100 * ev['pf_bounded'].stabilised:.2f}%",
                   flush=True)
+
+
+def constraint_checks(system: Any, basis: GaussianRBF, cfg: dict[str, Any], gal: Any, seed: int) -> dict[str, Any]:
+    res: dict[str, Any] = {}
+    _input_bound_checks(system, basis, cfg, gal, seed, res)
     # state constraint: F = [6, inf) (a box past the basis edge), x0 ~ U[-10, 4]
     F = [[6.0, 100.0]]
     _, sol, ts = _program(gal, basis, system, cfg, forbidden=F, forbidden_tol=1e-4, constraint="inequality")

@@ -54,16 +54,25 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+import matplotlib.pyplot as plt
 import torch
 
 from sdeoc_torch.bases import GaussianRBF
 from sdeoc_torch.control.blending import BlendedController, LocalDensity
 from sdeoc_torch.control.density_ocp import DensityOCP
-from sdeoc_torch.control.lqr import design_local_lqr, fit_local_linear_model
 from sdeoc_torch.data import OneStepSampler
 from sdeoc_torch.errors import InfeasibleProblemError, SolverError
 from sdeoc_torch.evaluation import evaluate_controllers
+from sdeoc_torch.methods import PFResult, local_lqr_from_data, pf_controller
 from sdeoc_torch.operators import GramAccumulator, estimate_generators, generators_from_grams
+from sdeoc_torch.options import (
+    DataDesign,
+    EstimationOptions,
+    LocalLQROptions,
+    NSDMDOptions,
+    ProgramOptions,
+    SolverOptions,
+)
 from sdeoc_torch.reference import solve_hjb_grid
 from sdeoc_torch.systems import get_system
 
@@ -107,7 +116,7 @@ def setting_key(s: dict[str, Any]) -> str:
 def basis_for(half: float, wf: float) -> GaussianRBF:
     """The RBF grid with the recipe's spacing and centre layout (even K: no centre at 0, the same bumps around the
     origin) on about [-half, half]; width ``wf`` x spacing. Returns the basis (its centre box is the data box)."""
-    K = int(round(2 * half / SPACING + 1))
+    K = round(2 * half / SPACING + 1)
     if K % 2:  # keep the layout of the 96-bump grid (centres at +-(k + 1/2) h)
         K = K + 1 if abs(K + 1 - (2 * half / SPACING + 1)) < abs(K - 1 - (2 * half / SPACING + 1)) else K - 1
     h_edge = SPACING * (K - 1) / 2
@@ -123,7 +132,7 @@ class DataCache:
     """One-step data reduced to EDMD Gram matrices (several bases on the same samples in one pass) and gEDMD
     generators, cached per (seed, noise, dt, box)."""
 
-    def __init__(self, system: Any, N: int, R: int) -> None:  # noqa: N803
+    def __init__(self, system: Any, N: int, R: int) -> None:
         self.system, self.N, self.R = system, N, R
         self.grams: dict[tuple, dict[float, tuple[torch.Tensor, torch.Tensor]]] = {}
         self.gedmd: dict[tuple, Any] = {}
@@ -138,7 +147,7 @@ class DataCache:
             t0 = time.perf_counter()
             bases = {w: basis_for(half, w) for w in sorted(set(wfs) | {wf})}
             box = data_box(bases[wf])
-            sampler = OneStepSampler(self.system, dt, self.N, self.R, x0=x0, seed=seed, box=box)
+            sampler = OneStepSampler(self.system, dt, self.N, self.R, states=x0, seed=seed, box=box)
             cn = noise == "common"
             Gs: dict[float, list[torch.Tensor]] = {w: [] for w in bases}
             As: dict[float, list[torch.Tensor]] = {w: [] for w in bases}
@@ -160,23 +169,72 @@ class DataCache:
         if key not in self.gedmd:
             t0 = time.perf_counter()
             basis = basis_for(half, wf)
-            self.gedmd[key] = estimate_generators(self.system, basis, dt, self.N, self.R, estimator="gedmd",
-                                                  common_noise=noise == "common", seed=seed, mass_correction=mass,
-                                                  box=data_box(basis), x0=x0,
-                                                  excitation="step" if amplitude == 1.0 else "symmetric",
-                                                  step_amplitude=amplitude)
+            design = DataDesign(dt=dt, n_states=self.N, n_realizations=self.R, states=x0,
+                                common_noise=noise == "common", seed=seed,
+                                excitation="step" if amplitude == 1.0 else "symmetric", amplitude=amplitude)
+            estimation = EstimationOptions(estimator="gedmd", mass_correction=mass)
+            self.gedmd[key] = estimate_generators(self.system, basis, design, estimation, box=data_box(basis))
             tag = f"gedmd seed={seed} {noise} dt={dt:g} box={half:g} w={wf:g} x0={x0} a={amplitude:g}"
             self.timings[tag] = time.perf_counter() - t0
         return self.gedmd[key]
 
 
-def indicator_of_D(system: Any) -> Any:
+def indicator_of_domain(system: Any) -> Any:
     box = system.box.to(torch.float64)
 
     def h0(x: torch.Tensor) -> torch.Tensor:
         return ((x >= box[:, 0]) & (x <= box[:, 1])).all(dim=1).to(torch.float64)
 
     return h0
+
+
+def _generators(s: dict[str, Any], seed: int, data: DataCache, basis: GaussianRBF, wfs: list[float],
+                info: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(M0, Mg)`` of setting ``s`` from data seed ``seed``: gEDMD through estimate_generators, the Gram-matrix
+    estimators from the cached Grams (several widths share one pass over the samples)."""
+    if s["estimator"].startswith("gedmd"):
+        amp = 10.0 if s["estimator"] == "gedmd_sym10" else 1.0
+        gen = data.gedmd_generators(seed, s["noise"], s["dt"], s["half"], s["wf"], s["mass"], s["x0"], amp)
+        return gen.M0, gen.Mg
+    G, A = data.edmd_grams(seed, s["noise"], s["dt"], s["half"], s["wf"], wfs, s["x0"])
+    reg = s["reg"] * float(G.reshape(-1, G.shape[-1], G.shape[-1])[0].diagonal().mean())
+    info["reg_abs"] = reg
+    Lam = basis.gram().detach().to(torch.float64)
+    mass = basis.integral().detach().to(torch.float64) if s["mass"] else None
+    opts = NSDMDOptions(max_iter=NSDMD_MAX_ITER) if s["estimator"].startswith("nsdmd") else None
+    M0, Mg, diag = generators_from_grams(G, A, Lam, s["dt"], "pf", s["estimator"], reg, mass, nsdmd=opts)
+    if "converged" in diag:
+        info["nsdmd_converged"] = diag["converged"]
+        info["nsdmd_iterations"] = diag["iterations"]
+    return M0, Mg
+
+
+def local_lqr(system: Any, dt: float, seed: int, local: dict[tuple, Any]) -> Any:
+    """The stochastic LQR fitted from fresh-noise data near 0 (as bench_pf_control.py), cached per (dt, seed).
+    local_lqr_from_data draws its data with ``design.seed + 1``: the design seed ``seed + 10`` keeps the data seed
+    ``seed + 11`` of the earlier runs."""
+    key = (dt, seed)
+    if key not in local:
+        design = DataDesign(dt=dt, seed=seed + 10, common_noise=False)
+        local[key] = local_lqr_from_data(system, design, LocalLQROptions(radius=RECIPE["local_radius"], n_states=400,
+                                                                         n_realizations=200))
+    return local[key]
+
+
+def solve_program(gens: tuple[torch.Tensor, torch.Tensor], basis: GaussianRBF, system: Any, loc: Any, delta: float,
+                  h0: Any = None) -> PFResult:
+    """The recipe's program and blended law (:func:`pf_controller`; blend on x'Px < blend_radius^2, scale 1e6).
+    With an explicit source ``h0`` the same steps are written out: pf_controller takes no ``h0``."""
+    program = ProgramOptions(delta=delta, constraint=RECIPE["constraint"])
+    solver = SolverOptions(drop_tol=RECIPE["drop_tol"])
+    blend = LocalLQROptions(blend_radius=RECIPE["blend_radius"], blend_scale=1e6)
+    if h0 is None:
+        return pf_controller(gens, basis, system, loc, program, solver, blend)
+    ocp = DensityOCP(gens, basis, system, program, solver, h0=h0)
+    sol = ocp.solve()
+    density = LocalDensity.from_radius(loc.P, blend.blend_radius, scale=blend.blend_scale)
+    return PFResult(controller=BlendedController(sol.controller, loc.controller, density), solution=sol, ocp=ocp,
+                    local=loc)
 
 
 def build_controller(s: dict[str, Any], seed: int, data: DataCache, system: Any, wfs: list[float],
@@ -189,49 +247,26 @@ def build_controller(s: dict[str, Any], seed: int, data: DataCache, system: Any,
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        if s["estimator"].startswith("gedmd"):
-            amp = 10.0 if s["estimator"] == "gedmd_sym10" else 1.0
-            gen = data.gedmd_generators(seed, s["noise"], s["dt"], s["half"], s["wf"], s["mass"], s["x0"], amp)
-            M0, Mg = gen.M0, gen.Mg
-        else:
-            G, A = data.edmd_grams(seed, s["noise"], s["dt"], s["half"], s["wf"], wfs, s["x0"])
-            reg = s["reg"] * float(G.reshape(-1, G.shape[-1], G.shape[-1])[0].diagonal().mean())
-            info["reg_abs"] = reg
-            Lam = basis.gram().detach().to(torch.float64)
-            mass = basis.integral().detach().to(torch.float64) if s["mass"] else None
-            kw = {"max_iter": NSDMD_MAX_ITER} if s["estimator"].startswith("nsdmd") else {}
-            M0, Mg, diag = generators_from_grams(G, A, Lam, s["dt"], "pf", s["estimator"], reg, mass, **kw)
-            if "converged" in diag:
-                info["nsdmd_converged"] = diag["converged"]
-                info["nsdmd_iterations"] = diag["iterations"]
+        gens = _generators(s, seed, data, basis, wfs, info)
         info["estimate_s"] = time.perf_counter() - t0
-        lk = (s["dt"], seed)
-        if lk not in local:  # the stochastic LQR fitted from fresh-noise data near 0 (as the benchmark)
-            lm = fit_local_linear_model(system, s["dt"], radius=RECIPE["local_radius"], n_states=400,
-                                        n_realizations=200, seed=seed + 11)
-            local[lk] = design_local_lqr(lm, system.q_matrix, system.r, method="stochastic")
-        loc = local[lk]
+        loc = local_lqr(system, s["dt"], seed, local)
         info["K_local"] = float(loc.K.reshape(-1)[0])
         t0 = time.perf_counter()
-        h0 = None if s["h0"] == "psi1" else indicator_of_D(system)
+        h0 = None if s["h0"] == "psi1" else indicator_of_domain(system)
         try:
-            ocp = DensityOCP((M0, Mg), basis, system, delta=s["delta"], h0=h0, constraint=RECIPE["constraint"],
-                             drop_tol=RECIPE["drop_tol"])
-            sol = ocp.solve()
+            res = solve_program(gens, basis, system, loc, s["delta"], h0)
         except (InfeasibleProblemError, SolverError) as e:
             info["program"] = f"{type(e).__name__}: {str(e)[:240]}"
             info["program_s"] = time.perf_counter() - t0
             info["warnings"] = sorted({f"{w.category.__name__}: {str(w.message)[:160]}" for w in caught})
             return None, info
     info["warnings"] = sorted({f"{w.category.__name__}: {str(w.message)[:160]}" for w in caught})
-    info.update(program=f"{sol.status} ({sol.solver})", program_s=time.perf_counter() - t0, K_kept=ocp.K_kept,
+    sol = res.solution
+    info.update(program=f"{sol.status} ({sol.solver})", program_s=time.perf_counter() - t0, K_kept=res.ocp.K_kept,
                 objective=sol.objective, residual=sol.residual)
     xs = torch.tensor([[1.5], [3.0], [5.0], [8.0], [10.0]], dtype=torch.float64)
     info["law"] = sol.controller(xs)[:, 0].tolist()
-    if not s["blend"]:
-        return sol.controller, info
-    ld = LocalDensity.from_radius(loc.P, RECIPE["blend_radius"], scale=1e6)
-    return BlendedController(sol.controller, loc.controller, ld), info
+    return (res.controller if s["blend"] else sol.controller), info
 
 
 def variant_settings(base: dict[str, Any], factors: list[tuple[str, str, list[Any]]]) -> list[tuple[str, Any, dict]]:
@@ -272,16 +307,69 @@ def fmt(x: Any, nd: int = 3) -> str:
     return f"{x:.{nd}f}"
 
 
-def run(quick: bool, seed: int, seeds: list[int], common_seeds: list[int], n_paths: int,
-        only: list[str] | None = None) -> dict[str, Any]:
-    torch.set_num_threads(1)
-    system = get_system(PROBLEM)
-    N, R, T = (RECIPE["N"], RECIPE["R"], RECIPE["T"]) if not quick else (1000, 200, 10.0)
+def check_gram_path(system: Any, data: DataCache, sd: int, wfs: list[float]) -> dict[str, Any]:
+    """The cached Gram path reproduces estimate_generators (the library's own estimate) on the fresh baseline."""
+    b = basis_for(BASE["half"], 1.0)
+    design = DataDesign(dt=BASE["dt"], n_states=data.N, n_realizations=data.R, states="grid", common_noise=False,
+                        seed=sd)
+    ref_gen = estimate_generators(system, b, design, EstimationOptions(mass_correction=True), box=data_box(b))
+    G, A = data.edmd_grams(sd, "fresh", BASE["dt"], BASE["half"], 1.0, wfs)
+    M0, Mg, _ = generators_from_grams(G, A, b.gram().detach(), BASE["dt"], "pf", "edmd", 0.0,
+                                      b.integral().detach())
+    err = max(float((M0 - ref_gen.M0).abs().max() / ref_gen.M0.abs().max()),
+              float((Mg - ref_gen.Mg).abs().max() / ref_gen.Mg.abs().max()))
+    print(f"  check: generators from the cached Grams vs estimate_generators: max rel diff {err:.1e}", flush=True)
+    if err > 1e-10:
+        raise SystemExit(f"cached Gram path differs from estimate_generators by {err:.2e}")
+    return {"max_rel_diff_vs_estimate_generators": err}
+
+
+def score_rows(sd: int, keys: Any, infos: dict[str, dict[str, Any]], ctrls: dict[str, Any],
+               res: Any) -> dict[tuple[int, str], dict[str, Any]]:
+    """One result row per setting of data seed ``sd`` (settings whose program failed: diagnostics only)."""
+    rows: dict[tuple[int, str], dict[str, Any]] = {}
+    for key in keys:
+        row: dict[str, Any] = {"seed": sd, "info": infos[key]}
+        if key in ctrls:
+            sc = res[key]
+            row.update(J=sc.J, ratio=sc.ratio, ratio_stderr=sc.ratio_stderr, stabilised=sc.stabilised,
+                       n_diverged=sc.n_diverged, J_stderr=sc.J_stderr)
+        rows[(sd, key)] = row
+    return rows
+
+
+def variant_tables(variants: dict[str, tuple[dict[str, Any], list[int]]], factors: list[tuple[str, str, list[Any]]],
+                   results: dict[tuple[int, str], dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """Per variant: one row per factor level, summarised over the variant's data seeds."""
+    tables: dict[str, list[dict[str, Any]]] = {}
+    for vname, (base, vseeds) in variants.items():
+        base_rows = [results[(sd, setting_key(base))] for sd in vseeds]
+        rows = []
+        for fname, lv, s in variant_settings(base, factors):
+            per = [results[(sd, setting_key(s))] for sd in vseeds]
+            is_base = setting_key(s) == setting_key(base)
+            summ = summarise(per, None if is_base else base_rows)
+            rows.append({"factor": fname, "level": lv, "is_base": is_base, "setting": s, "key": setting_key(s),
+                         "per_seed": per, **summ})
+        tables[vname] = rows
+    return tables
+
+
+def study_factors(quick: bool, only: list[str] | None) -> list[tuple[str, str, list[Any]]]:
     factors = FACTORS
     if quick:
         factors = [(f, k, QUICK_LEVELS.get(f, lv)) for f, k, lv in FACTORS if f in QUICK_FACTORS]
     if only:
         factors = [t for t in factors if t[0] in only]
+    return factors
+
+
+def run(quick: bool, seed: int, seeds: list[int], common_seeds: list[int], n_paths: int,
+        only: list[str] | None = None) -> dict[str, Any]:
+    torch.set_num_threads(1)
+    system = get_system(PROBLEM)
+    N, R, T = (RECIPE["N"], RECIPE["R"], RECIPE["T"]) if not quick else (1000, 200, 10.0)
+    factors = study_factors(quick, only)
     wfs = next(lv for f, _, lv in factors if f == "widths") if any(f == "widths" for f, _, _ in factors) else [1.0]
     variants = {"fresh": (BASE, [seed + s for s in seeds]),
                 "common": ({**BASE, "noise": "common"}, [seed + s for s in common_seeds])}
@@ -309,26 +397,13 @@ def run(quick: bool, seed: int, seeds: list[int], common_seeds: list[int], n_pat
         tb = time.perf_counter()
         for key, s in todo[sd].items():
             tc = time.perf_counter()
-            c, info = build_controller(s, sd, data, system, wfs, local)
-            infos[key] = info
-            print(f"    seed {sd} {key}: {info.get('program')}, {time.perf_counter() - tc:.1f}s", flush=True)
+            c, infos[key] = build_controller(s, sd, data, system, wfs, local)
+            print(f"    seed {sd} {key}: {infos[key].get('program')}, {time.perf_counter() - tc:.1f}s", flush=True)
             if c is not None:
                 ctrls[key] = c
         timings[f"build seed={sd}"] = time.perf_counter() - tb
-        if sd == sorted(todo)[0]:  # the Gram path reproduces estimate_generators (the library's own estimate)
-            b = basis_for(BASE["half"], 1.0)
-            ref_gen = estimate_generators(system, b, BASE["dt"], N, R, box=data_box(b), mass_correction=True,
-                                          common_noise=False, seed=sd, x0="grid")
-            G, A = data.edmd_grams(sd, "fresh", BASE["dt"], BASE["half"], 1.0, wfs)
-            M0, Mg, _ = generators_from_grams(G, A, b.gram().detach(), BASE["dt"], "pf", "edmd", 0.0,
-                                              b.integral().detach())
-            err = max(float((M0 - ref_gen.M0).abs().max() / ref_gen.M0.abs().max()),
-                      float((Mg - ref_gen.Mg).abs().max() / ref_gen.Mg.abs().max()))
-            check = {"max_rel_diff_vs_estimate_generators": err}
-            print(f"  check: generators from the cached Grams vs estimate_generators: max rel diff {err:.1e}",
-                  flush=True)
-            if err > 1e-10:
-                raise SystemExit(f"cached Gram path differs from estimate_generators by {err:.2e}")
+        if sd == sorted(todo)[0]:
+            check = check_gram_path(system, data, sd, wfs)
         te = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", category=UserWarning)
@@ -343,33 +418,16 @@ def run(quick: bool, seed: int, seeds: list[int], common_seeds: list[int], n_pat
         elif res.reference.J_star != J_star:
             raise SystemExit(f"J* differs between evaluation calls ({res.reference.J_star} vs {J_star}): the calls "
                              "did not share x0 and noise")
-        for key in todo[sd]:
-            row: dict[str, Any] = {"seed": sd, "info": infos[key]}
-            if key in ctrls:
-                sc = res[key]
-                row.update(J=sc.J, ratio=sc.ratio, ratio_stderr=sc.ratio_stderr, stabilised=sc.stabilised,
-                           n_diverged=sc.n_diverged, J_stderr=sc.J_stderr)
-            results[(sd, key)] = row
+        results.update(score_rows(sd, todo[sd], infos, ctrls, res))
         print(f"  seed {sd}: {len(ctrls)} controllers built in {timings[f'build seed={sd}']:.0f}s, evaluated in "
               f"{timings[f'evaluate seed={sd}']:.0f}s (J* = {J_star:.4g})", flush=True)
     timings.update(data.timings)
-    # tables per variant
-    tables: dict[str, list[dict[str, Any]]] = {}
-    for vname, (base, vseeds) in variants.items():
-        base_rows = [results[(sd, setting_key(base))] for sd in vseeds]
-        rows = []
-        for fname, lv, s in variant_settings(base, factors):
-            per = [results[(sd, setting_key(s))] for sd in vseeds]
-            is_base = setting_key(s) == setting_key(base)
-            summ = summarise(per, None if is_base else base_rows)
-            rows.append({"factor": fname, "level": lv, "is_base": is_base, "setting": s, "key": setting_key(s),
-                         "per_seed": per, **summ})
-        tables[vname] = rows
     return {"problem": PROBLEM, "recipe": RECIPE, "spacing": SPACING, "base": BASE, "quick": quick,
             "sizes": {"N": N, "R": R, "n_paths": n_paths, "T": T, "eval_dt": RECIPE["eval_dt"],
                       "eval_seed": eval_seed},
             "variants": {k: {"base": v[0], "seeds": v[1]} for k, v in variants.items()},
-            "reference": ref_summary, "check": check, "tables": tables, "timings": timings}
+            "reference": ref_summary, "check": check, "tables": variant_tables(variants, factors, results),
+            "timings": timings}
 
 
 def markdown(out: dict[str, Any]) -> str:
@@ -401,11 +459,7 @@ def markdown(out: dict[str, Any]) -> str:
 
 def plot(out: dict[str, Any], path: Path) -> None:
     """J/J* per factor level (one dot per data seed, bar = mean), one panel per variant, log scale."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt.switch_backend("Agg")  # files only, no display
     tabs = out["tables"]
     fig, axes = plt.subplots(len(tabs), 1, figsize=(13, 3.6 * len(tabs)), squeeze=False)
     for ax, (vname, rows) in zip(axes[:, 0], tabs.items(), strict=True):
