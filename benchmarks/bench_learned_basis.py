@@ -8,10 +8,10 @@ seed, same evaluation noise) runs on
 * ``vamp2`` / ``vamp2_w``: centres and widths (``_w``: widths only) learned by maximising the VAMP-2 score;
 * ``pred`` / ``pred_w``: the same with the held-out EDMD prediction error of x, x^2, q as the objective.
 
-The learning starts from the grid, uses the first ``learn_states`` of the pipeline's own u = 0 states (no extra
-data: :class:`sdeoc_torch.learning.LearnedRBF`), and pins the bump at the origin (removed by the program's
-``B_delta``). Every basis is also scored on held-out one-step data (another seed) with both objectives, so one sees
-whether the objective went up and whether that carried over to J/J*.
+The learning starts from the grid, draws its u = 0 data from the pipeline's own DataDesign (same box, state design,
+dt, R and seed; ``min(learn_states, N)`` states: :class:`sdeoc_torch.learning.LearnedRBF`), and pins the bump at the
+origin (removed by the program's ``B_delta``). Every basis is also scored on held-out one-step data (another seed)
+with both objectives, so one sees whether the objective went up and whether that carried over to J/J*.
 
     python benchmarks/bench_learned_basis.py                       # scalar_pf, K = 25 and 41
     python benchmarks/bench_learned_basis.py --system duffing_pf --K 25 49
@@ -33,8 +33,9 @@ from pathlib import Path
 import torch
 
 from sdeoc_torch.data import OneStepSampler
-from sdeoc_torch.learning import VAMP2, LearnedRBF, PredictionError, as_one_step_data
-from sdeoc_torch.pipelines import EvaluationConfig, PFControl, RBFGrid, _jsonable, run_pipeline
+from sdeoc_torch.learning import VAMP2, BasisLearningOptions, LearnedRBF, PredictionError, as_one_step_data
+from sdeoc_torch.options import DataDesign, SolverOptions
+from sdeoc_torch.pipelines import EvaluationConfig, PFControl, RBFGrid, jsonable, run_pipeline
 from sdeoc_torch.reference import solve_hjb_grid
 from sdeoc_torch.systems import get_system
 
@@ -47,14 +48,14 @@ SETTINGS = {
 }
 VARIANTS = {
     "grid": None,
-    "vamp2": {"objective": "vamp2", "learn_centers": True, "learn_widths": True},
-    "vamp2_w": {"objective": "vamp2", "learn_centers": False, "learn_widths": True},
-    "pred": {"objective": "prediction", "learn_centers": True, "learn_widths": True},
-    "pred_w": {"objective": "prediction", "learn_centers": False, "learn_widths": True},
+    "vamp2": ("vamp2", {"learn_centers": True, "learn_widths": True}),
+    "vamp2_w": ("vamp2", {"learn_centers": False, "learn_widths": True}),
+    "pred": ("prediction", {"learn_centers": True, "learn_widths": True}),
+    "pred_w": ("prediction", {"learn_centers": False, "learn_widths": True}),
 }
 
 
-def num_per_dim(K: int, n: int) -> int:  # noqa: N803
+def num_per_dim(K: int, n: int) -> int:
     k = round(K ** (1.0 / n))
     if k**n != K:
         raise SystemExit(f"K = {K} is not a perfect {n}-th power (grid of equal size per dimension)")
@@ -72,33 +73,33 @@ def held_out_scores(system, basis, box, cfg, eps: float) -> dict[str, float]:
         out = {"vamp2_heldout": float(VAMP2(eps=eps)(basis, d.x, d.y))}
         out["pred_heldout"] = float(PredictionError(obs, reg=1e-8)(basis, d.x, d.y))
         px = basis(d.x)
-        G = px.t() @ px / px.shape[0]  # noqa: N806
+        G = px.t() @ px / px.shape[0]
         out["cond_G"] = float(torch.linalg.cond(G))
     return out
 
 
-def run(system_name: str, Ks: list[int], variants: list[str], steps: int, lr: float, learn_states: int,  # noqa: N803
+def run(system_name: str, Ks: list[int], variants: list[str], steps: int, lr: float, learn_states: int,
         eps: float, seed: int) -> dict:
     system = get_system(system_name)
     cfg = SETTINGS[system_name]
     ev = EvaluationConfig(n_paths=cfg["n_paths"], T=cfg["T"], dt=0.01, seed=12345, hjb_num=cfg["hjb_num"],
                           plot_paths=0, baselines=[])
+    design = DataDesign(n_states=cfg["n_states"], n_realizations=cfg["n_realizations"], seed=seed)
     t0 = time.perf_counter()
     ref = solve_hjb_grid(system, num=cfg["hjb_num"])
     t_ref = time.perf_counter() - t0
     rows = []
-    for K in Ks:  # noqa: N806
+    for K in Ks:
         k = num_per_dim(K, system.n)
         for name in variants:
             spec = VARIANTS[name]
             if spec is None:
                 fac: RBFGrid = RBFGrid(k, scale=1.4)
-            else:
-                fac = LearnedRBF(k, scale=1.4, eps=eps, n_states=cfg["n_states"],
-                                 n_realizations=cfg["n_realizations"], seed=seed, learn_states=learn_states,
-                                 steps=steps, lr=lr, **spec)
-            pipe = PFControl(basis=fac, n_states=cfg["n_states"], n_realizations=cfg["n_realizations"], seed=seed,
-                             residual_tol=cfg["residual_tol"])
+            else:  # the learning data come from the pipeline's own design (below)
+                objective, learn = spec
+                fac = LearnedRBF(k, scale=1.4, objective=objective, eps=eps,
+                                 learning=BasisLearningOptions(learn_states=learn_states, steps=steps, lr=lr, **learn))
+            pipe = PFControl(basis=fac, design=design, solver=SolverOptions(residual_tol=cfg["residual_tol"]))
             pipe.reference = ref
             row: dict = {"K": K, "variant": name}
             t0 = time.perf_counter()
@@ -161,7 +162,7 @@ def main(argv: list[str] | None = None) -> None:
     out["machine"] = f"{platform.machine()} {platform.system()}, torch {torch.__version__}, {a.threads} thread(s)"
     path = Path(__file__).parent / "out" / f"learned_basis_{a.system}_seed{a.seed}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_jsonable(out), indent=1))
+    path.write_text(json.dumps(jsonable(out), indent=1))
     print(f"total {out['total_s']:.0f} s; wrote {path}")
     if not math.isfinite(out["total_s"]):
         raise SystemExit(1)

@@ -11,17 +11,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
 import os
 import platform
+import resource
 import statistics
 import time
 import warnings
 
+import cvxpy as cp
 import torch
 
 from sdeoc_torch.bases import GaussianRBF
 from sdeoc_torch.data import OneStepSampler
 from sdeoc_torch.operators import GramAccumulator, nsdmd
+from sdeoc_torch.options import NSDMDOptions
 from sdeoc_torch.systems import get_system
 
 
@@ -35,8 +39,6 @@ def problem(K: int, seed: int = 0):
 
 
 def cvx_solve(G, A, Lam):
-    import cvxpy as cp
-
     Gh = torch.linalg.solve(Lam, G.T).T.numpy()
     C = torch.linalg.solve(Lam, A.T).T.numpy()
     K = G.shape[0]
@@ -106,8 +108,6 @@ def gram_throughput(K: int = 75, N: int = 2000, R: int = 500, n: int = 1, reps: 
 def vdp3_prefix(n_chunks: int, N: int = 500_000, R: int = 1000) -> dict:
     """Paper-size vdp3_pf accumulation (512 RBF, sigma_bar 0.14) on the first ``n_chunks`` sampler chunks:
     wall time per chunk (sampling + accumulation), extrapolated to all chunks, and the peak RSS."""
-    import resource
-
     system = get_system("vdp3_pf")
     basis = GaussianRBF.grid(system.box, 8, width=0.14)
     sampler = OneStepSampler(system, 0.01, N, R, seed=0)
@@ -130,8 +130,6 @@ def vdp3_prefix(n_chunks: int, N: int = 500_000, R: int = 1000) -> dict:
 
 def cvx_with_cap(G, A, Lam, cap_s: float):
     """cvxpy/Clarabel in a child process (so a slow solve can be stopped at ``cap_s``); (value, seconds) or None."""
-    import multiprocessing as mp
-
     ctx = mp.get_context("fork")
     q = ctx.Queue()
 
@@ -164,7 +162,7 @@ def main() -> None:
            "torch": torch.__version__, "nsdmd": []}
     for K in [] if args.skip_nsdmd else args.K:
         G, A, Lam = problem(K)
-        nsdmd(G, A, Lam, weighting="paper", max_iter=5)  # warm-up (first-call costs), not timed
+        nsdmd(G, A, Lam, "paper", NSDMDOptions(max_iter=5))  # warm-up (first-call costs), not timed
         with warnings.catch_warnings(record=True) as w:
             warnings.simplefilter("always")
             t0 = time.perf_counter()

@@ -68,7 +68,7 @@ def run_system(name: str, args: argparse.Namespace) -> dict:
             line += (f"   (deterministic law: V {probe['V_analytic_deterministic'][i]:.4f},"
                      f" u {probe['u_analytic_deterministic'][i]:.4f})")
         print(line)
-    ctrls = baseline_controllers(system)
+    ctrls = baseline_controllers(system, ("lqr_linearization", "analytic"))
     # the coarse grid's policy on the same noise: how far from optimal a grid policy is at half the resolution
     # (the fine policy's own sub-optimality is expected to be about half of that, first-order scheme)
     ctrls["hjb_grid_coarse"] = coarse.controller()

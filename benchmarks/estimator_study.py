@@ -31,6 +31,7 @@ import torch
 from sdeoc_torch.bases import GaussianRBF
 from sdeoc_torch.data import OneStepSampler
 from sdeoc_torch.operators import GeneratorAccumulator, GramAccumulator, generators_from_grams
+from sdeoc_torch.options import NSDMDOptions
 from sdeoc_torch.systems import get_system
 
 ESTIMATORS = ["nsdmd", "nsdmd_edmd", "pinv", "edmd", "edmd+mass", "gedmd"]
@@ -38,7 +39,7 @@ ESTIMATORS = ["nsdmd", "nsdmd_edmd", "pinv", "edmd", "edmd+mass", "gedmd"]
 
 def grams(system, basis, dt, N, R, crn, seed=0, x0="uniform", need_gram=True):
     """EDMD (G, A (1+m, K, K)) and gEDMD (G, E (1+m, K, K), E_diffusion (1+m, K, K)) from one pass; N used."""
-    sampler = OneStepSampler(system, dt, N, R, seed=seed, x0=x0)
+    sampler = OneStepSampler(system, dt, N, R, seed=seed, states=x0)
     Gs, As, Es, Eds, Gg = [], [], [], [], None
     for mode in ["zero"] + [("step", j) for j in range(system.m)]:
         acc, gacc = GramAccumulator(basis), GeneratorAccumulator(basis, dt)
@@ -106,14 +107,15 @@ def study(name, system, basis, dt, N, R, crn, V, xs, max_iter, x0="uniform", est
         t1 = time.perf_counter()
         with warnings.catch_warnings(record=True) as w:
             warnings.simplefilter("always")
-            kw = {"max_iter": max_iter} if est.startswith("nsdmd") else {}
+            opts = NSDMDOptions(max_iter=max_iter) if est.startswith("nsdmd") else None
             if est == "gedmd":
                 G, E, Ed = gd
                 M0, Mg, diag = generators_from_grams(G, E, Lam, dt, "pf", est, mass=mass if mc else None,
                                                      diffusion_part=Ed)
             else:
                 G, A = ed
-                M0, Mg, diag = generators_from_grams(G, A, Lam, dt, "pf", est, mass=mass if mc else None, **kw)
+                M0, Mg, diag = generators_from_grams(G, A, Lam, dt, "pf", est, mass=mass if mc else None,
+                                                     nsdmd=opts)
         cg, gg = scores(torch.stack([Px @ Mg[j] @ V for j in range(Mg.shape[0])]).transpose(-1, -2), ex_g)
         c0, g0 = scores((Px @ M0 @ V).t(), ex_0)
         row = {"set": name, "dt": dt, "crn": crn, "x0": x0, "N": N_used, "R": R, "K": basis.K,

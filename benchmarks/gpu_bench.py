@@ -4,9 +4,10 @@
     python benchmarks/gpu_bench.py                      # device cuda if available, budget 300 s
     python benchmarks/gpu_bench.py --small --device cpu # tiny sizes: checks the script end to end (CI test)
 
-Gram part: vdp3_pf (docs/BENCHMARKS.md), 512 Gaussian RBFs (8^3 grid on [-1, 1]^3, s = 0.099, as
-configs/vdp3_pf_paper.yaml), one-step data N = 5e5 initial states x R = 1e3 realisations, dt = 0.01, u = 0,
-drawn on the device in chunks
+Gram part: vdp3_pf at the paper's size (docs/BENCHMARKS.md): its 512 Gaussian RBFs (8^3 grid on [-1, 1]^3,
+s = 0.099, the paper's sigma_bar = 0.14 in the library's width convention) and data N = 5e5 initial states x
+R = 1e3 realisations, dt = 0.01, u = 0. configs/vdp3_pf_paper.yaml shares these data sizes but not the basis: it uses
+the recipe's 637 RBF (7 x 7 x 13 on [-1.5, 1.5]^2 x [-4, 2]). The data are drawn on the device in chunks
 (:class:`~sdeoc_torch.data.OneStepSampler`) and reduced into a float64
 :class:`~sdeoc_torch.operators.GramAccumulator` on the device. Chunks are processed until the Gram time budget
 is spent; the JSON reports the fraction of the N states done and the extrapolated full-size time. The first
@@ -42,9 +43,10 @@ if str(ROOT) not in sys.path:
 from sdeoc_torch.bases import GaussianRBF  # noqa: E402
 from sdeoc_torch.data import OneStepSampler  # noqa: E402
 from sdeoc_torch.operators import GramAccumulator, nsdmd  # noqa: E402
+from sdeoc_torch.options import NSDMDOptions  # noqa: E402
 from sdeoc_torch.systems import DuffingPF, VanDerPol3PF  # noqa: E402
 
-__all__ = ["main", "bench_gram", "bench_nsdmd"]
+__all__ = ["bench_gram", "bench_nsdmd", "main"]
 
 PAPER = {"N": 500_000, "R": 1000, "per_dim": 8, "width": 0.099}
 SMALL = {"N": 600, "R": 16, "per_dim": 3, "width": 0.5}
@@ -126,7 +128,7 @@ def bench_gram(dev: torch.device, sizes: dict[str, Any], budget_s: float, max_ch
     return out, acc, sampler
 
 
-def _grams(system: Any, basis: GaussianRBF, N: int, R: int, dev: torch.device, seed: int  # noqa: N803
+def _grams(system: Any, basis: GaussianRBF, N: int, R: int, dev: torch.device, seed: int
            ) -> tuple[torch.Tensor, torch.Tensor]:
     """G (K, K) and A (2, K, K) for u = 0 and u = 1 (common noise) on ``dev``."""
     sampler = OneStepSampler(system, 0.01, N, R, seed=seed, device=dev)
@@ -145,16 +147,16 @@ def bench_nsdmd(dev: torch.device, small: bool, max_iter: int, seed: int = 1,
              ("vdp3_pf", VanDerPol3PF(), 3 if small else 8, 0.5 if small else 0.099)]
     for name, system, per_dim, width in cases:
         basis = GaussianRBF.grid(system.box, per_dim, width=width).to(dev)
-        N, R = (400, 16) if small else (20_000, 100)  # noqa: N806
+        N, R = (400, 16) if small else (20_000, 100)
         t0 = time.perf_counter()
-        G, A = _grams(system, basis, N, R, dev, seed)  # noqa: N806
-        Lam = basis.gram()  # noqa: N806
+        G, A = _grams(system, basis, N, R, dev, seed)
+        Lam = basis.gram()
         _sync(dev)
         t1 = time.perf_counter()
-        res = nsdmd(G, A, Lam, weighting="paper", max_iter=max_iter)
+        res = nsdmd(G, A, Lam, "paper", NSDMDOptions(max_iter=max_iter))
         _sync(dev)
         t2 = time.perf_counter()
-        P = res.P  # noqa: N806
+        P = res.P
         rows.append({
             "system": name, "K": int(basis.K), "N": N, "R": R, "data_time_s": t1 - t0, "time_s": t2 - t1,
             "iterations": int(res.iterations), "max_iter": max_iter,

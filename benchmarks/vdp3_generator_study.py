@@ -73,14 +73,14 @@ def model_generators(basis: Any, wf: float | None) -> tuple[torch.Tensor, torch.
 
 
 def run_design(name: str, seed: int) -> dict[str, Any]:
-    est, N, R, margin, common, exc, amp, wf = DESIGNS[name]  # noqa: N806
+    est, N, R, margin, common, exc, amp, wf = DESIGNS[name]
     system = VanDerPol3PF()
     basis = basis_for(wf)
     M0m, Mgm = model_generators(basis, wf)
     s = float(basis.widths.max())
     box = torch.tensor(BOX, dtype=torch.float64) + torch.tensor([-margin * s, margin * s], dtype=torch.float64)
     t0 = time.perf_counter()
-    sampler = OneStepSampler(system, 0.01, N, R, seed=seed, box=box, x0="grid")
+    sampler = OneStepSampler(system, 0.01, N, R, seed=seed, box=box, states="grid")
     modes = excitation_modes(system.m, exc, amp)
     accs = {k: GeneratorAccumulator(basis, 0.01) if est == "gedmd" else GramAccumulator(basis) for k in modes}
     for k, spec in modes.items():
@@ -88,11 +88,11 @@ def run_design(name: str, seed: int) -> dict[str, Any]:
             accs[k].update(ch)
     t_data = time.perf_counter() - t0
 
-    G, A, Ed = design_moments(list(accs.values()), exc, amp)  # noqa: N806
+    G, A, Ed = design_moments(list(accs.values()), exc, amp)
     M0, Mg, _ = generators_from_grams(G, A, basis.gram(), 0.01, kind="pf", estimator=est, mass=basis.integral(),
                                       diffusion_part=Ed)
-    Mg, Mgm = Mg[0], Mgm.reshape(-1, basis.K, basis.K)[0]  # noqa: N806
-    Lam = basis.gram().to(torch.float64)  # noqa: N806
+    Mg, Mgm = Mg[0], Mgm.reshape(-1, basis.K, basis.K)[0]
+    Lam = basis.gram().to(torch.float64)
 
     def rel(a: torch.Tensor, b: torch.Tensor) -> float:
         return float((a - b).norm() / b.norm())
