@@ -236,3 +236,24 @@ def test_active_set_and_fista_agree_and_batch():
     for i in range(2):
         ref, _ = _cvx_nsdmd(Gs[i], As[i], Lams[i], "paper")
         assert abs(float(fast.objective[i]) - ref) <= 1e-6 * ref
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e-3, 1e3])
+def test_batched_solve_equals_the_separate_solves(scale):
+    """Batching is only a speed-up: each problem of a batch is judged by its own objective at every step (the
+    polish of a stable support included), so the batch returns what the problems solved one by one return, and
+    its iteration count is the largest of theirs. Problem 0 is rescaled so that the two objectives differ in scale
+    (the P-F pipeline batches M0 with every M1_j)."""
+    Gs, As, Lams = (list(M) for M in zip(*[_instance(6, s, noise=0.05) for s in (3, 4)], strict=True))
+    Gs[0], As[0] = scale * Gs[0], scale * As[0]
+    G, A, Lam = (torch.stack(M) for M in (Gs, As, Lams))
+    opts = NSDMDOptions(check_every=3)
+    for weighting in ("edmd", "paper"):
+        both = nsdmd(G, A, Lam, weighting, opts)
+        ones = [nsdmd(Gs[i], As[i], Lams[i], weighting, opts) for i in range(2)]
+        assert both.iterations == max(one.iterations for one in ones), weighting
+        for i, one in enumerate(ones):
+            assert bool(both.converged[i]) and bool(one.converged)
+            torch.testing.assert_close(both.P[i], one.P, rtol=0, atol=1e-12)
+            torch.testing.assert_close(both.objective[i], one.objective, rtol=1e-12, atol=0)
+            torch.testing.assert_close(both.residual[i], one.residual, rtol=0, atol=1e-12 * float(one.objective))

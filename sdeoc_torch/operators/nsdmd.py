@@ -203,6 +203,12 @@ class _Quadratic:
         Y = self.H @ X
         return Y if self.S is None else Y @ self.S
 
+    def problem(self, i: int) -> _Quadratic:
+        """Problem ``i`` alone, as a batch of one (an ``(1, K, K)`` iterate is then judged by its own objective; on
+        the whole batch it would broadcast against every problem's data)."""
+        s = slice(i, i + 1)
+        return _Quadratic(self.H[s], None if self.S is None else self.S[s], self.B[s], self.c0[s], self.Lip[s])
+
     def obj_grad(self, X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         HXS = self.hxs(X)
         f = (X * HXS).sum(dim=(-1, -2)) - 2 * (self.B * X).sum(dim=(-1, -2)) + self.c0
@@ -429,7 +435,7 @@ def _polish_stable_supports(X: torch.Tensor, Y: torch.Tensor, t: torch.Tensor, q
         Xp = _polish(X[i], q.H[i], None if q.S is None else q.S[i], q.B[i], cfg.max_free)
         if Xp is None:
             continue
-        fp, gp = q.obj_grad(Xp.unsqueeze(0))
+        fp, gp = q.problem(i).obj_grad(Xp.unsqueeze(0))
         if bool(fp[0] <= f_cur[i]):
             X[i], Y[i], t[i] = Xp, Xp, 1.0
             gap_p = _fw_gap(Xp.unsqueeze(0), gp)[0]
