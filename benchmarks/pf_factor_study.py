@@ -58,8 +58,6 @@ import matplotlib.pyplot as plt
 import torch
 
 from sdeoc_torch.bases import GaussianRBF
-from sdeoc_torch.control.blending import BlendedController, LocalDensity
-from sdeoc_torch.control.density_ocp import DensityOCP
 from sdeoc_torch.data import OneStepSampler
 from sdeoc_torch.errors import InfeasibleProblemError, SolverError
 from sdeoc_torch.evaluation import evaluate_controllers
@@ -223,18 +221,11 @@ def local_lqr(system: Any, dt: float, seed: int, local: dict[tuple, Any]) -> Any
 
 def solve_program(gens: tuple[torch.Tensor, torch.Tensor], basis: GaussianRBF, system: Any, loc: Any, delta: float,
                   h0: Any = None) -> PFResult:
-    """The recipe's program and blended law (:func:`pf_controller`; blend on x'Px < blend_radius^2, scale 1e6).
-    With an explicit source ``h0`` the same steps are written out: pf_controller takes no ``h0``."""
+    """The recipe's program and blended law (:func:`pf_controller`; blend on x'Px < blend_radius^2, scale 1e6)."""
     program = ProgramOptions(delta=delta, constraint=RECIPE["constraint"])
     solver = SolverOptions(drop_tol=RECIPE["drop_tol"])
     blend = LocalLQROptions(blend_radius=RECIPE["blend_radius"], blend_scale=1e6)
-    if h0 is None:
-        return pf_controller(gens, basis, system, loc, program, solver, blend)
-    ocp = DensityOCP(gens, basis, system, program, solver, h0=h0)
-    sol = ocp.solve()
-    density = LocalDensity.from_radius(loc.P, blend.blend_radius, scale=blend.blend_scale)
-    return PFResult(controller=BlendedController(sol.controller, loc.controller, density), solution=sol, ocp=ocp,
-                    local=loc)
+    return pf_controller(gens, basis, system, loc, program, solver, blend, h0=h0)
 
 
 def build_controller(s: dict[str, Any], seed: int, data: DataCache, system: Any, wfs: list[float],

@@ -18,6 +18,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from .bases import Basis
 from .control.blending import BlendedController, LocalDensity
 from .control.density_ocp import DensityOCP, DensityOCPSolution
 from .control.kpi import KoopmanPolicyIteration, KPIResult
@@ -68,12 +69,15 @@ def local_lqr_from_data(system: Any, design: DataDesign, options: LocalLQROption
 
 def pf_controller(generators: Any, basis: nn.Module, system: Any, local: LocalLQR,
                   program: ProgramOptions | None = None, solver: SolverOptions | None = None,
-                  blend: LocalLQROptions | None = None) -> PFResult:
+                  blend: LocalLQROptions | None = None, *, h0: Any = None, forbidden: Any = None,
+                  forbidden_tol: float = 0.0) -> PFResult:
     """Solve the P-F program (:class:`DensityOCP`) on ``generators`` and blend its law with ``local``'s on the
     region ``{x'Px < blend.blend_radius^2}`` (``P``: the local value matrix) with scale ``blend.blend_scale``.
+    ``h0``, ``forbidden``, ``forbidden_tol``: the program's source and state constraint (:class:`DensityOCP`).
     Raises what :meth:`DensityOCP.solve` raises (infeasible, solver failure)."""
     blend = LocalLQROptions() if blend is None else blend
-    ocp = DensityOCP(generators, basis, system, program, solver)
+    ocp = DensityOCP(generators, basis, system, program, solver, h0=h0, forbidden=forbidden,
+                     forbidden_tol=forbidden_tol)
     sol = ocp.solve()
     density = LocalDensity.from_radius(local.P, blend.blend_radius, scale=blend.blend_scale)
     return PFResult(controller=BlendedController(sol.controller, local.controller, density), solution=sol, ocp=ocp,
@@ -117,9 +121,9 @@ def initial_policy(system: Any, k0: str | Tensor | Callable[[Tensor], Tensor] | 
     return system.analytic_policy
 
 
-def kpi_controller(system: Any, basis: nn.Module, design: DataDesign | None = None,
+def kpi_controller(system: Any, basis: Basis, design: DataDesign | None = None,
                    options: PolicyIterationOptions | None = None, discount: DiscountOptions | None = None,
-                   check: MonteCarloCheck | None = None, k0: Any = "zero", *, policy_basis: nn.Module | None = None,
+                   check: MonteCarloCheck | None = None, k0: Any = "zero", *, policy_basis: Basis | None = None,
                    callback: Callable[[dict[str, Any]], None] | None = None) -> KPIResult:
     """Koopman policy iteration from ``k0`` (:func:`initial_policy`); returns the :class:`KPIResult`
     (``.policy()``, ``.value_function()``)."""
