@@ -313,12 +313,10 @@ def evaluate_controllers(
     T: float = 10.0,
     dt: float = 1e-3,
     seed: int = 0,
-    reference: HJBSolution | None = None,
+    reference: HJBSolution | bool = True,
     x0: Tensor | None = None,
     tol: float | None = None,
     batch_size: int = 16_384,
-    with_reference: bool = True,
-    reference_kwargs: Mapping[str, Any] | None = None,
     divergence_bound: float | None = None,
     device: torch.device | str | None = None,
 ) -> EvaluationResult:
@@ -331,13 +329,15 @@ def evaluate_controllers(
         n_paths: Monte Carlo paths (shared by all controllers).
         T, dt: horizon and Euler-Maruyama step.
         seed: seeds x0 (when not given) and the noise of every batch.
-        reference: a solved :class:`HJBSolution`; None solves one with ``reference_kwargs`` (default
-            ``solve_hjb_grid`` settings with 4001 nodes in 1-D, 201 per dimension otherwise; margin 1).
+        reference: the grid-HJB reference the scores are relative to, one of
+            ``True`` (default): solve one, ``solve_hjb_grid(system, num=4001)`` in 1-D and ``num=201`` per
+            dimension otherwise (its other settings at their defaults); a solved :class:`HJBSolution`: used as
+            given (other grid settings: pass ``reference=solve_hjb_grid(system, ...)``); ``False``: no reference,
+            so no ratios and no ``"hjb_grid"`` score. ``None`` is refused (ValidationError) rather than read as
+            either: say True or False.
         x0: optional ``(n_paths, n)`` initial states (default Uniform(D) from ``seed``).
         tol: stabilised means ``|x_T|_2 < tol`` (default 0.05 x the smallest half-width of D).
         batch_size: paths per ``simulate`` call (memory ~ batch_size x (n + m + p) per tensor; independent of T).
-        with_reference: False skips the HJB reference (no ratios).
-        reference_kwargs: keyword arguments for :func:`solve_hjb_grid` when ``reference`` is None.
         divergence_bound: passed to ``simulate`` (default there: 100 x the largest |box| coordinate).
         device: where to simulate (default: CPU).
 
@@ -345,30 +345,30 @@ def evaluate_controllers(
         :class:`EvaluationResult`; the reference policy's own score is ``result["hjb_grid"]`` (ratio 1).
     """
     t0 = time.perf_counter()
-    _check_controllers(controllers, with_reference)
+    _check_arguments(controllers, reference)
     cfg = _Protocol.checked(system, n_paths, T, dt, seed, batch_size, tol, device, divergence_bound)
     n_paths = cfg.n_paths
     x0_given = x0 is not None
     x0 = _initial_states(cfg.box, int(system.n), n_paths, cfg.seed, x0)
-    reference = _solved_reference(system, reference, with_reference, reference_kwargs)
+    ref = _solved_reference(system, reference)
 
     runs: dict[str, Callable[[Tensor], Tensor]] = {}
-    if with_reference and reference is not None:
-        runs[REFERENCE_NAME] = reference.controller().to(cfg.device)
+    if ref is not None:
+        runs[REFERENCE_NAME] = ref.controller().to(cfg.device)
     runs.update(controllers)
     sims = _simulate_all(system, runs, x0, cfg)
 
     ref_score = None
     c_ref = None
-    if with_reference and reference is not None:
+    if ref is not None:
         c_ref = sims.cost[REFERENCE_NAME]
-        v0 = reference.value(x0)
+        v0 = ref.value(x0)
         ref_score = ReferenceScore(
             J_star=float(c_ref.mean()),
             J_star_stderr=_stderr(c_ref, n_paths),
             value_mean=float(v0.mean()),
             value_stderr=_stderr(v0, n_paths),
-            solver=reference.summary(),
+            solver=ref.summary(),
         )
     scores = {name: _score(name, sims, c_ref, cfg.tol, n_paths) for name in runs}
     return EvaluationResult(
@@ -385,7 +385,11 @@ def evaluate_controllers(
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def _check_controllers(controllers: Any, with_reference: bool) -> None:
+def _check_arguments(controllers: Any, reference: Any) -> None:
+    """The controllers (names, callables) and the reference choice, before anything is solved or simulated."""
+    if not isinstance(reference, (HJBSolution, bool)):
+        raise ValidationError("reference must be a solved HJBSolution, True (solve the default grid reference) or "
+                              f"False (no reference), got {type(reference).__name__}")
     if not isinstance(controllers, Mapping):
         raise ValidationError(f"controllers must be a dict name -> callable, got {type(controllers).__name__}")
     for name, c in controllers.items():
@@ -395,8 +399,8 @@ def _check_controllers(controllers: Any, with_reference: bool) -> None:
             raise ValidationError(f"controllers: the name {REFERENCE_NAME!r} is reserved for the reference policy")
         if not callable(c):
             raise ValidationError(f"controllers[{name!r}] must be callable (B, n) -> (B, m)")
-    if not controllers and not with_reference:
-        raise ValidationError("controllers is empty and with_reference is False: nothing to evaluate")
+    if not controllers and reference is False:
+        raise ValidationError("controllers is empty and reference is False: nothing to evaluate")
 
 
 @dataclass(frozen=True)
@@ -458,18 +462,12 @@ def _initial_states(box: Tensor, n: int, n_paths: int, seed: int, x0: Tensor | N
     return x0
 
 
-def _solved_reference(system: Any, reference: HJBSolution | None, with_reference: bool,
-                      reference_kwargs: Mapping[str, Any] | None) -> HJBSolution | None:
-    """The reference to score against: the given one, or a fresh grid solve when ``with_reference`` asks for it."""
-    if reference is not None and not isinstance(reference, HJBSolution):
-        raise ValidationError(f"reference must be an HJBSolution or None, got {type(reference).__name__}")
-    if with_reference and reference is None:
-        kw = dict(reference_kwargs or {})
-        kw.setdefault("num", 4001 if int(system.n) == 1 else 201)
-        return solve_hjb_grid(system, **kw)
-    if reference_kwargs is not None and reference is not None:
-        raise ValidationError("reference_kwargs is only used when reference is None")
-    return reference
+def _solved_reference(system: Any, reference: HJBSolution | bool) -> HJBSolution | None:
+    """The reference to score against (checked by :func:`_check_arguments`): the given one, a fresh grid solve for
+    True, none for False."""
+    if isinstance(reference, HJBSolution):
+        return reference
+    return solve_hjb_grid(system, num=4001 if int(system.n) == 1 else 201) if reference else None
 
 
 @dataclass

@@ -93,7 +93,7 @@ def test_results_serialise_and_print(lq_result) -> None:
 def test_reproducible_and_common_noise() -> None:
     sys_ = LinearSDE(A=A_, B=B_, Q=Q_, r=R_, sigma=S_, box=[[-L_, L_]])
     K = LinearFeedback(torch.tensor([[2.0]]))
-    kw = dict(n_paths=200, T=1.0, dt=1e-2, with_reference=False)
+    kw = dict(n_paths=200, T=1.0, dt=1e-2, reference=False)
     r1 = evaluate_controllers(sys_, {"a": K, "b": LinearFeedback(torch.tensor([[2.0]]))}, seed=5, **kw)
     r2 = evaluate_controllers(sys_, {"a": K}, seed=5, **kw)
     r3 = evaluate_controllers(sys_, {"a": K}, seed=6, **kw)
@@ -111,7 +111,7 @@ def test_divergence_is_counted_not_dropped() -> None:
     zero = LinearFeedback(torch.zeros(1, 1))
     weak = LinearFeedback(torch.tensor([[0.5]]))
     res = evaluate_controllers(sys_, {"zero": zero, "weak": weak}, n_paths=400, T=3.0, dt=1e-2, seed=0,
-                               with_reference=False)
+                               reference=False)
     z, w = res["zero"], res["weak"]
     # x0 ~ U[-10, 10], x' = 0.01 x^3 blows up before T = 3 exactly when 1 / (0.02 x0^2) < 3, i.e. |x0| > 4.08;
     # only paths that start inside tol = 0.5 (5%) are still near the origin at T
@@ -128,7 +128,7 @@ def test_divergence_is_counted_not_dropped() -> None:
 def test_stabilised_share_uses_tol() -> None:
     sys_ = LinearSDE(A=-1.0, B=1.0, sigma=0.1, box=[[-1.0, 1.0]])
     K = LinearFeedback(torch.tensor([[1.0]]))
-    kw = dict(n_paths=300, T=4.0, dt=1e-2, seed=1, with_reference=False)
+    kw = dict(n_paths=300, T=4.0, dt=1e-2, seed=1, reference=False)
     assert evaluate_controllers(sys_, {"k": K}, **kw)["k"].stabilised == 1.0  # |x_T| ~ e^-8
     assert evaluate_controllers(sys_, {"k": K}, tol=1e-12, **kw)["k"].stabilised == 0.0
     assert evaluate_controllers(sys_, {"k": K}, **kw).settings["tol"] == pytest.approx(0.05)
@@ -215,7 +215,7 @@ def test_baseline_controllers_notes_what_does_not_exist() -> None:
 def test_argument_errors() -> None:
     sys_ = LinearSDE(A=-1.0, B=1.0, sigma=0.1, box=[[-1.0, 1.0]])
     K = LinearFeedback(torch.tensor([[1.0]]))
-    ok = dict(n_paths=10, T=0.1, dt=1e-2, seed=0, with_reference=False)
+    ok = dict(n_paths=10, T=0.1, dt=1e-2, seed=0, reference=False)
     bad = [
         (dict(controllers=[K]), "controllers"),
         (dict(controllers={REFERENCE_NAME: K}), "reserved"),
@@ -233,13 +233,15 @@ def test_argument_errors() -> None:
         (dict(x0=torch.zeros(5, 1, dtype=torch.float64)), "x0"),
         (dict(x0=torch.zeros(10, 2, dtype=torch.float64)), "x0"),
         (dict(x0=torch.full((10, 1), float("nan"), dtype=torch.float64)), "x0"),
-        (dict(reference="grid", with_reference=True), "reference"),
+        (dict(reference="grid"), "reference"),
+        (dict(reference=None), "True .*or False"),
     ]
     for kw, word in bad:
         args = ok | {"controllers": {"k": K}} | kw
         with pytest.raises(ValidationError, match=word):
             evaluate_controllers(sys_, **args)
+    # a solved reference (any grid settings) is scored as given, even with no other controller
     ref = solve_hjb_grid(sys_, num=41)
-    with pytest.raises(ValidationError, match="reference_kwargs"):
-        evaluate_controllers(sys_, {"k": K}, **(ok | dict(with_reference=True)), reference=ref,
-                             reference_kwargs={"num": 11})
+    only = evaluate_controllers(sys_, {}, **(ok | dict(reference=ref)))
+    assert list(only.scores) == [REFERENCE_NAME] and only.reference is not None
+    assert only.reference.solver == ref.summary() and only[REFERENCE_NAME].ratio == 1.0

@@ -179,12 +179,12 @@ CASES = [
     ("hjb inverted box", lambda: solve_hjb_grid(S, num=11, box=[[1, -1]]), ValidationError, "box"),
     ("hjb margin<0", lambda: solve_hjb_grid(S, num=11, margin=-1.0), ValidationError, "margin"),
     ("evaluate n_paths=0", lambda: evaluate_controllers(S, {"k": _k}, n_paths=0, T=1.0, dt=0.1,
-                                                        with_reference=False), ValidationError, "n_paths"),
-    ("evaluate T=0", lambda: evaluate_controllers(S, {"k": _k}, n_paths=4, T=0.0, dt=0.1, with_reference=False),
+                                                        reference=False), ValidationError, "n_paths"),
+    ("evaluate T=0", lambda: evaluate_controllers(S, {"k": _k}, n_paths=4, T=0.0, dt=0.1, reference=False),
      ValidationError, "T"),
-    ("evaluate dt=nan", lambda: evaluate_controllers(S, {"k": _k}, n_paths=4, T=1.0, dt=NAN, with_reference=False),
+    ("evaluate dt=nan", lambda: evaluate_controllers(S, {"k": _k}, n_paths=4, T=1.0, dt=NAN, reference=False),
      ValidationError, "dt"),
-    ("evaluate no controllers", lambda: evaluate_controllers(S, {}, n_paths=4, T=1.0, dt=0.1, with_reference=False),
+    ("evaluate no controllers", lambda: evaluate_controllers(S, {}, n_paths=4, T=1.0, dt=0.1, reference=False),
      ValidationError, "controllers"),
 ]
 
@@ -297,7 +297,7 @@ def test_artifact_bad_files(tmp_path):
 def test_evaluate_accepts_states_outside_the_box():
     # documented behaviour (docs/BAD_INPUT.md): given x0 outside D are simulated as given, not clipped or refused
     x0 = torch.tensor([[50.0], [-50.0]], dtype=F64)
-    res = evaluate_controllers(S, {"k": _k}, n_paths=2, T=0.5, dt=0.01, x0=x0, with_reference=False)
+    res = evaluate_controllers(S, {"k": _k}, n_paths=2, T=0.5, dt=0.01, x0=x0, reference=False)
     sim = simulate(S, _k, x0, 0.5, 0.01)
     # same law, independent noise: the judged cost agrees with a direct simulation from those states
     assert math.isfinite(res.scores["k"].J) and 0.5 < res.scores["k"].J / float(sim.cost.mean()) < 2.0

@@ -134,7 +134,7 @@ class Pipeline:
         ctrls: dict[str, Callable[[Tensor], Tensor]] = {"method": self.controller}  # type: ignore[dict-item]
         ctrls.update(self._baselines(system, cfg, with_hjb=False))  # the reference is scored by the judge itself
         res = evaluate_controllers(system, ctrls, n_paths=cfg.n_paths, T=cfg.T, dt=cfg.dt, seed=cfg.seed,
-                                   reference=self.reference, with_reference=self.reference is not None)
+                                   reference=False if self.reference is None else self.reference)
         self.evaluation_result = res
         self.metrics["evaluation"] = jsonable(res.to_dict())
         self.reporter.text("evaluation", "<pre>" + res.table() + "</pre>")
