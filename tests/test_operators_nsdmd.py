@@ -135,12 +135,12 @@ def test_nsdmd_bad_input():
         nsdmd(G, A[:3, :3], Lam)
     with pytest.raises(ValidationError, match="positive definite"):
         nsdmd(G, A, -Lam)
-    with pytest.raises(ValidationError, match="nsdmd.max_iter"):
+    with pytest.raises(ValidationError, match=r"nsdmd\.max_iter"):
         nsdmd(G, A, Lam, NSDMDOptions(max_iter=0))
     with pytest.raises(ValidationError, match="options"):
         nsdmd(G, A, Lam, "paper", {"max_iter": 10})
-    for bad, word in ((dict(rtol=-1.0), "nsdmd.rtol"), (dict(atol=float("nan")), "nsdmd.atol"),
-                      (dict(check_every=0), "nsdmd.check_every"), (dict(max_free=-1), "nsdmd.max_free")):
+    for bad, word in ((dict(rtol=-1.0), r"nsdmd\.rtol"), (dict(atol=float("nan")), r"nsdmd\.atol"),
+                      (dict(check_every=0), r"nsdmd\.check_every"), (dict(max_free=-1), r"nsdmd\.max_free")):
         with pytest.raises(ValidationError, match=word):
             NSDMDOptions(**bad)
     with pytest.raises(ValidationError, match=r"\(\.\.\., K, K\)"):
