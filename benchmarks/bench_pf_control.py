@@ -219,7 +219,7 @@ def run(problem: str, quick: bool = False, seed: int = 0) -> dict[str, Any]:
     t0 = time.perf_counter()
     warnings.simplefilter("ignore", category=UserWarning)
     res = evaluate_controllers(system, controllers, n_paths=cfg["n_paths"], T=cfg["T"], dt=cfg["eval_dt"],
-                               seed=seed + 1, with_reference=system.n <= 2)
+                               seed=seed + 1, reference=system.n <= 2)
     out["timings"]["evaluation"] = time.perf_counter() - t0
     print(res.table(), flush=True)
     out["evaluation"] = res.to_dict()
