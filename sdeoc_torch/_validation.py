@@ -96,7 +96,7 @@ def check_positive(value: float, name: str, allow_zero: bool = False) -> float:
     return v
 
 
-def check_int(value: int, name: str, minimum: int = 1) -> int:
+def check_int(value: int | float, name: str, minimum: int = 1) -> int:
     """Return ``int(value)`` if it is an integer (or integral float like 5e3) >= ``minimum``."""
     if isinstance(value, bool):
         raise ValidationError(f"{name} must be an integer >= {minimum}, got {value!r}")

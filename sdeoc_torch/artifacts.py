@@ -181,10 +181,10 @@ class _Encoder:
 def _module_config(m: nn.Module, where: str) -> dict[str, Any]:
     hook = getattr(m, "artifact_config", None)
     if callable(hook):
-        cfg = hook()
-        if not isinstance(cfg, Mapping):
-            raise ArtifactError(f"{where}.artifact_config() must return a dict, got {type(cfg).__name__}")
-        return dict(cfg)
+        hooked = hook()
+        if not isinstance(hooked, Mapping):
+            raise ArtifactError(f"{where}.artifact_config() must return a dict, got {type(hooked).__name__}")
+        return dict(hooked)
     entry = _REGISTRY.get(_qualname(type(m)))
     if entry is not None and entry[1] is not None:
         return dict(entry[1](m))
@@ -321,7 +321,7 @@ def save_module(
     os.replace(tmp, path)  # atomic: a crash never leaves a half-written artifact under the final name
     if example_input is not None:
         again = load_module(path, kind=kind)
-        p = next(iter(module.parameters()), None)
+        p: torch.Tensor | None = next(iter(module.parameters()), None)
         if p is None:
             p = next(iter(module.buffers()), None)
         dev = p.device if p is not None else example_input.device
@@ -377,7 +377,7 @@ def load_module(
         raise ArtifactError(f"{path} holds a {spec.get('kind')!r}, expected a {kind!r}")
     m = module_from_spec(spec["module"], payload["tensors"], device=device)
     m.eval()
-    m.artifact_metadata = spec.get("metadata", {})  # type: ignore[assignment]
+    m.artifact_metadata = spec.get("metadata", {})
     return m
 
 

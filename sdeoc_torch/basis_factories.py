@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -70,7 +71,7 @@ class RBFGrid(BasisFactory):
         if len(nums) != system.n:
             raise ValidationError(f"basis.num_per_dim must be an int or have {system.n} entries, got {nums}")
         nums = [check_int(k, "basis.num_per_dim", minimum=2) for k in nums]
-        width = self.width
+        width: float | Tensor | None = self.width
         if width is None and self.width_factor is not None:
             spacing = (box[:, 1] - box[:, 0]) / torch.tensor([k - 1 for k in nums], dtype=torch.float64)
             width = spacing * self.width_factor  # per dimension
@@ -82,7 +83,7 @@ class RBFGrid(BasisFactory):
 class MonomialBasis(BasisFactory):
     """Monomials ``x^a`` with total degree in ``degree`` (:class:`sdeoc_torch.bases.Monomials`)."""
 
-    def __init__(self, degree: int | list[int] = (1, 4), include_constant: bool = False) -> None:  # type: ignore[assignment]
+    def __init__(self, degree: int | Sequence[int] = (1, 4), include_constant: bool = False) -> None:
         self.degree = tuple(degree) if isinstance(degree, (list, tuple)) else degree
         self.include_constant = bool(include_constant)
 

@@ -660,7 +660,7 @@ class LearnedRBF(RBFGrid):
 
     def build(self, system: Any, design: DataDesign | None = None) -> nn.Module:
         grid = self.grid(system)
-        self.initial = frozen_copy(grid)  # type: ignore[arg-type]
+        self.initial = frozen_copy(grid)
         opts = self.learning
         basis = GaussianRBF(grid.centers.detach().clone(), grid.widths.detach().clone(),
                             trainable_centers=opts.learn_centers, trainable_widths=opts.learn_widths)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -153,7 +154,7 @@ def _scalar_field_panels(
     fig = _new_figure(ncols=len(Z), width=4.6)
     for i, (label, z) in enumerate(Z.items()):
         ax = fig.add_subplot(1, len(Z), i + 1)
-        kw = {"vmin": lo, "vmax": hi} if shared_scale and hi > lo else {}
+        kw: dict[str, Any] = {"vmin": lo, "vmax": hi} if shared_scale and hi > lo else {}
         im = ax.pcolormesh(A, B, z, shading="auto", cmap="viridis", **kw)
         if np.isfinite(z).all() and np.ptp(z) > 0:
             ax.contour(A, B, z, levels=8, colors="k", linewidths=0.5)

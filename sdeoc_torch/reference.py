@@ -89,6 +89,13 @@ class GridInterpolant(nn.Module):
         values: ``(n_1 * ... * n_n, C)`` node values in C (row-major) order.
     """
 
+    # buffers registered in __init__ (declared so that attribute access is typed Tensor, not Tensor | Module)
+    lo: Tensor
+    h: Tensor
+    values: Tensor
+    strides: Tensor
+    sizes: Tensor
+
     def __init__(self, lo: Tensor, h: Tensor, shape: Sequence[int], values: Tensor) -> None:
         super().__init__()
         self.shape = tuple(int(s) for s in shape)
@@ -282,11 +289,11 @@ class _Chain:
 
         self.plus, self.minus = [], []
         for d in range(n):
-            e = [0] * n
-            e[d] = 1
-            self.plus.append(flat(e))
-            e[d] = -1
-            self.minus.append(flat(e))
+            unit = [0] * n
+            unit[d] = 1
+            self.plus.append(flat(unit))
+            unit[d] = -1
+            self.minus.append(flat(unit))
         # policy-independent diffusion rates: (target index array, rate array) pairs
         self.diff_targets: list[np.ndarray] = []
         self.diff_rates: list[np.ndarray] = []

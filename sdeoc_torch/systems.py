@@ -567,7 +567,8 @@ class LinearSDE(ControlAffineSDE):
         return N.unsqueeze(0).expand(x.shape[0], self.n, self.p)
 
     def _riccati(self) -> tuple[Tensor, Tensor]:
-        if self._P is None:
+        if self._P is None or self._K is None:  # both are set together below
+            assert self.q_matrix is not None  # __init__ always passes Q
             C = (self.sigma * self.noise_matrix).unsqueeze(0) if self.noise_kind == "multiplicative" else None
             self._K, self._P = solve_stochastic_care(self.A, self.B, self.q_matrix, self.r, C)
         return self._P, self._K

@@ -11,7 +11,6 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .._validation import as_box, check_int, check_positive
@@ -49,7 +48,7 @@ def _gauss_of_d2(d2: Tensor) -> Tensor:
     if torch.is_grad_enabled() and d2.requires_grad:
         psi = torch.exp(-0.5 * d2.clamp(0.0, lim))
         return torch.where(psi > math.sqrt(tiny), psi, torch.zeros((), dtype=d2.dtype, device=d2.device))
-    return F.threshold_(d2.clamp_(0.0, lim).mul_(-0.5).exp_(), math.sqrt(tiny), 0.0)
+    return torch.threshold_(d2.clamp_(0.0, lim).mul_(-0.5).exp_(), math.sqrt(tiny), 0.0)
 
 
 
@@ -152,7 +151,7 @@ class GaussianRBF(Basis):
         same Parameter object (updated in place), so optimisers holding it keep working.
         """
         raw = inverse_softplus(self._broadcast_widths(widths))
-        current = self._parameters.get("raw_widths", None)
+        current: Tensor | None = self._parameters.get("raw_widths", None)
         if current is None:
             current = self._buffers.get("raw_widths", None)
         if current is not None:
@@ -294,7 +293,7 @@ class GaussianRBF(Basis):
         # is expanded as (x*x) @ w' - 2 x @ (c*w)' + sum_d c_kd^2 w_kd: one (B, 2n) x (2n, K) matmul, no (B, K, n)
         # intermediate, for any width shape. Shifting x and c by a fixed reference point (the centres' midpoint,
         # exact since d2 depends on x - c only) keeps the magnitudes, hence the cancellation error, small.
-        # The absolute error of d2 is about eps * max|x - ref|^2 / s^2 (tests/test_bases.py bounds it), too large in
+        # The absolute error of d2 is about eps * max|x - ref|^2 / s^2 (tests/bases/test_bases.py bounds it), too large in
         # float32, so low-precision inputs accumulate d2 in float64 and round once before the exp.
         work = x.dtype if (x.dtype == torch.float64 or x.device.type == "mps") else torch.float64
         xw = x.to(work)
@@ -456,7 +455,7 @@ def _per_dim_floats(value: float | Sequence[float], n: int, name: str, allow_zer
         if len(vals) != n:
             raise ValidationError(f"{name} must be a number or a sequence of n = {n} numbers, got {value!r}")
     else:
-        vals = [value] * n  # type: ignore[list-item]
+        vals = [value] * n
     return [check_positive(v, name, allow_zero=allow_zero) for v in vals]
 
 

@@ -17,6 +17,7 @@ import torch
 from torch import Tensor, nn
 
 from .._validation import as_box, as_states, check_positive
+from ..bases import GaussianRBF
 from ..errors import ValidationError
 
 __all__ = [
@@ -109,7 +110,7 @@ def input_bound_per_channel(bound: Any, m: int) -> Tensor | None:
     return ib
 
 
-def removal_mask(basis: nn.Module, delta: float, delta_center: Sequence[float] | None) -> tuple[Tensor, Tensor]:
+def removal_mask(basis: GaussianRBF, delta: float, delta_center: Sequence[float] | None) -> tuple[Tensor, Tensor]:
     """``(center (n,), removed (K,) bool)``: the bumps with ``|c_k - center| <= delta`` (none for delta = 0)."""
     n, K = int(basis.n), int(basis.K)
     cen = torch.zeros(n, dtype=torch.float64) if delta_center is None else torch.as_tensor(
@@ -138,7 +139,7 @@ def _points_per_dimension(collocation: int | Sequence[int] | None, K: int, n: in
 
 
 def collocation_grid(collocation: Tensor | int | Sequence[int] | None, box: Any,
-                     basis: nn.Module) -> tuple[Tensor, Tensor, Tensor]:
+                     basis: GaussianRBF) -> tuple[Tensor, Tensor, Tensor]:
     """``(X (C, n), box (n, 2), omega (C,))``: the collocation points, their box and quadrature weights.
 
     Explicit points get equal weights (the volume of their hull over C); a grid of ``q_d`` points per dimension on
@@ -173,7 +174,7 @@ def collocation_matrix(basis_kept: nn.Module, X: Tensor, like: Tensor, drop_tol:
     return Psi
 
 
-def state_cost_coefficients(state_cost: Any, system: Any, basis_kept: nn.Module, kept_index: Tensor, K: int,
+def state_cost_coefficients(state_cost: Any, system: Any, basis_kept: GaussianRBF, kept_index: Tensor, K: int,
                             X: Tensor, omega: Tensor, Psi: Tensor) -> Tensor:
     """``(K',)`` ``d = int q Psi`` on the kept bumps: given (``(K,)`` or ``(K',)``), closed form from
     ``system.q_matrix``, else quadrature of ``system.q`` on the collocation points ``X`` with weights ``omega``."""
@@ -193,7 +194,7 @@ def state_cost_coefficients(state_cost: Any, system: Any, basis_kept: nn.Module,
     raise ValidationError("state_cost is required when no system is given")
 
 
-def source_coefficients(h0: SourceSpec, h0_scale: float, basis_kept: nn.Module, kept_index: Tensor,
+def source_coefficients(h0: SourceSpec, h0_scale: float, basis_kept: GaussianRBF, kept_index: Tensor,
                         K: int) -> Tensor:
     """``(K',)`` source coefficients ``h`` (``h0 = Psi'h``) on the kept bumps, non-negative and not all zero.
 
@@ -233,7 +234,7 @@ def _forbidden_parts(forbidden: ForbiddenSpec, n: int) -> tuple[list[Tensor], Ca
     if forbidden is None:
         return [], None
     if callable(forbidden) and not isinstance(forbidden, Tensor):
-        return [], forbidden  # type: ignore[return-value]
+        return [], forbidden
     t = torch.as_tensor(forbidden, dtype=torch.float64) if not isinstance(forbidden, Tensor) else forbidden
     t = t.to(torch.float64)
     if t.dim() == 2:
@@ -250,7 +251,7 @@ def _in_boxes(x: Tensor, boxes: list[Tensor]) -> Tensor:
     return inside
 
 
-def forbidden_set(forbidden: ForbiddenSpec, center: Tensor, basis_kept: nn.Module, X: Tensor, omega: Tensor,
+def forbidden_set(forbidden: ForbiddenSpec, center: Tensor, basis_kept: GaussianRBF, X: Tensor, omega: Tensor,
                   Psi: Tensor) -> tuple[Tensor, Tensor] | None:
     """``(mask (C,), c_F (K',))`` of the forbidden set F (None when there is none): which collocation points lie in
     F, and ``c_F = int_F Psi`` (closed form for boxes, collocation quadrature for a callable). F must not contain
@@ -259,6 +260,7 @@ def forbidden_set(forbidden: ForbiddenSpec, center: Tensor, basis_kept: nn.Modul
     if forbidden is None:
         return None
     zero = torch.zeros(1, center.numel(), dtype=torch.float64) + center
+    cF: Tensor | int  # noqa: N806 -- sum() over an empty list of boxes is the int 0
     if fn is not None:
         at0 = torch.as_tensor(fn(zero)).reshape(-1)
         if at0.numel() != 1:
@@ -276,7 +278,7 @@ def forbidden_set(forbidden: ForbiddenSpec, center: Tensor, basis_kept: nn.Modul
     return fmask, torch.as_tensor(cF)
 
 
-def source_outside(source: Tensor, c_forbidden: Tensor, basis_kept: nn.Module) -> Tensor:
+def source_outside(source: Tensor, c_forbidden: Tensor, basis_kept: GaussianRBF) -> Tensor:
     """The source with the bumps that have more than 1e-3 of their mass in F switched off (h0 must not put mass
     into F); refused when nothing is left."""
     frac = c_forbidden / basis_kept.integral().detach().cpu().to(torch.float64)

@@ -358,6 +358,7 @@ class DensityOCP:
         obj = obj + term.cost
         cons += input_bound_constraints(parts, self.input_bound)
         if self.c_forbidden is not None:
+            assert self.forbidden_mask is not None  # set together with c_forbidden in _forbid
             cons += forbidden_constraints(parts, self.c_forbidden, self.forbidden_mask, Psi_all, self.forbidden_tol)
         self.parameters = {"source": hpar, "r": rpar}
         self.expressions = {"rho": parts.rho, "rho_bar": parts.rho_bar, "generator": gen}

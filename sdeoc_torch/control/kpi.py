@@ -402,7 +402,11 @@ class KoopmanPolicyIteration:
         """``Lc = L0 + sum_j Pi(k_j) Lg_j`` ``(K, K)`` with ``Pi(k_j) = G^{-1} E[Phi k_j Phi']``."""
         Lc = self.L0.clone()  # noqa: N806
         for j in range(self.system.m):
-            mk = self._moment(lambda phi, x, j=j: (phi * self._policy_values(coef, x, phi)[:, j : j + 1]).T @ phi)
+
+            def moment_j(phi: Tensor, x: Tensor, j: int = j) -> Tensor:
+                return (phi * self._policy_values(coef, x, phi)[:, j : j + 1]).T @ phi
+
+            mk = self._moment(moment_j)
             Lc = Lc + torch.cholesky_solve(mk, self._G_chol) @ self.Lg[j]  # noqa: N806
         return Lc
 

@@ -30,7 +30,7 @@ import torch
 from torch import Tensor, nn
 
 from .._validation import as_states, check_int, check_positive
-from ..data import OneStepSampler
+from ..data import InputSpec, OneStepSampler
 from ..errors import SolverError, ValidationError
 from ..riccati import dlqr, lqr, noise_operator_from_matrices, weight_matrices
 
@@ -208,7 +208,7 @@ def fit_local_linear_model(
     box = [[-v, v] for v in rad]
     sampler = OneStepSampler(system, dt, n_states, R, seed=seed, box=box)  # type: ignore[arg-type]
     xs, ys, us = [], [], []
-    modes: list[object] = ["zero"] + [("step", j, amp) for j in range(m)]
+    modes: list[InputSpec] = ["zero", *[("step", j, amp) for j in range(m)]]
     for mode in modes:
         for ch in sampler.chunks(inputs=mode, common_noise=common_noise):
             xs.append(ch.x)

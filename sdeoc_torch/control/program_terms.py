@@ -26,8 +26,9 @@ from typing import Any
 import cvxpy as cp
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
+from ..bases import GaussianRBF
 from ..errors import ValidationError
 from ..options import ProgramOptions
 
@@ -70,7 +71,7 @@ class ProgramParts:
     omega: np.ndarray
     rho: Any
     rho_bar: list[Any]
-    basis: nn.Module
+    basis: GaussianRBF
     program: ProgramOptions
 
 

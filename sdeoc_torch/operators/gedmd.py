@@ -88,7 +88,7 @@ class GeneratorAccumulator:
         self.n_states = 0
         self.n_pairs = 0
         # state_slice -> [x (B, n), S1 (B, n), S2 (B, n, n), count, R]
-        self._pending: dict[tuple[int, int], list[Any]] = {}
+        self._pending: dict[tuple[int, ...], list[Any]] = {}
 
     # -- accumulation
     def _check_xy(self, x: torch.Tensor, y: torch.Tensor) -> None:
@@ -181,6 +181,7 @@ class GeneratorAccumulator:
             if self.S_xx is None:
                 z = torch.zeros(K, K, dtype=torch.float64, device=P.device)
                 self.S_xx, self.S_b, self.S_a = z, z.clone(), z.clone()
+            assert self.S_b is not None and self.S_a is not None  # the three sums are set together
             J = self.basis.jacobian(xb).to(torch.float64)  # (b, K, n)
             Lb = torch.einsum("bkn,bn->bk", J, b[r0 : r0 + rows])
             self.S_xx.addmm_(P.t(), P)
@@ -193,9 +194,12 @@ class GeneratorAccumulator:
         self.n_pairs += B * R
 
     # -- results
-    def _check_ready(self) -> None:
+    def _check_ready(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(S_xx, S_b, S_a)``; ValidationError before the first complete state."""
         if self.S_xx is None or self.n_states == 0:
             raise ValidationError("GeneratorAccumulator has no complete states yet (call update first)")
+        assert self.S_b is not None and self.S_a is not None  # the three sums are set together
+        return self.S_xx, self.S_b, self.S_a
 
     @property
     def pending_states(self) -> int:
@@ -205,21 +209,21 @@ class GeneratorAccumulator:
     @property
     def G(self) -> torch.Tensor:  # noqa: N802
         """``(K, K)`` ``(1/N) sum_i Psi(x_i) Psi(x_i)'`` over complete states (symmetric)."""
-        self._check_ready()
-        G = self.S_xx / self.n_states
+        S_xx, _, _ = self._check_ready()
+        G = S_xx / self.n_states
         return 0.5 * (G + G.t())
 
     @property
     def E_drift(self) -> torch.Tensor:  # noqa: N802
         """``(K, K)`` ``(1/N) sum_i Psi(x_i) (J(x_i) b_i)'``."""
-        self._check_ready()
-        return self.S_b / self.n_states
+        _, S_b, _ = self._check_ready()
+        return S_b / self.n_states
 
     @property
     def E_diffusion(self) -> torch.Tensor:  # noqa: N802
         """``(K, K)`` ``(1/N) sum_i Psi(x_i) (1/2 H(x_i) : a_i)'`` (zero for ``diffusion='none'``)."""
-        self._check_ready()
-        return self.S_a / self.n_states
+        _, _, S_a = self._check_ready()
+        return S_a / self.n_states
 
     @property
     def E(self) -> torch.Tensor:  # noqa: N802
@@ -244,10 +248,12 @@ class GeneratorAccumulator:
             return self
         if self.K is not None and other.K != self.K:
             raise ValidationError(f"cannot merge accumulators with K = {self.K} and K = {other.K}")
+        assert other.S_b is not None and other.S_a is not None  # the three sums are set together
         if self.S_xx is None:
             self.K = other.K
             self.S_xx, self.S_b, self.S_a = other.S_xx.clone(), other.S_b.clone(), other.S_a.clone()
         else:
+            assert self.S_b is not None and self.S_a is not None
             self.S_xx += other.S_xx.to(self.S_xx)
             self.S_b += other.S_b.to(self.S_b)
             self.S_a += other.S_a.to(self.S_a)

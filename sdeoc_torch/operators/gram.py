@@ -6,7 +6,6 @@ import math
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from .._validation import check_device, check_finite, check_int
@@ -95,7 +94,7 @@ class _SeparablePlan:
         out = []
         for d, u in enumerate(self.axes):
             f = (y[..., d : d + 1] - u).square_().mul_(-self.inv2s2[d]).clamp_(min=_ARG_FLOOR).exp_()
-            out.append(F.threshold_(f, _SQRT_TINY, 0.0))
+            out.append(torch.threshold_(f, _SQRT_TINY, 0.0))
         return out
 
     def realisation_sums(self, y: torch.Tensor) -> torch.Tensor:
@@ -110,7 +109,7 @@ class _SeparablePlan:
         head = fs[0]
         for f in fs[1:-1]:
             head = (head[..., :, None] * f[..., None, :]).flatten(-2)
-            F.threshold_(head, _SQRT_TINY, 0.0)
+            torch.threshold_(head, _SQRT_TINY, 0.0)
         return torch.bmm(head.transpose(1, 2), fs[-1]).flatten(1)
 
 
@@ -245,6 +244,7 @@ class GramAccumulator:
     def _add(self, px: torch.Tensor, py: torch.Tensor, Rc: int) -> None:  # noqa: N803
         """Add one block to the sums: ``S_xx += Rc px'px`` (each state stands for its Rc pairs), ``S_xy += px'py``
         with ``py`` the per-state sums of the successors' features ``(b, K)``."""
+        assert self.S_xx is not None and self.S_xy is not None  # allocated together by _init before every _add
         self.S_xx.addmm_(px.t(), px, alpha=float(Rc))
         self.S_xy.addmm_(px.t(), py)
 
@@ -276,7 +276,7 @@ class GramAccumulator:
         for b0 in range(0, B, rows):
             yb = y[b0 : b0 + rows]
             py[b0 : b0 + yb.shape[0]] = sep.realisation_sums(yb)
-        F.threshold_(py, _SQRT_TINY, 0.0)
+        torch.threshold_(py, _SQRT_TINY, 0.0)
         self.evaluated += B * Rc * K
         self._add(px, py, Rc)
 
@@ -311,7 +311,7 @@ class GramAccumulator:
         px = self._features(x)
         meta = _centre_ranges(plan, lo, hi)
         py, n_eval = self._realisation_sums(lhs_t, plan, blocks, meta, (B, Rc, rows, lstep))
-        F.threshold_(py, _SQRT_TINY, 0.0)
+        torch.threshold_(py, _SQRT_TINY, 0.0)
         self.evaluated += n_eval
         self.skipped += B * Rc * K - n_eval
         self._add(px, py, Rc)
@@ -351,22 +351,25 @@ class GramAccumulator:
         return py, n_eval
 
     # -- results
-    def _check_ready(self) -> None:
+    def _check_ready(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(S_xx, S_xy)``; ValidationError while there is no data."""
         if self.S_xx is None or self.n_pairs == 0:
             raise ValidationError("GramAccumulator has no data yet (call update first)")
+        assert self.S_xy is not None  # set and cleared together with S_xx
+        return self.S_xx, self.S_xy
 
     @property
     def G(self) -> torch.Tensor:  # noqa: N802 -- the paper's symbol
         """``(K, K)`` ``(1/N) sum_i Psi(x_i) Psi(x_i)'`` (symmetric)."""
-        self._check_ready()
-        G = self.S_xx / self.n_pairs
+        S_xx, _ = self._check_ready()
+        G = S_xx / self.n_pairs
         return 0.5 * (G + G.t())
 
     @property
     def A(self) -> torch.Tensor:  # noqa: N802
         """``(K, K)`` ``(1/(N R)) sum_{i,l} Psi(x_i) Psi(y_i^l)'``."""
-        self._check_ready()
-        return self.S_xy / self.n_pairs
+        _, S_xy = self._check_ready()
+        return S_xy / self.n_pairs
 
     # -- distribution
     def merge(self, other: GramAccumulator) -> GramAccumulator:
@@ -377,7 +380,10 @@ class GramAccumulator:
             return self
         if self.K is not None and other.K != self.K:
             raise ValidationError(f"cannot merge accumulators with K = {self.K} and K = {other.K}")
+        # other's K and S_xy are set together with its S_xx; self's sums exist after _init
+        assert other.K is not None and other.S_xy is not None
         self._init(int(other.K), other.S_xx.device)
+        assert self.S_xx is not None and self.S_xy is not None
         self.S_xx += other.S_xx.to(self.S_xx)
         self.S_xy += other.S_xy.to(self.S_xy)
         self.n_pairs += other.n_pairs

@@ -171,8 +171,11 @@ class Pipeline:
         x0 = system.sample_box(cfg.plot_paths, generator=gen)
         horizon = min(cfg.T, 10.0)  # enough to see convergence, short enough to read
         every = max(1, int(round(horizon / cfg.dt / 200)))
-        paths = {label: simulate(system, c, x0, horizon, cfg.dt, seed=cfg.seed + 1, record_every=every).paths
-                 for label, c in ctrls.items()}
+        paths: dict[str, Tensor] = {}
+        for label, c in ctrls.items():
+            recorded = simulate(system, c, x0, horizon, cfg.dt, seed=cfg.seed + 1, record_every=every).paths
+            assert recorded is not None  # record_every is given
+            paths[label] = recorded
         steps = next(iter(paths.values())).shape[0]
         t = torch.arange(steps, dtype=torch.float64) * (horizon / max(steps - 1, 1))
         reporter.figure("figures/trajectories", plot_trajectories(t, paths, box=system.box,

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator, Mapping
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import nn
 
+from ..bases import Basis
 from ..basis_factories import BasisFactory, MonomialBasis, build_basis
 from ..control.kpi import KoopmanPolicyIteration
 from ..errors import ValidationError
@@ -73,10 +74,11 @@ class KPIControl(Pipeline):
                                                                discount=self.discount, check=self.check)}
 
     def method_stages(self, system: Any, reporter: Reporter) -> Iterator[Stage]:
-        basis = build_basis(self.basis_spec if self.basis_spec is not None else _default_basis(system.n), system,
-                            design=self.design)
-        pbasis = None if self.policy_basis_spec is None else build_basis(self.policy_basis_spec, system,
-                                                                         "policy_basis", self.design)
+        # build_basis guarantees an nn.Module on R^n; KoopmanPolicyIteration refuses one that is not a Basis
+        basis = cast(Basis, build_basis(self.basis_spec if self.basis_spec is not None else _default_basis(system.n),
+                                        system, design=self.design))
+        pbasis = None if self.policy_basis_spec is None else cast(Basis, build_basis(
+            self.policy_basis_spec, system, "policy_basis", self.design))
         kpi = KoopmanPolicyIteration(system, basis, self.design, self.options, self.discount, self.check,
                                      policy_basis=pbasis)
 

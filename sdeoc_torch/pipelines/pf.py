@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping
-from typing import Any
+from typing import Any, cast
 
 from torch import nn
 
@@ -86,7 +86,7 @@ class PFControl(Pipeline):
         basis = build_basis(self.basis_spec if self.basis_spec is not None else _default_basis(), system,
                             design=self.design)
         self.basis = basis
-        reporter.scalar("pf/K", float(basis.K), 0)
+        reporter.scalar("pf/K", float(cast(int, basis.K)), 0)  # a GaussianRBF-like basis (DensityOCP checks K)
         if self.estimation.generators == "model":
             yield StepStage("generators", 1, lambda _: self._model_generators(system, basis))
         else:

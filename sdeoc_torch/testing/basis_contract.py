@@ -15,7 +15,7 @@ import torch
 from torch import Tensor, nn
 from torch.autograd.functional import jacobian as ad_jacobian
 
-from sdeoc_torch.bases import basis_from_spec
+from sdeoc_torch.bases import Basis, basis_from_spec
 from sdeoc_torch.errors import ValidationError
 
 from ._quadrature import box_rule, uniform_points
@@ -73,23 +73,23 @@ class BasisContract:
     spec_atol: ClassVar[float] = 1e-15
 
     # ------------------------------------------------------------------ hooks
-    def make_basis(self) -> nn.Module:
+    def make_basis(self) -> Basis:
         """The basis under test (float64). Called afresh by every check."""
         raise NotImplementedError(f"{type(self).__name__} must implement make_basis()")
 
-    def make_quadrature_basis(self) -> nn.Module:
+    def make_quadrature_basis(self) -> Basis:
         """A small basis for the quadrature checks (default :meth:`make_basis`); keep K and n small."""
         return self.make_basis()
 
-    def point_box(self, basis: nn.Module) -> list[list[float]]:
+    def point_box(self, basis: Basis) -> list[list[float]]:
         """Box ``(n, 2)`` the test points are drawn from (default ``point_range`` in every coordinate)."""
         return [list(self.point_range)] * int(basis.n)
 
-    def quadrature_box(self, basis: nn.Module) -> list[list[float]]:
+    def quadrature_box(self, basis: Basis) -> list[list[float]]:
         """Box of the ``gram(box)`` / ``integral(box)`` checks (default :meth:`point_box`)."""
         return self.point_box(basis)
 
-    def whole_space_box(self, basis: nn.Module) -> Sequence | None:
+    def whole_space_box(self, basis: Basis) -> Sequence | None:
         """A box holding all but a negligible part of every feature's mass, to check ``gram()`` / ``integral()``
         over ``R^n`` (``box=None``) by quadrature; None (default) skips those (only decaying bases have one)."""
         return None
@@ -99,18 +99,18 @@ class BasisContract:
         return {1: (64, 10), 2: (12, 10), 3: (4, 10)}.get(n, (2, 6))
 
     # ------------------------------------------------------------------ helpers
-    def points(self, basis: nn.Module, num: int | None = None, seed: int = 0) -> Tensor:
+    def points(self, basis: Basis, num: int | None = None, seed: int = 0) -> Tensor:
         """``(num, n)`` float64 test points uniform in :meth:`point_box`."""
         return uniform_points(self.point_box(basis), self.batch_size if num is None else num, seed)
 
-    def _rule(self, basis: nn.Module, box: Sequence) -> tuple[Tensor, Tensor, Tensor]:
+    def _rule(self, basis: Basis, box: Sequence) -> tuple[Tensor, Tensor, Tensor]:
         panels, order = self.quadrature_rule(int(basis.n))
         pts, wts = box_rule(box, panels, order)
         with torch.no_grad():
             psi = basis(pts)
         return pts, wts, psi
 
-    def _quadrature_boxes(self, basis: nn.Module) -> list[tuple[str, Sequence | None, Sequence]]:
+    def _quadrature_boxes(self, basis: Basis) -> list[tuple[str, Sequence | None, Sequence]]:
         """``(label, box passed to the basis, box integrated over)`` for the box and, when given, R^n."""
         if not self.quadrature:
             pytest.skip(f"{type(self).__name__}.quadrature is False")
