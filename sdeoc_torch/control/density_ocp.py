@@ -560,9 +560,11 @@ def stabilization_program(
         h0 = margin * check_positive(h0, "h0")
     elif isinstance(h0, Tensor):
         h0 = margin * h0
-    else:
+    elif callable(h0):
         fn = h0
         h0 = lambda x: margin * fn(x)  # noqa: E731
+    else:  # a bool or a list used to be wrapped as if callable and failed later with a TypeError
+        raise ValidationError(f"h0 must be None, a positive float, a Tensor or a callable, got {type(h0).__name__}")
     return DensityOCP(generators, basis, system, program, solver, r=r, h0=h0,
                       state_cost=torch.zeros(K, dtype=torch.float64), forbidden=forbidden,
                       forbidden_tol=forbidden_tol)
