@@ -1,12 +1,12 @@
-"""Control-affine SDEs: the base class, the five SPEC benchmark problems, linear and Ornstein-Uhlenbeck systems.
+"""Control-affine SDEs: the base class, the five benchmark problems, linear and Ornstein-Uhlenbeck systems.
 
 Every system is
 
     dx = (f(x) + g(x) u) dt + sigma * noise(x) dW,      running cost  q(x) + r |u|^2,
 
 with state ``x`` in R^n, input ``u`` in R^m and a p-dimensional Wiener process ``W``; ``box`` is the domain D
-(``(n, 2)`` rows ``[low, high]``). The benchmark problems follow the table in SPEC.md exactly (which corrects the
-paper; e.g. luo2d uses g = (0, x1)).
+(``(n, 2)`` rows ``[low, high]``). The benchmark problems follow the table in docs/BENCHMARKS.md exactly (which
+corrects the paper; e.g. luo2d uses g = (0, x1)).
 
 Shapes: batches of states are ``(B, n)``, inputs ``(B, m)``. ``f(x)`` is ``(B, n)``, ``g(x)`` is ``(B, n, m)``,
 ``noise(x)`` is ``(B, n, p)`` and ``q(x)`` is ``(B,)``. Evaluation follows the dtype and device of ``x``.
@@ -108,7 +108,7 @@ def _check_x(x: Tensor, n: int, name: str = "x") -> None:
 def scalar_cubic_policy(x: Tensor, a: float, r: float) -> Tensor:
     """Deterministic optimal law of x' = a x^3 + u, cost x^2 + r u^2: ``u* = -a x^3 - x sqrt(a^2 x^4 + 1/r)``.
 
-    (SPEC error 1: the paper prints ``+ x sqrt``.) Written without cancellation for a < 0, where
+    (Correction 1 in docs/THEORY.md: the paper prints ``+ x sqrt``.) Written without cancellation for a < 0, where
     ``a x^2 + sqrt(a^2 x^4 + c) = c / (sqrt(a^2 x^4 + c) - a x^2)``. x: any shape -> same shape.
     """
     c = 1.0 / r
@@ -151,7 +151,7 @@ class ControlAffineSDE:
         sigma: noise intensity (>= 0); the diffusion matrix is ``sigma * noise(x)``.
         r: control weight (> 0).
         box: ``(n, 2)`` float64 domain D, rows ``[low, high]``.
-        name: identifier (the SPEC name for the benchmark problems).
+        name: identifier (for the benchmark problems, their name in docs/BENCHMARKS.md).
         q_matrix: ``(n, n)`` float64 Q when ``q(x) = x'Qx`` (enables closed-form integrals of q against a basis);
             None otherwise.
 
@@ -302,7 +302,7 @@ def _identity_or(Q: Any, n: int) -> Tensor:
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# the SPEC problems
+# the benchmark problems (docs/BENCHMARKS.md)
 # ----------------------------------------------------------------------------------------------------------------
 
 
@@ -310,7 +310,7 @@ class ScalarCubic(ControlAffineSDE):
     """``dx = (a x^3 + u) dt + sigma x dW``, cost ``x^2 + r u^2`` (n = m = p = 1).
 
     The analytic law/value are the deterministic (sigma = 0) optimum; :attr:`analytic_exact` says whether they are
-    the optimum of the current system (the stochastic optimum differs: SPEC, scalar_pf at x = 2).
+    the optimum of the current system (the stochastic optimum differs, e.g. for scalar_pf at x = 2).
     """
 
     def __init__(
@@ -356,7 +356,7 @@ class ScalarCubic(ControlAffineSDE):
 
 
 class ScalarPF(ScalarCubic):
-    """SPEC ``scalar_pf``: x' = 0.01 x^3 + u, noise 0.5 x dW, q = x^2, r = 1, D = [-10, 10]."""
+    """Benchmark ``scalar_pf``: x' = 0.01 x^3 + u, noise 0.5 x dW, q = x^2, r = 1, D = [-10, 10]."""
 
     def __init__(
         self,
@@ -370,7 +370,7 @@ class ScalarPF(ScalarCubic):
 
 
 class ScalarKPI(ScalarCubic):
-    """SPEC ``scalar_kpi``: x' = 0.01 x^3 + u, noise 0.1 x dW, q = x^2, r = 0.1, D = [-5, 5]."""
+    """Benchmark ``scalar_kpi``: x' = 0.01 x^3 + u, noise 0.1 x dW, q = x^2, r = 0.1, D = [-5, 5]."""
 
     def __init__(
         self,
@@ -384,7 +384,7 @@ class ScalarKPI(ScalarCubic):
 
 
 class DuffingPF(ControlAffineSDE):
-    """SPEC ``duffing_pf``: x1' = x2, x2' = x1 - x1^3 - 0.5 x2 + u; noise 0.5 x1 dW on x2; q = |x|^2, r = 1,
+    """Benchmark ``duffing_pf``: x1' = x2, x2' = x1 - x1^3 - 0.5 x2 + u; noise 0.5 x1 dW on x2; q = |x|^2, r = 1,
     D = [-2, 2]^2. ``damping`` is the 0.5 in front of x2. No analytic optimum."""
 
     def __init__(
@@ -416,7 +416,7 @@ class DuffingPF(ControlAffineSDE):
 
 
 class VanDerPol3PF(ControlAffineSDE):
-    """SPEC ``vdp3_pf`` (the paper's "3-D duffing"): x1' = x2, x2' = -x1 + x2 - x3 - x1^2 x2,
+    """Benchmark ``vdp3_pf`` (the paper's "3-D duffing"): x1' = x2, x2' = -x1 + x2 - x3 - x1^2 x2,
     x3' = x3 - x3^2 + 0.5 u; noise 0.5 x1 dW on x3; q = |x|^2, r = 1, D = [-1, 1]^3. No analytic optimum."""
 
     def __init__(
@@ -449,10 +449,10 @@ class VanDerPol3PF(ControlAffineSDE):
 
 
 class Luo2dKPI(ControlAffineSDE):
-    """SPEC ``luo2d_kpi``: x1' = -x1 + x2, x2' = -0.5 (x1 + x2) + 0.5 x1^2 x2 + x1 u; noise 0.1 x1 dW on x2;
+    """Benchmark ``luo2d_kpi``: x1' = -x1 + x2, x2' = -0.5 (x1 + x2) + 0.5 x1^2 x2 + x1 u; noise 0.1 x1 dW on x2;
     q = |x|^2, r = 1, D = [-2, 2]^2.
 
-    With g = (0, x1) (SPEC error 2) the deterministic optimum is ``V* = 0.5 x1^2 + x2^2``, ``u* = -x1 x2``; it
+    With g = (0, x1) (Correction 2) the deterministic optimum is ``V* = 0.5 x1^2 + x2^2``, ``u* = -x1 x2``; it
     exists for r = 1 only (for r != 1 the quadratic ansatz fails) and is exact for sigma = 0.
     Note: g(0) = 0, so the linearisation at the origin has B = 0.
     """
@@ -656,7 +656,7 @@ SYSTEMS: dict[str, type[ControlAffineSDE]] = {
 
 
 def get_system(name: str, **overrides: Any) -> ControlAffineSDE:
-    """One of the SPEC problems by name, with keyword overrides of its constructor (e.g. ``sigma=0``).
+    """One of the benchmark problems by name, with keyword overrides of its constructor (e.g. ``sigma=0``).
 
     Names: "scalar_pf", "duffing_pf", "vdp3_pf", "scalar_kpi", "luo2d_kpi".
     """
