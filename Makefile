@@ -20,9 +20,10 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 lint: $(STAMP)
-	$(BIN)/ruff check sdeoc_torch tests $(wildcard benchmarks train.py)
+	$(BIN)/ruff check sdeoc_torch tests $(wildcard benchmarks examples train.py)
+	$(BIN)/mypy
 
-test: lint
+test: lint  # ruff, mypy, then the tests
 	$(BIN)/python -m pytest -q
 
 train: $(STAMP)

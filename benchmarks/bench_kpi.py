@@ -56,7 +56,7 @@ def run_kpi(system: Any, basis: Monomials, n: int, r: int, k0: Any = None, polic
     return out
 
 
-def judge(system: Any, controllers: dict[str, Any], ref: Any, n_paths: int, T: float, dt: float,  # noqa: N803
+def judge(system: Any, controllers: dict[str, Any], ref: Any, n_paths: int, T: float, dt: float,
           seed: int = 1) -> dict[str, Any]:
     """The judging protocol (docs/JUDGING.md; sdeoc_torch.evaluation): x0 ~ U(D), common random numbers, J/J*
     against the grid-HJB policy simulated on the same noise, stabilised share; baselines (LQR of the linearisation,
@@ -116,7 +116,7 @@ def value_error(res: Any, ref: Any, x: torch.Tensor) -> dict[str, Any]:
     return out
 
 
-def mc_value(system: Any, policy: Any, pts: torch.Tensor, paths: int, T: float, dt: float) -> torch.Tensor:  # noqa: N803
+def mc_value(system: Any, policy: Any, pts: torch.Tensor, paths: int, T: float, dt: float) -> torch.Tensor:
     """Monte Carlo cost-to-go of ``policy`` from each point (an upper bound on V* there). ``(P, n) -> (P,)``."""
     sim = simulate(system, policy, pts.repeat_interleave(paths, 0), T, dt, seed=11)
     return sim.cost.reshape(pts.shape[0], paths).mean(1)
@@ -290,7 +290,7 @@ def scalar_reference_shape(ref: Richardson) -> dict[str, Any]:
     px = torch.tensor(out["x"], dtype=torch.float64)[:, None]
     out["V_over_x2"] = (ref.value(px) / px[:, 0] ** 2).tolist()
     for powers in ((2, 3), (2, 3, 4), (2, 4, 6)):
-        P = torch.stack([xg[:, 0] ** k for k in powers], 1)  # noqa: N806
+        P = torch.stack([xg[:, 0] ** k for k in powers], 1)
         w = torch.linalg.lstsq(P, vg[:, None]).solution[:, 0]
         rel = ((P @ w - vg).abs() / vg.abs())[xg[:, 0].abs() >= 0.5]
         out[f"L2_fit_x^{powers}"] = {"coef": w.tolist(), "max_rel": float(rel.max())}

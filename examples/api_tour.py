@@ -1,4 +1,5 @@
 import torch
+
 import sdeoc_torch as sc
 from sdeoc_torch.options import DataDesign, EstimationOptions, LocalLQROptions, ProgramOptions
 

@@ -264,12 +264,12 @@ class _Decoder:
         kwargs = {k: self.value(v) for k, v in spec["args"].items()}
         try:
             m = cls(**kwargs)
-        except Exception as e:  # noqa: BLE001 -- any constructor failure means a bad/foreign file
+        except Exception as e:
             raise ArtifactError(f"could not rebuild {spec['class']} from the artifact: {type(e).__name__}: {e}") from e
         state = {k: self.tensor(key) for k, key in spec["state"].items()}
         try:
             m.load_state_dict(state, strict=True)
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:
             raise ArtifactError(f"state of {spec['class']} does not fit the rebuilt module: {e}") from e
         return m
 
@@ -345,7 +345,7 @@ def _read_payload(path: str | os.PathLike) -> dict[str, Any]:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, AttributeError, ImportError) as e:
         raise ArtifactError(f"{path} is not a readable sdeoc_torch artifact (corrupt, truncated or unsafe): {e}") from e
-    except Exception as e:  # noqa: BLE001 -- pickle.UnpicklingError and friends: refuse, never execute
+    except Exception as e:
         raise ArtifactError(f"{path} was refused by the safe loader: {type(e).__name__}: {e}") from e
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ArtifactError(f"{path} is not an sdeoc_torch artifact (format tag missing)")

@@ -2,7 +2,7 @@
 
 :class:`OneStepSampler` generates ``(x_i, y_i^l, u_i^l)``, i < N initial states, l < R realisations, with
 
-    y_i^l = x_i + (f(x_i) + g(x_i) u_i^l) dt + sigma * noise(x_i) dW_i^l,      dW ~ N(0, dt I_p),
+    y_i^l = x_i + (f(x_i) + g(x_i) u_i^l) dt + sigma * noise(x_i) dW_i^l,      dw ~ N(0, dt I_p),
 
 in chunks of at most ``max_chunk_elements`` entries of ``y`` (never N * R in memory).
 
@@ -141,7 +141,7 @@ def _parse_inputs(inputs: Any, m: int) -> _InputMode:
 
 def grid_counts(n_states: int, n: int) -> list[int]:
     """Per-dimension counts ``q_d = max(1, round(n_states^(1/n)))`` of the ``states="grid"`` midpoint grid."""
-    q = max(1, int(round(n_states ** (1.0 / n))))
+    q = max(1, round(n_states ** (1.0 / n)))
     # guard against floating error in the root (e.g. 125 ** (1/3) = 4.999...)
     for cand in (q - 1, q + 1):
         if cand >= 1 and abs(cand**n - n_states) < abs(q**n - n_states):
@@ -394,7 +394,7 @@ class OneStepSampler:
             inputs: "zero"; ("step", j) for u = e_j (("step", j, a) for u = a e_j); "random" / ("random", bound) for
                 u ~ U[-bound, bound]^m independently per (state, realisation); or a callable policy ``(B, n) ->
                 (B, m)`` (an nn.Module is fine; evaluated under no_grad).
-            common_noise: True: the same dW for every input mode (common random numbers). False: a fresh noise
+            common_noise: True: the same dw for every input mode (common random numbers). False: a fresh noise
                 stream per input mode (what a real plant gives). The initial states are the same either way.
             state_range: ``(start, stop)`` slice of the N states (sharding); chunk indices are relative to it.
             noise_stream: with ``common_noise=False``, the name of the noise stream (default from the mode, e.g.
@@ -449,13 +449,13 @@ class OneStepSampler:
             y = (x + drift * dt).unsqueeze(1).repeat(1, Rc, 1)
         if sys.sigma > 0:
             stream = "noise" if common_noise else "noise:" + (noise_stream or mode.key)
-            dW = self._blocked(stream, s0, s1, r0, r1, sys.p, uniform=False)
-            dW.mul_(sys.sigma * math.sqrt(dt))
+            dw = self._blocked(stream, s0, s1, r0, r1, sys.p, uniform=False)
+            dw.mul_(sys.sigma * math.sqrt(dt))
             nx = sys.noise(x)  # (B, n, p)
             if sys.p == 1:
-                y.addcmul_(nx[:, :, 0].unsqueeze(1), dW)  # (B,1,n) * (B,Rc,1)
+                y.addcmul_(nx[:, :, 0].unsqueeze(1), dw)  # (B,1,n) * (B,Rc,1)
             else:
-                y.add_(torch.einsum("bnp,brp->brn", nx, dW))
+                y.add_(torch.einsum("bnp,brp->brn", nx, dw))
         return OneStepChunk(x=x, y=y, u=u, index=index, state_slice=(s0, s1), realization_slice=(r0, r1),
                             n_realizations=self.n_realizations)
 
@@ -516,7 +516,7 @@ def simulate(
     noise: Tensor | None = None,
     divergence_bound: float | None = None,
 ) -> SimulationResult:
-    """Batched closed-loop Euler-Maruyama: ``x <- x + (f + g u) dt + sigma noise(x) dW``, ``u = controller(x)``.
+    """Batched closed-loop Euler-Maruyama: ``x <- x + (f + g u) dt + sigma noise(x) dw``, ``u = controller(x)``.
 
     Args:
         system: the SDE.
@@ -528,7 +528,7 @@ def simulate(
             independent of the controller, so equal seeds give common random numbers across controllers.
         record_every: record the state every k steps (memory ``(n_steps // k + 1) * P * n``); None = no paths.
         record_controls: also record u at those times.
-        noise: explicit standard-normal increments ``(n_steps, P, p)`` (dW = sqrt(dt) * noise), overriding seed.
+        noise: explicit standard-normal increments ``(n_steps, P, p)`` (dw = sqrt(dt) * noise), overriding seed.
         divergence_bound: a path is frozen and flagged when ``max_i |x_i| > bound`` or x/u turn non-finite
             (default 100 x the largest |box| coordinate; ``float('inf')`` = only non-finite). Frozen paths stop
             accumulating cost; they never poison the batch with NaN.
@@ -542,7 +542,7 @@ def simulate(
         raise ValidationError(f"controller must be callable (B, n) -> (B, m) or None, got {type(controller).__name__}")
     T = check_positive(T, "T")
     dt = check_positive(dt, "dt")
-    n_steps = int(round(T / dt))
+    n_steps = round(T / dt)
     if n_steps < 1:
         raise ValidationError(f"T / dt must give at least one step, got T = {T}, dt = {dt}")
     if record_every is not None:

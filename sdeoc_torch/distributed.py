@@ -134,7 +134,7 @@ def _all_reduce_sums(acc: Any, sums_keys: tuple[str, ...], count_keys: tuple[str
     kk = torch.tensor([int(st is None), k_local, -k_local] if k_local >= 0 else [int(st is None), -1, -(2**62)],
                       dtype=torch.int64, device=dev)
     dist.all_reduce(kk, op=dist.ReduceOp.MAX, group=group)
-    failed, K, K_min = int(kk[0]), int(kk[1]), -int(kk[2])  # noqa: N806
+    failed, K, K_min = int(kk[0]), int(kk[1]), -int(kk[2])
     if failed:
         raise ValidationError(f"cannot all-reduce {type(acc).__name__}: " + (err or "another rank's state failed"))
     if K < 0:

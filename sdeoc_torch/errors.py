@@ -33,7 +33,7 @@ class ValidationError(SDEOCError, ValueError):
     """An argument has the wrong shape, dtype, value or range. The message names the argument."""
 
 
-class _SolveFailure(SDEOCError):
+class _SolveFailureError(SDEOCError):
     """Shared constructor of the solver errors: the message plus, optionally, the structured facts behind it.
 
     Attributes (all optional, so ``raise InfeasibleProblemError("text")`` keeps working):
@@ -56,12 +56,12 @@ class _SolveFailure(SDEOCError):
         self.diagnosis = dict(diagnosis) if diagnosis is not None else {}
 
 
-class InfeasibleProblemError(_SolveFailure):
+class InfeasibleProblemError(_SolveFailureError):
     """A convex program is infeasible or unbounded; the message carries the solver status and what was tried
     (also as ``.status``, ``.attempts`` and ``.diagnosis`` where the raiser fills them)."""
 
 
-class SolverError(_SolveFailure):
+class SolverError(_SolveFailureError):
     """A numerical solver failed for a reason other than infeasibility (all fallbacks exhausted); ``.attempts``
     lists what was tried where the raiser fills it."""
 

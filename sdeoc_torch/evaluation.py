@@ -174,7 +174,7 @@ def _baseline(system: Any, name: str, reference: HJBSolution | None) -> Callable
     if name == "lqr_linearization":
         return lqr_of_linearization(system)
     if name == "lqr_stochastic":
-        K, _ = system.stochastic_lqr()  # noqa: N806
+        K, _ = system.stochastic_lqr()
         return LinearFeedback(K)
     if name == "analytic":
         system.analytic_policy(torch.zeros(1, system.n, dtype=torch.float64))  # raises where there is no closed form
@@ -418,7 +418,7 @@ class _Protocol:
     divergence_bound: float | None
 
     @staticmethod
-    def checked(system: Any, n_paths: int, T: float, dt: float, seed: int, batch_size: int,  # noqa: N803
+    def checked(system: Any, n_paths: int, T: float, dt: float, seed: int, batch_size: int,
                 tol: float | None, device: torch.device | str | None, divergence_bound: float | None) -> _Protocol:
         n_paths = check_int(n_paths, "n_paths")
         T = check_positive(T, "T")

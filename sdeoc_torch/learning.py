@@ -92,7 +92,7 @@ def vamp2_score(psi_x: Tensor, psi_y: Tensor, eps: float = 1e-8, mean_free: bool
         raise ValidationError(f"psi_x must have shape (N, K) with N >= 2, got {tuple(psi_x.shape)}")
     if psi_y.dim() == 2:
         psi_y = psi_y.unsqueeze(1)
-    N, K = psi_x.shape  # noqa: N806
+    N, K = psi_x.shape
     if psi_y.dim() != 3 or psi_y.shape[0] != N or psi_y.shape[2] != K or psi_y.shape[1] < 1:
         raise ValidationError(f"psi_y must have shape (N, R, K) = ({N}, R, {K}), got {tuple(psi_y.shape)}")
     for t, nm in ((psi_x, "psi_x"), (psi_y, "psi_y")):
@@ -101,7 +101,7 @@ def vamp2_score(psi_x: Tensor, psi_y: Tensor, eps: float = 1e-8, mean_free: bool
     eps = _check_eps(eps)
     px = psi_x.to(torch.float64)
     py = psi_y.to(torch.float64)
-    R = py.shape[1]  # noqa: N806
+    R = py.shape[1]
     if mean_free:
         px = px - px.mean(dim=0, keepdim=True)
         py = py - py.mean(dim=(0, 1), keepdim=True)
@@ -132,7 +132,7 @@ class Objective:
 
     @staticmethod
     def _features(basis: nn.Module, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
-        B, R, n = y.shape  # noqa: N806
+        B, R, n = y.shape
         px = basis(x.to(torch.float64))
         py = basis(y.reshape(B * R, n).to(torch.float64)).reshape(B, R, -1)
         return px, py
@@ -192,18 +192,18 @@ class PredictionError(Objective):
         return (out.unsqueeze(1) if out.dim() == 1 else out).to(torch.float64)
 
     def __call__(self, basis: nn.Module, x: Tensor, y: Tensor) -> Tensor:
-        B, R, n = y.shape  # noqa: N806
+        B, R, n = y.shape
         if B < 4:
             raise ValidationError(f"PredictionError needs a batch of at least 4 states, got {B}")
         px, py = self._features(basis, x, y)
         h = B // 2
-        K = px.shape[1]  # noqa: N806
+        K = px.shape[1]
         eye = torch.eye(K, dtype=torch.float64, device=px.device)
         phi_x = self._phi(x.to(torch.float64))
         phibar = self._phi(y.reshape(B * R, n).to(torch.float64)).reshape(B, R, -1).mean(dim=1)
         a, b = slice(0, h), slice(h, B)
-        G = px[a].t() @ px[a] / h + self.reg * eye  # noqa: N806
-        A = px[a].t() @ py[a].mean(dim=1) / h  # noqa: N806
+        G = px[a].t() @ px[a] / h + self.reg * eye
+        A = px[a].t() @ py[a].mean(dim=1) / h
         c = torch.linalg.solve(G, px[a].t() @ phi_x[a] / h)  # (K, J)
         pred = px[b] @ torch.linalg.solve(G, A) @ c  # (B - h, J)
         target = phibar[b]
@@ -235,7 +235,7 @@ class OneStepData:
               batch_realizations: int | None) -> tuple[Tensor, Tensor]:
         """A minibatch ``(x (B, n), y (B, Rb, n))``: B states without replacement and the same Rb realisations
         (without replacement) for each; ``None`` takes all. Drawn on the CPU from ``generator``."""
-        N, R = self.n_states, self.n_realizations  # noqa: N806
+        N, R = self.n_states, self.n_realizations
         x, y = self.x, self.y
         if batch_states is not None and batch_states < N:
             idx = torch.randperm(N, generator=generator)[:batch_states].to(x.device)
@@ -625,7 +625,7 @@ class LearnedRBF(RBFGrid):
         objective: str = "vamp2",
         eps: float = 1e-8,
         mean_free: bool = False,
-        learning: BasisLearningOptions = BasisLearningOptions(),  # noqa: B008 -- frozen, shared default
+        learning: BasisLearningOptions = BasisLearningOptions(),
     ) -> None:
         super().__init__(num_per_dim=num_per_dim, box=box, scale=scale, width=width, width_factor=width_factor,
                          trainable=False)

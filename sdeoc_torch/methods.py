@@ -63,7 +63,7 @@ def local_lqr_from_data(system: Any, design: DataDesign, options: LocalLQROption
     model = fit_local_linear_model(system, design.dt, options.radius, n_states=options.n_states,
                                    n_realizations=options.n_realizations, seed=design.seed + 1,
                                    common_noise=design.common_noise)
-    Q = system.q_matrix if system.q_matrix is not None else torch.eye(system.n, dtype=torch.float64)  # noqa: N806
+    Q = system.q_matrix if system.q_matrix is not None else torch.eye(system.n, dtype=torch.float64)
     return design_local_lqr(model, Q, system.r, method=options.method)
 
 

@@ -389,7 +389,7 @@ class MonteCarloCheck:
     """
 
     paths: int = 0
-    T: float = 20.0  # noqa: N815 -- the horizon's usual name
+    T: float = 20.0
     dt: float | None = None
     max_diverged: float = 0.01
 

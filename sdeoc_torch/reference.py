@@ -522,7 +522,7 @@ def solve_hjb_grid(
             found does not drive the chain to the origin from every node.
     """
     t_start = time.perf_counter()
-    n, m, r = _check_system(system)
+    n, m, _r = _check_system(system)
     nums = _nums(num, n)
     lam_final = check_positive(discount, "discount", allow_zero=True)
     max_iter = check_int(max_iter, "max_iter")

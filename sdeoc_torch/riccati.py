@@ -60,7 +60,7 @@ def weight_matrices(Q: Tensor | np.ndarray | float, R: Tensor | np.ndarray | flo
     return Q_, R_
 
 
-def _check_AB(A: Tensor | np.ndarray, B: Tensor | np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N802
+def _check_ab(A: Tensor | np.ndarray, B: Tensor | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     A_ = _np(A, "A", 2)
     n = A_.shape[0]
     if A_.shape != (n, n):
@@ -99,7 +99,7 @@ def dlqr(
     first-order discretisation): then ``P`` approximates the continuous-time value matrix.
     Raises :class:`SolverError` when no stabilising solution exists.
     """
-    A_, B_ = _check_AB(A, B)
+    A_, B_ = _check_ab(A, B)
     n, m = B_.shape
     Q_, R_ = weight_matrices(Q, R, n, m)
     try:
@@ -129,7 +129,7 @@ def lqr(
     (the spectrum of ``X -> Acl'X + X Acl + Pi(X)`` in the open left half plane), then Newton-Kleinman steps.
     Raises :class:`SolverError` when the pair is not (mean-square) stabilisable.
     """
-    A_, B_ = _check_AB(A, B)
+    A_, B_ = _check_ab(A, B)
     n, m = B_.shape
     Q_, R_ = weight_matrices(Q, R, n, m)
     Rinv = np.linalg.inv(R_)

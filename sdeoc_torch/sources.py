@@ -45,6 +45,7 @@ def design_sampler(system: Any, design: DataDesign, basis: Any = None, box: Any 
         raise ValidationError(f"design must be a DataDesign, got {type(design).__name__}")
     if n_states is None and not isinstance(states, Tensor):
         n_states = design.n_states
-    return OneStepSampler(system, design.dt, n_states, design.n_realizations, states=design.states if states is None else states,
+    return OneStepSampler(system, design.dt, n_states, design.n_realizations,
+                          states=design.states if states is None else states,
                           seed=design.seed, max_chunk_elements=design.max_chunk_elements, dtype=dtype,
                           device=device, box=sampling_box(system, design, basis, box))

@@ -574,7 +574,7 @@ class LinearSDE(ControlAffineSDE):
         return self._P, self._K
 
     @property
-    def riccati_P(self) -> Tensor:
+    def riccati_P(self) -> Tensor:  # noqa: N802 -- P is the Riccati matrix's name throughout
         """``(n, n)`` stochastic Riccati solution (V* = x'Px)."""
         return self._riccati()[0].clone()
 

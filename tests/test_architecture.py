@@ -70,7 +70,7 @@ def test_no_import_cycles() -> None:
         stack.append(u)
         for v in sorted(graph[u]):
             if state.get(v) == 1:
-                cycles.append(stack[stack.index(v):] + [v])
+                cycles.append([*stack[stack.index(v):], v])
             elif v not in state:
                 visit(v)
         stack.pop()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -124,7 +125,7 @@ def test_initial_states_uniform_in_box_and_custom_box():
 def test_random_inputs_uniform_in_bound():
     sysm = DuffingPF()
     S = OneStepSampler(sysm, 0.01, 64, 500, seed=4)
-    x, y, u = _full(S, inputs=("random", 2.5))
+    _x, y, u = _full(S, inputs=("random", 2.5))
     uu = u.reshape(-1).numpy()
     assert uu.min() >= -2.5 and uu.max() <= 2.5
     assert scipy.stats.kstest(uu, "uniform", args=(-2.5, 5.0)).pvalue > 1e-3
@@ -170,7 +171,7 @@ def test_state_range_slices_and_random_access():
     # shards partition the states; chunk(i) is the i-th chunk regardless of order
     parts = [OneStepSampler.shard_range(500, r, 3) for r in range(3)]
     assert parts[0][0] == 0 and parts[-1][1] == 500
-    assert all(p[1] == q[0] for p, q in zip(parts[:-1], parts[1:], strict=True))
+    assert all(p[1] == q[0] for p, q in itertools.pairwise(parts))
     it = list(S.chunks())
     for i in reversed(range(len(S))):
         c = S.chunk(i)
@@ -433,7 +434,7 @@ def test_simulate_errors():
         simulate(s, None, x0, T=1.0, dt=0.1, record_every=0)
     with pytest.raises(ValidationError, match="seed must be an integer"):
         simulate(s, None, x0, T=1.0, dt=0.1, seed=None)
-    with pytest.raises(ValidationError, match="generator must be a torch.Generator"):
+    with pytest.raises(ValidationError, match=r"generator must be a torch.Generator"):
         simulate(s, None, x0, T=1.0, dt=0.1, generator=3)
 
 

@@ -169,7 +169,7 @@ def _config_facts(path: Path) -> dict[str, Any]:
     args = cfg["method"]["init_args"]
     spec = args["basis"]
     basis = _import(spec["class_path"])(**(spec.get("init_args") or {})).build(system)
-    K = int(basis(torch.zeros(1, system.n, dtype=torch.float64)).shape[-1])  # noqa: N806
+    K = int(basis(torch.zeros(1, system.n, dtype=torch.float64)).shape[-1])
     return {"problem": system.name, "K": K, "N": int(_design_value(args, "n_states")),
             "R": int(_design_value(args, "n_realizations"))}
 

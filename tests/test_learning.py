@@ -68,11 +68,11 @@ def test_vamp2_equals_numpy_formula(mean_free: bool, eps: float) -> None:
     assert got == pytest.approx(_np_vamp2(px, py, eps, mean_free), rel=1e-10)
 
 
-def test_vamp2_invariant_to_linear_maps_and_bounded_by_K() -> None:
+def test_vamp2_invariant_to_linear_maps_and_bounded_by_k() -> None:
     rng = np.random.default_rng(1)
     px = torch.from_numpy(rng.normal(size=(200, 4)))
     py = torch.from_numpy(0.5 * rng.normal(size=(200, 3, 4))) + px[:, None, :]
-    T = torch.from_numpy(rng.normal(size=(4, 4)))  # invertible almost surely  # noqa: N806
+    T = torch.from_numpy(rng.normal(size=(4, 4)))  # invertible almost surely
     s = vamp2_score(px, py, eps=0.0)
     assert float(vamp2_score(px @ T, py @ T, eps=0.0)) == pytest.approx(float(s), rel=1e-9)
     assert 0.0 < float(s) <= 4.0
@@ -295,13 +295,13 @@ def test_error_paths() -> None:
     x, y = train
     with pytest.raises(ValidationError, match="data"):
         fit_basis(good(), "pairs")
-    with pytest.raises(ValidationError, match="data.y"):
+    with pytest.raises(ValidationError, match=r"data.y"):
         fit_basis(good(), (x, y[:10]))
     bad = y.clone()
     bad[0, 0, 0] = float("nan")
-    with pytest.raises(ValidationError, match="data.y"):
+    with pytest.raises(ValidationError, match=r"data.y"):
         fit_basis(good(), (x, bad))
-    with pytest.raises(ValidationError, match="data.x"):
+    with pytest.raises(ValidationError, match=r"data.x"):
         fit_basis(good(), (x.clone().fill_(float("inf")), y))
     with pytest.raises(ValidationError, match="at least 2"):
         fit_basis(good(), (x[:1], y[:1]))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -54,7 +55,7 @@ def test_scalar_deterministic_policy_and_value(cubic_det: dict) -> None:
         assert torch.allclose(u, exact_u, rtol=2e-4, atol=0)
         errs.append((sol.value(x) - exact_v).abs())
     # first-order upwind scheme: halving h halves the error
-    for e_coarse, e_fine in zip(errs[:-1], errs[1:], strict=True):
+    for e_coarse, e_fine in itertools.pairwise(errs):
         ratio = e_coarse / e_fine
         assert bool(((ratio > 1.7) & (ratio < 2.3)).all()), ratio
     # Richardson extrapolation of the two finest grids removes the leading term
@@ -283,7 +284,7 @@ def test_argument_errors() -> None:
         def f(self, x: torch.Tensor) -> torch.Tensor:
             return x / x.abs().amin()  # inf at the origin node
 
-    with pytest.raises(ValidationError, match="system.f"):
+    with pytest.raises(ValidationError, match=r"system.f"):
         solve_hjb_grid(Inf(sigma=0.0, box=(-1.0, 1.0)), num=21)
 
 

@@ -145,20 +145,20 @@ def test_scalar_value_matches_quadrature(a, r):
 def test_scalar_closed_form_solves_hjb(system):
     x = _points(system, 100).requires_grad_(True)
     V = system.analytic_value(x)
-    (dV,) = torch.autograd.grad(V.sum(), x)
+    (grad_v,) = torch.autograd.grad(V.sum(), x)
     x = x.detach()
     u = system.analytic_policy(x)
     g = system.g(x)
     # u* = -(1/2r) g' V'
-    u_hjb = -torch.einsum("bnm,bn->bm", g, dV) / (2 * system.r)
+    u_hjb = -torch.einsum("bnm,bn->bm", g, grad_v) / (2 * system.r)
     assert torch.allclose(u, u_hjb, rtol=1e-10, atol=1e-10)
-    res = system.q(x) + (dV * system.drift(x, u)).sum(1) + system.r * (u**2).sum(1)
+    res = system.q(x) + (grad_v * system.drift(x, u)).sum(1) + system.r * (u**2).sum(1)
     scale = 1.0 + system.q(x)
     assert (res.abs() / scale).max() < 1e-9
     # the paper's printed sign (u = -a x^3 + x sqrt(...)) does not solve the HJB: the check can fail
     a = system.a
     u_paper = -a * x**3 + x * torch.sqrt(a * a * x**4 + 1 / system.r)
-    res_paper = system.q(x) + (dV * system.drift(x, u_paper)).sum(1) + system.r * (u_paper**2).sum(1)
+    res_paper = system.q(x) + (grad_v * system.drift(x, u_paper)).sum(1) + system.r * (u_paper**2).sum(1)
     assert (res_paper.abs() / scale).max() > 1.0
 
 
@@ -181,21 +181,21 @@ def test_luo2d_closed_form_solves_hjb_and_g_matters():
     assert s.analytic_exact and not Luo2dKPI().analytic_exact
     x = _points(s, 200).requires_grad_(True)
     V = s.analytic_value(x)
-    (dV,) = torch.autograd.grad(V.sum(), x)
+    (grad_v,) = torch.autograd.grad(V.sum(), x)
     x = x.detach()
     assert torch.allclose(V.detach(), 0.5 * x[:, 0] ** 2 + x[:, 1] ** 2)
     u = s.analytic_policy(x)
     assert torch.allclose(u[:, 0], -x[:, 0] * x[:, 1])
-    assert torch.allclose(u, -torch.einsum("bnm,bn->bm", s.g(x), dV) / (2 * s.r), atol=1e-14)
-    res = s.q(x) + (dV * s.drift(x, u)).sum(1) + s.r * (u**2).sum(1)
+    assert torch.allclose(u, -torch.einsum("bnm,bn->bm", s.g(x), grad_v) / (2 * s.r), atol=1e-14)
+    res = s.q(x) + (grad_v * s.drift(x, u)).sum(1) + s.r * (u**2).sum(1)
     assert res.abs().max() < 1e-12
     # with g = (0, 1) (the paper) V* is not the value: q + V'f = x1^2 x2^2 is no longer cancelled by
     # -(1/4r)|g'V'|^2 = -x1^2 x2^2; the minimised residual is x1^2 x2^2 - x2^2
     # (paper correction 2, docs/THEORY.md#correction-2)
     f = s.f(x)
-    assert torch.allclose(s.q(x) + (dV * f).sum(1), x[:, 0] ** 2 * x[:, 1] ** 2, atol=1e-12)
+    assert torch.allclose(s.q(x) + (grad_v * f).sum(1), x[:, 0] ** 2 * x[:, 1] ** 2, atol=1e-12)
     u1 = -x[:, 1]  # -(1/2r) g'V' with g = (0, 1)
-    res1 = s.q(x) + (dV * f).sum(1) + dV[:, 1] * u1 + u1**2
+    res1 = s.q(x) + (grad_v * f).sum(1) + grad_v[:, 1] * u1 + u1**2
     assert torch.allclose(res1, x[:, 0] ** 2 * x[:, 1] ** 2 - x[:, 1] ** 2, atol=1e-12)
 
 
@@ -247,14 +247,14 @@ def test_multivariate_stochastic_riccati_solves_stochastic_hjb():
     assert (sys.riccati_P - P_det).abs().max() > 0.5
     x = _points(sys, 40).requires_grad_(True)
     V = sys.analytic_value(x)
-    (dV,) = torch.autograd.grad(V.sum(), x, create_graph=True)
-    H = torch.stack([torch.autograd.grad(dV[:, i].sum(), x, retain_graph=True)[0] for i in range(2)], dim=1)
-    x, dV, H = x.detach(), dV.detach(), H.detach()
+    (grad_v,) = torch.autograd.grad(V.sum(), x, create_graph=True)
+    H = torch.stack([torch.autograd.grad(grad_v[:, i].sum(), x, retain_graph=True)[0] for i in range(2)], dim=1)
+    x, grad_v, H = x.detach(), grad_v.detach(), H.detach()
     u = sys.analytic_policy(x)
-    assert torch.allclose(u, -torch.einsum("bnm,bn->bm", sys.g(x), dV) / (2 * sys.r), atol=1e-12)
+    assert torch.allclose(u, -torch.einsum("bnm,bn->bm", sys.g(x), grad_v) / (2 * sys.r), atol=1e-12)
     D = sys.diffusion(x)  # (B, n, p)
     gen = 0.5 * torch.einsum("bij,bik,bjk->b", H, D, D)  # (1/2) tr(D D' Hess V)
-    res = sys.q(x) + (dV * sys.drift(x, u)).sum(1) + sys.r * (u**2).sum(1) + gen
+    res = sys.q(x) + (grad_v * sys.drift(x, u)).sum(1) + sys.r * (u**2).sum(1) + gen
     assert res.abs().max() < 1e-9 * (1 + sys.q(x).max())
 
 
@@ -311,7 +311,7 @@ def test_user_system_multi_input():
     assert s.running_cost(x, u).item() == pytest.approx(1 - math.cos(0.5) + 0.5 + 5.0)
     A, B = s.linearization()
     assert torch.allclose(A, torch.tensor([[0.0, 1.0], [-1.0, 0.0]])) and torch.equal(B, torch.eye(2))
-    K, P = s.stochastic_lqr()  # Q from the Hessian of q: diag(0.5, 0.5)
+    _, P = s.stochastic_lqr()  # Q from the Hessian of q: diag(0.5, 0.5)
     _, P_ref = solve_stochastic_care(A, B, 0.5 * torch.eye(2), 1.0)
     assert torch.allclose(P, P_ref)
 

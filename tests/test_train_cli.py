@@ -17,7 +17,7 @@ from sdeoc_torch.systems import ScalarKPI, ScalarPF
 
 
 # ------------------------------------------------------------------------------------------ Lightning resume
-class _Boom(RuntimeError):
+class _BoomError(RuntimeError):
     pass
 
 
@@ -32,7 +32,7 @@ class _SumAcc:
 
     def update(self, chunk) -> None:
         if self.fail_after is not None and self.updates >= self.fail_after:
-            raise _Boom("simulated crash")
+            raise _BoomError("simulated crash")
         self.sx = self.sx + chunk.x.sum()
         self.sy = self.sy + chunk.y.sum()
         self.updates += 1
@@ -71,7 +71,7 @@ def test_stream_stage_checkpoint_resume_counts_every_chunk_once(tmp_path):
 
     opts = TrainerOptions(enable_progress_bar=False, checkpoint_every_n_steps=3)
     acc = {"zero": _SumAcc(), "step": _SumAcc(fail_after=4)}  # crashes at the 15th chunk overall
-    with pytest.raises(_Boom):
+    with pytest.raises(_BoomError):
         run_with_trainer(_StreamOnly(acc), system, tmp_path, Reporter(), options=opts)
     assert acc["step"].updates == 4
     # resume from the step-12 checkpoint with fresh accumulators: the checkpoint restores them

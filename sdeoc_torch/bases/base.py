@@ -73,7 +73,7 @@ class Basis(nn.Module):
         raise NotImplementedError
 
     @property
-    def K(self) -> int:  # noqa: N802 -- the paper's symbol
+    def K(self) -> int:
         """Number of features."""
         raise NotImplementedError
 

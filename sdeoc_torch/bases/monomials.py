@@ -64,7 +64,7 @@ class Monomials(Basis):
         return self._n
 
     @property
-    def K(self) -> int:  # noqa: N802
+    def K(self) -> int:
         return int(self.exponents.shape[0])
 
     @property
@@ -103,7 +103,7 @@ class Monomials(Basis):
             c[self._index[key]] += float(v)
         return c
 
-    def coefficients_of_quadratic(self, Q: TensorLike, dtype: torch.dtype = torch.float64) -> Tensor:  # noqa: N803
+    def coefficients_of_quadratic(self, Q: TensorLike, dtype: torch.dtype = torch.float64) -> Tensor:
         """``c`` ``(K,)`` with ``Phi(x)'c = x'Qx`` for ``Q`` ``(n, n)`` (scalar when n = 1): ``c[x_i^2] = Q_ii``,
         ``c[x_i x_j] = Q_ij + Q_ji``. ValidationError "basis cannot represent q" without the degree-2 terms."""
         n = self.n

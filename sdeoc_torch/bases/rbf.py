@@ -107,7 +107,7 @@ class GaussianRBF(Basis):
         return self._n
 
     @property
-    def K(self) -> int:  # noqa: N802
+    def K(self) -> int:
         return self._K
 
     @property
@@ -212,7 +212,7 @@ class GaussianRBF(Basis):
     def random(
         cls,
         box: Tensor | Sequence,
-        K: int,  # noqa: N803
+        K: int,
         width: TensorLike,
         generator: torch.Generator | None = None,
         seed: int | None = None,
@@ -293,8 +293,8 @@ class GaussianRBF(Basis):
         # is expanded as (x*x) @ w' - 2 x @ (c*w)' + sum_d c_kd^2 w_kd: one (B, 2n) x (2n, K) matmul, no (B, K, n)
         # intermediate, for any width shape. Shifting x and c by a fixed reference point (the centres' midpoint,
         # exact since d2 depends on x - c only) keeps the magnitudes, hence the cancellation error, small.
-        # The absolute error of d2 is about eps * max|x - ref|^2 / s^2 (tests/bases/test_bases.py bounds it), too large in
-        # float32, so low-precision inputs accumulate d2 in float64 and round once before the exp.
+        # The absolute error of d2 is about eps * max|x - ref|^2 / s^2 (tests/bases/test_bases.py bounds it), too
+        # large in float32, so low-precision inputs accumulate d2 in float64 and round once before the exp.
         work = x.dtype if (x.dtype == torch.float64 or x.device.type == "mps") else torch.float64
         xw = x.to(work)
         c = self.centers.to(dtype=work, device=x.device)
@@ -383,7 +383,7 @@ class GaussianRBF(Basis):
         (m0,) = self._moments_1d(self._box(box), 0)
         return m0.prod(dim=1)
 
-    def integral_quadratic(self, Q: TensorLike, box: Tensor | Sequence | None = None) -> Tensor:  # noqa: N803
+    def integral_quadratic(self, Q: TensorLike, box: Tensor | Sequence | None = None) -> Tensor:
         """``int_box x'Qx psi_k(x) dx``, ``(K,)``, for ``Q`` ``(n, n)`` (a scalar when n = 1; box None = ``R^n``).
 
         Only the symmetric part of ``Q`` matters (``x'Qx = x'(Q+Q')x/2``), so any square ``Q`` is accepted. Uses
@@ -459,7 +459,7 @@ def _per_dim_floats(value: float | Sequence[float], n: int, name: str, allow_zer
     return [check_positive(v, name, allow_zero=allow_zero) for v in vals]
 
 
-def _per_dim_width(width: TensorLike, K: int, n: int) -> TensorLike:  # noqa: N803
+def _per_dim_width(width: TensorLike, K: int, n: int) -> TensorLike:
     # grid/random read a 1-D width of length n as per-dimension (written (1, n) for __init__), even when K = n;
     # otherwise pass through.
     try:

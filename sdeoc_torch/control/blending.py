@@ -38,7 +38,7 @@ class LocalDensity(nn.Module):
 
     P: Tensor
 
-    def __init__(self, P: Tensor, gamma: float, power: float = 3.0, scale: float = 1.0) -> None:  # noqa: N803
+    def __init__(self, P: Tensor, gamma: float, power: float = 3.0, scale: float = 1.0) -> None:
         super().__init__()
         P_ = torch.as_tensor(P, dtype=torch.float64)
         if P_.dim() == 0:
@@ -54,7 +54,7 @@ class LocalDensity(nn.Module):
         self.scale = check_positive(scale, "scale")
 
     @classmethod
-    def from_radius(cls, P: Tensor, radius: float, power: float = 3.0, scale: float = 1.0) -> LocalDensity:  # noqa: N803
+    def from_radius(cls, P: Tensor, radius: float, power: float = 3.0, scale: float = 1.0) -> LocalDensity:
         """Support ``{x'Px < radius^2}``: ``gamma = radius^(-2 power)``."""
         radius = check_positive(radius, "radius")
         return cls(P, gamma=radius ** (-2.0 * float(power)), power=power, scale=scale)

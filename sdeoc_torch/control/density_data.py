@@ -128,7 +128,7 @@ def removal_mask(basis: GaussianRBF, delta: float, delta_center: Sequence[float]
 
 def _points_per_dimension(collocation: int | Sequence[int] | None, K: int, n: int) -> list[int]:
     if collocation is None:
-        per = int(math.ceil(3 * K ** (1.0 / n)))
+        per = math.ceil(3 * K ** (1.0 / n))
         return [min(per, _MAX_POINTS_PER_DIM.get(n, 10))] * n
     if isinstance(collocation, int):
         return [collocation] * n
@@ -260,7 +260,7 @@ def forbidden_set(forbidden: ForbiddenSpec, center: Tensor, basis_kept: Gaussian
     if forbidden is None:
         return None
     zero = torch.zeros(1, center.numel(), dtype=torch.float64) + center
-    cF: Tensor | int  # noqa: N806 -- sum() over an empty list of boxes is the int 0
+    c_forb: Tensor | int  # sum() over an empty list of boxes is the int 0
     if fn is not None:
         at0 = torch.as_tensor(fn(zero)).reshape(-1)
         if at0.numel() != 1:
@@ -268,14 +268,14 @@ def forbidden_set(forbidden: ForbiddenSpec, center: Tensor, basis_kept: Gaussian
         fmask = torch.as_tensor(fn(X)).reshape(-1).to(torch.bool)
         if fmask.shape != (X.shape[0],):
             raise ValidationError("forbidden(x) must return a (B,) bool tensor")
-        cF = Psi.T @ (omega * fmask.to(torch.float64))
+        c_forb = Psi.T @ (omega * fmask.to(torch.float64))
     else:
         at0 = _in_boxes(zero, boxes)
         fmask = _in_boxes(X, boxes)
-        cF = sum(basis_kept.integral(b).detach().cpu().to(torch.float64) for b in boxes)
+        c_forb = sum(basis_kept.integral(b).detach().cpu().to(torch.float64) for b in boxes)
     if bool(at0.any()):
         raise ValidationError("forbidden set contains the origin (the equilibrium): no stabilising law exists")
-    return fmask, torch.as_tensor(cF)
+    return fmask, torch.as_tensor(c_forb)
 
 
 def source_outside(source: Tensor, c_forbidden: Tensor, basis_kept: GaussianRBF) -> Tensor:

@@ -106,7 +106,7 @@ class DensityController(nn.Module):
     v: Tensor
     W: Tensor
 
-    def __init__(self, basis: nn.Module, v: Tensor, W: Tensor, min_density: float = 1e-300) -> None:  # noqa: N803
+    def __init__(self, basis: nn.Module, v: Tensor, W: Tensor, min_density: float = 1e-300) -> None:
         super().__init__()
         K = int(getattr(basis, "K", -1))
         v_ = torch.as_tensor(v, dtype=torch.float64).reshape(-1)
@@ -232,8 +232,8 @@ class DensityOCP:
         program: ProgramOptions | None = None,
         solver: SolverOptions | None = None,
         *,
-        M0: Tensor | None = None,  # noqa: N803
-        Mg: Tensor | None = None,  # noqa: N803
+        M0: Tensor | None = None,
+        Mg: Tensor | None = None,
         r: float | None = None,
         state_cost: Tensor | None = None,
         h0: SourceSpec = None,
@@ -304,10 +304,10 @@ class DensityOCP:
         X, cbox, omega = collocation_grid(self.program.collocation, self.program.collocation_box, self.basis)
         self.collocation_all = X
         self.collocation_box = cbox
-        in_S = torch.linalg.vector_norm(X - self.delta_center, dim=1) > self.program.delta
-        if not bool(in_S.any()):
+        in_s = torch.linalg.vector_norm(X - self.delta_center, dim=1) > self.program.delta
+        if not bool(in_s.any()):
             raise ValidationError("no collocation point lies outside B_delta: S is empty on the collocation grid")
-        self.in_S = in_S
+        self.in_S = in_s
         self.omega = omega
         self.Psi_all = collocation_matrix(self.basis_kept, X, self.basis.centers, self.solver_options.drop_tol)
 
@@ -345,8 +345,8 @@ class DensityOCP:
         gen = -(M0 @ v + sum(Mg[j] @ ws[j] for j in range(m)))
         cons: list[Any] = [GENERATOR_CONSTRAINTS[p.constraint].build(gen, hpar)]
         Psi_all = self.Psi_all.numpy()
-        in_S = self.in_S.numpy()
-        parts = ProgramParts(v=v, ws=ws, r=rpar, psi=Psi_all[in_S], omega=self.omega.numpy()[in_S],
+        in_s = self.in_S.numpy()
+        parts = ProgramParts(v=v, ws=ws, r=rpar, psi=Psi_all[in_s], omega=self.omega.numpy()[in_s],
                              rho=Psi_all @ v, rho_bar=[Psi_all @ w for w in ws], basis=self.basis_kept, program=p)
         if not nonneg:
             cons.append(parts.rho >= 0)

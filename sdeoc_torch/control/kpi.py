@@ -140,7 +140,7 @@ class _History:
     residuals: list[float] = field(default_factory=list)
     spectra: list[Tensor] = field(default_factory=list)
 
-    def record(self, W: Tensor, coef: Tensor, lam: float, s: float, change: float, res: float,  # noqa: N803
+    def record(self, W: Tensor, coef: Tensor, lam: float, s: float, change: float, res: float,
                spec: Tensor) -> None:
         self.values.append(W)
         self.policies.append(coef)
@@ -251,7 +251,7 @@ class KoopmanPolicyIteration:
                 f"{self.dt}); use a smaller box, a lower-degree basis, or a policy that keeps the successors bounded",
                 diagnosis={**where, "stage": "data", "non_finite": bad},
             )
-        L = koopman_generator(edmd(acc.G, acc.A, reg=self.options.reg), self.dt)  # noqa: N806
+        L = koopman_generator(edmd(acc.G, acc.A, reg=self.options.reg), self.dt)
         if not bool(torch.isfinite(L).all()):
             raise DivergenceError(
                 f"EDMD generator for input {what} is not finite (data blew up?)",
@@ -263,16 +263,16 @@ class KoopmanPolicyIteration:
         """``(L0 (K, K), Lg (m, K, K), X (N, n))``: one generator per input mode of the design, combined into those
         of u = 0 and the unit steps; the sample states from the first pass."""
         per_mode: list[Tensor] = []
-        X: Tensor | None = None  # noqa: N806
+        X: Tensor | None = None
         for i, inputs in enumerate(self.design.modes(self.system.m).values()):
-            L, xs = self._generator_from(inputs, keep_states=i == 0)  # noqa: N806
+            L, xs = self._generator_from(inputs, keep_states=i == 0)
             per_mode.append(L)
-            X = xs if i == 0 else X  # noqa: N806
+            X = xs if i == 0 else X
         assert X is not None
         d = self.design
         if d.excitation == "step" and d.amplitude == 1.0:
             # the paper's design, without recombination: Lg_j = L_{e_j} - L0 (recombining would round)
-            L0 = per_mode[0]  # noqa: N806
+            L0 = per_mode[0]
             return L0, torch.stack([L1 - L0 for L1 in per_mode[1:]]), X
         unit = unit_step_moments(torch.stack(per_mode), d.excitation, d.amplitude)
         return unit[0], unit[1:] - unit[0], X
@@ -280,14 +280,14 @@ class KoopmanPolicyIteration:
     def identify(self) -> None:
         """Estimate ``L0`` ``(K, K)``, ``Lg`` ``(m, K, K)`` and the sample moments. Called by :meth:`fit`."""
         self.L0, self.Lg, self.X = self._design_generators()
-        K, reg = self.basis.K, self.options.reg  # noqa: N806
+        K, reg = self.basis.K, self.options.reg
         eye = torch.eye(K, dtype=self.dtype, device=self.X.device)
         # moments over the fixed sample states (the paper's "fixed data set uniformly distributed")
         self.G = self._moment(lambda phi, x: phi.T @ phi) + reg * eye
         self._G_chol = _cholesky(self.G, "G = E[Phi Phi'] over the sample states")
         self._check_q()
         if not self._same_basis:
-            Kp = self.policy_basis.K  # noqa: N806
+            Kp = self.policy_basis.K
             gp = self._moment(lambda phi, x: self.policy_basis(x).T @ self.policy_basis(x))
             self.Gp = gp + reg * torch.eye(Kp, dtype=self.dtype, device=self.X.device)
             self._Gp_chol = _cholesky(self.Gp, "G_p = E[Phi_p Phi_p'] over the sample states")
@@ -304,10 +304,10 @@ class KoopmanPolicyIteration:
         rows = [self.basis(zero)]
         if self.options.zero_gradient:
             rows.append(self.basis.jacobian(zero)[0].T)  # (n, K)
-        C = torch.cat(rows)  # noqa: N806
+        C = torch.cat(rows)
         self._constraints = C
         if float(C.abs().max()) > 0:
-            _, S, Vh = torch.linalg.svd(C)  # noqa: N806
+            _, S, Vh = torch.linalg.svd(C)
             rank = int((S > 1e-12 * S.max()).sum())
             return Vh[rank:].T.contiguous()
         return None
@@ -319,7 +319,7 @@ class KoopmanPolicyIteration:
         c1 = torch.cholesky_solve(self._moment(lambda phi, x: phi.sum(0, keepdim=True).T), self._G_chol)[:, 0]
         res = self._moment(lambda phi, x: ((phi @ c1 - 1.0) ** 2).sum().reshape(1, 1))[0, 0].sqrt()
         if float(res) < 1e-8:
-            Q, _ = torch.linalg.qr((c1 / c1.norm())[:, None], mode="complete")  # noqa: N806
+            Q, _ = torch.linalg.qr((c1 / c1.norm())[:, None], mode="complete")
             return Q
         return None
 
@@ -350,7 +350,7 @@ class KoopmanPolicyIteration:
     def initial_policy(self, k0: Tensor | Callable[[Tensor], Tensor] | None) -> Tensor:
         """Policy coefficients ``(Kp, m)`` from ``k0``: None (zero), a coefficient tensor ``(Kp, m)`` (``(Kp,)``
         when m = 1), or a callable ``(B, n) -> (B, m)`` fitted by least squares on the sample states."""
-        Kp, m = self.policy_basis.K, self.system.m  # noqa: N806
+        Kp, m = self.policy_basis.K, self.system.m
         if k0 is None:
             return torch.zeros(Kp, m, dtype=self.dtype, device=self.X.device)
         if isinstance(k0, Tensor) and not isinstance(k0, nn.Module):
@@ -400,14 +400,14 @@ class KoopmanPolicyIteration:
 
     def projected_generator(self, coef: Tensor) -> Tensor:
         """``Lc = L0 + sum_j Pi(k_j) Lg_j`` ``(K, K)`` with ``Pi(k_j) = G^{-1} E[Phi k_j Phi']``."""
-        Lc = self.L0.clone()  # noqa: N806
+        Lc = self.L0.clone()
         for j in range(self.system.m):
 
             def moment_j(phi: Tensor, x: Tensor, j: int = j) -> Tensor:
                 return (phi * self._policy_values(coef, x, phi)[:, j : j + 1]).T @ phi
 
             mk = self._moment(moment_j)
-            Lc = Lc + torch.cholesky_solve(mk, self._G_chol) @ self.Lg[j]  # noqa: N806
+            Lc = Lc + torch.cholesky_solve(mk, self._G_chol) @ self.Lg[j]
         return Lc
 
     def closed_loop_generator(self, coef: Tensor, iteration: int) -> Tensor:
@@ -417,46 +417,46 @@ class KoopmanPolicyIteration:
         policy = PolynomialPolicy(self.policy_basis, coef)
         return self._generator_from(policy, noise_stream=f"kpi-policy-{iteration}")[0]
 
-    def spectrum(self, Lc: Tensor) -> Tensor:  # noqa: N803
+    def spectrum(self, Lc: Tensor) -> Tensor:
         """Eigenvalues of ``Lc`` (complex ``(K,)``, or ``(K-1,)`` with the constant's zero mode removed)."""
         if self._deflate is not None:
-            T = self._deflate.T @ Lc @ self._deflate  # noqa: N806 -- first column ~ 0 (constant mode)
+            T = self._deflate.T @ Lc @ self._deflate
             return torch.linalg.eigvals(T[1:, 1:])
         return torch.linalg.eigvals(Lc)
 
-    def evaluate(self, Lc: Tensor, b: Tensor, lam: float = 0.0) -> tuple[Tensor, float]:  # noqa: N803
+    def evaluate(self, Lc: Tensor, b: Tensor, lam: float = 0.0) -> tuple[Tensor, float]:
         """Policy evaluation: ``W`` ``(K,)`` with ``(Lc - lam I) W = -b`` and ``Phi(0)'W = 0``; returns
         ``(W, relative residual)``."""
-        K = Lc.shape[0]  # noqa: N806
-        M = Lc - lam * torch.eye(K, dtype=Lc.dtype, device=Lc.device)  # noqa: N806
-        N = self._null  # noqa: N806
+        K = Lc.shape[0]
+        M = Lc - lam * torch.eye(K, dtype=Lc.dtype, device=Lc.device)
+        N = self._null
         evaluation = self.options.evaluation
         if evaluation == "solve":
             if N is None:
-                W = _solve(M, -b)  # noqa: N806
+                W = _solve(M, -b)
             else:
-                W = N @ torch.linalg.lstsq(M @ N, -b[:, None]).solution[:, 0]  # noqa: N806
+                W = N @ torch.linalg.lstsq(M @ N, -b[:, None]).solution[:, 0]
         elif evaluation == "lstsq":
-            R = self._G_chol.T  # noqa: N806 -- G = R'R, so (MW + b)'G(MW + b) = |R(MW + b)|^2
-            A = R @ M if N is None else R @ M @ N  # noqa: N806
+            R = self._G_chol.T
+            A = R @ M if N is None else R @ M @ N
             z = torch.linalg.lstsq(A, -(R @ b)[:, None]).solution[:, 0]
-            W = z if N is None else N @ z  # noqa: N806
+            W = z if N is None else N @ z
         else:
-            Kc = torch.eye(K, dtype=Lc.dtype, device=Lc.device) + self.dt * M  # noqa: N806
+            Kc = torch.eye(K, dtype=Lc.dtype, device=Lc.device) + self.dt * M
             term = b.clone()
             acc = b.clone()
             for _ in range(self.series_terms):
                 term = Kc @ term
                 acc = acc + term
-            W = self.dt * acc  # noqa: N806
+            W = self.dt * acc
             if N is not None:  # orthogonal projection onto the constraint set
-                W = N @ (N.T @ W)  # noqa: N806
+                W = N @ (N.T @ W)
         res = float((M @ W + b).norm() / b.norm().clamp_min(1e-300))
         return W, res
 
-    def improve(self, W: Tensor) -> Tensor:  # noqa: N803
+    def improve(self, W: Tensor) -> Tensor:
         """Policy improvement ``(Kp, m)``: ``C[:, j] = -(1/2r) Lg_j W`` (projected onto the policy basis)."""
-        C = -(self.Lg @ W).T / (2.0 * self.r)  # noqa: N806 -- (K, m)
+        C = -(self.Lg @ W).T / (2.0 * self.r)
         if self._same_basis:
             return C
         return torch.cholesky_solve(self.Cpv @ C, self._Gp_chol)
@@ -502,14 +502,14 @@ class KoopmanPolicyIteration:
         coef = hist.policies[-1]
         sched = 0.0
         for it in range(self.options.max_iter):
-            Lc = self.closed_loop_generator(coef, it)  # noqa: N806
+            Lc = self.closed_loop_generator(coef, it)
             if not bool(torch.isfinite(Lc).all()):
                 raise hist.fail(f"KPI iteration {it}: closed-loop generator is not finite", it, None, sched)
             spec = self.spectrum(Lc)
             s = float(spec.real.max())
             stabilising = s < 0.0
             lam, sched = self._discount_for(it, s, sched, hist, spec)
-            W, res, new_coef = self._evaluate_and_improve(Lc, coef, lam, it, hist, spec)  # noqa: N806
+            W, res, new_coef = self._evaluate_and_improve(Lc, coef, lam, it, hist, spec)
             change = math.inf if not hist.values else float((W - hist.values[-1]).norm() / max(1.0, float(W.norm())))
             hist.record(W, new_coef, lam, s, change, res, spec)
             info = {"iteration": it, "W": W, "k": new_coef, "change": change, "spectral_abscissa": s, "lambda": lam,
@@ -546,11 +546,11 @@ class KoopmanPolicyIteration:
         lam = max(sched, s + d.margin) if not stabilising else sched
         return lam, sched
 
-    def _evaluate_and_improve(self, Lc: Tensor, coef: Tensor, lam: float, it: int, hist: _History,  # noqa: N803
+    def _evaluate_and_improve(self, Lc: Tensor, coef: Tensor, lam: float, it: int, hist: _History,
                               spec: Tensor) -> tuple[Tensor, float, Tensor]:
         """``(W, relative residual, improved policy)`` of the policy ``coef`` with closed loop ``Lc``."""
         b = self.cost_coefficients(coef)
-        W, res = self.evaluate(Lc, b, lam)  # noqa: N806
+        W, res = self.evaluate(Lc, b, lam)
         if not bool(torch.isfinite(W).all()) or float(W.abs().max()) > _W_MAX:
             wmax = float(W.abs().max())
             raise hist.fail(f"KPI iteration {it}: value coefficients blew up (|W|max = {wmax:.3g})", it, spec, lam)
@@ -621,8 +621,8 @@ class KoopmanPolicyIteration:
         }
 
 
-def _cholesky(G: Tensor, what: str) -> Tensor:  # noqa: N803
-    L, info = torch.linalg.cholesky_ex(G)  # noqa: N806
+def _cholesky(G: Tensor, what: str) -> Tensor:
+    L, info = torch.linalg.cholesky_ex(G)
     if int(info) != 0:
         raise ValidationError(
             f"{what} is singular (basis functions linearly dependent on the data?); pass reg > 0 or more states"
@@ -630,7 +630,7 @@ def _cholesky(G: Tensor, what: str) -> Tensor:  # noqa: N803
     return L
 
 
-def _solve(M: Tensor, rhs: Tensor) -> Tensor:  # noqa: N803
+def _solve(M: Tensor, rhs: Tensor) -> Tensor:
     try:
         return torch.linalg.solve(M, rhs)
     except RuntimeError:  # exactly singular: fall back to the minimum-norm least-squares solution

@@ -67,7 +67,7 @@ class ValueFunction(nn.Module):
 
     W: Tensor
 
-    def __init__(self, basis: Basis, W: Tensor) -> None:  # noqa: N803 -- the paper's symbol
+    def __init__(self, basis: Basis, W: Tensor) -> None:
         super().__init__()
         if not isinstance(basis, Basis):
             raise ValidationError(f"basis must be a sdeoc_torch Basis, got {type(basis).__name__}")

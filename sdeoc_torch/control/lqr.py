@@ -234,7 +234,7 @@ class LinearFeedback(nn.Module):
 
     K: Tensor
 
-    def __init__(self, K: Tensor, P: Tensor | None = None) -> None:  # noqa: N803
+    def __init__(self, K: Tensor, P: Tensor | None = None) -> None:
         super().__init__()
         K_ = torch.as_tensor(K, dtype=torch.float64)
         if K_.dim() == 1:

@@ -114,7 +114,7 @@ def quadrature_rule(
                 raise ValidationError("give spacing or num_per_dim for the grid rule")
             hd = spacing if isinstance(spacing, (int, float)) else list(spacing)[d]
             hd = check_positive(hd, "spacing")
-            nd = max(2, int(math.ceil((hi - lo) / hd)) + 1)
+            nd = max(2, math.ceil((hi - lo) / hd) + 1)
         ax = torch.linspace(lo, hi, nd, dtype=torch.float64)
         h = (hi - lo) / (nd - 1)
         w = torch.full((nd,), h, dtype=torch.float64)

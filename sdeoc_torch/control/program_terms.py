@@ -206,9 +206,9 @@ def input_bound_constraints(p: ProgramParts, bound: Tensor | None) -> list[Any]:
 def forbidden_constraints(p: ProgramParts, c_forbidden: Tensor, mask: Tensor, psi_all: np.ndarray,
                           tol: float) -> list[Any]:
     """``int_F rho <= tol``, and ``rho(x_c) <= tol`` on the collocation points in F when v may be negative."""
-    cF = c_forbidden.numpy().copy()
-    cF[cF < 1e-14 * max(cF.max(), 1e-300)] = 0.0  # below rounding: keep the constraint sparse
-    out = [cF @ p.v <= tol]
+    c_forb = c_forbidden.numpy().copy()
+    c_forb[c_forb < 1e-14 * max(c_forb.max(), 1e-300)] = 0.0  # below rounding: keep the constraint sparse
+    out = [c_forb @ p.v <= tol]
     fm = mask.numpy()
     if not POSITIVITY[p.program.positivity] and fm.any():
         out.append(psi_all[fm] @ p.v <= tol)

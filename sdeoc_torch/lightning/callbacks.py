@@ -13,7 +13,7 @@ from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams as _hparams_summary
 
 from .._validation import check_int
-from ..errors import NonFiniteError  # noqa: F401 -- re-exported: the guard raises it
+from ..errors import NonFiniteError
 from ..pipelines import Reporter
 
 __all__ = ["TensorBoardReporter", "StageTimer", "NonFiniteError", "NonFiniteGuard"]

@@ -148,7 +148,7 @@ class GramEstimationModule(pl.LightningModule):
 
         Returns ``{"<stage>/states_reduced_rank": this rank's states, "<stage>/processes": world size}``.
         """
-        rank, world = self._world()
+        _rank, world = self._world()
         if world > 1:
             all_reduce_accumulators(self.stage.accumulators)
         for k, acc in self.stage.accumulators.items():
@@ -165,7 +165,7 @@ class GramEstimationModule(pl.LightningModule):
                      "accumulators": {k: acc.state_dict() for k, acc in self.stage.accumulators.items()}})
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        rank, world = self._world()
+        _rank, world = self._world()
         local = self._local_state()
         if world > 1:
             ranks: list[Any] = [None] * world

@@ -68,7 +68,7 @@ class TrainerOptions:
     ) -> None:
         if not isinstance(accelerator, str) or not accelerator:
             raise ValidationError(f"trainer.accelerator must be a non-empty string, got {accelerator!r}")
-        if isinstance(devices, bool) or not (isinstance(devices, int) and devices >= 1 or devices == "auto"):
+        if isinstance(devices, bool) or not ((isinstance(devices, int) and devices >= 1) or devices == "auto"):
             raise ValidationError(f"trainer.devices must be an integer >= 1 or 'auto', got {devices!r}")
         if strategy not in _STRATEGIES:
             raise ValidationError(f"trainer.strategy must be one of {_STRATEGIES}, got {strategy!r}")

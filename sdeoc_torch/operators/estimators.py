@@ -57,7 +57,7 @@ def _need_gram(Lam: Tensor | None, what: str) -> Tensor:
     return Lam
 
 
-def _fit_gedmd(G: Tensor, E: Tensor, Lam: Tensor | None, dt: float, kind: str, reg: float,  # noqa: N803
+def _fit_gedmd(G: Tensor, E: Tensor, Lam: Tensor | None, dt: float, kind: str, reg: float,
                solver: dict[str, Any]) -> tuple[Tensor, dict[str, Any]]:
     gens = gedmd(G, E, reg=reg)  # E is already a generator moment: dt is not used
     if kind == "pf":
@@ -65,7 +65,7 @@ def _fit_gedmd(G: Tensor, E: Tensor, Lam: Tensor | None, dt: float, kind: str, r
     return gens, {}
 
 
-def _fit_edmd(G: Tensor, A: Tensor, Lam: Tensor | None, dt: float, kind: str, reg: float,  # noqa: N803
+def _fit_edmd(G: Tensor, A: Tensor, Lam: Tensor | None, dt: float, kind: str, reg: float,
               solver: dict[str, Any]) -> tuple[Tensor, dict[str, Any]]:
     koopman = edmd(G, A, reg=reg)
     eye = torch.eye(A.shape[-1], dtype=torch.float64, device=A.device)
@@ -75,15 +75,15 @@ def _fit_edmd(G: Tensor, A: Tensor, Lam: Tensor | None, dt: float, kind: str, re
 
 
 def _nsdmd_fit(weighting: str) -> FitFn:
-    def fit(G: Tensor, A: Tensor, Lam: Tensor | None, dt: float, kind: str, reg: float,  # noqa: N803
+    def fit(G: Tensor, A: Tensor, Lam: Tensor | None, dt: float, kind: str, reg: float,
             solver: dict[str, Any]) -> tuple[Tensor, dict[str, Any]]:
-        Lam = _need_gram(Lam, "NSDMD")  # noqa: N806
+        Lam = _need_gram(Lam, "NSDMD")
         res = nsdmd(G, A, Lam, weighting, solver["options"], callback=solver["callback"])
         diag = {"objective": res.objective.tolist(), "gap": res.residual.tolist(), "iterations": res.iterations,
                 "converged": res.converged.tolist()}
-        P = res.P  # noqa: N806
+        P = res.P
         if kind == "koopman":  # K = Lam^-1 P' Lam (duality, inverse of pf_from_koopman)
-            P = torch.linalg.solve(Lam, P.transpose(-1, -2) @ Lam)  # noqa: N806
+            P = torch.linalg.solve(Lam, P.transpose(-1, -2) @ Lam)
         return (P - torch.eye(A.shape[-1], dtype=torch.float64, device=A.device)) / dt, diag
 
     return fit

@@ -207,26 +207,26 @@ class GeneratorAccumulator:
         return sum(int(v[0].shape[0]) for v in self._pending.values())
 
     @property
-    def G(self) -> torch.Tensor:  # noqa: N802
+    def G(self) -> torch.Tensor:
         """``(K, K)`` ``(1/N) sum_i Psi(x_i) Psi(x_i)'`` over complete states (symmetric)."""
         S_xx, _, _ = self._check_ready()
         G = S_xx / self.n_states
         return 0.5 * (G + G.t())
 
     @property
-    def E_drift(self) -> torch.Tensor:  # noqa: N802
+    def E_drift(self) -> torch.Tensor:
         """``(K, K)`` ``(1/N) sum_i Psi(x_i) (J(x_i) b_i)'``."""
         _, S_b, _ = self._check_ready()
         return S_b / self.n_states
 
     @property
-    def E_diffusion(self) -> torch.Tensor:  # noqa: N802
+    def E_diffusion(self) -> torch.Tensor:
         """``(K, K)`` ``(1/N) sum_i Psi(x_i) (1/2 H(x_i) : a_i)'`` (zero for ``diffusion='none'``)."""
         _, _, S_a = self._check_ready()
         return S_a / self.n_states
 
     @property
-    def E(self) -> torch.Tensor:  # noqa: N802
+    def E(self) -> torch.Tensor:
         """``(K, K)`` ``E_drift + E_diffusion`` = ``(1/N) sum_i Psi(x_i) (L Psi)(x_i)'``."""
         return self.E_drift + self.E_diffusion
 

@@ -49,10 +49,10 @@ def design_moments(accumulators: list[Any], excitation: str = "step",
     :func:`excitation_modes` (in its order): :class:`GramAccumulator` s give ``A``, :class:`GeneratorAccumulator` s
     give ``E`` as ``A`` and ``E_diffusion`` as the diffusion part (None otherwise). Each is stacked
     ``(n_modes, K, K)`` and mapped by :func:`unit_step_moments` to ``(1 + m, K, K)``."""
-    def design(X: torch.Tensor) -> torch.Tensor:  # noqa: N803
+    def design(X: torch.Tensor) -> torch.Tensor:
         return unit_step_moments(X, excitation, amplitude)
 
-    G = design(torch.stack([acc.G for acc in accumulators]))  # noqa: N806
+    G = design(torch.stack([acc.G for acc in accumulators]))
     if all(isinstance(acc, GeneratorAccumulator) for acc in accumulators):
         return (G, design(torch.stack([acc.E for acc in accumulators])),
                 design(torch.stack([acc.E_diffusion for acc in accumulators])))
@@ -150,7 +150,7 @@ class TransferGenerators:
             raise ValidationError(f"metadata and basis_spec must be JSON-able: {e}") from None
 
     @property
-    def K(self) -> int:  # noqa: N802
+    def K(self) -> int:
         return int(self.M0.shape[0])
 
     @property
@@ -158,19 +158,19 @@ class TransferGenerators:
         return int(self.Mg.shape[0])
 
     @property
-    def M1(self) -> torch.Tensor:  # noqa: N802
+    def M1(self) -> torch.Tensor:
         """``(m, K, K)`` ``M0 + Mg_j`` (generator under the unit step on input j)."""
         return self.M0.unsqueeze(0) + self.Mg
 
     @property
-    def L0(self) -> torch.Tensor:  # noqa: N802
+    def L0(self) -> torch.Tensor:
         """Koopman alias of ``M0`` (only for kind "koopman")."""
         if self.kind != "koopman":
             raise ValidationError("L0 is defined for kind 'koopman'; use M0 for P-F generators")
         return self.M0
 
     @property
-    def Lg(self) -> torch.Tensor:  # noqa: N802
+    def Lg(self) -> torch.Tensor:
         """Koopman alias of ``Mg`` (only for kind "koopman")."""
         if self.kind != "koopman":
             raise ValidationError("Lg is defined for kind 'koopman'; use Mg for P-F generators")
@@ -193,7 +193,7 @@ class TransferGenerators:
         """Load what :meth:`save` wrote; never unpickles arbitrary objects (``weights_only=True``)."""
         try:
             d = torch.load(path, map_location=map_location, weights_only=True)
-        except Exception as e:  # corrupt, truncated or foreign (e.g. pickled code)
+        except Exception as e:  # noqa: BLE001 -- corrupt, truncated or foreign files raise many kinds (pickle, zip, torch)
             raise ArtifactError(f"cannot load TransferGenerators from {os.fspath(path)!r}: {e}") from None
         if not isinstance(d, dict) or not {"M0", "Mg", "meta"} <= set(d):
             raise ArtifactError(f"{os.fspath(path)!r} is not a TransferGenerators file (keys {sorted(d)})")
@@ -213,7 +213,7 @@ def _spec_of(basis: Any) -> dict[str, Any] | None:
         spec = basis.spec()
         json.dumps(spec)
         return spec
-    except Exception:  # a user basis without spec(): the generators still work, they just cannot rebuild it
+    except Exception:  # noqa: BLE001 -- a user basis's spec() may fail any way: the generators still work, unrebuildable
         return None
 
 
@@ -242,14 +242,14 @@ def generators_from_grams(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor | 
     dt = check_positive(dt, "dt")
     diag: dict[str, Any] = {}
     if est.accumulator == "generator":
-        A = A.to(torch.float64)  # noqa: N806
+        A = A.to(torch.float64)
     if diffusion_part is not None:
         if est.accumulator != "generator":
             raise ValidationError("diffusion_part applies to the generator-moment estimators (gedmd) only")
-        Ed = diffusion_part.to(A)  # noqa: N806
+        Ed = diffusion_part.to(A)
         if Ed.shape != A.shape:
             raise ValidationError(f"diffusion_part must have shape {tuple(A.shape)}, got {tuple(Ed.shape)}")
-        A = A - Ed + Ed.mean(dim=0, keepdim=True)  # noqa: N806
+        A = A - Ed + Ed.mean(dim=0, keepdim=True)
         diag["pooled_diffusion"] = True
     solver = {"options": NSDMDOptions() if nsdmd is None else nsdmd, "callback": callback}
     gens, fit_diag = est.fit(G, A, Lam, dt, kind, reg, solver)
@@ -280,10 +280,10 @@ def generators_from_accumulators(accumulators: dict[str, Any], basis: Any, desig
     The modes are recombined to u = 0 and the unit steps (:func:`design_moments`); with common noise the states
     and so ``G`` are the same in every mode and the first mode's ``G`` is used. ``callback``: NSDMD's
     per-iteration callback."""
-    G, A, Ed = design_moments(list(accumulators.values()), design.excitation, design.amplitude)  # noqa: N806
+    G, A, Ed = design_moments(list(accumulators.values()), design.excitation, design.amplitude)
     if design.common_noise:
-        G = next(iter(accumulators.values())).G  # noqa: N806
-    Lam = basis.gram().detach().to(torch.float64) if hasattr(basis, "gram") else None  # noqa: N806
+        G = next(iter(accumulators.values())).G
+    Lam = basis.gram().detach().to(torch.float64) if hasattr(basis, "gram") else None
     mass = basis.integral().detach().to(torch.float64) if estimation.mass_correction else None
     return generators_from_grams(G, A, Lam, design.dt, kind, estimation.estimator, estimation.reg, mass,
                                  diffusion_part=Ed, nsdmd=estimation.nsdmd, callback=callback)
@@ -326,7 +326,7 @@ def estimate_generators(
     for key, mode in design.modes(system.m).items():
         for chunk in sampler.chunks(inputs=mode, common_noise=design.common_noise):
             accs[key].update(chunk)
-    M0, Mg, diag = generators_from_accumulators(accs, basis, design, estimation, kind, callback)  # noqa: N806
+    M0, Mg, diag = generators_from_accumulators(accs, basis, design, estimation, kind, callback)
     meta = {"system": getattr(system, "name", type(system).__name__), "n_states": sampler.n_states,
             "n_realizations": design.n_realizations, "common_noise": design.common_noise, "seed": design.seed,
             "reg": estimation.reg, "states": sampler.state_design, "margin": design.margin,

@@ -199,7 +199,7 @@ class GramAccumulator:
             raise ValidationError(f"x must be (B, n) and y (B, Rc, n); got x {tuple(x.shape)}, y {tuple(y.shape)}")
         if self.n is not None and x.shape[1] != self.n:
             raise ValidationError(f"x must have n = {self.n} columns, got {tuple(x.shape)}")
-        B, Rc, n = y.shape
+        B, Rc, _n = y.shape
         if B == 0 or Rc == 0:
             raise ValidationError(f"empty chunk: x {tuple(x.shape)}, y {tuple(y.shape)}")
         check_device(y, x.device, "y", "x")
@@ -241,7 +241,7 @@ class GramAccumulator:
                     py += self._features(ys.reshape(-1, n)).reshape(bsz, ys.shape[1], K).sum(dim=1)
             self._add(px, py, Rc)
 
-    def _add(self, px: torch.Tensor, py: torch.Tensor, Rc: int) -> None:  # noqa: N803
+    def _add(self, px: torch.Tensor, py: torch.Tensor, Rc: int) -> None:
         """Add one block to the sums: ``S_xx += Rc px'px`` (each state stands for its Rc pairs), ``S_xy += px'py``
         with ``py`` the per-state sums of the successors' features ``(b, K)``."""
         assert self.S_xx is not None and self.S_xy is not None  # allocated together by _init before every _add
@@ -265,7 +265,7 @@ class GramAccumulator:
         ``(rows, Rc, K / q_n)`` partial products stay under ``max_elements`` (at least one state per block).
         Every successor feature is computed (none skipped), so ``evaluated`` grows by ``B * Rc * K``."""
         check_finite(y, "y")
-        B, Rc, n = y.shape
+        B, Rc, _n = y.shape
         y = y.to(torch.float64)
         K = math.prod(int(a.numel()) for a in sep.axes)
         self._init(K, x.device)
@@ -359,14 +359,14 @@ class GramAccumulator:
         return self.S_xx, self.S_xy
 
     @property
-    def G(self) -> torch.Tensor:  # noqa: N802 -- the paper's symbol
+    def G(self) -> torch.Tensor:
         """``(K, K)`` ``(1/N) sum_i Psi(x_i) Psi(x_i)'`` (symmetric)."""
         S_xx, _ = self._check_ready()
         G = S_xx / self.n_pairs
         return 0.5 * (G + G.t())
 
     @property
-    def A(self) -> torch.Tensor:  # noqa: N802
+    def A(self) -> torch.Tensor:
         """``(K, K)`` ``(1/(N R)) sum_{i,l} Psi(x_i) Psi(y_i^l)'``."""
         _, S_xy = self._check_ready()
         return S_xy / self.n_pairs
@@ -431,7 +431,7 @@ def _locality_order(x: torch.Tensor, rows: int) -> torch.Tensor:
     return torch.argsort(key.to(torch.float64) * (hi[-1] - lo[-1] + 1.0) + (x[:, -1] - lo[-1]), stable=True)
 
 
-def _block_shape(x: torch.Tensor, y: torch.Tensor, K: int, cap: int  # noqa: N803
+def _block_shape(x: torch.Tensor, y: torch.Tensor, K: int, cap: int
                  ) -> tuple[torch.Tensor, torch.Tensor, int, int]:
     """Blocks of the fast RBF path: ``rows`` states by ``lstep`` realisations with ``rows * lstep * K <= cap``
     where possible. Returns ``(x, y, rows, lstep)``; whole states are reordered so a block is spatially compact

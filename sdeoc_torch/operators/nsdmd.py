@@ -234,9 +234,9 @@ class _Monitor:
                 self.callback(dict(info))
 
 
-def _fw_gap(X: torch.Tensor, gX: torch.Tensor) -> torch.Tensor:
+def _fw_gap(X: torch.Tensor, grad_x: torch.Tensor) -> torch.Tensor:
     """Frank-Wolfe duality gap ``<g, X> - sum_i min_j g_ij`` (an upper bound on ``f(X) - f*``), ``(b,)``."""
-    return ((gX * X).sum(dim=(-1, -2)) - gX.min(dim=-1).values.sum(dim=-1)).clamp_min(0.0)
+    return ((grad_x * X).sum(dim=(-1, -2)) - grad_x.min(dim=-1).values.sum(dim=-1)).clamp_min(0.0)
 
 
 def _batched_inputs(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor, weighting: str
@@ -283,16 +283,16 @@ def _quadratic(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor, weighting: s
     if W is None:
         S = None
         B = Ghat.transpose(-1, -2) @ C
-        lam_S = torch.ones(b, dtype=torch.float64, device=G.device)
+        lam_s = torch.ones(b, dtype=torch.float64, device=G.device)
     else:
         S = W @ W.transpose(-1, -2)
         S = 0.5 * (S + S.transpose(-1, -2))
         B = Ghat.transpose(-1, -2) @ C @ W.transpose(-1, -2)
-        lam_S = torch.linalg.eigvalsh(S)[..., -1]
+        lam_s = torch.linalg.eigvalsh(S)[..., -1]
     c0 = (C**2).sum(dim=(-1, -2))
-    lam_H = torch.linalg.eigvalsh(H)[..., -1]
+    lam_h = torch.linalg.eigvalsh(H)[..., -1]
     # Exact Lipschitz constant of grad f = 2 (H X S - B); a hair above it guards against eigvalsh rounding.
-    Lip = (2.0 * lam_H * lam_S * (1 + 1e-10)).clamp_min(1e-300).reshape(b, 1, 1)
+    Lip = (2.0 * lam_h * lam_s * (1 + 1e-10)).clamp_min(1e-300).reshape(b, 1, 1)
     return _Quadratic(H, S, B, c0, Lip)
 
 
@@ -322,15 +322,18 @@ def _active_set_phase(X: torch.Tensor, q: _Quadratic, cfg: NSDMDOptions, monitor
     """:func:`_active_set_paper` on every problem of the batch (``X`` is updated in place); returns the largest
     face-solve count and the mask of problems it leaves uncertified."""
     b = X.shape[0]
-    f_cur, gX = q.obj_grad(X)
-    gap = _fw_gap(X, gX)
+    f_cur, grad_x = q.obj_grad(X)
+    gap = _fw_gap(X, grad_x)
     logs: list[list[tuple[int, float, float]]] = []
     it0 = 0
     certified = _certified_scalar(cfg)
     for i in range(b):
         log: list[tuple[int, float, float]] = []
-        X[i], n = _active_set_paper(X[i], q.H[i], q.B[i], q.c0[i], certified,
-                                    report=(lambda n, f, g, log=log: log.append((n, f, g))) if monitor.on else None)
+
+        def report(n: int, f: float, g: float, log: list[tuple[int, float, float]] = log) -> None:
+            log.append((n, f, g))
+
+        X[i], n = _active_set_paper(X[i], q.H[i], q.B[i], q.c0[i], certified, report=report if monitor.on else None)
         logs.append(log)
         it0 = max(it0, n)
     # one check per face solve, reported after the batch is solved (each problem holds its last value)
@@ -342,8 +345,8 @@ def _active_set_phase(X: torch.Tensor, q: _Quadratic, cfg: NSDMDOptions, monitor
                 fs[i], gs[i] = seen_i[-1]
             act += not (seen_i and certified(*seen_i[-1]))
         monitor.emit(r, fs, gs, torch.arange(b, device=X.device) < act)  # only its count is reported
-    f_cur, gX = q.obj_grad(X)
-    gap = _fw_gap(X, gX)
+    f_cur, grad_x = q.obj_grad(X)
+    gap = _fw_gap(X, grad_x)
     active = ~_certified(cfg, f_cur, gap)
     monitor.emit(it0, f_cur, gap, active)
     return it0, active
@@ -359,8 +362,8 @@ def _fista(X: torch.Tensor, q: _Quadratic, cfg: NSDMDOptions, it0: int, active: 
     supports = _Supports(b)
     it = it0
     for it in range(it0 + 1, it0 + cfg.max_iter + 1) if bool(active.any()) else ():
-        gY = 2.0 * (q.hxs(Y) - q.B)
-        Xn = _project_simplex_michelot(Y - gY / q.Lip)
+        grad_y = 2.0 * (q.hxs(Y) - q.B)
+        Xn = _project_simplex_michelot(Y - grad_y / q.Lip)
         # Adaptive restart: momentum points uphill when <Y - Xn, Xn - X> > 0.
         restart = ((Y - Xn) * (Xn - X)).sum(dim=(-1, -2), keepdim=True) > 0
         tn = 0.5 * (1 + torch.sqrt(1 + 4 * t * t))
@@ -370,8 +373,8 @@ def _fista(X: torch.Tensor, q: _Quadratic, cfg: NSDMDOptions, it0: int, active: 
         X, Y, t = torch.where(a3, Xn, X), torch.where(a3, Yn, Y), torch.where(a3, tn, t)
         if (it - it0) % cfg.check_every and it != it0 + cfg.max_iter:
             continue
-        f_cur, gX = q.obj_grad(X)
-        gap = _fw_gap(X, gX)
+        f_cur, grad_x = q.obj_grad(X)
+        gap = _fw_gap(X, grad_x)
         done = _certified(cfg, f_cur, gap)
         if cfg.polish:
             _polish_stable_supports(X, Y, t, q, cfg, active & ~done, done, f_cur, gap, supports)
@@ -388,9 +391,9 @@ def _result(X: torch.Tensor, G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor
     certified."""
     P = X.transpose(-1, -2)
     obj = nsdmd_objective(G, A, Lam, P, weighting)
-    _, gX = q.obj_grad(X)
-    gap = _fw_gap(X, gX)
-    pg = q.Lip.reshape(-1) * torch.linalg.matrix_norm(X - project_simplex(X - gX / q.Lip))
+    _, grad_x = q.obj_grad(X)
+    gap = _fw_gap(X, grad_x)
+    pg = q.Lip.reshape(-1) * torch.linalg.matrix_norm(X - project_simplex(X - grad_x / q.Lip))
     converged = gap <= cfg.rtol * obj + cfg.atol
     # The check used the expanded quadratic; the final flag uses the residual-form objective.
     if not bool(converged.all()):

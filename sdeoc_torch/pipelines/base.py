@@ -51,7 +51,7 @@ class EvaluationConfig:
     def __init__(
         self,
         n_paths: int = 1000,
-        T: float = 20.0,  # noqa: N803
+        T: float = 20.0,
         dt: float = 0.005,
         seed: int = 12345,
         reference: bool = True,
@@ -170,7 +170,7 @@ class Pipeline:
         gen = torch.Generator().manual_seed(cfg.seed + 1)
         x0 = system.sample_box(cfg.plot_paths, generator=gen)
         horizon = min(cfg.T, 10.0)  # enough to see convergence, short enough to read
-        every = max(1, int(round(horizon / cfg.dt / 200)))
+        every = max(1, round(horizon / cfg.dt / 200))
         paths: dict[str, Tensor] = {}
         for label, c in ctrls.items():
             recorded = simulate(system, c, x0, horizon, cfg.dt, seed=cfg.seed + 1, record_every=every).paths

@@ -57,10 +57,10 @@ class KPIControl(Pipeline):
         basis: BasisFactory | nn.Module | None = None,
         policy_basis: BasisFactory | nn.Module | None = None,
         k0: str = "zero",
-        design: DataDesign = DataDesign(n_states=500, n_realizations=100, states="uniform"),  # noqa: B008
-        policy_iteration: PolicyIterationOptions = PolicyIterationOptions(),  # noqa: B008
-        discount: DiscountOptions = DiscountOptions(),  # noqa: B008
-        check: MonteCarloCheck = MonteCarloCheck(),  # noqa: B008
+        design: DataDesign = DataDesign(n_states=500, n_realizations=100, states="uniform"),
+        policy_iteration: PolicyIterationOptions = PolicyIterationOptions(),
+        discount: DiscountOptions = DiscountOptions(),
+        check: MonteCarloCheck = MonteCarloCheck(),
     ) -> None:
         super().__init__()
         if k0 not in INITIAL_POLICIES:

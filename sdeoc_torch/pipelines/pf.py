@@ -61,11 +61,11 @@ class PFControl(Pipeline):
     def __init__(
         self,
         basis: BasisFactory | nn.Module | None = None,
-        design: DataDesign = DataDesign(),  # noqa: B008 -- frozen, shared default
-        estimation: EstimationOptions = EstimationOptions(mass_correction=True),  # noqa: B008
-        program: ProgramOptions = ProgramOptions(),  # noqa: B008
-        solver: SolverOptions = SolverOptions(),  # noqa: B008
-        local: LocalLQROptions = LocalLQROptions(),  # noqa: B008
+        design: DataDesign = DataDesign(),
+        estimation: EstimationOptions = EstimationOptions(mass_correction=True),
+        program: ProgramOptions = ProgramOptions(),
+        solver: SolverOptions = SolverOptions(),
+        local: LocalLQROptions = LocalLQROptions(),
     ) -> None:
         super().__init__()
         self.basis_spec = basis
@@ -124,7 +124,7 @@ class PFControl(Pipeline):
                 self.reporter.scalar(f"nsdmd_iter/{name}/gap", float(gap), int(info["iteration"]))
 
         callback = log_nsdmd if self.estimation.estimator in ("nsdmd", "nsdmd_edmd") else None
-        M0, Mg, diag = generators_from_accumulators(dict(accs), basis, self.design, self.estimation,  # noqa: N806
+        M0, Mg, diag = generators_from_accumulators(dict(accs), basis, self.design, self.estimation,
                                                     callback=callback)
         self.generators = (M0, Mg)
         self.metrics["generators"] = jsonable(diag)
@@ -139,7 +139,7 @@ class PFControl(Pipeline):
 
     def _edmd_residuals(self, accs: Mapping[str, Any], keys: list[str]) -> dict[str, float]:
         """Relative EDMD residual ``|G K - A| / |A|`` per recombined input mode."""
-        G, A, _ = design_moments(list(accs.values()), self.design.excitation, self.design.amplitude)  # noqa: N806
+        G, A, _ = design_moments(list(accs.values()), self.design.excitation, self.design.amplitude)
         out: dict[str, float] = {}
         for i, k in enumerate(keys):
             koopman = edmd(G[i], A[i], reg=self.estimation.reg)

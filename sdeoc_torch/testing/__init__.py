@@ -2,7 +2,7 @@
 
 A user who writes a basis, a system or a data source subclasses the matching contract in a test module and
 implements one hook; pytest then runs every check of the contract on it, the same checks the library's own classes
-pass (``tests/test_contracts.py``). The contracts are plain classes whose names do not start with ``Test``, so
+pass (``tests/testing/test_contracts.py``). The contracts are plain classes whose names do not start with ``Test``, so
 pytest collects only the subclasses (name those ``Test...``). Do not give a subclass an ``__init__``.
 
 Example, for a user's basis::

@@ -31,21 +31,21 @@ def hjb_terms(system: ControlAffineSDE, x: Tensor) -> dict[str, Tensor]:
     """
     z = x.detach().clone().requires_grad_(True)
     V = system.analytic_value(z)
-    (dV,) = torch.autograd.grad(V.sum(), z, create_graph=True)
-    rows = [torch.autograd.grad(dV[:, i].sum(), z, retain_graph=True)[0] for i in range(system.n)]
+    (grad_v,) = torch.autograd.grad(V.sum(), z, create_graph=True)
+    rows = [torch.autograd.grad(grad_v[:, i].sum(), z, retain_graph=True)[0] for i in range(system.n)]
     H = torch.stack(rows, dim=1).detach()  # (B, n, n)
-    dV = dV.detach()
+    grad_v = grad_v.detach()
     u = system.analytic_policy(x)
     D = system.diffusion(x)
     rho = float(getattr(system, "average_cost_rate", 0.0))
     return {
         "q": system.q(x),
-        "grad_f": (dV * system.f(x)).sum(1),
-        "grad_gu": (dV * torch.bmm(system.g(x), u.unsqueeze(-1)).squeeze(-1)).sum(1),
+        "grad_f": (grad_v * system.f(x)).sum(1),
+        "grad_gu": (grad_v * torch.bmm(system.g(x), u.unsqueeze(-1)).squeeze(-1)).sum(1),
         "control": system.r * (u * u).sum(1),
         "generator": 0.5 * torch.einsum("bij,bik,bjk->b", H, D, D),
         "rho": torch.full_like(V.detach(), -rho),
-        "grad": dV,
+        "grad": grad_v,
     }
 
 

@@ -501,9 +501,9 @@ def test_rbf_bad_widths_and_centres() -> None:
         b._set_widths(torch.tensor([1.0, 0.0, 1.0]))
     with pytest.raises(ValidationError, match="widths must be > 0"):
         b.widths = -2.0
-    with pytest.raises(ValidationError, match="widths out of range for torch.float64: 1/s"):
+    with pytest.raises(ValidationError, match=r"widths out of range for torch.float64: 1/s"):
         GaussianRBF(c, 1e-320)
-    with pytest.raises(ValidationError, match="widths out of range for torch.float32: 1/s"):
+    with pytest.raises(ValidationError, match=r"widths out of range for torch.float32: 1/s"):
         GaussianRBF(c, 1e-25, dtype=torch.float32)
     with pytest.raises(ValidationError, match="widths out of range"):
         GaussianRBF(c, 1e200)
@@ -531,7 +531,7 @@ def test_bad_inputs_x(name: str) -> None:
             method(torch.zeros(3, 2, dtype=torch.long))
         with pytest.raises(ValidationError, match=r"x must have shape \(B, n\)"):
             method(torch.zeros(2, dtype=F64))
-        with pytest.raises(ValidationError, match="x must be a torch.Tensor"):
+        with pytest.raises(ValidationError, match=r"x must be a torch.Tensor"):
             method([[0.0, 0.0]])
         with pytest.raises(ValidationError, match="x is empty"):
             method(torch.zeros(0, 2, dtype=F64))
@@ -564,7 +564,7 @@ def test_constructor_and_selection_errors() -> None:
         GaussianRBF.grid([[-1, 1]], 3, width=-0.5)
     with pytest.raises(ValidationError, match="K must be >= 1"):
         GaussianRBF.random([[-1, 1]], 0, 0.5)
-    with pytest.raises(ValidationError, match="generator must be a torch.Generator"):
+    with pytest.raises(ValidationError, match=r"generator must be a torch.Generator"):
         GaussianRBF.random([[-1, 1]], 3, 0.5, generator=0)
     b = GaussianRBF.grid([[-1, 1]], 3)
     with pytest.raises(ValidationError, match="mask removes all 3 centres"):

@@ -52,11 +52,11 @@ def _independent_program(M0: np.ndarray, Mg: np.ndarray, c: np.ndarray, s: float
     d = math.sqrt(2 * math.pi) * s * (s * s + ck * ck)
     xs = np.linspace(c.min() - s, c.max() + s, n_col)
     h = xs[1] - xs[0]
-    xs_S = xs[np.abs(xs) > delta]
-    Psi = np.exp(-((xs_S[:, None] - ck[None, :]) ** 2) / (2 * s * s))
+    xs_s = xs[np.abs(xs) > delta]
+    Psi = np.exp(-((xs_s[:, None] - ck[None, :]) ** 2) / (2 * s * s))
     v = cp.Variable(keep.sum(), nonneg=True)
     w = cp.Variable(keep.sum())
-    cost = d @ v + r * h * sum(cp.quad_over_lin(Psi[i] @ w, Psi[i] @ v) for i in range(len(xs_S)))
+    cost = d @ v + r * h * sum(cp.quad_over_lin(Psi[i] @ w, Psi[i] @ v) for i in range(len(xs_s)))
     lhs = -(M0k @ v + Mgk @ w)
     cons = [lhs >= 1.0] if relax else [lhs == 1.0]
     prob = cp.Problem(cp.Minimize(cost), cons)

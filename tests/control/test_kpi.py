@@ -146,7 +146,7 @@ def test_luo2d_monte_carlo_check_and_exports(tmp_path) -> None:
     pol2, val2 = load_controller(tmp_path / "k.pt"), load_value(tmp_path / "v.pt")
     assert torch.equal(pol2(x), pol(x)) and torch.equal(val2(x), val(x))
     # per-iteration history for plotting
-    V, U = res.history_on(x)  # noqa: N806
+    V, U = res.history_on(x)
     assert V.shape == (res.iterations, 3) and U.shape == (res.iterations + 1, 3, 1)
     assert torch.allclose(V[-1], val(x))
 
@@ -212,11 +212,11 @@ def test_series_evaluation_is_a_finite_horizon_value() -> None:
     )
     kpi.identify()
     coef = torch.tensor([[-c]], dtype=torch.float64)
-    Lc = kpi.closed_loop_generator(coef, 0)  # noqa: N806
+    Lc = kpi.closed_loop_generator(coef, 0)
     b_ = kpi.cost_coefficients(coef)
     w_series, _ = kpi.evaluate(Lc, b_)
     e = 2 * (a - b * c) + s * s
-    T = (kpi.series_terms + 1) * kpi.dt  # noqa: N806
+    T = (kpi.series_terms + 1) * kpi.dt
     truth = (1 + r * c * c) * (1 - math.exp(e * T)) / (-e)
     # tolerances: EM one-step bias dt (a - b c)^2 / |e| ~ 0.8%, Wiener-term noise ~0.4%, left-point sum ~1%
     assert kpi.series_terms == 15
@@ -249,8 +249,8 @@ def test_recombined_generators_are_those_of_the_combined_moments(design: dict) -
         for chunk in kpi.sampler.chunks(inputs=inputs):
             acc.update(chunk)
         accs.append(acc)
-    A = unit_step_moments(torch.stack([acc.A for acc in accs]), kpi.design.excitation, kpi.design.amplitude)  # noqa: N806
-    L = koopman_generator(edmd(accs[0].G, A), 0.01)  # noqa: N806
+    A = unit_step_moments(torch.stack([acc.A for acc in accs]), kpi.design.excitation, kpi.design.amplitude)
+    L = koopman_generator(edmd(accs[0].G, A), 0.01)
     scale = float(L.abs().max())
     assert float((kpi.L0 - L[0]).abs().max()) < 1e-12 * scale
     assert float((kpi.Lg[0] - (L[1] - L[0])).abs().max()) < 1e-12 * scale
@@ -294,23 +294,23 @@ def test_bad_arguments() -> None:
     system = lq()
     basis = Monomials(1, (1, 2))
     design = uniform(10, 10)
-    with pytest.raises(ValidationError, match="design.dt"):
+    with pytest.raises(ValidationError, match=r"design.dt"):
         KoopmanPolicyIteration(system, basis, uniform(10, 10, dt=0.0))
-    with pytest.raises(ValidationError, match="design.n_states"):
+    with pytest.raises(ValidationError, match=r"design.n_states"):
         KoopmanPolicyIteration(system, basis, uniform(0, 10))
-    with pytest.raises(ValidationError, match="basis.n"):
+    with pytest.raises(ValidationError, match=r"basis.n"):
         KoopmanPolicyIteration(system, Monomials(2, (1, 2)), design)
-    with pytest.raises(ValidationError, match="policy_basis.n"):
+    with pytest.raises(ValidationError, match=r"policy_basis.n"):
         KoopmanPolicyIteration(system, basis, design, policy_basis=Monomials(2, (1, 1)))
     with pytest.raises(ValidationError, match="evaluation"):
         KoopmanPolicyIteration(system, basis, design, pi(evaluation="exact"))
     with pytest.raises(ValidationError, match="closed_loop"):
         KoopmanPolicyIteration(system, basis, design, pi(closed_loop="model"))
-    with pytest.raises(ValidationError, match="discount.mode"):
+    with pytest.raises(ValidationError, match=r"discount.mode"):
         KoopmanPolicyIteration(system, basis, design, discount=DiscountOptions(mode="yes"))
-    with pytest.raises(ValidationError, match="discount.decay"):
+    with pytest.raises(ValidationError, match=r"discount.decay"):
         KoopmanPolicyIteration(system, basis, design, discount=DiscountOptions(decay=1.5))
-    with pytest.raises(ValidationError, match="check.paths"):
+    with pytest.raises(ValidationError, match=r"check.paths"):
         KoopmanPolicyIteration(system, basis, design, check=MonteCarloCheck(paths=-1))
     with pytest.raises(ValidationError, match="callbacks"):
         KoopmanPolicyIteration(system, basis, design, callbacks=[3])
@@ -324,12 +324,12 @@ def test_bad_arguments() -> None:
     with pytest.raises(ValidationError, match="check must be"):
         KoopmanPolicyIteration(system, basis, design, check=200)  # type: ignore[arg-type]
     # a margin is measured in basis widths: monomials have none
-    with pytest.raises(ValidationError, match="design.margin"):
+    with pytest.raises(ValidationError, match=r"design.margin"):
         KoopmanPolicyIteration(system, basis, uniform(10, 10, margin=1.0))
     with pytest.raises(ValidationError, match="r"):
         LinearSDE(A=-1.0, B=1.0, r=0.0)
     system.r = -1.0  # a system mutated after construction is still refused
-    with pytest.raises(ValidationError, match="system.r"):
+    with pytest.raises(ValidationError, match=r"system.r"):
         KoopmanPolicyIteration(system, basis, design)
 
 

@@ -56,7 +56,7 @@ def test_lqr_stochastic_scalar_closed_form() -> None:
     assert float(P) == pytest.approx(P_exact, rel=1e-10)
     assert float(K) == pytest.approx(b * P_exact / r, rel=1e-10)
     # scalar_pf linearisation: P = (s^2 + sqrt(s^4 + 4)) / 2 = 1.1328
-    K0, P0 = lqr(torch.zeros(1, 1), torch.ones(1, 1), 1.0, 1.0, noise_operator_from_matrices(torch.tensor([[[0.5]]])))
+    _, P0 = lqr(torch.zeros(1, 1), torch.ones(1, 1), 1.0, 1.0, noise_operator_from_matrices(torch.tensor([[[0.5]]])))
     assert float(P0) == pytest.approx((0.25 + math.sqrt(0.0625 + 4)) / 2, rel=1e-10)
 
 
@@ -65,12 +65,12 @@ def test_lqr_matches_scipy_and_stochastic_care() -> None:
     A = rng.standard_normal((3, 3))
     B = rng.standard_normal((3, 1))
     Q = np.eye(3)
-    K, P = lqr(torch.from_numpy(A), torch.from_numpy(B), torch.from_numpy(Q), 2.0)
+    _, P = lqr(torch.from_numpy(A), torch.from_numpy(B), torch.from_numpy(Q), 2.0)
     np.testing.assert_allclose(P.numpy(), scipy.linalg.solve_continuous_are(A, B, Q, 2.0 * np.eye(1)), rtol=1e-9)
     C = 0.1 * rng.standard_normal((2, 3, 3))
-    K1, P1 = lqr(torch.from_numpy(A), torch.from_numpy(B), torch.from_numpy(Q), 2.0,
+    _, P1 = lqr(torch.from_numpy(A), torch.from_numpy(B), torch.from_numpy(Q), 2.0,
                  noise_operator=noise_operator_from_matrices(torch.from_numpy(C)))
-    K_ref, P_ref = solve_stochastic_care(A, B, Q, 2.0, C)
+    _, P_ref = solve_stochastic_care(A, B, Q, 2.0, C)
     np.testing.assert_allclose(P1.numpy(), P_ref.numpy(), rtol=1e-8, atol=1e-10)
     # the generalised Riccati residual, written out independently
     res = A.T @ P1.numpy() + P1.numpy() @ A + sum(c.T @ P1.numpy() @ c for c in C) + Q \
@@ -119,7 +119,7 @@ def test_fit_linear_dmd_recovers_linear_sde() -> None:
     assert model.noise_operator is not None
     assert float((model.noise_operator - Pi_true).abs().max()) < 0.05 * float(Pi_true.abs().max())
     assert 0.0 <= model.residual < 0.5  # the mean of R = 100 successors still carries noise
-    Ac, Bc = model.continuous()
+    _, Bc = model.continuous()
     assert torch.allclose(Bc, B, atol=0.2)
 
 
@@ -261,9 +261,9 @@ def test_blending_density_controller_one_basis_pass_matches_formula() -> None:
 
     basis = GaussianRBF.grid([[-2.0, 2.0]], 5)
     v = torch.tensor([1.0, 0.5, 0.2, 0.7, 1.3], dtype=torch.float64)
-    W = torch.tensor([[2.0], [0.4], [0.0], [-0.6], [-2.5]], dtype=torch.float64)  # noqa: N806
+    W = torch.tensor([[2.0], [0.4], [0.0], [-0.6], [-2.5]], dtype=torch.float64)
     dc = DensityController(basis, v, W)
-    P = torch.tensor([[2.0]], dtype=torch.float64)  # noqa: N806
+    P = torch.tensor([[2.0]], dtype=torch.float64)
     loc = LinearFeedback(torch.tensor([[1.2]], dtype=torch.float64))
     bl = BlendedController(dc, loc, LocalDensity.from_radius(P, 1.0, scale=3.0))
     x = torch.tensor([[0.0], [0.1], [0.4], [0.69], [0.8], [-1.7]], dtype=torch.float64)

@@ -80,7 +80,7 @@ def test_constant_g_control_generator_is_minus_d_dx_on_a_grid():
     np.testing.assert_allclose((a1.E_drift - a0.E_drift).numpy(),
                                (a1.E - a0.E).numpy(), atol=1e-9)  # same states, same noise: diffusion cancels
     Lam = basis.gram()
-    M0, Mg, _ = generators_from_grams(a0.G, torch.stack([a0.E, a1.E]), Lam, 0.01, "pf", "gedmd")
+    _, Mg, _ = generators_from_grams(a0.G, torch.stack([a0.E, a1.E]), Lam, 0.01, "pf", "gedmd")
     c = basis.centers[:, 0].numpy()
     s = float(basis.widths[0, 0])
     xs = np.linspace(-7, 7, 141)
@@ -96,8 +96,8 @@ def test_constant_g_control_generator_is_minus_d_dx_on_a_grid():
     cc = np.sin(c / 2)
     xg = S.initial_states()[:, 0].numpy()
     Pg = np.exp(-0.5 * (xg[:, None] - c) ** 2 / s**2)
-    dPg = -(xg[:, None] - c) / s**2 * Pg
-    proj = np.linalg.lstsq(Pg, dPg @ cc, rcond=None)[0]
+    d_pg = -(xg[:, None] - c) / s**2 * Pg
+    proj = np.linalg.lstsq(Pg, d_pg @ cc, rcond=None)[0]
     np.testing.assert_allclose(Lg[0].numpy() @ cc, proj, rtol=1e-7, atol=1e-7 * np.abs(proj).max())
 
 
@@ -237,7 +237,7 @@ def test_gedmd_errors():
         acc.update_xy(x, torch.zeros(3, 2, dtype=F64))
     with pytest.raises(ValidationError, match="n = 1"):
         acc.update_xy(torch.zeros(3, 2, dtype=F64), torch.zeros(3, 2, 2, dtype=F64))
-    with pytest.raises(ValidationError, match="NaN|inf"):
+    with pytest.raises(ValidationError, match=r"NaN|inf"):
         acc.update_xy(x, torch.full((3, 2, 1), float("nan"), dtype=F64))
     with pytest.raises(ValidationError, match="chunk"):
         acc.update(object())

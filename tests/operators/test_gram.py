@@ -114,7 +114,7 @@ def test_bad_input(basis):
         acc.update_xy(x, y[:, 0])
     with pytest.raises(ValidationError, match="floating"):
         acc.update_xy(x.long(), y)
-    with pytest.raises(ValidationError, match="x .B, n. and y"):
+    with pytest.raises(ValidationError, match=r"x .B, n. and y"):
         acc.update(object())
     with pytest.raises(ValidationError, match="max_elements"):
         GramAccumulator(basis, max_elements=0)

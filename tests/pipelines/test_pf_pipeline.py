@@ -36,7 +36,7 @@ def test_pipeline_generators_equal_estimate_generators(estimator, common):
                               DataDesign(dt=0.01, n_states=200, n_realizations=20, common_noise=common, seed=7,
                                          excitation="symmetric", amplitude=4.0),
                               EstimationOptions(estimator=estimator, mass_correction=True), box=box)
-    M0, Mg = pipe.generators  # noqa: N806
+    M0, Mg = pipe.generators
     for got, want in ((M0, ref.M0), (Mg, ref.Mg)):
         np.testing.assert_allclose(got.numpy(), want.numpy(), rtol=1e-8, atol=1e-8 * float(want.abs().max()))
     assert pipe.hparams()["design.excitation"] == "symmetric" and pipe.hparams()["design.margin"] == 2.0

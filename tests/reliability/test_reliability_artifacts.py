@@ -53,7 +53,7 @@ _ARTIFACT_WRAPPER = {"format": "sdeoc_torch.artifact", "version": 1, "spec": "{}
 def test_artifact_readers_refuse_code(tmp_path, reader):
     marker = tmp_path / "marker.txt"
     for f in _evil_files(tmp_path, marker, _ARTIFACT_WRAPPER):
-        with pytest.raises(ArtifactError, match="refused|not a readable|unsafe"):
+        with pytest.raises(ArtifactError, match=r"refused|not a readable|unsafe"):
             reader(f)
         assert not marker.exists()
 

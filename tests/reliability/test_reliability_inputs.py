@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import re
+from typing import Any, ClassVar
 
 import pytest
 import torch
@@ -204,7 +205,8 @@ XM, YM = X.to(META), Y.to(META)
 
 
 class _SameDevice(TorchFunctionMode):
-    _MOVES = {torch.Tensor.to, torch.Tensor.copy_, torch.Tensor.cpu, torch.Tensor.cuda, torch.Tensor.new_tensor}
+    _MOVES: ClassVar[set[Any]] = {torch.Tensor.to, torch.Tensor.copy_, torch.Tensor.cpu, torch.Tensor.cuda,
+                                  torch.Tensor.new_tensor}
 
     def __torch_function__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}

@@ -119,7 +119,7 @@ def test_same_seed_same_numbers_and_sigkill_resume(tmp_path, train_module, repo_
     assert float(u[0].abs().max()) > 0  # a real controller, not a zero placeholder
 
 
-class _Crash(RuntimeError):
+class _CrashError(RuntimeError):
     pass
 
 
@@ -142,7 +142,7 @@ def test_mid_pass_resume_reduces_every_chunk_exactly_once(tmp_path):
 
         def update(self, c) -> None:
             if self.fail_after is not None and self.updates >= self.fail_after:
-                raise _Crash
+                raise _CrashError
             self.updates += 1
             super().update(c)
 
@@ -169,7 +169,7 @@ def test_mid_pass_resume_reduces_every_chunk_exactly_once(tmp_path):
     opts = TrainerOptions(enable_progress_bar=False, checkpoint_every_n_steps=7)
     a = {k: Acc(basis) for k in ("zero", "step0")}
     a["zero"].fail_after = 25
-    with pytest.raises(_Crash):
+    with pytest.raises(_CrashError):
         run_with_trainer(P(a), system, tmp_path, Reporter(), options=opts)
     st = torch.load(tmp_path / "checkpoints" / "00_data" / "last.ckpt", weights_only=True)["sdeoc_stage"]
     assert len(st["ranks"][0]["done"]) == 21  # the periodic checkpoint after chunk 21 (every 7)

@@ -185,7 +185,7 @@ def test_user_constraint_contradicting_positivity_is_infeasible(tiny):
 def test_negative_state_cost_on_the_inequality_cone_is_unbounded(tiny):
     sysc, basis, gen = tiny
     feas = DensityOCP(gen, basis, sysc, ProgramOptions(delta=DELTA, collocation=NCOL, constraint="inequality")).solve()
-    keep, M0, Mg, _ = _kept(basis, gen)
+    _keep, M0, Mg, _ = _kept(basis, gen)
     v, w = feas.v.numpy(), feas.W[:, 0].numpy()
     ctrl = feas.control_cost
     c = 2.0 * ctrl / v.sum() + 1.0  # state cost -c on every bump: makes the objective at (v, w) negative
@@ -246,7 +246,7 @@ def test_kpi_destabilising_k0_without_discount_stops_with_spectrum():
     k0 = torch.tensor([[1.0], [0.0]], dtype=F64)  # u = +x on {x, x^2}: closed loop dx = (a + 1) x dt + s x dW
     kpi = KoopmanPolicyIteration(system, Monomials(1, (1, 2)), DataDesign(n_states=2000, n_realizations=100,
                                  states="uniform"), discount=DiscountOptions(mode="none"))
-    with pytest.raises(DivergenceError, match="not stabilising.*discount='auto'") as ei:
+    with pytest.raises(DivergenceError, match=r"not stabilising.*discount='auto'") as ei:
         kpi.fit(k0)
     d = ei.value.diagnosis
     assert d["iteration"] == 0 and d["stage"] == "policy iteration" and d["values"] is None
@@ -274,7 +274,7 @@ def test_kpi_overflowing_data_is_a_divergence_not_a_matrix_error():
     system = LinearSDE(A=0.5, B=1.0, Q=1.0, r=1.0, sigma=0.3, box=[[-1e90, 1e90]])
     kpi = KoopmanPolicyIteration(system, Monomials(1, (1, 4)), DataDesign(n_states=50, n_realizations=5,
                                  states="uniform"))
-    with pytest.raises(DivergenceError, match="not finite.*overflow") as ei:
+    with pytest.raises(DivergenceError, match=r"not finite.*overflow") as ei:
         kpi.fit()
     d = ei.value.diagnosis
     assert d["stage"] == "data" and d["inputs"] == "zero" and "G" in d["non_finite"] and d["box"] == [[-1e90, 1e90]]

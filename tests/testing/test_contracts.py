@@ -191,7 +191,7 @@ class _OffJacobianRBF(GaussianRBF):
     def _jacobian(self, x: torch.Tensor) -> torch.Tensor:
         return 1.001 * super()._jacobian(x)
 
-    def gram(self, box=None) -> torch.Tensor:  # noqa: ANN001
+    def gram(self, box=None) -> torch.Tensor:
         return (1.0 + 1e-6) * super().gram(box)
 
 
@@ -256,7 +256,7 @@ def test_system_contract_rejects_broken_systems() -> None:
 
 
 class _ChunkSeededSampler(OneStepSampler):
-    def _chunk(self, index, *args):  # noqa: ANN001, ANN002
+    def _chunk(self, index, *args):
         c = super()._chunk(index, *args)
         # seeded by the chunk index, so the data depends on how the states are chunked
         gen = torch.Generator().manual_seed(index)
