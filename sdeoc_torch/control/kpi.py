@@ -89,7 +89,7 @@ from ..errors import ConvergenceWarning, DivergenceError, ValidationError
 from ..operators import GramAccumulator, edmd, koopman_generator, unit_step_moments
 from ..options import DataDesign, DiscountOptions, MonteCarloCheck, PolicyIterationOptions
 from ..sources import design_sampler
-from .kpi_result import KPIResult, PolynomialPolicy, ValueFunction
+from .kpi_result import KPIHistory, KPIResult, PolynomialPolicy, ValueFunction
 
 __all__ = [
     "KoopmanPolicyIteration",
@@ -187,7 +187,23 @@ class KoopmanPolicyIteration:
             ``k`` ``(Kp, m)`` (the improved policy), ``change``, ``spectral_abscissa``, ``lambda``, ``stabilising``,
             ``residual``.
         device: of the data and the fit (default CPU).
+
+    Attributes set by :meth:`identify` (called by :meth:`fit`): ``L0`` ``(K, K)``, ``Lg`` ``(m, K, K)``, the sample
+    states ``X`` ``(N, n)`` and their Gram ``G`` ``(K, K)``.
     """
+
+    # the data pass (identify) sets these; declared here so that the class says what it holds
+    L0: Tensor
+    Lg: Tensor
+    X: Tensor
+    G: Tensor
+    Gp: Tensor
+    Cpv: Tensor
+    _G_chol: Tensor
+    _Gp_chol: Tensor
+    _null: Tensor | None
+    _deflate: Tensor | None
+    _constraints: Tensor
 
     def __init__(
         self,
@@ -582,13 +598,15 @@ class KoopmanPolicyIteration:
             policy_basis=self.policy_basis,
             W=hist.values[-1],
             policy_coef=hist.policies[-1],
-            values=torch.stack(hist.values),
-            policies=torch.stack(hist.policies),
-            lambdas=torch.tensor(hist.lambdas, dtype=self.dtype),
-            spectral_abscissa=torch.tensor(hist.abscissae, dtype=self.dtype),
-            changes=torch.tensor(hist.changes, dtype=self.dtype),
-            residuals=torch.tensor(hist.residuals, dtype=self.dtype),
-            spectra=hist.spectra,
+            history=KPIHistory(
+                values=torch.stack(hist.values),
+                policies=torch.stack(hist.policies),
+                lambdas=torch.tensor(hist.lambdas, dtype=self.dtype),
+                spectral_abscissa=torch.tensor(hist.abscissae, dtype=self.dtype),
+                changes=torch.tensor(hist.changes, dtype=self.dtype),
+                residuals=torch.tensor(hist.residuals, dtype=self.dtype),
+                spectra=hist.spectra,
+            ),
             converged=converged,
             final_spectral_abscissa=final_s,
             meta={"closed_loop": self.options.closed_loop, "evaluation": self.options.evaluation,
