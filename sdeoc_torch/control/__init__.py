@@ -9,7 +9,7 @@ from .density_ocp import (
     stabilization_program,
 )
 from .kpi import KoopmanPolicyIteration
-from .kpi_result import KPIResult, PolynomialPolicy, ValueFunction
+from .kpi_result import KPIHistory, KPIResult, PolynomialPolicy, ValueFunction
 from .lqr import (
     LinearFeedback,
     LocalLinearModel,
@@ -25,6 +25,7 @@ from .model_based import GalerkinGenerators, galerkin_generators, quadrature_rul
 
 __all__ = [
     "KoopmanPolicyIteration",
+    "KPIHistory",
     "KPIResult",
     "PolynomialPolicy",
     "ValueFunction",

@@ -14,7 +14,7 @@ from ..artifacts import save_controller, save_value
 from ..bases import Basis
 from ..errors import ValidationError
 
-__all__ = ["KPIResult", "PolynomialPolicy", "ValueFunction"]
+__all__ = ["KPIHistory", "KPIResult", "PolynomialPolicy", "ValueFunction"]
 
 
 class PolynomialPolicy(nn.Module):
@@ -100,6 +100,29 @@ class ValueFunction(nn.Module):
         return save_value(self, path, metadata=metadata, example_input=x)
 
 
+@dataclass(frozen=True)
+class KPIHistory:
+    """The per-iteration record of one :meth:`~sdeoc_torch.control.KoopmanPolicyIteration.fit`; ``I`` = number of
+    iterations run.
+
+    Attributes:
+        values: ``(I, K)`` ``W_i``, the value of policy ``k_i`` (discounted while ``lambdas[i] > 0``).
+        policies: ``(I + 1, Kp, m)`` ``k_0 .. k_I`` (``k_0`` = the projected initial policy).
+        lambdas, spectral_abscissa, changes, residuals: ``(I,)`` per-iteration discount, max real part of the
+            closed-loop spectrum (trivial constant mode removed), relative change of ``W``, relative evaluation
+            residual ``|(Lc - lambda I) W + b| / |b|``.
+        spectra: list of ``I`` complex tensors, the closed-loop spectrum per iteration.
+    """
+
+    values: Tensor
+    policies: Tensor
+    lambdas: Tensor
+    spectral_abscissa: Tensor
+    changes: Tensor
+    residuals: Tensor
+    spectra: list[Tensor]
+
+
 @dataclass
 class KPIResult:
     """Outcome of :meth:`~sdeoc_torch.control.KoopmanPolicyIteration.fit`; ``I`` = number of iterations run.
@@ -107,12 +130,9 @@ class KPIResult:
     Attributes:
         W: ``(K,)`` value coefficients of the last evaluated policy.
         policy_coef: ``(Kp, m)`` coefficients of the returned (last improved) policy.
-        values: ``(I, K)`` ``W_i``, the value of policy ``k_i`` (discounted while ``lambdas[i] > 0``).
-        policies: ``(I + 1, Kp, m)`` ``k_0 .. k_I`` (``k_0`` = the projected initial policy).
-        lambdas, spectral_abscissa, changes, residuals: ``(I,)`` per-iteration discount, max real part of the
-            closed-loop spectrum (trivial constant mode removed), relative change of ``W``, relative evaluation
-            residual ``|(Lc - lambda I) W + b| / |b|``.
-        spectra: list of ``I`` complex tensors, the closed-loop spectrum per iteration.
+        history: the per-iteration record (:class:`KPIHistory`); its fields ``values``, ``policies``,
+            ``lambdas``, ``spectral_abscissa``, ``changes``, ``residuals`` and ``spectra`` are also readable
+            (read-only) as attributes of the result itself.
         converged: the convergence test passed (``lambda = 0`` and ``change < tol``).
         final_spectral_abscissa: of the returned policy's projected closed-loop generator.
         mc: Monte Carlo check of the returned policy (``None`` when ``check.paths = 0``).
@@ -123,17 +143,40 @@ class KPIResult:
     policy_basis: Basis
     W: Tensor
     policy_coef: Tensor
-    values: Tensor
-    policies: Tensor
-    lambdas: Tensor
-    spectral_abscissa: Tensor
-    changes: Tensor
-    residuals: Tensor
-    spectra: list[Tensor]
+    history: KPIHistory
     converged: bool
     final_spectral_abscissa: float
     mc: dict[str, float] | None = None
     meta: dict[str, Any] = field(default_factory=dict)
+
+    # The history's fields stay readable under their names from before the grouping (callers, tests, summary()).
+    @property
+    def values(self) -> Tensor:
+        return self.history.values
+
+    @property
+    def policies(self) -> Tensor:
+        return self.history.policies
+
+    @property
+    def lambdas(self) -> Tensor:
+        return self.history.lambdas
+
+    @property
+    def spectral_abscissa(self) -> Tensor:
+        return self.history.spectral_abscissa
+
+    @property
+    def changes(self) -> Tensor:
+        return self.history.changes
+
+    @property
+    def residuals(self) -> Tensor:
+        return self.history.residuals
+
+    @property
+    def spectra(self) -> list[Tensor]:
+        return self.history.spectra
 
     @property
     def iterations(self) -> int:
