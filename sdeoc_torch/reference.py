@@ -73,7 +73,7 @@ from torch import Tensor, nn
 from ._validation import as_box, as_states, check_int, check_positive
 from .errors import ConvergenceWarning, DivergenceError, ValidationError
 
-__all__ = ["HJBSolution", "GridInterpolant", "solve_hjb_grid", "grid_generator"]
+__all__ = ["HJBSolution", "HJBDiagnostics", "GridInterpolant", "solve_hjb_grid", "grid_generator"]
 
 
 class GridInterpolant(nn.Module):
@@ -130,6 +130,27 @@ class GridInterpolant(nn.Module):
         return out.to(x.dtype)
 
 
+@dataclass(frozen=True)
+class HJBDiagnostics:
+    """How the policy iteration of :func:`solve_hjb_grid` went.
+
+    Attributes:
+        iterations: total policy-iteration steps over all continuation stages.
+        policy_change: ``max |u_new - u_old|`` at the last step.
+        residual: max over nodes of ``|HJB residual|`` of the discrete equation at the final (V, U).
+        converged: whether the last stage met its tolerance.
+        stages: ``(discount, iterations)`` per continuation stage.
+        runtime_s: wall time of the solve.
+    """
+
+    iterations: int
+    policy_change: float
+    residual: float
+    converged: bool
+    stages: list[tuple[float, int]]
+    runtime_s: float
+
+
 @dataclass
 class HJBSolution:
     """Result of :func:`solve_hjb_grid`.
@@ -139,13 +160,10 @@ class HJBSolution:
         V: ``(n_1, ..., n_n)`` value at the nodes.
         U: ``(n_1, ..., n_n, m)`` policy at the nodes (``U = 0`` at the origin).
         box: ``(n, 2)`` the grid box actually used (the domain widened by ``margin``, aligned to the origin).
-        iterations: total policy-iteration steps over all continuation stages.
-        policy_change: ``max |u_new - u_old|`` at the last step.
-        residual: max over nodes of ``|HJB residual|`` of the discrete equation at the final (V, U).
-        converged: whether the last stage met its tolerance.
-        stages: ``(discount, iterations)`` per continuation stage.
+        diagnostics: the solver's record (:class:`HJBDiagnostics`); its fields ``iterations``,
+            ``policy_change``, ``residual``, ``converged``, ``stages`` and ``runtime_s`` are also readable
+            (read-only) as attributes of the solution itself.
         discount: the final discount (0 = undiscounted).
-        runtime_s: wall time of the solve.
         system_name: ``system.name`` when present.
     """
 
@@ -153,13 +171,8 @@ class HJBSolution:
     V: Tensor
     U: Tensor
     box: Tensor
-    iterations: int
-    policy_change: float
-    residual: float
-    converged: bool
-    stages: list[tuple[float, int]]
+    diagnostics: HJBDiagnostics
     discount: float
-    runtime_s: float
     system_name: str = ""
     _value_interp: GridInterpolant | None = field(default=None, repr=False)
     _policy_interp: GridInterpolant | None = field(default=None, repr=False)
@@ -170,6 +183,31 @@ class HJBSolution:
         shape = tuple(int(g.numel()) for g in self.grid)
         self._value_interp = GridInterpolant(lo, h, shape, self.V.reshape(-1, 1))
         self._policy_interp = GridInterpolant(lo, h, shape, self.U.reshape(-1, self.U.shape[-1]))
+
+    # The diagnostics' fields stay readable under their names from before the grouping (callers, tests, summary()).
+    @property
+    def iterations(self) -> int:
+        return self.diagnostics.iterations
+
+    @property
+    def policy_change(self) -> float:
+        return self.diagnostics.policy_change
+
+    @property
+    def residual(self) -> float:
+        return self.diagnostics.residual
+
+    @property
+    def converged(self) -> bool:
+        return self.diagnostics.converged
+
+    @property
+    def stages(self) -> list[tuple[float, int]]:
+        return self.diagnostics.stages
+
+    @property
+    def runtime_s(self) -> float:
+        return self.diagnostics.runtime_s
 
     @property
     def n(self) -> int:
@@ -577,13 +615,15 @@ def _solution(system: Any, chain: _Chain, run: _PolicyIteration, lam_final: floa
         V=torch.as_tensor(V.reshape(shape)),
         U=torch.as_tensor(U.reshape(*shape, chain.m)),
         box=torch.tensor([[ax[0], ax[-1]] for ax in chain.axes], dtype=torch.float64),
-        iterations=run.iterations,
-        policy_change=run.change,
-        residual=float(np.abs(res[chain.not_origin]).max()),
-        converged=run.converged,
-        stages=run.stages,
+        diagnostics=HJBDiagnostics(
+            iterations=run.iterations,
+            policy_change=run.change,
+            residual=float(np.abs(res[chain.not_origin]).max()),
+            converged=run.converged,
+            stages=run.stages,
+            runtime_s=time.perf_counter() - t_start,
+        ),
         discount=lam_final,
-        runtime_s=time.perf_counter() - t_start,
         system_name=str(getattr(system, "name", type(system).__name__)),
     )
 
