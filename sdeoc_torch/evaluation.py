@@ -46,6 +46,7 @@ from .reference import HJBSolution, solve_hjb_grid
 
 __all__ = [
     "ControllerScore",
+    "ReferenceComparison",
     "ReferenceScore",
     "EvaluationResult",
     "LinearFeedback",
@@ -188,6 +189,21 @@ def _baseline(system: Any, name: str, reference: HJBSolution | None) -> Callable
 # ---------------------------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class ReferenceComparison:
+    """A controller's cost against the reference optimum ``J*``, paired on the same x0 and noise.
+
+    Attributes:
+        ratio: ``J / J*``; ratio_stderr its paired delta-method standard error.
+        diff: ``J - J*``; diff_stderr the paired standard error (common random numbers make it small).
+    """
+
+    ratio: float
+    ratio_stderr: float
+    diff: float
+    diff_stderr: float
+
+
 @dataclass
 class ControllerScore:
     """Monte Carlo score of one controller (all on the same x0 and noise).
@@ -195,8 +211,9 @@ class ControllerScore:
     Attributes:
         name: controller name.
         J: mean closed-loop cost ``E int_0^T q + r|u|^2 dt``; J_stderr its standard error.
-        ratio: ``J / J*`` (None without reference); ratio_stderr its paired delta-method standard error.
-        diff: ``J - J*``; diff_stderr the paired standard error (common random numbers make it small).
+        comparison: the paired comparison with ``J*`` (:class:`ReferenceComparison`; None without reference);
+            its fields ``ratio``, ``ratio_stderr``, ``diff`` and ``diff_stderr`` are also readable (read-only, None
+            without reference) as attributes of the score itself.
         stabilised: share of paths with ``|x_T| < tol`` and not diverged.
         n_diverged: paths flagged diverged by ``simulate`` (cost counted until divergence).
         J_non_diverged: mean cost over the non-diverged paths only (NaN when all diverged).
@@ -208,10 +225,7 @@ class ControllerScore:
     name: str
     J: float
     J_stderr: float
-    ratio: float | None
-    ratio_stderr: float | None
-    diff: float | None
-    diff_stderr: float | None
+    comparison: ReferenceComparison | None
     stabilised: float
     n_diverged: int
     n_paths: int
@@ -219,6 +233,43 @@ class ControllerScore:
     mean_final_norm: float
     runtime_s: float
     notes: list[str] = field(default_factory=list)
+
+    # The comparison's fields stay readable under their names from before the grouping (callers, tests, table()).
+    @property
+    def ratio(self) -> float | None:
+        return None if self.comparison is None else self.comparison.ratio
+
+    @property
+    def ratio_stderr(self) -> float | None:
+        return None if self.comparison is None else self.comparison.ratio_stderr
+
+    @property
+    def diff(self) -> float | None:
+        return None if self.comparison is None else self.comparison.diff
+
+    @property
+    def diff_stderr(self) -> float | None:
+        return None if self.comparison is None else self.comparison.diff_stderr
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable flat dict: the keys and order of the score before ``comparison`` grouped four of
+        them (saved metrics files stay readable by the same keys)."""
+        return {
+            "name": self.name,
+            "J": self.J,
+            "J_stderr": self.J_stderr,
+            "ratio": self.ratio,
+            "ratio_stderr": self.ratio_stderr,
+            "diff": self.diff,
+            "diff_stderr": self.diff_stderr,
+            "stabilised": self.stabilised,
+            "n_diverged": self.n_diverged,
+            "n_paths": self.n_paths,
+            "J_non_diverged": self.J_non_diverged,
+            "mean_final_norm": self.mean_final_norm,
+            "runtime_s": self.runtime_s,
+            "notes": list(self.notes),
+        }
 
 
 @dataclass
@@ -261,7 +312,7 @@ class EvaluationResult:
             "system": self.system,
             "settings": dict(self.settings),
             "reference": None if self.reference is None else asdict(self.reference),
-            "scores": {k: asdict(v) for k, v in self.scores.items()},
+            "scores": {k: v.to_dict() for k, v in self.scores.items()},
             "runtime_s": self.runtime_s,
         }
 
@@ -518,14 +569,17 @@ def _score(name: str, sims: _Simulations, c_ref: Tensor | None, tol: float, n_pa
     norm = xf.norm(dim=1)
     stab = (~dv) & (norm < tol)
     J = float(c.mean())
-    ratio = ratio_se = diff = diff_se = None
+    comparison = None
     if c_ref is not None:
         js = float(c_ref.mean())
         ratio = J / js
-        # paired delta method: Var(mean(c) / mean(c*)) ~ Var(c - ratio c*) / (N J*^2)
-        ratio_se = _stderr(c - ratio * c_ref, n_paths) / js
-        diff = J - js
-        diff_se = _stderr(c - c_ref, n_paths)
+        comparison = ReferenceComparison(
+            ratio=ratio,
+            # paired delta method: Var(mean(c) / mean(c*)) ~ Var(c - ratio c*) / (N J*^2)
+            ratio_stderr=_stderr(c - ratio * c_ref, n_paths) / js,
+            diff=J - js,
+            diff_stderr=_stderr(c - c_ref, n_paths),
+        )
     nd = int(dv.sum())
     notes = []
     if nd:
@@ -540,10 +594,7 @@ def _score(name: str, sims: _Simulations, c_ref: Tensor | None, tol: float, n_pa
         name=name,
         J=J,
         J_stderr=_stderr(c, n_paths),
-        ratio=ratio,
-        ratio_stderr=ratio_se,
-        diff=diff,
-        diff_stderr=diff_se,
+        comparison=comparison,
         stabilised=float(stab.double().mean()),
         n_diverged=nd,
         n_paths=n_paths,
