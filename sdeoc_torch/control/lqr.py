@@ -114,6 +114,28 @@ def fit_linear_dmd(
     Returns: :class:`LocalLinearModel` (float64).
     """
     dt = check_positive(dt, "dt")
+    x, y, u = _dmd_data(x, y, u)
+    N, n = x.shape
+    m = u.shape[1]
+    Z = torch.cat([x, u], dim=1)  # (N, n + m)
+    if N < n + m:
+        raise ValidationError(f"need at least n + m = {n + m} samples, got N = {N}")
+    ybar = y.mean(dim=1)
+    sol = torch.linalg.lstsq(Z, ybar).solution  # (n + m, n): ybar ~ Z sol
+    A = sol[:n].T.contiguous()
+    B = sol[n:].T.contiguous()
+    denom = float(torch.linalg.norm(ybar - x))
+    residual = float(torch.linalg.norm(ybar - Z @ sol)) / max(denom, 1e-300)
+    Pi = add = None
+    if estimate_noise:
+        Pi, add = _noise_operator(x, y, ybar, dt)
+    return LocalLinearModel(A=A, B=B, dt=dt, noise_operator=Pi, additive_noise=add, residual=residual, n_samples=N)
+
+
+def _dmd_data(x: Tensor, y: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The checked float64 data of :func:`fit_linear_dmd`: ``x (N, n)``, ``y (N, R, n)`` and ``u (N, m)``
+    (one input per state); ValidationError on a wrong shape, a non-floating or non-finite tensor, or inputs that
+    vary over the realisations of a state."""
     x = as_states(x, None, "x").to(torch.float64)
     N, n = x.shape
     if not isinstance(y, Tensor) or not y.is_floating_point():
@@ -137,41 +159,35 @@ def fit_linear_dmd(
     for t, name in ((y, "y"), (u, "u")):
         if not bool(torch.isfinite(t).all()):
             raise ValidationError(f"{name} contains NaN or inf")
-    m = u.shape[1]
-    Z = torch.cat([x, u], dim=1)  # (N, n + m)
-    if N < n + m:
-        raise ValidationError(f"need at least n + m = {n + m} samples, got N = {N}")
-    ybar = y.mean(dim=1)
-    sol = torch.linalg.lstsq(Z, ybar).solution  # (n + m, n): ybar ~ Z sol
-    A = sol[:n].T.contiguous()
-    B = sol[n:].T.contiguous()
-    denom = float(torch.linalg.norm(ybar - x))
-    residual = float(torch.linalg.norm(ybar - Z @ sol)) / max(denom, 1e-300)
-    Pi = add = None
+    return x, y, u
+
+
+def _noise_operator(x: Tensor, y: Tensor, ybar: Tensor, dt: float) -> tuple[Tensor, Tensor]:
+    """``(Pi (n*n, n*n), additive (n, n))`` from the within-state covariance of the successors ``y (N, R, n)``
+    around their means ``ybar (N, n)`` (the regression described in :func:`fit_linear_dmd`); needs R >= 2."""
+    N, n = x.shape
     R = y.shape[1]
-    if estimate_noise:
-        if R < 2:
-            raise ValidationError("estimate_noise needs at least 2 realisations per state (y of shape (N, R>=2, n))")
-        e = y - ybar.unsqueeze(1)
-        S = torch.einsum("nla,nlb->nab", e, e) / ((R - 1) * dt)  # (N, n, n)
-        iu = torch.triu_indices(n, n)
-        feats = torch.cat([(x[:, iu[0]] * x[:, iu[1]]), torch.ones(N, 1, dtype=x.dtype)], dim=1)  # (N, nq + 1)
-        coef = torch.linalg.lstsq(feats, S.reshape(N, n * n)).solution  # (nq + 1, n*n)
-        T = torch.zeros(n, n, n, n, dtype=torch.float64)
-        for k in range(iu.shape[1]):
-            c, d = int(iu[0, k]), int(iu[1, k])
-            vals = coef[k].reshape(n, n)
-            if c == d:
-                T[:, :, c, c] = vals
-            else:  # x_c x_d appears twice in sum_cd T_abcd x_c x_d
-                T[:, :, c, d] = 0.5 * vals
-                T[:, :, d, c] = 0.5 * vals
-        T = 0.5 * (T + T.permute(1, 0, 2, 3))  # S is symmetric in (a, b)
-        # Pi[(c, d), (a, b)] = T[a, b, c, d]
-        Pi = T.permute(2, 3, 0, 1).reshape(n * n, n * n).contiguous()
-        add = coef[-1].reshape(n, n)
-        add = 0.5 * (add + add.T)
-    return LocalLinearModel(A=A, B=B, dt=dt, noise_operator=Pi, additive_noise=add, residual=residual, n_samples=N)
+    if R < 2:
+        raise ValidationError("estimate_noise needs at least 2 realisations per state (y of shape (N, R>=2, n))")
+    e = y - ybar.unsqueeze(1)
+    S = torch.einsum("nla,nlb->nab", e, e) / ((R - 1) * dt)  # (N, n, n)
+    iu = torch.triu_indices(n, n)
+    feats = torch.cat([(x[:, iu[0]] * x[:, iu[1]]), torch.ones(N, 1, dtype=x.dtype)], dim=1)  # (N, nq + 1)
+    coef = torch.linalg.lstsq(feats, S.reshape(N, n * n)).solution  # (nq + 1, n*n)
+    T = torch.zeros(n, n, n, n, dtype=torch.float64)
+    for k in range(iu.shape[1]):
+        c, d = int(iu[0, k]), int(iu[1, k])
+        vals = coef[k].reshape(n, n)
+        if c == d:
+            T[:, :, c, c] = vals
+        else:  # x_c x_d appears twice in sum_cd T_abcd x_c x_d
+            T[:, :, c, d] = 0.5 * vals
+            T[:, :, d, c] = 0.5 * vals
+    T = 0.5 * (T + T.permute(1, 0, 2, 3))  # S is symmetric in (a, b)
+    # Pi[(c, d), (a, b)] = T[a, b, c, d]
+    Pi = T.permute(2, 3, 0, 1).reshape(n * n, n * n).contiguous()
+    add = coef[-1].reshape(n, n)
+    return Pi, 0.5 * (add + add.T)
 
 
 def fit_local_linear_model(
