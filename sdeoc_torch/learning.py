@@ -458,6 +458,33 @@ def minibatches(data: OneStepData, seed: int, batch_states: int | None,
         yield data.batch(gen, batch_states, batch_realizations)
 
 
+def _fit_data(basis: GaussianRBF, data: Any, validation: Any) -> tuple[OneStepData, OneStepData | None]:
+    """The training and (None when not given) validation pairs of :func:`fit_basis`, both with the basis' n."""
+    train = as_one_step_data(data)
+    if train.x.shape[1] != basis.n:
+        raise ValidationError(f"data has n = {train.x.shape[1]} columns, the basis n = {basis.n}")
+    held = None if validation is None else as_one_step_data(validation)
+    if held is not None and held.x.shape[1] != basis.n:
+        raise ValidationError(f"validation has n = {held.x.shape[1]} columns, the basis n = {basis.n}")
+    return train, held
+
+
+def _ascent_step(objective: Callable[[nn.Module, Tensor, Tensor], Tensor], basis: GaussianRBF,
+                 opt: torch.optim.Optimizer, bounds: ParameterBounds, batch: tuple[Tensor, Tensor],
+                 step: int) -> Tensor:
+    """One Adam step up ``objective`` on ``batch = (x, y)``, then back into ``bounds``; returns the score before
+    the step (SDEOCError when it is not finite)."""
+    x, y = batch
+    opt.zero_grad(set_to_none=True)
+    score = objective(basis, x, y)
+    if not bool(torch.isfinite(score)):
+        raise SDEOCError(f"fit_basis: the objective is not finite at step {step} ({float(score)})")
+    (-score).backward()
+    opt.step()
+    project_basis_(basis, bounds)
+    return score
+
+
 def fit_basis(
     basis: GaussianRBF,
     data: Any,
@@ -502,12 +529,7 @@ def fit_basis(
         batch_realizations = check_int(batch_realizations, "batch_realizations", minimum=1)
     if callback is not None and not callable(callback):
         raise ValidationError(f"callback must be callable, got {type(callback).__name__}")
-    train = as_one_step_data(data)
-    if train.x.shape[1] != basis.n:
-        raise ValidationError(f"data has n = {train.x.shape[1]} columns, the basis n = {basis.n}")
-    held = None if validation is None else as_one_step_data(validation)
-    if held is not None and held.x.shape[1] != basis.n:
-        raise ValidationError(f"validation has n = {held.x.shape[1]} columns, the basis n = {basis.n}")
+    train, held = _fit_data(basis, data, validation)
     if bounds is None:
         bounds = ParameterBounds.default(basis, train)
     project_basis_(basis, bounds)
@@ -519,13 +541,7 @@ def fit_basis(
     batches = minibatches(train, seed, batch_states, batch_realizations)
     for step in range(1, steps + 1):
         x, y = next(batches)
-        opt.zero_grad(set_to_none=True)
-        score = objective(basis, x, y)
-        if not bool(torch.isfinite(score)):
-            raise SDEOCError(f"fit_basis: the objective is not finite at step {step} ({float(score)})")
-        (-score).backward()
-        opt.step()
-        project_basis_(basis, bounds)
+        score = _ascent_step(objective, basis, opt, bounds, (x, y), step)
         result.train.append((step, float(score.detach())))
         result.steps = step
         val = None
