@@ -36,13 +36,15 @@ class Monomials(Basis):
     def __init__(self, n: int, degree: int | Sequence[int] = (1, 4), include_constant: bool = False) -> None:
         super().__init__()
         self._n = check_int(n, "n", minimum=1)
-        if isinstance(degree, (int, float)) and not isinstance(degree, bool):
-            lo, hi = 1, check_int(degree, "degree", minimum=1)
-        elif isinstance(degree, (str, bytes)):
+        # a bool is an int to isinstance but no degree; it is refused here, before the int branch, with the
+        # message its failed unpacking gave
+        if isinstance(degree, (bool, str, bytes)):
             raise ValidationError(f"degree must be an int or a pair (lo, hi), got {degree!r}")
+        if isinstance(degree, (int, float)):
+            lo, hi = 1, check_int(degree, "degree", minimum=1)
         else:
             try:
-                lo_, hi_ = degree  # type: ignore[misc]
+                lo_, hi_ = degree
             except (TypeError, ValueError):
                 raise ValidationError(f"degree must be an int or a pair (lo, hi), got {degree!r}") from None
             lo = check_int(lo_, "degree[0] (lo)", minimum=0)

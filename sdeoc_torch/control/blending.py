@@ -117,6 +117,7 @@ class BlendedController(nn.Module):
     def _rho(self, x: Tensor) -> Tensor:
         if self.global_density is not None:
             return self.global_density(x)
+        # the ignore: nn.Module.__getattr__ types the attribute Tensor | Module; __init__ checked it is callable
         fn: Callable[[Tensor], Tensor] = self.global_controller.density  # type: ignore[assignment]
         return fn(x)
 

@@ -33,6 +33,7 @@ from .._validation import as_states, check_int, check_positive
 from ..data import InputSpec, OneStepSampler
 from ..errors import SolverError, ValidationError
 from ..riccati import dlqr, lqr, noise_operator_from_matrices, weight_matrices
+from ..systems import ControlAffineSDE
 
 __all__ = [
     "LocalLinearModel",
@@ -191,7 +192,7 @@ def _noise_operator(x: Tensor, y: Tensor, ybar: Tensor, dt: float) -> tuple[Tens
 
 
 def fit_local_linear_model(
-    system: object,
+    system: ControlAffineSDE,
     dt: float,
     radius: float | Sequence[float],
     n_states: int = 400,
@@ -212,7 +213,7 @@ def fit_local_linear_model(
         step_amplitude: the step input ``u = a e_j`` used for channel j.
         seed: data seed. common_noise: replay the same noise for every input mode (False = a real plant).
     """
-    n, m = int(system.n), int(system.m)  # type: ignore[attr-defined]
+    n, m = int(system.n), int(system.m)
     rad = [float(radius)] * n if not isinstance(radius, Sequence) else [float(v) for v in radius]
     if len(rad) != n:
         raise ValidationError(f"radius must be a scalar or have n = {n} entries, got {radius!r}")
@@ -222,7 +223,7 @@ def fit_local_linear_model(
     n_states = check_int(n_states, "n_states")
     R = check_int(n_realizations, "n_realizations", minimum=2 if estimate_noise else 1)
     box = [[-v, v] for v in rad]
-    sampler = OneStepSampler(system, dt, n_states, R, seed=seed, box=box)  # type: ignore[arg-type]
+    sampler = OneStepSampler(system, dt, n_states, R, seed=seed, box=box)
     xs, ys, us = [], [], []
     modes: list[InputSpec] = ["zero", *[("step", j, amp) for j in range(m)]]
     for mode in modes:

@@ -57,6 +57,8 @@ class EvaluationConfig:
         reference: bool = True,
         reference_max_dim: int = 2,
         hjb_num: int | list[int] = 201,
+        # a tuple default (a list would be one mutable default shared by all configs) under the list[str] hint
+        # that jsonargparse reads to build the argument from YAML
         baselines: list[str] = ("lqr_linearization", "analytic", "hjb"),  # type: ignore[assignment]
         plot_paths: int = 20,
     ) -> None:
@@ -131,6 +133,7 @@ class Pipeline:
         return {"reference/residual": float(s["residual"]), "reference/iterations": float(s["iterations"])}
 
     def _evaluate(self, system: Any, cfg: EvaluationConfig) -> dict[str, float]:
+        # the ignore: the controller is not None here, stages() refused a None one before the evaluation stages
         ctrls: dict[str, Callable[[Tensor], Tensor]] = {"method": self.controller}  # type: ignore[dict-item]
         ctrls.update(self._baselines(system, cfg, with_hjb=False))  # the reference is scored by the judge itself
         res = evaluate_controllers(system, ctrls, n_paths=cfg.n_paths, T=cfg.T, dt=cfg.dt, seed=cfg.seed,
@@ -153,6 +156,7 @@ class Pipeline:
                         finish=lambda: self._evaluation_figures(system, self.reporter, cfg))
 
     def _evaluation_figures(self, system: Any, reporter: Reporter, cfg: EvaluationConfig) -> dict[str, float]:
+        # the ignore: the controller is not None here, stages() refused a None one before the evaluation stages
         ctrls: dict[str, Callable[[Tensor], Tensor]] = {"method": self.controller}  # type: ignore[dict-item]
         ctrls.update(self._baselines(system, cfg, with_hjb=True))
         reporter.figure("figures/controller", plot_policy(ctrls, system.box, title=f"{system.name}: feedback law u(x)"))
