@@ -16,6 +16,11 @@ Sub-packages and modules, one concept each:
 - :mod:`sdeoc_torch.methods`: one function per method (the recipes the pipelines, benchmarks and examples share).
 - :mod:`sdeoc_torch.pipelines`: the methods as stages for ``train.py`` (``PFControl``, ``KPIControl``).
 - :mod:`sdeoc_torch.artifacts`: pickle-free saving and loading of controllers.
+
+Optional extras, not imported here so that the package works without them (import the module to use one):
+
+- :mod:`sdeoc_torch.interop` (``[control]``): models, linearisations and feedback laws as ``control.StateSpace``.
+- :mod:`sdeoc_torch.envs` (``[gym]``): ``make_env``, a system as a ``gymnasium.Env``.
 """
 
 from . import errors
