@@ -4,8 +4,12 @@ simulate's divergence flag, truncation at the horizon, seeding."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
+import re
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -142,6 +146,8 @@ def test_truncates_at_the_horizon() -> None:
     env.reset()
     flags = [env.step(np.zeros(1))[3] for _ in range(5)]
     assert flags == [False, False, False, False, True]
+    with pytest.raises(ValidationError, match="reset"):
+        env.step(np.zeros(1))
 
 
 def test_seeding_is_reproducible() -> None:
@@ -214,3 +220,25 @@ def test_bad_initial_state() -> None:
         env.reset(options={"x0": [1.0, 2.0, 3.0]})
     with pytest.raises(ValidationError, match="x0"):
         env.reset(options={"x0": [1.0, float("nan")]})
+
+
+
+def test_readme_gymnasium_example_runs() -> None:
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", text, re.S) if "from sdeoc_torch.envs import" in b]
+    assert len(blocks) == 1
+    ns: dict = {}
+    with contextlib.redirect_stdout(io.StringIO()):
+        exec(compile(blocks[0], "README.md", "exec"), ns)
+    env = ns["env"]
+    assert ns["truncated"] and not ns["terminated"] and env.steps == env.max_steps  # the LQR keeps the path bounded
+    # the README's claim: the return is minus the path's cost as simulate counts it with the same noise
+    _, info = envs.make_env("duffing_pf", dt=0.01, horizon=10.0, seed=0).reset()  # the README's first episode
+    g = torch.Generator().manual_seed(info["noise_seed"])
+    x0 = env.system.sample_box(1, generator=g)
+
+    def clipped(x: torch.Tensor) -> torch.Tensor:  # the environment clips to action_bound = 10
+        return ns["law"](x).clamp(-10.0, 10.0)
+
+    res = simulate(env.system, clipped, x0, T=10.0, dt=0.01, generator=g)
+    assert ns["ret"] == pytest.approx(-float(res.cost[0]), rel=1e-10)

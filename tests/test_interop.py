@@ -3,9 +3,13 @@ the StateSpace forms of fitted models, systems and feedback laws, and the stocha
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
+import re
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -169,10 +173,12 @@ def test_feedback_law_closes_the_loop() -> None:
                                   noise_operator=np.eye(1)), "noise_operator"),
         (lambda: interop.lqr_gain(control.ss([[0.5]], [[1.0]], [[1.0]], 0), 1.0, 1.0, form="discrete"), "form"),
         (lambda: interop.from_statespace(control.ss([[0.5]], [[1.0]], [[1.0]], 0)), "dt"),
+        (lambda: interop.from_statespace(control.ss([[0.5]], [[1.0]], [[1.0]], 0, 0.1), dt=0.2), "dt"),
         (lambda: interop.from_statespace(np.eye(2)), "plant"),
     ],
     ids=["to_statespace-type", "to_statespace-form", "to_statespace-dt", "to_statespace-model-dt",
-         "lqr_gain-noise-discrete", "lqr_gain-form", "from_statespace-dt", "from_statespace-type"],
+         "lqr_gain-noise-discrete", "lqr_gain-form", "from_statespace-dt", "from_statespace-other-dt",
+         "from_statespace-type"],
 )
 def test_bad_input(call, name: str) -> None:
     with pytest.raises(ValidationError, match=name):
@@ -187,3 +193,16 @@ def test_package_imports_without_the_extras() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert "interop-needs-control" in out.stdout
+
+
+
+def test_readme_python_control_example_runs() -> None:
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", text, re.S) if "from sdeoc_torch.interop import" in b]
+    assert len(blocks) == 1
+    ns: dict = {}
+    with contextlib.redirect_stdout(io.StringIO()):
+        exec(compile(blocks[0], "README.md", "exec"), ns)
+    K_ref, _, _ = control.lqr(ns["plant"], np.eye(2), 1.0)  # the README's claim: lqr_gain equals control.lqr
+    np.testing.assert_allclose(ns["K"].numpy(), K_ref, rtol=1e-9)
+    assert (ns["loop"].poles().real < 0).all()
