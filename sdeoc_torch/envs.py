@@ -14,7 +14,10 @@ The environment is the judging protocol's plant, one path at a time (docs/JUDGIN
 * ``terminated`` when the new state leaves ``max_i |x_i| <= divergence_bound`` or turns non-finite: the bound is
   the one ``simulate`` (and so :func:`~sdeoc_torch.evaluation.evaluate_controllers`) flags a path with, by default
   100 x the largest ``|box|`` coordinate; a non-finite state is not returned (the last finite one is);
-* ``truncated`` after ``round(horizon / dt)`` steps (the step count ``simulate`` takes for ``T = horizon``).
+* ``truncated`` after ``round(horizon / dt)`` steps (the step count ``simulate`` takes for ``T = horizon``);
+* a system with a discount rate ``gamma`` (``system.discount``) keeps the undiscounted reward: its cost
+  ``int e^{-gamma t} (q + r |u|^2) dt`` is minus the return discounted per step by
+  ``env.discount_factor = e^{-gamma dt}`` (1 for ``gamma = 0``), the factor to give an agent.
 
 Randomness: ``reset(seed=s)`` seeds Gymnasium's ``np_random``; every reset draws from it a 63-bit seed for a
 ``torch.Generator`` (returned as ``info["noise_seed"]``). From that generator, in this order, come
@@ -66,8 +69,8 @@ class SDEEnv(gymnasium.Env[NDArray[np.float64], NDArray[np.float64]]):
         divergence_bound: the termination bound on ``max_i |x_i|``, checked as ``simulate`` checks it (None:
             simulate's default).
 
-    Attributes after :meth:`reset`: ``state`` (``(n,)`` float64 copy of the current state), ``steps`` (steps
-    taken this episode), ``max_steps``, ``divergence_bound``.
+    Attributes: ``max_steps``, ``divergence_bound``, ``discount_factor`` (``e^{-gamma dt}``); after :meth:`reset`
+    ``state`` (``(n,)`` float64 copy of the current state) and ``steps`` (steps taken this episode).
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 -- Gymnasium's class attribute, read only
@@ -86,6 +89,7 @@ class SDEEnv(gymnasium.Env[NDArray[np.float64], NDArray[np.float64]]):
             raise ValidationError(f"horizon / dt must give at least one step, got horizon = {horizon}, dt = {dt}")
         self.horizon = horizon
         self.divergence_bound = _divergence_bound(system, divergence_bound)
+        self.discount_factor = math.exp(-system.discount * self.dt)
         n, m = system.n, system.m
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float64)
         bound = _action_bound(action_bound, m)

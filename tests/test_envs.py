@@ -141,6 +141,13 @@ def test_terminates_where_simulate_flags_divergence(divergence_bound: float | No
         env.step(np.array([0.0]))
 
 
+def test_discount_factor_is_the_per_step_discount() -> None:
+    """A discounted cost int e^{-gamma t} c dt by the left-point rule weighs step k by e^{-gamma k dt}."""
+    assert envs.make_env(ScalarPF(), dt=0.01, horizon=1.0).discount_factor == 1.0
+    env = envs.make_env(OrnsteinUhlenbeck(discount=0.5), dt=0.04, horizon=1.0)
+    assert env.discount_factor**10 == pytest.approx(math.exp(-0.5 * 10 * 0.04), rel=1e-14)
+
+
 def test_truncates_at_the_horizon() -> None:
     env = envs.make_env("scalar_kpi", dt=0.01, horizon=0.05, seed=0)
     env.reset()
