@@ -477,7 +477,8 @@ class SimulationResult:
     """Outcome of :func:`simulate` for P paths.
 
     Attributes:
-        cost: ``(P,)`` accumulated ``int q(x) + r |u|^2 dt`` (left-point rule); for a diverged path, the cost up to
+        cost: ``(P,)`` accumulated ``int e^{-gamma t} (q(x) + r |u|^2) dt`` (left-point rule; ``gamma`` the system's
+            ``discount``, 0 by default); for a diverged path, the cost up to
             its divergence (a lower bound; check :attr:`diverged`).
         x_final: ``(P, n)`` state at T (the last in-bound state for a diverged path).
         diverged: ``(P,)`` bool: the path left ``|x|_inf <= divergence_bound`` or became non-finite (state or input).
@@ -640,6 +641,7 @@ def _euler_maruyama(system: ControlAffineSDE, controller: Callable[[Tensor], Ten
     diverged = torch.zeros(P, dtype=torch.bool, device=dev)
     diverged_step = torch.full((P,), -1, dtype=torch.long, device=dev)
     zero_u = torch.zeros(P, m, dtype=dtype, device=dev)
+    gamma = float(getattr(system, "discount", 0.0))
     for k in range(n_steps + 1):
         u = zero_u if controller is None else _call_controller(controller, x, m, "controller")
         bad_u = ~torch.isfinite(u).all(dim=1)
@@ -650,7 +652,9 @@ def _euler_maruyama(system: ControlAffineSDE, controller: Callable[[Tensor], Ten
         _flag(diverged, diverged_step, bad_u, k)
         c = system.q(x) + system.r * (u * u).sum(dim=1)
         _flag(diverged, diverged_step, ~torch.isfinite(c), k)
-        cost += torch.where(diverged, torch.zeros_like(c), c) * dt
+        # the discounted cost e^{-gamma t} (q + r|u|^2) dt (left-point rule); gamma = 0 is the plain sum
+        weight = dt if gamma == 0 else dt * math.exp(-gamma * k * dt)
+        cost += torch.where(diverged, torch.zeros_like(c), c) * weight
         x_new = x + (system.f(x) + torch.bmm(system.g(x), u.unsqueeze(-1)).squeeze(-1)) * dt
         if system.sigma > 0:
             z = noise[k] if noise is not None else torch.randn(P, p, generator=generator, dtype=dtype, device=dev)

@@ -387,7 +387,9 @@ def evaluate_controllers(
             so no ratios and no ``"hjb_grid"`` score. ``None`` is refused (ValidationError) rather than read as
             either: say True or False.
         x0: optional ``(n_paths, n)`` initial states (default Uniform(D) from ``seed``).
-        tol: stabilised means ``|x_T|_2 < tol`` (default 0.05 x the smallest half-width of D).
+        tol: stabilised means ``|x_T|_2 < tol`` (default 0.05 x the smallest half-width of D; infinite when the
+            noise does not vanish at the origin: stabilised then means "did not diverge"). The cost is discounted
+            by the system's ``discount`` (:func:`~sdeoc_torch.data.simulate`), and so is the reference's.
         batch_size: paths per ``simulate`` call (memory ~ batch_size x (n + m + p) per tensor; independent of T).
         divergence_bound: passed to ``simulate`` (default there: 100 x the largest |box| coordinate).
         device: where to simulate (default: CPU).
@@ -481,7 +483,13 @@ class _Protocol:
         batch_size = check_int(batch_size, "batch_size")
         box = system.box.to(torch.float64)
         half = 0.5 * (box[:, 1] - box[:, 0])
-        tol = 0.05 * float(half.min()) if tol is None else check_positive(tol, "tol")
+        if tol is None:
+            # with noise that does not vanish at the origin no law holds the state there: "stabilised" then
+            # means "did not diverge" (docs/JUDGING.md)
+            vanishes = getattr(system, "noise_vanishes_at_origin", lambda: True)()
+            tol = 0.05 * float(half.min()) if vanishes else math.inf
+        else:
+            tol = check_positive(tol, "tol")
         dev = torch.device("cpu") if device is None else torch.device(device)
         return _Protocol(n_paths, T, dt, seed, batch_size, tol, box, dev, divergence_bound)
 

@@ -64,7 +64,7 @@ def local_lqr_from_data(system: Any, design: DataDesign, options: LocalLQROption
                                    n_realizations=options.n_realizations, seed=design.seed + 1,
                                    common_noise=design.common_noise)
     Q = system.q_matrix if system.q_matrix is not None else torch.eye(system.n, dtype=torch.float64)
-    return design_local_lqr(model, Q, system.r, method=options.method)
+    return design_local_lqr(model, Q, system.r, method=options.method, discount=float(getattr(system, "discount", 0.0)))
 
 
 def pf_controller(generators: Any, basis: nn.Module, system: Any, local: LocalLQR,

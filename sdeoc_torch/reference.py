@@ -35,13 +35,16 @@ and trust only ``D``. The policy tends to 0 at the grid edge itself (Neumann con
 wall); how the policy at the edge of D settles as the margin grows is measured in benchmarks/REFERENCE.md.
 
 Origin: the grid is built to contain ``x = 0`` as a node, which is made *absorbing* with ``V(0) = 0``
-(Dirichlet). Why: the problem is undiscounted with ``q(0) = 0``. For the systems this project targets
+(Dirichlet), unless the problem is discounted and the origin is not a fixed point (see below). Why: the problem is
+undiscounted with ``q(0) = 0``. For the systems this project targets
 ``f(0) = 0`` and ``noise(0) = 0`` (multiplicative noise), so the origin is an exact fixed point of the optimally
 controlled diffusion and ``V(0) = 0`` holds exactly; the absorbing node makes the undiscounted linear systems
 non-singular under every policy that reaches the origin, with an ``O(h^2)`` error only near it (the cost near 0 is
 ``O(|x|^2)``). A vanishing-discount normalisation would be needed instead when the noise does not vanish at the
 origin (then the undiscounted cost is infinite, the meaningful quantity is the ergodic cost); the solver then
-warns, and the result is the cost until the chain first hits the origin node, not an ergodic relative value.
+warns, and the result is the cost until the chain first hits the origin node, not an ergodic relative value. With
+a discount ``lambda > 0`` (the system's ``discount``) such a problem is well posed as it stands: the origin is then an
+ordinary node and ``(lambda I - L^u)`` is a non-singular M-matrix for every policy.
 
 Solution method: Howard policy iteration. Policy evaluation is one sparse linear solve
 (:func:`scipy.sparse.linalg.spsolve`); improvement minimises, node by node and *exactly*, the discrete
@@ -362,6 +365,9 @@ class _Chain:
             self.diff_rates += [np.maximum(axis_rate[d], 0.0), np.maximum(axis_rate[d], 0.0)]
         self.rows_all = np.arange(N)
         self.not_origin = self.rows_all != self.origin
+        # the origin node is absorbing (V(0) = 0) unless solve_hjb_grid finds a discounted problem whose origin is
+        # not a fixed point (additive noise): then V(0) > 0 and every node is a plain node
+        self.absorbing = True
 
     def drift(self, U: np.ndarray) -> np.ndarray:
         return self.F + np.einsum("nij,nj->ni", self.G, U)
@@ -388,13 +394,14 @@ class _Chain:
         return off, out
 
     def evaluate(self, U: np.ndarray, lam: float) -> np.ndarray:
-        """Solve ``(lam I - L^u) V = q + r|u|^2`` with ``V(0) = 0`` (absorbing origin row)."""
-        off, out = self.generator(U, absorbing=True)
+        """Solve ``(lam I - L^u) V = q + r|u|^2``, with ``V(0) = 0`` when the origin is absorbing."""
+        off, out = self.generator(U, absorbing=self.absorbing)
         diag = lam + out
-        diag[self.origin] = 1.0
-        M = (sp.diags(diag) - off).tocsc()
         rhs = self.Qc + self.r * np.sum(U**2, axis=1)
-        rhs[self.origin] = 0.0
+        if self.absorbing:
+            diag[self.origin] = 1.0
+            rhs[self.origin] = 0.0
+        M = (sp.diags(diag) - off).tocsc()
         with warnings.catch_warnings():
             warnings.simplefilter("error", spla.MatrixRankWarning)
             try:
@@ -456,7 +463,8 @@ class _Chain:
                 cand = np.clip(np.stack(cands, axis=1), ulo[j], uhi[j])  # (N, C)
                 vals = np.stack([phi(cand[:, k]) for k in range(cand.shape[1])], axis=1)
                 U[:, j] = cand[np.arange(N), np.argmin(vals, axis=1)]
-        U[self.origin] = 0.0
+        if self.absorbing:
+            U[self.origin] = 0.0
         return U
 
 
@@ -518,7 +526,7 @@ def solve_hjb_grid(
     box: Tensor | Sequence | None = None,
     margin: float = 1.0,
     u_bounds: tuple[Any, Any] | None = None,
-    discount: float = 0.0,
+    discount: float | None = None,
     continuation: Sequence[float] = (1.0, 0.1, 0.01, 0.001),
     max_iter: int = 200,
     tol: float = 1e-9,
@@ -540,7 +548,8 @@ def solve_hjb_grid(
         margin: each half-width of the box is enlarged by this fraction on both sides (0 = the box itself;
             default 1, i.e. the grid box is D scaled by 2 about its centre).
         u_bounds: optional ``(low, high)`` input bounds (scalars or ``(m,)``); must contain 0.
-        discount: final discount rate ``lambda >= 0``.
+        discount: final discount rate ``lambda >= 0`` (default the system's ``discount``). With ``lambda > 0`` and
+            an origin that is not a fixed point (additive noise), the origin is an ordinary node (V(0) > 0).
         continuation: discounts walked down (stages kept only while larger than ``discount``) before the final
             stage, to start policy iteration from u = 0 even when u = 0 does not stabilise.
         max_iter: policy-iteration steps per stage.
@@ -562,7 +571,8 @@ def solve_hjb_grid(
     t_start = time.perf_counter()
     n, m, _r = _check_system(system)
     nums = _nums(num, n)
-    lam_final = check_positive(discount, "discount", allow_zero=True)
+    lam_final = check_positive(float(getattr(system, "discount", 0.0)) if discount is None else discount,
+                               "discount", allow_zero=True)
     max_iter = check_int(max_iter, "max_iter")
     tol = check_positive(tol, "tol")
     b = _grid_box(system, box, margin)
@@ -571,7 +581,9 @@ def solve_hjb_grid(
     stages.append(lam_final)
     ulo, uhi = _bounds(u_bounds, m)
     chain = _Chain(system, nums, b, check_int(max_nodes, "max_nodes"))
-    if np.abs(chain.F[chain.origin]).max() > 1e-12 or np.abs(chain.a[chain.origin]).max() > 1e-12:
+    not_fixed = np.abs(chain.F[chain.origin]).max() > 1e-12 or np.abs(chain.a[chain.origin]).max() > 1e-12
+    chain.absorbing = not (not_fixed and lam_final > 0)
+    if not_fixed and chain.absorbing:
         warnings.warn(
             "f(0) != 0 or noise(0) != 0: the origin is not a fixed point; the absorbing origin node gives the cost "
             "until the chain first reaches it, not an ergodic relative value",
@@ -597,7 +609,8 @@ def _initial_grid_policy(chain: _Chain, initial_policy: Callable[[Tensor], Tenso
     if initial_policy is None:
         return np.zeros((chain.N, chain.m))
     U = np.clip(_policy_on_grid(chain, initial_policy, "initial_policy"), ulo, uhi)
-    U[chain.origin] = 0.0
+    if chain.absorbing:
+        U[chain.origin] = 0.0
     return U
 
 

@@ -8,6 +8,10 @@ Finite-dimensional program (single input shown; one ``w_j`` per input channel in
                 -M_j Psi'v <= Psi'w_j <= M_j Psi'v   (optional input bound |u_j| <= M_j, linear)
                 int_F Psi'v <= eps                   (optional state constraint, forbidden set F)
 
+With a discounted cost (the system's ``discount`` gamma > 0) the occupation density is ``int e^{-gamma t} p_t dt``
+and the constraint reads ``-(M0 v + sum_j Mg_j w_j) + gamma v = h``: a finite cost even where the noise does not
+vanish at the origin.
+
 with ``rho = Psi'v`` the occupation density, ``rho_bar_j = Psi'w_j = u_j rho``, ``d = int q Psi``, the source
 ``h0 = Psi'h`` (coefficients ``h``, :attr:`DensityOCP.source`; ``m`` is the number of inputs), and the controller
 ``u(x) = Psi(x)'W / Psi(x)'v`` (:class:`DensityController`). The options are a
@@ -280,6 +284,8 @@ class DensityOCP:
                 raise ValidationError(f"system has m = {system.m} inputs but Mg has {m} channels")
         self.m = m
         self.system = system
+        # a discounted cost e^{-gamma t}: the occupation density solves gamma rho - L_u* rho = h0
+        self.discount = float(getattr(system, "discount", 0.0)) if system is not None else 0.0
         if r is None:
             if system is None:
                 raise ValidationError("r is required when no system is given")
@@ -343,6 +349,8 @@ class DensityOCP:
         hpar = cp.Parameter(Kk, name="source", value=self.source.numpy())
         rpar = cp.Parameter(name="r", nonneg=True, value=self.r)
         gen = -(M0 @ v + sum(Mg[j] @ ws[j] for j in range(m)))
+        if self.discount > 0:
+            gen = gen + self.discount * v
         cons: list[Any] = [GENERATOR_CONSTRAINTS[p.constraint].build(gen, hpar)]
         Psi_all = self.Psi_all.numpy()
         in_s = self.in_S.numpy()
@@ -382,7 +390,7 @@ class DensityOCP:
                                                                                         dtype=torch.float64)
 
     def _residual(self, v: Tensor, W: Tensor) -> float:
-        a0 = self.M0 @ v
+        a0 = self.M0 @ v - self.discount * v
         ag = torch.einsum("jab,bj->a", self.Mg, W)
         g = -(a0 + ag)
         h = self._source_current()

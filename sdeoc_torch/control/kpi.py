@@ -239,6 +239,9 @@ class KoopmanPolicyIteration:
         # the initial states are fixed by the design's seed: every input mode and policy sees the same ones
         self.sampler = design_sampler(system, self.design, basis, device=self.device, dtype=self.dtype)
         self._identified = False
+        # the problem's own discount: every evaluation solves (Lc - (gamma + lambda) I) W = -b, lambda -> 0
+        self.gamma = float(getattr(system, "discount", 0.0))
+        self._origin_fixed = bool(getattr(system, "noise_vanishes_at_origin", lambda: True)())
 
     # ------------------------------------------------------------------ data and generators
     def _generator_from(
@@ -315,8 +318,11 @@ class KoopmanPolicyIteration:
     def _constraint_null_space(self) -> Tensor | None:
         """``V(0) = Phi(0)'W = 0`` and (zero_gradient) ``grad V(0) = J(0)'W = 0``: ``W = N z`` with ``N`` ``(K, K -
         rank)`` an orthonormal basis of the null space of the constraint rows (None when the rows vanish, e.g.
-        monomials of degree >= 2)."""
+        monomials of degree >= 2, or when the noise does not vanish at the origin: then neither holds)."""
         zero = torch.zeros(1, self.system.n, dtype=self.dtype, device=self.X.device)
+        if not self._origin_fixed:  # noise that does not vanish at 0: V(0) > 0 and grad V(0) is not pinned
+            self._constraints = zero[:, :0].new_zeros(0, self.basis.K)
+            return None
         rows = [self.basis(zero)]
         if self.options.zero_gradient:
             rows.append(self.basis.jacobian(zero)[0].T)  # (n, K)
@@ -496,7 +502,7 @@ class KoopmanPolicyIteration:
             self._stop_unconverged(hist)
         coef = hist.policies[-1]
         final_spec = self.spectrum(self.projected_generator(coef))
-        final_s = float(final_spec.real.max())
+        final_s = float(final_spec.real.max()) - self.gamma
         if final_s >= 0.0:
             raise hist.fail(
                 f"KPI: the returned policy's projected closed-loop generator is not stable (abscissa {final_s:.4g})",
@@ -522,7 +528,7 @@ class KoopmanPolicyIteration:
             if not bool(torch.isfinite(Lc).all()):
                 raise hist.fail(f"KPI iteration {it}: closed-loop generator is not finite", it, None, sched)
             spec = self.spectrum(Lc)
-            s = float(spec.real.max())
+            s = float(spec.real.max()) - self.gamma  # the abscissa of the discounted generator Lc - gamma I
             stabilising = s < 0.0
             lam, sched = self._discount_for(it, s, sched, hist, spec)
             W, res, new_coef = self._evaluate_and_improve(Lc, coef, lam, it, hist, spec)
@@ -566,7 +572,7 @@ class KoopmanPolicyIteration:
                               spec: Tensor) -> tuple[Tensor, float, Tensor]:
         """``(W, relative residual, improved policy)`` of the policy ``coef`` with closed loop ``Lc``."""
         b = self.cost_coefficients(coef)
-        W, res = self.evaluate(Lc, b, lam)
+        W, res = self.evaluate(Lc, b, lam + self.gamma)
         if not bool(torch.isfinite(W).all()) or float(W.abs().max()) > _W_MAX:
             wmax = float(W.abs().max())
             raise hist.fail(f"KPI iteration {it}: value coefficients blew up (|W|max = {wmax:.3g})", it, spec, lam)

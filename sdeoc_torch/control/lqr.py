@@ -22,6 +22,7 @@ Conventions: discrete-time model ``(A_d, B_d)`` at step ``dt``; continuous-time 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -287,6 +288,7 @@ def design_local_lqr(
     Q: Tensor | np.ndarray | float,
     r: float | Tensor | np.ndarray,
     method: str = "stochastic",
+    discount: float = 0.0,
 ) -> LocalLQR:
     """Local LQR from a fitted model.
 
@@ -294,16 +296,22 @@ def design_local_lqr(
         ``"stochastic"``: continuous-time generalised Riccati with the estimated noise operator (needs
         ``model.noise_operator``); ``"continuous"``: the ordinary CARE of ``(A_c, B_c)``; ``"discrete"``: the paper's
         route, ``dlqr(A_d, B_d, Q dt, r dt)`` (``lqrd``-style), whose P approximates the continuous value matrix.
+    discount: the cost's discount ``gamma``: the continuous designs use ``A_c - (gamma / 2) I``, the discrete one
+        ``e^{-gamma dt / 2} (A_d, B_d)`` (a discounted cost of ``x`` is the undiscounted cost of
+        ``e^{-gamma t / 2} x``).
     """
+    gamma = check_positive(discount, "discount", allow_zero=True)
     if not isinstance(model, LocalLinearModel):
         raise ValidationError(f"model must be a LocalLinearModel, got {type(model).__name__}")
     if method not in ("stochastic", "continuous", "discrete"):
         raise ValidationError(f"method must be 'stochastic', 'continuous' or 'discrete', got {method!r}")
     if method == "discrete":
         Q_, R_ = weight_matrices(Q, r, model.n, model.m)
-        K, P = dlqr(model.A, model.B, Q_ * model.dt, R_ * model.dt)
+        shrink = math.exp(-0.5 * gamma * model.dt)
+        K, P = dlqr(shrink * model.A, shrink * model.B, Q_ * model.dt, R_ * model.dt)
         return LocalLQR(K=K, P=P, model=model, method=method)
     Ac, Bc = model.continuous()
+    Ac = Ac - 0.5 * gamma * torch.eye(model.n, dtype=Ac.dtype)
     Pi = None
     if method == "stochastic":
         if model.noise_operator is None:
