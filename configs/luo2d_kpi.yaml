@@ -11,6 +11,5 @@ method:
       init_args: {degree: [1, 4], include_constant: false}
     k0: zero
     design: {dt: 0.01, n_states: 3000, n_realizations: 50, states: uniform}
-    policy_iteration: {max_iter: 30}
 evaluation: {n_paths: 500, T: 10.0, dt: 0.01, hjb_num: [61, 61]}
 trainer: {enable_progress_bar: false}

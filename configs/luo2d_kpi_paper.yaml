@@ -10,6 +10,5 @@ method:
       init_args: {degree: [1, 4], include_constant: false}
     k0: zero
     design: {dt: 0.01, n_states: 30000, n_realizations: 100, states: uniform}
-    policy_iteration: {max_iter: 30}
 evaluation: {n_paths: 4000, T: 20.0, dt: 0.005, hjb_num: [121, 121]}
 trainer: {enable_progress_bar: true}

@@ -320,7 +320,9 @@ class PolicyIterationOptions:
         closed_loop: "data" (fresh one-step data under each policy) or "projected" (``L0 + sum_j Pi(k_j) Lg_j``).
         evaluation: "lstsq", "solve" or "series" (the paper's truncated series).
         series_terms: terms of the series (default ``15 n``).
-        max_iter: iteration budget. tol: convergence test on ``|W_i - W_{i-1}| / max(1, |W_i|)``.
+        max_iter: iteration budget (default 200: room for the discount continuation to finish from a
+            non-stabilising ``k0``; a run that converges stops early). tol: convergence test on
+            ``|W_i - W_{i-1}| / max(1, |W_i|)``.
         reg: Tikhonov term added to Gram matrices (EDMD and projections).
         q_tol: relative residual above which ``q`` counts as not representable in the basis.
         zero_gradient: also enforce ``grad V(0) = 0``.
@@ -330,7 +332,7 @@ class PolicyIterationOptions:
     closed_loop: str = "data"
     evaluation: str = "lstsq"
     series_terms: int | None = None
-    max_iter: int = 30
+    max_iter: int = 200
     tol: float = 1e-4
     reg: float = 0.0
     q_tol: float = 1e-6
