@@ -15,7 +15,8 @@ Sub-packages and modules, one concept each:
 - :mod:`sdeoc_torch.reference`, :mod:`sdeoc_torch.evaluation`: grid HJB reference and the judging protocol.
 - :mod:`sdeoc_torch.methods`: one function per method (the recipes the pipelines, benchmarks and examples share).
 - :mod:`sdeoc_torch.pipelines`: the methods as stages for ``train.py`` (``PFControl``, ``KPIControl``).
-- :mod:`sdeoc_torch.artifacts`: pickle-free saving and loading of controllers.
+- :mod:`sdeoc_torch.artifacts`: saving and loading controllers as safetensors (no pickle).
+- :mod:`sdeoc_torch.export`: controllers as ``torch.export`` / ONNX programs that run without sdeoc_torch.
 
 Optional extras, not imported here so that the package works without them (import the module to use one):
 
@@ -55,6 +56,7 @@ from .errors import (
     ValidationError,
 )
 from .evaluation import EvaluationResult, baseline_controllers, evaluate_controllers, lqr_of_linearization
+from .export import export_controller
 from .learning import (
     VAMP2,
     BasisLearningOptions,
@@ -221,4 +223,5 @@ __all__ = [
     "save_controller",
     "load_value",
     "save_value",
+    "export_controller",
 ]

@@ -1,16 +1,19 @@
 """Saving and loading controllers and value functions without pickle.
 
-An artifact is one ``torch.save`` file holding a plain dict of strings and tensors::
+An artifact is one safetensors file (:mod:`sdeoc_torch.safetensors_io`): the tensors ``t0, t1, ...`` (constructor
+tensors and the module's state_dict, CPU, contiguous) and, in the safetensors metadata, the strings::
 
-    {"format": "sdeoc_torch.artifact", "version": 1,
-     "spec": "<JSON text>",            # class names + constructor arguments, recursively
-     "tensors": {"t0": Tensor, ...}}   # constructor tensors and the module's state_dict
+    {"format": "sdeoc_torch.artifact", "version": "2",
+     "spec": "<JSON text>"}     # kind, class names + constructor arguments (recursively), user metadata
 
-It is read back with ``torch.load(weights_only=True)``, whose restricted unpickler only builds
-tensors and containers: a file whose pickle would run code is refused (:class:`ArtifactError`).
-The classes to rebuild come from an allow-list (``sdeoc_torch`` submodules named in
-:data:`ALLOWED_PACKAGES`, plus classes a program registers with :func:`register_artifact_class`);
-an import path stored in the file is never imported unless it is on that list.
+Reading one parses JSON and copies bytes: nothing in the file can run code. The classes to rebuild come from an
+allow-list (``sdeoc_torch`` submodules named in :data:`ALLOWED_PACKAGES`, plus classes a program registers with
+:func:`register_artifact_class`); an import path stored in the file is never imported unless it is on that list.
+The library's own classes are checked once more after loading: a state tensor holding NaN or inf is refused.
+
+Version 0.1 wrote the same dict with ``torch.save`` (``.pt``, format version 1). The loaders still read those,
+with ``torch.load(weights_only=True)`` (whose restricted unpickler only builds tensors and containers) and a
+:class:`DeprecationWarning`; a file named ``.safetensors`` is only ever read as safetensors.
 
 How constructor arguments are found when saving, in order:
 
@@ -29,10 +32,11 @@ from __future__ import annotations
 
 import importlib
 import inspect
-import io
 import json
 import math
 import os
+import sys
+import warnings
 import zipfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -42,11 +46,13 @@ import torch
 from torch import nn
 
 from .errors import ArtifactError, ValidationError
+from .safetensors_io import read_safetensors, sniff_safetensors, write_safetensors
 
 __all__ = [
     "ALLOWED_PACKAGES",
     "FORMAT",
     "VERSION",
+    "LEGACY_VERSION",
     "register_artifact_class",
     "module_to_spec",
     "module_from_spec",
@@ -60,7 +66,9 @@ __all__ = [
 ]
 
 FORMAT = "sdeoc_torch.artifact"
-VERSION = 1
+#: the safetensors format written since 0.2; 1 was 0.1's torch.save dict (still read, with a DeprecationWarning)
+VERSION = 2
+LEGACY_VERSION = 1
 
 #: sdeoc_torch submodules whose nn.Module classes may be rebuilt from a file.
 ALLOWED_PACKAGES: tuple[str, ...] = (
@@ -295,11 +303,11 @@ def save_module(
     rtol: float = 1e-10,
     atol: float = 1e-12,
 ) -> Path:
-    """Save ``module`` to ``path`` (no pickle of code). Returns the path.
+    """Save ``module`` to ``path`` as safetensors (no pickle). Returns the path.
 
     Args:
         module: an allow-listed ``nn.Module``.
-        path: output file (``.pt`` by convention); parent folders are created.
+        path: output file (``.safetensors`` by convention); parent folders are created; written atomically.
         kind: a label stored in the file ("controller", "value", ...), checked by the typed loaders.
         metadata: JSON-able extra information (system name, n, m, config excerpt, metrics).
         example_input: optional states ``(B, n)``; when given, the file is reloaded and the outputs
@@ -311,36 +319,51 @@ def save_module(
         spec_text = json.dumps({"kind": kind, "module": spec, "metadata": meta}, allow_nan=False)
     except (TypeError, ValueError) as e:
         raise ArtifactError(f"metadata is not JSON-serialisable: {e}") from None
-    payload = {"format": FORMAT, "version": VERSION, "spec": spec_text, "tensors": tensors}
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    buf = io.BytesIO()
-    torch.save(payload, buf)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(buf.getvalue())
-    os.replace(tmp, path)  # atomic: a crash never leaves a half-written artifact under the final name
+    path = write_safetensors(path, tensors, {"format": FORMAT, "version": str(VERSION), "spec": spec_text})
     if example_input is not None:
-        again = load_module(path, kind=kind)
-        p: torch.Tensor | None = next(iter(module.parameters()), None)
-        if p is None:
-            p = next(iter(module.buffers()), None)
-        dev = p.device if p is not None else example_input.device
-        with torch.no_grad():
-            a = module(example_input.to(dev))
-            b = again.to(dev)(example_input.to(dev))
-        if a.shape != b.shape or not torch.allclose(a, b, rtol=rtol, atol=atol, equal_nan=True):
-            raise ArtifactError(
-                f"{type(module).__name__} does not round-trip through the artifact (max diff "
-                f"{(a - b).abs().max().item() if a.shape == b.shape else 'shape ' + str(tuple(b.shape))}); "
-                f"give it an artifact_config() method"
-            )
+        _check_round_trip(module, load_module(path, kind=kind), example_input, rtol, atol)
     return path
 
 
-def _read_payload(path: str | os.PathLike) -> dict[str, Any]:
-    path = Path(path)
-    if not path.is_file():
-        raise ArtifactError(f"artifact {str(path)!r} does not exist")
+def _check_round_trip(module: nn.Module, again: nn.Module, x: torch.Tensor, rtol: float, atol: float) -> None:
+    p: torch.Tensor | None = next(iter(module.parameters()), None)
+    if p is None:
+        p = next(iter(module.buffers()), None)
+    dev = p.device if p is not None else x.device
+    with torch.no_grad():
+        a = module(x.to(dev))
+        b = again.to(dev)(x.to(dev))
+    if a.shape != b.shape or not torch.allclose(a, b, rtol=rtol, atol=atol, equal_nan=True):
+        raise ArtifactError(
+            f"{type(module).__name__} does not round-trip through the artifact (max diff "
+            f"{(a - b).abs().max().item() if a.shape == b.shape else 'shape ' + str(tuple(b.shape))}); "
+            f"give it an artifact_config() method"
+        )
+
+
+def _parse_spec(path: Path, text: Any) -> dict[str, Any]:
+    if not isinstance(text, str):
+        raise ArtifactError(f"{path} is malformed (no spec)")
+    try:
+        spec = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ArtifactError(f"{path} has a corrupt spec: {e}") from None
+    if not isinstance(spec, dict) or "module" not in spec:
+        raise ArtifactError(f"{path} has a malformed spec")
+    return spec
+
+
+def _caller_stacklevel() -> int:
+    """The ``stacklevel`` of the first frame outside this module, so the warning names the user's line (and shows
+    by default when that line is in ``__main__``)."""
+    level, frame = 1, sys._getframe(1)
+    while frame.f_code.co_filename == __file__ and frame.f_back is not None:
+        level, frame = level + 1, frame.f_back
+    return level
+
+
+def _read_legacy_payload(path: Path) -> dict[str, Any]:
+    """A 0.1 artifact: a ``torch.save`` dict read by the restricted unpickler (``weights_only=True``)."""
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, AttributeError, ImportError) as e:
@@ -349,17 +372,29 @@ def _read_payload(path: str | os.PathLike) -> dict[str, Any]:
         raise ArtifactError(f"{path} was refused by the safe loader: {type(e).__name__}: {e}") from e
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ArtifactError(f"{path} is not an sdeoc_torch artifact (format tag missing)")
-    if payload.get("version") != VERSION:
-        raise ArtifactError(f"{path} has artifact version {payload.get('version')!r}; this library reads {VERSION}")
-    if not isinstance(payload.get("spec"), str) or not isinstance(payload.get("tensors"), dict):
+    if payload.get("version") != LEGACY_VERSION:
+        raise ArtifactError(f"{path} has artifact version {payload.get('version')!r}; this library reads "
+                            f"{VERSION} (safetensors) and {LEGACY_VERSION} (torch.save, deprecated)")
+    if not isinstance(payload.get("tensors"), dict):
         raise ArtifactError(f"{path} is malformed (spec/tensors)")
-    try:
-        payload["spec"] = json.loads(payload["spec"])
-    except json.JSONDecodeError as e:
-        raise ArtifactError(f"{path} has a corrupt spec: {e}") from None
-    if not isinstance(payload["spec"], dict) or "module" not in payload["spec"]:
-        raise ArtifactError(f"{path} has a malformed spec")
-    return payload
+    spec = _parse_spec(path, payload.get("spec"))
+    warnings.warn(f"{path} is a version 0.1 (torch.save) artifact; reading it is deprecated: save it again "
+                  f"(save_controller(load_controller(path), 'controller.safetensors'))", DeprecationWarning,
+                  stacklevel=_caller_stacklevel())
+    return {"spec": spec, "tensors": payload["tensors"]}
+
+
+def _read_payload(path: str | os.PathLike) -> dict[str, Any]:
+    path = Path(path)
+    if not sniff_safetensors(path):
+        return _read_legacy_payload(path)
+    tensors, meta = read_safetensors(path)
+    if meta.get("format") != FORMAT:
+        raise ArtifactError(f"{path} is a safetensors file but not an sdeoc_torch artifact (format tag "
+                            f"{meta.get('format')!r})")
+    if meta.get("version") != str(VERSION):
+        raise ArtifactError(f"{path} has artifact version {meta.get('version')!r}; this library reads {VERSION}")
+    return {"spec": _parse_spec(path, meta.get("spec")), "tensors": tensors}
 
 
 def read_artifact_info(path: str | os.PathLike) -> dict[str, Any]:
@@ -367,15 +402,37 @@ def read_artifact_info(path: str | os.PathLike) -> dict[str, Any]:
     return _read_payload(path)["spec"]
 
 
+def _check_library_state(m: nn.Module, path: Path) -> None:
+    """The library's classes check their tensors when constructed; a file's state_dict replaces them afterwards,
+    so it is checked here once (the forward, and its unchecked() fast path, rely on it)."""
+    for sub_name, sub in m.named_modules():
+        if not type(sub).__module__.startswith("sdeoc_torch."):
+            continue
+        for name, t in list(sub.named_parameters(recurse=False)) + list(sub.named_buffers(recurse=False)):
+            if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+                where = f"{sub_name}.{name}" if sub_name else name
+                raise ArtifactError(f"{path}: {type(sub).__name__} state {where!r} holds NaN or inf")
+
+
 def load_module(
     path: str | os.PathLike, kind: str | None = None, device: torch.device | str | None = None
 ) -> nn.Module:
-    """Rebuild a module saved by :func:`save_module`; ``kind`` (if given) must match. Returned in eval mode."""
+    """Rebuild a module saved by :func:`save_module`; ``kind`` (if given) must match. Returned in eval mode.
+
+    Raises:
+        ArtifactError (naming the file): missing, corrupt, truncated or foreign file, a class off the allow-list,
+            a state that does not fit or holds NaN/inf, the wrong kind, or (0.1 files) a pickle that would run
+            code (refused by ``torch.load(weights_only=True)``).
+    """
     payload = _read_payload(path)
     spec = payload["spec"]
     if kind is not None and spec.get("kind") != kind:
         raise ArtifactError(f"{path} holds a {spec.get('kind')!r}, expected a {kind!r}")
-    m = module_from_spec(spec["module"], payload["tensors"], device=device)
+    try:
+        m = module_from_spec(spec["module"], payload["tensors"], device=device)
+    except ArtifactError as e:
+        raise ArtifactError(f"{path}: {e}") from e
+    _check_library_state(m, Path(path))
     m.eval()
     m.artifact_metadata = spec.get("metadata", {})
     return m
@@ -387,16 +444,17 @@ def save_controller(
     metadata: Mapping[str, Any] | None = None,
     example_input: torch.Tensor | None = None,
 ) -> Path:
-    """Save a feedback law ``u = k(x)``: an allow-listed module mapping ``(B, n) -> (B, m)``."""
+    """Save a feedback law ``u = k(x)`` (an allow-listed module mapping ``(B, n) -> (B, m)``) as safetensors."""
     return save_module(controller, path, kind="controller", metadata=metadata, example_input=example_input)
 
 
 def load_controller(path: str | os.PathLike, device: torch.device | str | None = None) -> nn.Module:
     """Load a controller saved by :func:`save_controller`: an ``nn.Module`` mapping ``(B, n) -> (B, m)``.
 
+    Reads safetensors files, and 0.1 ``.pt`` files with a :class:`DeprecationWarning`.
+
     Raises:
-        ArtifactError: missing, corrupt, truncated or foreign file, a class off the allow-list,
-            or a pickle that would run code (refused by ``torch.load(weights_only=True)``).
+        ArtifactError: as :func:`load_module`, or the file holds something other than a controller.
     """
     return load_module(path, kind="controller", device=device)
 
@@ -407,10 +465,11 @@ def save_value(
     metadata: Mapping[str, Any] | None = None,
     example_input: torch.Tensor | None = None,
 ) -> Path:
-    """Save a value function ``V(x)``: an allow-listed module mapping ``(B, n) -> (B,)``."""
+    """Save a value function ``V(x)`` (an allow-listed module mapping ``(B, n) -> (B,)``) as safetensors."""
     return save_module(value, path, kind="value", metadata=metadata, example_input=example_input)
 
 
 def load_value(path: str | os.PathLike, device: torch.device | str | None = None) -> nn.Module:
-    """Load a value function saved by :func:`save_value`: ``(B, n) -> (B,)``."""
+    """Load a value function saved by :func:`save_value`: ``(B, n) -> (B,)`` (0.1 ``.pt`` files with a
+    :class:`DeprecationWarning`)."""
     return load_module(path, kind="value", device=device)

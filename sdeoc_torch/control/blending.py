@@ -22,11 +22,12 @@ from torch import Tensor, nn
 
 from .._validation import check_positive
 from ..errors import ValidationError
+from ..unchecked import CheckedModule
 
 __all__ = ["LocalDensity", "BlendedController"]
 
 
-class LocalDensity(nn.Module):
+class LocalDensity(CheckedModule):
     """``rho_L(x) = scale * max((x'Px)^-power - gamma, 0)``; ``+inf`` at x = 0. x: ``(B, n)`` -> ``(B,)``.
 
     Args:
@@ -66,7 +67,7 @@ class LocalDensity(nn.Module):
 
     def quadratic(self, x: Tensor) -> Tensor:
         """``x'Px``, ``(B,)``."""
-        if x.dim() != 2 or x.shape[1] != self.P.shape[0]:
+        if self.checks_inputs and (x.dim() != 2 or x.shape[1] != self.P.shape[0]):
             raise ValidationError(f"x must have shape (B, {self.P.shape[0]}), got {tuple(x.shape)}")
         P = self.P.to(dtype=x.dtype, device=x.device)
         return torch.einsum("bi,ij,bj->b", x, P, x)
@@ -77,7 +78,7 @@ class LocalDensity(nn.Module):
         return self.scale * torch.clamp(v.pow(-self.power) - self.gamma, min=0.0)
 
 
-class BlendedController(nn.Module):
+class BlendedController(CheckedModule):
     """``u = w u_local + (1 - w) u_global`` with ``w = rho_L / (rho_L + rho)`` (eq. (Blendingctrl)).
 
     Args:
@@ -88,7 +89,7 @@ class BlendedController(nn.Module):
 
     Where both densities vanish the global law is used (w = 0); where rho_L is infinite (x = 0) w = 1. Batched and
     differentiable wherever the pieces are (away from the edge of rho_L's support, where the max() kinks).
-    x: ``(B, n)`` -> ``(B, m)``.
+    x: ``(B, n)`` -> ``(B, m)``. The pieces check the input; :meth:`unchecked` turns that off in all of them.
     """
 
     def __init__(

@@ -60,6 +60,8 @@ from torch import Tensor, nn
 from .._validation import check_positive
 from ..errors import InfeasibleProblemError, SolverError, SolverInaccurateWarning, ValidationError
 from ..options import ProgramOptions, SolverOptions
+from ..unchecked import CheckedModule
+from .checked import basis_features
 from .density_data import (
     ForbiddenSpec,
     SourceSpec,
@@ -95,7 +97,7 @@ __all__ = [
 STABILIZATION_PROGRAM = ProgramOptions(constraint="inequality", control_cost="none", effort=1.0)
 
 
-class DensityController(nn.Module):
+class DensityController(CheckedModule):
     """``u(x) = Psi(x)'W / Psi(x)'v`` with the density ``rho(x) = Psi(x)'v``.
 
     Args:
@@ -104,7 +106,8 @@ class DensityController(nn.Module):
         min_density: where ``rho(x) <= min_density`` (far outside the basis, where every bump underflows) the
             controller returns 0 instead of 0/0.
 
-    forward: x ``(B, n)`` -> ``(B, m)``; :meth:`density`: ``(B,)``; :meth:`rho_bar`: ``(B, m)``.
+    forward: x ``(B, n)`` -> ``(B, m)``; :meth:`density`: ``(B,)``; :meth:`rho_bar`: ``(B, m)``. The basis checks
+    the input; :meth:`unchecked` skips that.
     """
 
     v: Tensor
@@ -129,15 +132,15 @@ class DensityController(nn.Module):
 
     def density(self, x: Tensor) -> Tensor:
         """``rho(x) = Psi(x)'v``: ``(B, n) -> (B,)``."""
-        return self.basis(x) @ self.v.to(dtype=x.dtype, device=x.device)
+        return basis_features(self.basis, x, self.checks_inputs) @ self.v.to(dtype=x.dtype, device=x.device)
 
     def rho_bar(self, x: Tensor) -> Tensor:
         """``rho_bar(x) = Psi(x)'W``: ``(B, n) -> (B, m)``."""
-        return self.basis(x) @ self.W.to(dtype=x.dtype, device=x.device)
+        return basis_features(self.basis, x, self.checks_inputs) @ self.W.to(dtype=x.dtype, device=x.device)
 
     def control_and_density(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``(u(x), rho(x))`` from one basis evaluation: ``(B, n) -> ((B, m), (B,))`` (blending needs both)."""
-        psi = self.basis(x)
+        psi = basis_features(self.basis, x, self.checks_inputs)
         rho = psi @ self.v.to(dtype=psi.dtype, device=psi.device)
         rb = psi @ self.W.to(dtype=psi.dtype, device=psi.device)
         ok = rho > self.min_density

@@ -7,21 +7,24 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from .._validation import as_states
 from ..artifacts import save_controller, save_value
 from ..bases import Basis
 from ..errors import ValidationError
+from ..unchecked import CheckedModule
+from .checked import basis_features
 
 __all__ = ["KPIHistory", "KPIResult", "PolynomialPolicy", "ValueFunction"]
 
 
-class PolynomialPolicy(nn.Module):
+class PolynomialPolicy(CheckedModule):
     """Feedback law ``u = Phi(x)' C``: ``x: (B, n) -> (B, m)``.
 
     Holds the basis (an ``nn.Module``) and the coefficient buffer ``coef`` ``(K, m)``. Saved without pickle by
-    :meth:`save` (basis spec + state_dict through :mod:`sdeoc_torch.artifacts`).
+    :meth:`save` (basis spec + state_dict through :mod:`sdeoc_torch.artifacts`). :meth:`unchecked` skips the
+    input checks.
     """
 
     coef: Tensor
@@ -51,8 +54,10 @@ class PolynomialPolicy(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """``x: (B, n) -> (B, m)``; computed in the coefficient dtype on ``x``'s device, returned in ``x``'s dtype."""
-        x = as_states(x, self.n, "x")
-        return (self.basis(x.to(self.coef.dtype)) @ self.coef.to(x.device)).to(x.dtype)
+        if self.checks_inputs:
+            x = as_states(x, self.n, "x")
+        psi = basis_features(self.basis, x.to(self.coef.dtype), self.checks_inputs)
+        return (psi @ self.coef.to(x.device)).to(x.dtype)
 
     def save(self, path: str | Path, metadata: dict[str, Any] | None = None) -> Path:
         """Save without pickle (:func:`sdeoc_torch.artifacts.save_controller`: basis spec + state_dict, checked by
@@ -62,7 +67,7 @@ class PolynomialPolicy(nn.Module):
         return save_controller(self, path, metadata=metadata, example_input=x)
 
 
-class ValueFunction(nn.Module):
+class ValueFunction(CheckedModule):
     """Value function ``V(x) = Phi(x)' W``: ``x: (B, n) -> (B,)``; buffer ``W`` ``(K,)``. Saved like the policy."""
 
     W: Tensor
@@ -84,8 +89,9 @@ class ValueFunction(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """``x: (B, n) -> (B,)`` (on ``x``'s device)."""
-        x = as_states(x, self.n, "x")
-        return (self.basis(x.to(self.W.dtype)) @ self.W.to(x.device)).to(x.dtype)
+        if self.checks_inputs:
+            x = as_states(x, self.n, "x")
+        return (basis_features(self.basis, x.to(self.W.dtype), self.checks_inputs) @ self.W.to(x.device)).to(x.dtype)
 
     def gradient(self, x: Tensor) -> Tensor:
         """``grad V``: ``x: (B, n) -> (B, n)``."""

@@ -28,13 +28,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from .._validation import as_states, check_int, check_positive
 from ..data import InputSpec, OneStepSampler
 from ..errors import SolverError, ValidationError
 from ..riccati import dlqr, lqr, noise_operator_from_matrices, weight_matrices
 from ..systems import ControlAffineSDE
+from ..unchecked import CheckedModule
 
 __all__ = [
     "LocalLinearModel",
@@ -246,9 +247,10 @@ def fit_local_linear_model(
 # ----------------------------------------------------------------------------------------------------------------
 
 
-class LinearFeedback(nn.Module):
+class LinearFeedback(CheckedModule):
     """``u = -K x`` as an nn.Module. K: ``(m, n)`` buffer; P: optional ``(n, n)`` value/Lyapunov matrix kept
-    with it (buffer, None when not given). x: ``(B, n)`` -> ``(B, m)`` (x's dtype/device)."""
+    with it (buffer, None when not given). x: ``(B, n)`` -> ``(B, m)`` (x's dtype/device); :meth:`unchecked`
+    skips the shape check."""
 
     K: Tensor
 
@@ -263,7 +265,7 @@ class LinearFeedback(nn.Module):
         self.register_buffer("P", None if P is None else torch.as_tensor(P, dtype=torch.float64).clone())
 
     def forward(self, x: Tensor) -> Tensor:
-        if x.dim() != 2 or x.shape[1] != self.K.shape[1]:
+        if self.checks_inputs and (x.dim() != 2 or x.shape[1] != self.K.shape[1]):
             raise ValidationError(f"x must have shape (B, {self.K.shape[1]}), got {tuple(x.shape)}")
         return -x @ self.K.to(dtype=x.dtype, device=x.device).T
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -22,6 +23,7 @@ from .._validation import check_positive
 from ..bases import basis_from_spec
 from ..errors import ArtifactError, ValidationError
 from ..options import EXCITATIONS, DataDesign, EstimationOptions, NSDMDOptions
+from ..safetensors_io import read_safetensors, sniff_safetensors, write_safetensors
 from ..sources import design_sampler
 from .estimators import ESTIMATORS, Estimator, check_contract, get_estimator
 from .gedmd import GeneratorAccumulator
@@ -40,7 +42,8 @@ __all__ = [
 ]
 
 _FORMAT = "sdeoc_torch.TransferGenerators"
-_VERSION = 1
+_VERSION = 2  # safetensors; 1 was 0.1's torch.save dict, still read with a DeprecationWarning
+_LEGACY_VERSION = 1
 
 
 def design_moments(accumulators: list[Any], excitation: str = "step",
@@ -183,29 +186,55 @@ class TransferGenerators:
         return basis_from_spec(self.basis_spec)
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write a ``torch.save`` dict of tensors + a JSON string (loadable with ``weights_only=True``)."""
-        meta = {"format": _FORMAT, "version": _VERSION, "kind": self.kind, "dt": self.dt, "estimator": self.estimator,
-                "basis_spec": self.basis_spec, "metadata": self.metadata}
-        torch.save({"M0": self.M0.detach().cpu(), "Mg": self.Mg.detach().cpu(), "meta": json.dumps(meta)}, path)
+        """Write a safetensors file: ``M0``, ``Mg`` and a JSON string (kind, dt, estimator, basis spec, metadata) in
+        its metadata. Read back with :meth:`load`, or by any safetensors reader."""
+        meta = {"kind": self.kind, "dt": self.dt, "estimator": self.estimator, "basis_spec": self.basis_spec,
+                "metadata": self.metadata}
+        try:
+            text = json.dumps(meta)  # NaN diagnostics are allowed (JSON5-style NaN, read back by json.loads)
+        except (TypeError, ValueError) as e:
+            raise ArtifactError(f"TransferGenerators metadata is not JSON-serialisable: {e}") from None
+        write_safetensors(path, {"M0": self.M0, "Mg": self.Mg},
+                          {"format": _FORMAT, "version": str(_VERSION), "meta": text})
 
     @classmethod
     def load(cls, path: str | os.PathLike, map_location: str | torch.device | None = None) -> TransferGenerators:
-        """Load what :meth:`save` wrote; never unpickles arbitrary objects (``weights_only=True``)."""
-        try:
-            d = torch.load(path, map_location=map_location, weights_only=True)
-        except Exception as e:  # noqa: BLE001 -- corrupt, truncated or foreign files raise many kinds (pickle, zip, torch)
-            raise ArtifactError(f"cannot load TransferGenerators from {os.fspath(path)!r}: {e}") from None
+        """Load what :meth:`save` wrote; 0.1 ``torch.save`` files (``weights_only=True``) with a DeprecationWarning.
+        Nothing in a file can run code; a bad file raises :class:`ArtifactError` naming it."""
+        where = os.fspath(path)
+        if sniff_safetensors(path):
+            tensors, head = read_safetensors(path)
+            if head.get("format") != _FORMAT or head.get("version") != str(_VERSION):
+                raise ArtifactError(f"{where!r}: format {head.get('format')!r} v{head.get('version')!r} is not "
+                                    f"{_FORMAT} v{_VERSION}")
+            d: Any = {**tensors, "meta": head.get("meta")}
+        else:
+            try:
+                d = torch.load(path, map_location="cpu", weights_only=True)
+            except Exception as e:  # noqa: BLE001 -- corrupt, truncated or foreign files raise many kinds (pickle, zip, torch)
+                raise ArtifactError(f"cannot load TransferGenerators from {where!r}: {e}") from None
         if not isinstance(d, dict) or not {"M0", "Mg", "meta"} <= set(d):
-            raise ArtifactError(f"{os.fspath(path)!r} is not a TransferGenerators file (keys {sorted(d)})")
+            raise ArtifactError(f"{where!r} is not a TransferGenerators file (keys {sorted(d)})")
         try:
             meta = json.loads(d["meta"])
+            if not isinstance(meta, dict):
+                raise TypeError("not a JSON object")
         except (TypeError, ValueError) as e:
-            raise ArtifactError(f"{os.fspath(path)!r}: metadata is not valid JSON: {e}") from None
-        if meta.get("format") != _FORMAT or meta.get("version") != _VERSION:
-            raise ArtifactError(f"{os.fspath(path)!r}: format {meta.get('format')!r} v{meta.get('version')!r} "
-                                f"is not {_FORMAT} v{_VERSION}")
-        return cls(M0=d["M0"], Mg=d["Mg"], kind=meta["kind"], dt=meta["dt"], estimator=meta["estimator"],
-                   basis_spec=meta["basis_spec"], metadata=meta["metadata"])
+            raise ArtifactError(f"{where!r}: metadata is not valid JSON: {e}") from None
+        if "format" in meta:  # a 0.1 file: format and version lived inside the JSON
+            if meta.get("format") != _FORMAT or meta.get("version") != _LEGACY_VERSION:
+                raise ArtifactError(f"{where!r}: format {meta.get('format')!r} v{meta.get('version')!r} is not "
+                                    f"{_FORMAT} v{_LEGACY_VERSION}")
+            warnings.warn(f"{where} is a version 0.1 (torch.save) TransferGenerators file; reading it is deprecated: "
+                          f"save it again with TransferGenerators.save", DeprecationWarning, stacklevel=2)
+        try:
+            out = cls(M0=d["M0"], Mg=d["Mg"], kind=meta["kind"], dt=meta["dt"], estimator=meta["estimator"],
+                      basis_spec=meta["basis_spec"], metadata=meta["metadata"])
+        except (KeyError, TypeError, ValidationError) as e:
+            raise ArtifactError(f"{where!r} does not describe valid TransferGenerators: {type(e).__name__}: {e}") from e
+        if map_location is not None:
+            out.M0, out.Mg = out.M0.to(map_location), out.Mg.to(map_location)
+        return out
 
 
 def _spec_of(basis: Any) -> dict[str, Any] | None:

@@ -1,5 +1,6 @@
 """Reliability: every file reader of the library refuses a code-running pickle (the marker file it would create
-never appears) with the library's ArtifactError; genuine files still load."""
+never appears) with the library's ArtifactError naming the file, whether it is named like a 0.1 ``.pt`` file (the
+restricted unpickler refuses it) or renamed ``.safetensors`` (never unpickled); genuine files still load."""
 
 from __future__ import annotations
 
@@ -38,6 +39,16 @@ def _evil_files(tmp_path: Path, marker: Path, wrapper: dict) -> list[Path]:
     return [zipped, raw]
 
 
+def _renamed(files: list[Path]) -> list[Path]:
+    """The same bytes under a ``.safetensors`` name."""
+    out = []
+    for f in files:
+        g = f.with_name(f.stem + "_renamed.safetensors")
+        g.write_bytes(f.read_bytes())
+        out.append(g)
+    return out
+
+
 def test_payload_is_live(tmp_path):
     # the check below can fail: a plain unpickle of the payload does create its marker
     probe = tmp_path / "probe.txt"
@@ -52,32 +63,42 @@ _ARTIFACT_WRAPPER = {"format": "sdeoc_torch.artifact", "version": 1, "spec": "{}
                          ids=["load_controller", "load_value", "load_module", "read_artifact_info"])
 def test_artifact_readers_refuse_code(tmp_path, reader):
     marker = tmp_path / "marker.txt"
-    for f in _evil_files(tmp_path, marker, _ARTIFACT_WRAPPER):
-        with pytest.raises(ArtifactError, match=r"refused|not a readable|unsafe"):
+    evil = _evil_files(tmp_path, marker, _ARTIFACT_WRAPPER)
+    for f in evil:
+        with pytest.raises(ArtifactError, match=rf"{f.name}.*(refused|not a readable|unsafe)"):
+            reader(f)
+        assert not marker.exists()
+    for f in _renamed(evil):
+        with pytest.raises(ArtifactError, match=rf"{f.name} is not a safetensors file"):
             reader(f)
         assert not marker.exists()
 
 
 def test_transfer_generators_load_refuses_code_and_reads_genuine(tmp_path):
     marker = tmp_path / "marker.txt"
-    for f in _evil_files(tmp_path, marker, {"M0": torch.zeros(2, 2), "Mg": torch.zeros(1, 2, 2), "meta": "{}"}):
+    evil = _evil_files(tmp_path, marker, {"M0": torch.zeros(2, 2), "Mg": torch.zeros(1, 2, 2), "meta": "{}"})
+    for f in evil:
         with pytest.raises(ArtifactError, match="cannot load TransferGenerators"):
+            TransferGenerators.load(f)
+        assert not marker.exists()
+    for f in _renamed(evil):
+        with pytest.raises(ArtifactError, match=rf"{f.name} is not a safetensors file"):
             TransferGenerators.load(f)
         assert not marker.exists()
     g = torch.Generator().manual_seed(0)
     tg = TransferGenerators(M0=torch.randn(3, 3, generator=g, dtype=torch.float64),
                             Mg=torch.randn(1, 3, 3, generator=g, dtype=torch.float64), kind="pf", dt=0.01,
                             estimator="edmd")
-    tg.save(tmp_path / "ok.pt")
-    back = TransferGenerators.load(tmp_path / "ok.pt")
+    tg.save(tmp_path / "ok.safetensors")
+    back = TransferGenerators.load(tmp_path / "ok.safetensors")
     assert torch.equal(back.M0, tg.M0) and torch.equal(back.Mg, tg.Mg)
 
 
 def test_genuine_controller_still_loads(tmp_path):
     k = LinearFeedback(torch.tensor([[1.5, -0.5]], dtype=torch.float64))
-    save_controller(k, tmp_path / "c.pt")
+    save_controller(k, tmp_path / "c.safetensors")
     x = torch.tensor([[1.0, 2.0], [-3.0, 0.5]], dtype=torch.float64)
-    torch.testing.assert_close(load_controller(tmp_path / "c.pt")(x), -x @ torch.tensor([[1.5], [-0.5]],
+    torch.testing.assert_close(load_controller(tmp_path / "c.safetensors")(x), -x @ torch.tensor([[1.5], [-0.5]],
                                                                                      dtype=torch.float64))
 
 
