@@ -15,9 +15,12 @@ The system, the method and the bases are chosen in YAML by ``class_path`` / ``in
 own (a subclass of :class:`sdeoc_torch.systems.ControlAffineSDE`, of :class:`sdeoc_torch.pipelines.Pipeline` or
 of :class:`sdeoc_torch.pipelines.BasisFactory`) in your own importable module works without touching the library.
 
-Writes into ``--out``: ``controller.pt`` (load with ``sdeoc_torch.artifacts.load_controller``), ``value.pt``
-(methods with a value function), ``metrics.json``, ``config.yaml`` (the resolved config), ``figures/*.png`` and
-TensorBoard event files under ``tensorboard/``.
+Writes into ``--out``: ``controller.safetensors`` (load with ``sdeoc_torch.load_controller``),
+``value.safetensors`` (methods with a value function; ``sdeoc_torch.load_value``), ``controller.pt2`` (the
+controller as a ``torch.export`` program: ``torch.export.load(path).module()`` runs it without sdeoc_torch),
+``metrics.json``, ``config.yaml`` (the resolved config), ``figures/*.png`` and TensorBoard event files under
+``tensorboard/``. A folder that holds a finished run (its ``metrics.json`` or a controller file) is refused unless
+``--overwrite`` is given, which removes the old run's artifacts first.
 """
 
 from __future__ import annotations
@@ -36,7 +39,8 @@ from jsonargparse import ActionConfigFile, ArgumentParser
 
 from sdeoc_torch.artifacts import save_controller, save_value
 from sdeoc_torch.distributed import env_is_rank_zero
-from sdeoc_torch.errors import SDEOCError, ValidationError
+from sdeoc_torch.errors import ArtifactError, SDEOCError, ValidationError
+from sdeoc_torch.export import export_controller
 from sdeoc_torch.learning import LEARNED_RBF_MOVED_KEYS, LearnedRBF
 from sdeoc_torch.lightning import TensorBoardReporter, run_with_trainer
 from sdeoc_torch.lightning.runner import TrainerOptions
@@ -65,6 +69,8 @@ def build_parser() -> ArgumentParser:
     )
     p.add_argument("--config", action=ActionConfigFile, help="YAML config (see configs/)")
     p.add_argument("--out", type=str, default="runs/default", help="output folder")
+    p.add_argument("--overwrite", type=bool, nargs="?", const=True, default=False,
+                   help="replace a finished run in --out (otherwise refused)")
     p.add_argument("--runner", type=str, default="lightning", choices=["lightning", "plain"],
                    help="lightning: Trainer per stage (checkpoints, TensorBoard); plain: a simple loop (PNG only)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: leave torch's default)")
@@ -122,6 +128,35 @@ def _check_old_keys(argv: Sequence[str]) -> None:
             check_moved_keys({parts[-1]: None}, moved, a.split("=")[0])
 
 
+#: files whose presence marks a finished run in --out (and that --overwrite removes), 0.1 names included
+RUN_ARTIFACTS = ("metrics.json", "controller.safetensors", "value.safetensors", "controller.pt2", "controller.pt",
+                 "value.pt")
+
+
+def _claim_out(out: Path, overwrite: bool, parser: ArgumentParser) -> None:
+    """Refuse a folder that holds a finished run unless ``overwrite``; then remove its artifacts, so that no file
+    of the old run (e.g. a value function the new method does not write) is left beside the new one."""
+    found = [name for name in RUN_ARTIFACTS if (out / name).is_file()]
+    if not found:
+        return
+    if not overwrite:
+        parser.error(f"--out {out} holds a finished run ({', '.join(found)}); pass --overwrite to replace it, or "
+                     f"choose another --out")
+    if env_is_rank_zero():
+        for name in found:
+            (out / name).unlink(missing_ok=True)
+
+
+def _export_program(controller: Any, path: Path, meta: dict[str, Any], probe: torch.Tensor) -> Path | None:
+    """``controller.pt2``; a controller torch.export cannot trace (a user's class) is reported, not fatal: the
+    safetensors artifact is written already."""
+    try:
+        return export_controller(controller, path, metadata=meta, example_input=probe)
+    except (ArtifactError, ValidationError) as e:
+        print(f"warning: {path.name} not written: {e}", file=sys.stderr)
+        return None
+
+
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Parse ``argv``, run, write the artifacts; returns ``{"out": path, "metrics": ..., "pipeline": ...}``."""
     parser = build_parser()
@@ -136,6 +171,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if cfg.float64:
         torch.set_default_dtype(torch.float64)
     out = Path(cfg.out)
+    _claim_out(out, bool(cfg.overwrite), parser)
     out.mkdir(parents=True, exist_ok=True)
     try:
         init = parser.instantiate(cfg) if hasattr(parser, "instantiate") else parser.instantiate_classes(cfg)
@@ -146,7 +182,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     # several processes (--trainer.strategy ddp / devices > 1, torchrun, srun): only global rank 0 writes
     rank_zero = env_is_rank_zero()
     if rank_zero:
-        (out / "config.yaml").write_text(parser.dump(cfg))
+        saved = cfg.clone()
+        saved.overwrite = False  # a rerun of the saved config into this folder must not replace the run silently
+        (out / "config.yaml").write_text(parser.dump(saved))
     if cfg.runner != "lightning" and init.trainer.multi_process():
         parser.error("--trainer.strategy ddp / devices > 1 needs --runner lightning")
 
@@ -170,10 +208,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     probe = system.sample_box(16, generator=torch.Generator().manual_seed(0))
     meta = {"system": system.name, "system_class": f"{type(system).__module__}.{type(system).__qualname__}",
             "n": system.n, "m": system.m, "method": type(pipeline).__name__}
-    paths = {"controller": save_controller(pipeline.controller, out / "controller.pt", metadata=meta,
+    paths = {"controller": save_controller(pipeline.controller, out / "controller.safetensors", metadata=meta,
                                            example_input=probe)}
     if pipeline.value is not None:
-        paths["value"] = save_value(pipeline.value, out / "value.pt", metadata=meta, example_input=probe)
+        paths["value"] = save_value(pipeline.value, out / "value.safetensors", metadata=meta, example_input=probe)
+    program = _export_program(pipeline.controller, out / "controller.pt2", meta, probe)
+    if program is not None:
+        paths["program"] = program
     final = _summary_metrics(pipeline)
     metrics = {"system": system.name, "method": type(pipeline).__name__, **jsonable(pipeline.metrics),
                "summary": final, "wall_time_s": {**pipeline.timings, "total": total}}
@@ -189,9 +230,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     for k, v in final.items():
         if k.startswith("final/method/"):
             print(f"  {k.removeprefix('final/method/')}: {v:.4g}")
-    print(f"controller: {paths['controller']}   (sdeoc_torch.artifacts.load_controller(path))")
+    print(f"controller: {paths['controller']}   (sdeoc_torch.load_controller(path))")
+    if "program" in paths:
+        print(f"program:    {paths['program']}   (torch.export.load(path).module(), no sdeoc_torch needed)")
     if "value" in paths:
-        print(f"value:      {paths['value']}   (sdeoc_torch.artifacts.load_value(path))")
+        print(f"value:      {paths['value']}   (sdeoc_torch.load_value(path))")
     print(f"metrics:    {out / 'metrics.json'}")
     print(f"config:     {out / 'config.yaml'}")
     print(f"figures:    {out / 'figures'}")

@@ -235,7 +235,7 @@ def _free_port() -> int:
 def _controller_values(out: Path) -> torch.Tensor:
     from sdeoc_torch.artifacts import load_controller
 
-    return load_controller(out / "controller.pt")(torch.linspace(-10.0, 10.0, 201).reshape(-1, 1))
+    return load_controller(out / "controller.safetensors")(torch.linspace(-10.0, 10.0, 201).reshape(-1, 1))
 
 
 def test_two_process_gloo_run_equals_one_process(tmp_path, monkeypatch, train_module, repo_root):
@@ -258,8 +258,9 @@ def test_two_process_gloo_run_equals_one_process(tmp_path, monkeypatch, train_mo
         first = torch.load(tmp_path / "grams_w1_r0.pt")
         u_first = _controller_values(tmp_path / "one")
         # resuming the finished run: the stream stage replays its checkpointed sums (no chunk counted twice),
-        # the step stages without a checkpointable state are recomputed (the same controller up to the solver)
-        train_module.main([*args, "--trainer.resume", "true"])
+        # the step stages without a checkpointable state are recomputed (the same controller up to the solver);
+        # --overwrite: a finished run's folder is refused without it
+        train_module.main([*args, "--trainer.resume", "true", "--overwrite"])
         again = torch.load(tmp_path / "grams_w1_r0.pt")
         for k in first["grams"]:
             assert torch.equal(again["grams"][k]["S_xy"], first["grams"][k]["S_xy"])

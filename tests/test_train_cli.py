@@ -127,10 +127,11 @@ def test_cli_kpi_end_to_end(tmp_path, capsys, train_module):
     out = tmp_path / "run"
     res = train_module.main(["--config", str(cfg), "--out", str(out), "--method.init_args.design.n_states", "100"])
     # artifacts
-    for name in ("controller.pt", "value.pt", "metrics.json", "config.yaml"):
+    for name in ("controller.safetensors", "value.safetensors", "controller.pt2", "metrics.json", "config.yaml"):
         assert (out / name).is_file(), name
+    assert not (out / "controller.pt").exists() and not (out / "value.pt").exists()
     assert "n_states: 100" in (out / "config.yaml").read_text()  # the command-line override is what ran
-    ctrl = load_controller(out / "controller.pt")
+    ctrl = load_controller(out / "controller.safetensors")
     x = torch.linspace(-5, 5, 11, dtype=torch.float64)[:, None]
     u = ctrl(x)
     assert u.shape == (11, 1) and bool(torch.isfinite(u).all())
@@ -138,7 +139,9 @@ def test_cli_kpi_end_to_end(tmp_path, capsys, train_module):
     assert float(u[0, 0]) > 0 > float(u[-1, 0])
     # it is the same function as the pipeline's in-memory policy
     torch.testing.assert_close(u, res["pipeline"].controller(x), rtol=0, atol=0)
-    V = load_value(out / "value.pt")
+    # the exported program is the same function, run by torch alone
+    torch.testing.assert_close(torch.export.load(out / "controller.pt2").module()(x), u, rtol=1e-12, atol=1e-12)
+    V = load_value(out / "value.safetensors")
     v = V(x)
     assert v.shape == (11,) and float(v[5].abs()) < 1e-6 and float(v.min()) > -1e-6
     m = json.loads((out / "metrics.json").read_text())
@@ -155,6 +158,36 @@ def test_cli_kpi_end_to_end(tmp_path, capsys, train_module):
         assert (out / "figures" / (img.removeprefix("figures/") + ".png")).is_file()
     printed = capsys.readouterr().out
     assert f"tensorboard --logdir {out}" in printed.splitlines()[-1]
+
+
+def test_cli_refuses_a_finished_run_unless_overwrite(tmp_path, capsys, train_module):
+    cfg = _write(tmp_path, TINY_KPI)
+    out = tmp_path / "run"
+    args = ["--config", str(cfg), "--out", str(out), "--evaluate", "false", "--runner", "plain"]
+    train_module.main(args)
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    assert {"metrics.json", "controller.safetensors", "value.safetensors", "controller.pt2"} <= before.keys()
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        train_module.main(args)
+    assert e.value.code != 0
+    err = capsys.readouterr().err
+    assert str(out) in err and "metrics.json" in err and "--overwrite" in err
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before  # nothing touched
+    # a folder holding only a controller (a 0.1 one here) is a finished run too
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "controller.pt").write_bytes(b"0.1 artifact")
+    with pytest.raises(SystemExit):
+        train_module.main(["--config", str(cfg), "--out", str(old), "--evaluate", "false", "--runner", "plain"])
+    assert capsys.readouterr().err.count("controller.pt") == 1
+    # --overwrite replaces the run and removes the old run's files the new one does not write
+    res = train_module.main([*args[:4], "--overwrite", *args[4:]])
+    assert res["paths"]["controller"] == out / "controller.safetensors"
+    (out / "controller.pt").write_bytes(b"stale")
+    train_module.main([*args, "--overwrite", "true"])
+    assert not (out / "controller.pt").exists() and (out / "controller.safetensors").is_file()
+    assert "overwrite: false" in (out / "config.yaml").read_text()  # a rerun of the saved config is refused again
 
 
 def test_cli_bad_key_names_the_key(tmp_path, capsys, train_module):
@@ -243,10 +276,10 @@ def test_user_defined_system_by_import_path(tmp_path, monkeypatch, train_module)
     c, s, r = 0.7, 0.1, 1.0
     a = -2 * c + s**2
     P = r * (a + (a * a + 4 / r) ** 0.5) / 2
-    V = load_value(out / "value.pt")
+    V = load_value(out / "value.safetensors")
     x = torch.tensor([[1.0]], dtype=torch.float64)
     assert abs(float(V(x)) - P) < 0.05 * P
-    u = load_controller(out / "controller.pt")(x)
+    u = load_controller(out / "controller.safetensors")(x)
     assert abs(float(u) + P / r) < 0.1 * P / r
 
 
@@ -271,7 +304,7 @@ def test_cli_pf_model_based_matches_hjb_away_from_origin(tmp_path, train_module)
 
     out = tmp_path / "pf"
     train_module.main(["--config", str(_write(tmp_path, TINY_PF_MODEL)), "--out", str(out), "--evaluate", "false"])
-    ctrl = load_controller(out / "controller.pt")
+    ctrl = load_controller(out / "controller.safetensors")
     x = torch.tensor([[3.0], [5.0], [8.0], [-3.0], [-8.0]], dtype=torch.float64)
     ref = solve_hjb_grid(ScalarPF(), num=201)
     u, u_star = ctrl(x), ref.policy(x)

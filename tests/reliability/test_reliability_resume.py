@@ -111,7 +111,7 @@ def test_same_seed_same_numbers_and_sigkill_resume(tmp_path, train_module, repo_
     assert len(ref) >= 5 and "/program/objective" in ref
     _same(ref, again)
     _same(ref, resumed)
-    u = [load_controller(d / "controller.pt")(probe) for d in (tmp_path / "ref", tmp_path / "again", killed)]
+    u = [load_controller(d / "controller.safetensors")(probe) for d in (tmp_path / "ref", tmp_path / "again", killed)]
     # the metrics above agree exactly; the controllers' outputs agree to the convex solver's reproducibility
     # (a re-solve in the same process is not bit for bit: measured differences in the last few digits)
     for other in u[1:]:
