@@ -22,6 +22,5 @@ method:
       amplitude: 10.0
     estimation: {generators: data, estimator: gedmd}
     program: {delta: 0.5}
-    local: {radius: 0.5, blend_radius: 1.0}
 evaluation: {n_paths: 500, T: 10.0, dt: 0.01, hjb_num: 201, plot_paths: 10}
 trainer: {enable_progress_bar: false}

@@ -1,8 +1,8 @@
 # duffing_pf, quick: 17 x 17 = 289 RBF on [-3, 3]^2 (scale 1.5, widths = spacing, a centre at the origin),
 # gEDMD generators with the mass correction from fresh noise per input mode, inputs u = +-10, N = 2e4 grid states
 # over the basis box plus 3 widths, R = 1000; delta = 0.3, perspective cost on a 41 x 41 collocation grid. The local
-# stochastic LQR (fitted on |x| <= 0.3) is blended on {x'Px < 1.49^2}, which contains the ball |x| <= 2 delta for
-# this problem's fitted P. Results and the blend-region study: benchmarks/PF_CONTROL.md.
+# stochastic LQR is fitted on |x| <= delta and blended on the smallest level set of its P that contains |x| <= 2 delta
+# (the library's rule, benchmarks/RECIPES.md). Results and the blend-region study: benchmarks/PF_CONTROL.md.
 system:
   class_path: sdeoc_torch.systems.DuffingPF
 method:
@@ -22,6 +22,6 @@ method:
     estimation: {generators: data, estimator: gedmd}
     program: {delta: 0.3, collocation: 41}
     solver: {residual_tol: 0.001}
-    local: {radius: 0.3, blend_radius: 1.49, blend_scale: 1.0e6}
+    local: {blend_scale: 1.0e6}
 evaluation: {n_paths: 500, T: 15.0, dt: 0.005, hjb_num: [81, 81], plot_paths: 10}
 trainer: {enable_progress_bar: false}

@@ -4,7 +4,8 @@
 #   free wall to the program.
 # - data: gEDMD, N = 4e4 grid states covering the basis box plus 3 widths, R = 300, inputs u = +-10.
 # - program: delta = 0.3, the >= form, mass correction, perspective cost on 8 x 8 x 14 collocation points; the
-#   stochastic LQR fitted from data blended on {x'Px < 4.92^2}.
+#   stochastic LQR fitted from data on |x| <= delta, blended on the smallest level set of its P that contains
+#   |x| <= 2 delta (the library's rule, benchmarks/RECIPES.md).
 # No grid reference in 3-D: judged against the LQR baselines. Results: benchmarks/PF_CONTROL.md (vdp3 section).
 system:
   class_path: sdeoc_torch.systems.VanDerPol3PF
@@ -25,6 +26,6 @@ method:
     estimation: {generators: data, estimator: gedmd}
     program: {delta: 0.3, constraint: inequality, collocation: [8, 8, 14]}
     solver: {drop_tol: 1.0e-10, residual_tol: 0.001}
-    local: {radius: 0.3, blend_radius: 4.92, blend_scale: 1.0e6}
+    local: {blend_scale: 1.0e6}
 evaluation: {n_paths: 300, T: 20.0, dt: 0.005, reference: false, baselines: [lqr_linearization, lqr_stochastic], plot_paths: 10}
 trainer: {enable_progress_bar: false}

@@ -54,13 +54,15 @@ class PFResult:
     local: LocalLQR
 
 
-def local_lqr_from_data(system: Any, design: DataDesign, options: LocalLQROptions | None = None) -> LocalLQR:
+def local_lqr_from_data(system: Any, design: DataDesign, options: LocalLQROptions | None = None,
+                        delta: float = 0.5) -> LocalLQR:
     """Fit a local linear model (with its noise operator) from one-step data in ``[-radius, radius]^n`` and design
-    the local LQR (``options.method``). The data use the design's step and noise mode and the seed
+    the local LQR (``options.method``). ``radius`` is ``options.fit_radius(system, delta)`` (``delta``: the P-F
+    program's, the region it leaves to the local law). The data use the design's step and noise mode and the seed
     ``design.seed + 1`` (independent of the generators' data). ``Q`` is ``system.q_matrix`` (identity when q is not
     quadratic)."""
     options = LocalLQROptions() if options is None else options
-    model = fit_local_linear_model(system, design.dt, options.radius, n_states=options.n_states,
+    model = fit_local_linear_model(system, design.dt, options.fit_radius(system, delta), n_states=options.n_states,
                                    n_realizations=options.n_realizations, seed=design.seed + 1,
                                    common_noise=design.common_noise)
     Q = system.q_matrix if system.q_matrix is not None else torch.eye(system.n, dtype=torch.float64)
@@ -72,14 +74,17 @@ def pf_controller(generators: Any, basis: nn.Module, system: Any, local: LocalLQ
                   blend: LocalLQROptions | None = None, *, h0: Any = None, forbidden: Any = None,
                   forbidden_tol: float = 0.0) -> PFResult:
     """Solve the P-F program (:class:`DensityOCP`) on ``generators`` and blend its law with ``local``'s on the
-    region ``{x'Px < blend.blend_radius^2}`` (``P``: the local value matrix) with scale ``blend.blend_scale``.
+    region ``{x'Px < c^2}`` (``P``: the local value matrix, ``c = blend.blend_level(P, delta, fit radius)``: by
+    default the smallest such region that contains ``|x| <= 2 delta``) with scale ``blend.blend_scale``.
     ``h0``, ``forbidden``, ``forbidden_tol``: the program's source and state constraint (:class:`DensityOCP`).
     Raises what :meth:`DensityOCP.solve` raises (infeasible, solver failure)."""
     blend = LocalLQROptions() if blend is None else blend
     ocp = DensityOCP(generators, basis, system, program, solver, h0=h0, forbidden=forbidden,
                      forbidden_tol=forbidden_tol)
     sol = ocp.solve()
-    density = LocalDensity.from_radius(local.P, blend.blend_radius, scale=blend.blend_scale)
+    delta = (ProgramOptions() if program is None else program).delta
+    level = blend.blend_level(local.P, delta, blend.fit_radius(system, delta))
+    density = LocalDensity.from_radius(local.P, level, scale=blend.blend_scale)
     return PFResult(controller=BlendedController(sol.controller, local.controller, density), solution=sol, ocp=ocp,
                     local=local)
 
@@ -102,8 +107,9 @@ def pf_control(system: Any, basis: nn.Module, design: DataDesign | None = None,
     design = DataDesign() if design is None else design
     estimation = EstimationOptions(mass_correction=True) if estimation is None else estimation
     generators = pf_generators(system, basis, design, estimation, box)
-    return pf_controller(generators, basis, system, local_lqr_from_data(system, design, local), program, solver,
-                         local)
+    delta = (ProgramOptions() if program is None else program).delta
+    return pf_controller(generators, basis, system, local_lqr_from_data(system, design, local, delta), program,
+                         solver, local)
 
 
 def initial_policy(system: Any, k0: str | Tensor | Callable[[Tensor], Tensor] | None) -> Any:

@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import torch
 from torch import Tensor
 
 from ._validation import check_int, check_positive
@@ -289,27 +290,49 @@ class LocalLQROptions:
     """The local LQR near the origin (fitted from data) and where it is blended in.
 
     Attributes:
-        radius: half-width of the box around the origin where the local linear model is fitted.
+        radius: half-width of the box around the origin where the local linear model is fitted; None (default):
+            the program's ``delta`` (the region the P-F program leaves to the local law), or a tenth of the smallest
+            half-width of the box when ``delta = 0``.
         n_states, n_realizations: its one-step data (the step and noise mode are the :class:`DataDesign`'s).
         method: "stochastic" (generalised Riccati with the estimated noise), "continuous" or "discrete".
-        blend_radius: support of the local density ``{x'Px < blend_radius^2}`` (P: the local value matrix).
+        blend_radius: support of the local density ``{x'Px < blend_radius^2}`` (P: the local value matrix); None
+            (default): the smallest such level set that contains the ball ``|x| <= 2 delta``, i.e.
+            ``2 delta sqrt(lambda_max(P))`` (with the fit radius for ``delta`` when ``delta = 0``).
         blend_scale: its scale against the global density.
     """
 
-    radius: float = 0.5
+    radius: float | None = None
     n_states: int = 400
     n_realizations: int = 200
     method: str = "stochastic"
-    blend_radius: float = 1.0
+    blend_radius: float | None = None
     blend_scale: float = 1.0
 
     def __post_init__(self) -> None:
-        _set(self, radius=check_positive(self.radius, "local.radius"),
+        _set(self, radius=None if self.radius is None else check_positive(self.radius, "local.radius"),
              n_states=check_int(self.n_states, "local.n_states"),
              n_realizations=check_int(self.n_realizations, "local.n_realizations"),
              method=_choice(self.method, ("stochastic", "continuous", "discrete"), "local.method"),
-             blend_radius=check_positive(self.blend_radius, "local.blend_radius"),
+             blend_radius=None if self.blend_radius is None
+             else check_positive(self.blend_radius, "local.blend_radius"),
              blend_scale=check_positive(self.blend_scale, "local.blend_scale"))
+
+    def fit_radius(self, system: Any, delta: float) -> float:
+        """The half-width of the fit box: ``radius``, or the rule of its docstring."""
+        if self.radius is not None:
+            return self.radius
+        if delta > 0:
+            return float(delta)
+        box = system.box
+        return 0.1 * float((0.5 * (box[:, 1] - box[:, 0])).min())
+
+    def blend_level(self, value_matrix: Any, delta: float, fit_radius: float) -> float:
+        """The blend region's level ``c`` of ``{x'Px < c^2}``: ``blend_radius``, or the rule of its docstring."""
+        if self.blend_radius is not None:
+            return self.blend_radius
+        ball = 2.0 * (delta if delta > 0 else fit_radius)
+        P = torch.as_tensor(value_matrix, dtype=torch.float64)
+        return ball * float(torch.linalg.eigvalsh(0.5 * (P + P.T)).max()) ** 0.5
 
 
 @dataclass(frozen=True)

@@ -147,7 +147,7 @@ class PFControl(Pipeline):
         return out
 
     def _local_lqr(self, system: Any) -> dict[str, float]:
-        self.local = local_lqr_from_data(system, self.design, self.local_options)
+        self.local = local_lqr_from_data(system, self.design, self.local_options, self.program.delta)
         out = {"lqr/model_residual": float(self.local.model.residual)}
         for i, k in enumerate(self.local.K.reshape(-1).tolist()):
             out[f"lqr/K{i}"] = float(k)
