@@ -26,7 +26,10 @@ controller as a ``torch.export`` program: ``torch.export.load(path).module()`` r
 from __future__ import annotations
 
 import json
+import logging
 import math
+import os
+import shlex
 import sys
 import time
 from collections.abc import Sequence
@@ -41,6 +44,7 @@ from sdeoc_torch.artifacts import save_controller, save_value
 from sdeoc_torch.distributed import env_is_rank_zero
 from sdeoc_torch.errors import ArtifactError, SDEOCError, ValidationError
 from sdeoc_torch.export import export_controller
+from sdeoc_torch.interrupt import Interrupted
 from sdeoc_torch.learning import LEARNED_RBF_MOVED_KEYS, LearnedRBF
 from sdeoc_torch.lightning import TensorBoardReporter, run_with_trainer
 from sdeoc_torch.lightning.runner import TrainerOptions
@@ -56,6 +60,7 @@ from sdeoc_torch.pipelines import (
     jsonable,
     run_pipeline,
 )
+from sdeoc_torch.progress import ProgressOptions
 from sdeoc_torch.systems import ControlAffineSDE
 
 __all__ = ["build_parser", "main"]
@@ -128,6 +133,27 @@ def _check_old_keys(argv: Sequence[str]) -> None:
             check_moved_keys({parts[-1]: None}, moved, a.split("=")[0])
 
 
+def _show_progress() -> None:
+    """The library's progress lines (stage start/end, counters) on stderr, unless logging is configured already."""
+    log = logging.getLogger("sdeoc_torch")
+    if not log.hasHandlers():
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(asctime)s %(message)s", datefmt="%H:%M:%S"))
+        log.addHandler(handler)
+    if log.level == logging.NOTSET:
+        log.setLevel(logging.INFO)
+
+
+def _interrupted(err: Interrupted, argv: Sequence[str]) -> str:
+    """What an interrupted run prints: where it stopped, what is kept, and the command that resumes it."""
+    again = shlex.join(["python", "train.py", *argv])
+    if not err.resumable:
+        how = f"run again from the beginning:\n  {again}"
+    else:
+        how = f"resume with:\n  {again} --trainer.resume true"
+    return f"{err}\n{how}"
+
+
 #: files whose presence marks a finished run in --out (and that --overwrite removes), 0.1 names included
 RUN_ARTIFACTS = ("metrics.json", "controller.safetensors", "value.safetensors", "controller.pt2", "controller.pt",
                  "value.pt")
@@ -158,7 +184,11 @@ def _export_program(controller: Any, path: Path, meta: dict[str, Any], probe: to
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    """Parse ``argv``, run, write the artifacts; returns ``{"out": path, "metrics": ..., "pipeline": ...}``."""
+    """Parse ``argv``, run, write the artifacts; returns ``{"out": path, "metrics": ..., "pipeline": ...}``.
+
+    SIGINT and SIGTERM stop the run within seconds (``Interrupted`` is raised; run as a script, the resume
+    command is printed and the exit status is 128 + the signal number)."""
+    _show_progress()
     parser = build_parser()
     argv = list(argv) if argv is not None else sys.argv[1:]
     try:
@@ -193,13 +223,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         reporter: Reporter = TensorBoardReporter(out) if rank_zero else Reporter(None)
         try:
             run_with_trainer(pipeline, system, out, reporter, evaluation=evaluation, options=init.trainer)
-        except SDEOCError as e:
+        except (SDEOCError, Interrupted) as e:
             reporter.text("error", f"{type(e).__name__}: {e}")
             reporter.flush()
             raise
     else:
         reporter = Reporter(out)
-        run_pipeline(pipeline, system, evaluation=evaluation, reporter=reporter)
+        run_pipeline(pipeline, system, evaluation=evaluation, reporter=reporter, progress=ProgressOptions(
+            every_s=init.trainer.progress_every_s, bar=None if init.trainer.enable_progress_bar else False))
     total = time.perf_counter() - t_start
     if not env_is_rank_zero():  # the process group exists now; the other ranks hold the same results
         return {"out": out, "metrics": None, "pipeline": pipeline, "paths": {}}
@@ -249,3 +280,10 @@ if __name__ == "__main__":
     except SDEOCError as err:
         print(f"error: {type(err).__name__}: {err}", file=sys.stderr)
         sys.exit(1)
+    except Interrupted as err:
+        print(_interrupted(err, sys.argv[1:]), file=sys.stderr)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        # not sys.exit: the interpreter's final clean-up of a large program's objects took 5 to 8 s after the
+        # stop (benchmarks/INTERRUPT.md), and what is worth keeping (checkpoints, events) is on disk already
+        os._exit(err.exit_code)

@@ -23,4 +23,3 @@ method:
     estimation: {generators: data, estimator: gedmd}
     program: {delta: 0.5}
 evaluation: {n_paths: 500, T: 10.0, dt: 0.01, hjb_num: 201, plot_paths: 10}
-trainer: {enable_progress_bar: false}

@@ -24,4 +24,3 @@ method:
     solver: {residual_tol: 0.001}
     local: {blend_scale: 1.0e6}
 evaluation: {n_paths: 500, T: 15.0, dt: 0.005, hjb_num: [81, 81], plot_paths: 10}
-trainer: {enable_progress_bar: false}

@@ -12,4 +12,3 @@ method:
     k0: zero
     design: {dt: 0.01, n_states: 3000, n_realizations: 50, states: uniform}
 evaluation: {n_paths: 500, T: 10.0, dt: 0.01, hjb_num: [61, 61]}
-trainer: {enable_progress_bar: false}

@@ -13,4 +13,3 @@ method:
     k0: lqr
     design: {dt: 0.0025, n_states: 5000, n_realizations: 100, states: uniform}
 evaluation: {n_paths: 500, T: 10.0, dt: 0.01, hjb_num: 4001}
-trainer: {enable_progress_bar: false}

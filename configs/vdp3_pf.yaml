@@ -28,4 +28,3 @@ method:
     solver: {drop_tol: 1.0e-10, residual_tol: 0.001}
     local: {blend_scale: 1.0e6}
 evaluation: {n_paths: 300, T: 20.0, dt: 0.005, reference: false, baselines: [lqr_linearization, lqr_stochastic], plot_paths: 10}
-trainer: {enable_progress_bar: false}

@@ -60,6 +60,7 @@ from torch import Tensor, nn
 from .._validation import check_positive
 from ..errors import InfeasibleProblemError, SolverError, SolverInaccurateWarning, ValidationError
 from ..options import ProgramOptions, SolverOptions
+from ..progress import note as progress_note
 from ..unchecked import CheckedModule
 from .checked import basis_features
 from .density_data import (
@@ -444,6 +445,7 @@ class DensityOCP:
         t0 = time.perf_counter()
         for k, s in enumerate(order):
             try:
+                progress_note(solver=s)  # shown in the runner's counter while the solve runs
                 prob.solve(solver=s, verbose=verbose, **dict(so.options.get(s, {})))
             except cp.error.SolverError as e:
                 attempts.append((s, f"error: {e}"))

@@ -12,11 +12,12 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams as _hparams_summary
 
+from .. import interrupt
 from .._validation import check_int
 from ..errors import NonFiniteError
 from ..pipelines import Reporter
 
-__all__ = ["TensorBoardReporter", "StageTimer", "NonFiniteError", "NonFiniteGuard"]
+__all__ = ["TensorBoardReporter", "StageTimer", "NonFiniteError", "NonFiniteGuard", "InterruptCheck"]
 
 
 class TensorBoardReporter(Reporter):
@@ -148,3 +149,16 @@ class NonFiniteGuard(pl.Callback):
 
     def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         self.check(trainer, pl_module, "at the end of the stage")
+
+
+class InterruptCheck(pl.Callback):
+    """Raises :class:`~sdeoc_torch.interrupt.Interrupted` (``safe=True``) before a batch when SIGINT or SIGTERM
+    was received: between two chunks or steps, where the stage's state is consistent and may be checkpointed.
+
+    Lightning's own SIGTERM handling only stops at the end of the epoch, i.e. of the whole stage (one epoch
+    per stage here); this callback stops at the next batch.
+    """
+
+    def on_train_batch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any,
+                             batch_idx: int) -> None:
+        interrupt.check()

@@ -21,10 +21,12 @@ import lightning.pytorch as pl
 import torch
 from torch import nn
 
+from .. import interrupt
 from ..distributed import all_reduce_accumulators
 from ..operators import GeneratorAccumulator, GramAccumulator
 from ..pipelines import Reporter, StepStage, StreamStage
-from .datamodule import PAD_MODE
+from ..progress import StageProgress
+from .datamodule import PAD_MODE, OneStepDataModule
 
 __all__ = ["GramEstimationModule", "StepModule"]
 
@@ -101,14 +103,17 @@ class GramEstimationModule(pl.LightningModule):
         stage: the stream stage (sampler, modes, accumulators).
         done: shared set of ``(mode, chunk index)`` already reduced (also read by the dataset).
         reporter: receives ``<stage>/states_reduced`` per step.
+        progress: the stage's counter: this rank's chunks done of its share (resumed ones included).
     """
 
-    def __init__(self, stage: StreamStage, done: set[tuple[str, int]], reporter: Reporter) -> None:
+    def __init__(self, stage: StreamStage, done: set[tuple[str, int]], reporter: Reporter,
+                 progress: StageProgress | None = None) -> None:
         super().__init__()
         self.automatic_optimization = False
         self.stage = stage
         self.done = done
         self.reporter = reporter
+        self.progress = progress
         self._states = 0
         self._home: dict[str, torch.device | None] = {}
         self._block: dict[str, int] = {}
@@ -129,6 +134,12 @@ class GramEstimationModule(pl.LightningModule):
                 self._block.setdefault(k, acc.max_elements)
                 acc.max_elements = GPU_BLOCK
 
+    def on_train_start(self) -> None:
+        # after a checkpoint was restored: the chunks already done count, the total is this rank's share
+        dm = getattr(self._trainer, "datamodule", None)
+        if self.progress is not None and isinstance(dm, OneStepDataModule):
+            self.progress.update(len(self.done), total=len(dm.dataset().items))
+
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> None:
         mode, index, chunk = batch["mode"], int(batch["index"]), batch["chunk"]
         if mode == PAD_MODE:  # an empty step of a rank with fewer chunks
@@ -140,6 +151,8 @@ class GramEstimationModule(pl.LightningModule):
         if getattr(chunk, "new_states", True) and mode == next(iter(self.stage.modes)):
             self._states += int(chunk.x.shape[0])
         self.log("chunks", float(len(self.done)), prog_bar=True, logger=False, batch_size=1)
+        if self.progress is not None:
+            self.progress.update(len(self.done))
         self.reporter.scalar(f"{self.stage.name}/states_reduced", float(self._states), len(self.done))
         return None
 
@@ -194,15 +207,25 @@ class GramEstimationModule(pl.LightningModule):
 class StepModule(pl.LightningModule):
     """Runs ``stage.step(i)`` once per Trainer step; logs what it returns through the reporter.
 
-    A step returning ``{"done": 1}`` stops the Trainer (e.g. policy iteration converged).
+    A step returning ``{"done": 1}`` stops the Trainer (e.g. policy iteration converged). The step runs through
+    :func:`sdeoc_torch.interrupt.call` (a worker thread while a signal scope is open), so that SIGINT/SIGTERM stop
+    the run within a second even while the step sits in a native solver for minutes.
+
+    Args:
+        stage: the step stage.
+        progress: shared ``{"next": first step not done}`` (also read by the dataset; checkpointed).
+        reporter: receives the scalars each step returns.
+        counter: the stage's progress counter (steps done, for stages of several steps).
     """
 
-    def __init__(self, stage: StepStage, progress: dict[str, int], reporter: Reporter) -> None:
+    def __init__(self, stage: StepStage, progress: dict[str, int], reporter: Reporter,
+                 counter: StageProgress | None = None) -> None:
         super().__init__()
         self.automatic_optimization = False
         self.stage = stage
         self.progress = progress
         self.reporter = reporter
+        self.counter = counter
         #: scalars the last step returned (watched by :class:`~sdeoc_torch.lightning.callbacks.NonFiniteGuard`)
         self.last_outputs: dict[str, Any] = {}
 
@@ -211,12 +234,14 @@ class StepModule(pl.LightningModule):
 
     def training_step(self, batch: Any, batch_idx: int) -> None:
         i = int(batch)
-        out = dict(self.stage.step(i))
+        out = dict(interrupt.call(self.stage.step, i))
         done = bool(out.pop("done", False))
         self.last_outputs = dict(out)
         for k, v in out.items():
             self.reporter.scalar(k, float(v), i)
         self.progress["next"] = i + 1
+        if self.counter is not None and self.stage.n_steps > 1:
+            self.counter.update(i + 1)
         self.log("step", float(i), prog_bar=True, logger=False, batch_size=1)
         if done:
             self.trainer.should_stop = True

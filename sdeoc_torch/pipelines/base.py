@@ -13,6 +13,7 @@ Every ``__init__`` argument is type-hinted so that ``jsonargparse`` can build a 
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 import math
 import time
@@ -23,13 +24,16 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from .. import interrupt
 from .._validation import check_int, check_positive
 from ..data import simulate
 from ..errors import ValidationError
 from ..evaluation import BASELINES, baseline_controllers, evaluate_controllers
 from ..plotting import plot_policy, plot_trajectories, plot_value
+from ..progress import ProgressOptions, StageProgress, advance, note
+from ..progress import current as current_progress
 from ..reference import solve_hjb_grid
-from .stages import Reporter, Stage, StepStage, StreamStage
+from .stages import Reporter, Stage, StepStage, StreamStage, stage_progress
 
 __all__ = ["EvaluationConfig", "Pipeline", "run_pipeline", "flat_options", "check_moved_keys", "jsonable"]
 
@@ -127,6 +131,7 @@ class Pipeline:
 
     def _solve_reference(self, system: Any, cfg: EvaluationConfig) -> dict[str, float]:
         if self.reference is None:
+            note(grid=f"{cfg.hjb_num} nodes per dimension")
             self.reference = solve_hjb_grid(system, num=cfg.hjb_num)
         s = self.reference.summary()
         self.metrics["reference"] = s
@@ -136,6 +141,14 @@ class Pipeline:
         # the ignore: the controller is not None here, stages() refused a None one before the evaluation stages
         ctrls: dict[str, Callable[[Tensor], Tensor]] = {"method": self.controller}  # type: ignore[dict-item]
         ctrls.update(self._baselines(system, cfg, with_hjb=False))  # the reference is scored by the judge itself
+        counter = current_progress()
+        if counter is not None:  # the counter of the evaluation: the controller calls, one per simulated step
+            batches = math.ceil(cfg.n_paths / _EVALUATION_BATCH)
+            calls = round(cfg.T / cfg.dt) + 1  # simulate also evaluates u at the final state
+            counter.update(0, total=len(ctrls) * batches * calls, unit="controller steps")
+            if self.reference is not None:  # simulated first, by the judge itself (not counted)
+                counter.note(simulating="the grid reference's policy")
+            ctrls = {label: _counted(label, c) for label, c in ctrls.items()}
         res = evaluate_controllers(system, ctrls, n_paths=cfg.n_paths, T=cfg.T, dt=cfg.dt, seed=cfg.seed,
                                    reference=False if self.reference is None else self.reference)
         self.evaluation_result = res
@@ -186,6 +199,45 @@ class Pipeline:
                                                                  title=f"{system.name}: closed loop"))
 
 
+#: paths per simulate call of evaluate_controllers (its default, which the evaluation stage keeps)
+_EVALUATION_BATCH = int(inspect.signature(evaluate_controllers).parameters["batch_size"].default)
+
+
+class _CountedModule(nn.Module):
+    """A controller module that counts its calls in the open stage's counter. A module around the module, so that
+    ``simulate`` still casts the states to the wrapped module's dtype and device (it looks at the parameters and
+    buffers, the wrapped ones here): same inputs, same outputs."""
+
+    def __init__(self, label: str, inner: nn.Module) -> None:
+        super().__init__()
+        self.label = label
+        self.inner = inner
+        self._noted = False
+
+    def forward(self, x: Tensor) -> Tensor:
+        if not self._noted:
+            note(simulating=self.label)
+            self._noted = True
+        advance()
+        return self.inner(x)
+
+
+def _counted(label: str, controller: Callable[[Tensor], Tensor]) -> Callable[[Tensor], Tensor]:
+    """``controller`` counting its calls (one per simulated time step) in the open stage's counter."""
+    if isinstance(controller, nn.Module):
+        return _CountedModule(label, controller)
+    noted: list[bool] = []
+
+    def counted(x: Tensor) -> Tensor:
+        if not noted:
+            note(simulating=label)
+            noted.append(True)
+        advance()
+        return controller(x)
+
+    return counted
+
+
 def jsonable(v: Any) -> Any:
     """``v`` with tensors as numbers/lists, non-finite floats as strings, other objects as their repr."""
     if isinstance(v, Tensor):
@@ -226,20 +278,33 @@ def check_moved_keys(init_args: Mapping[str, Any], moved: Mapping[str, str], whe
                               f"{moved[old[0]].split('.', 1)[1]}: ...}}')")
 
 
-def _run_stage(stage: Stage, reporter: Reporter) -> None:
+def _run_stage(stage: Stage, reporter: Reporter, progress: StageProgress) -> None:
+    """One stage, stoppable between chunks and steps; a step and the finish run through :func:`interrupt.call`
+    (a worker thread), so that a signal is seen within a second even inside a long native call."""
     if isinstance(stage, StreamStage):
         for mode, i in stage.items():
+            interrupt.check()
             stage.update(mode, stage.chunk(mode, i))
+            progress.advance()
     else:
         for i in range(stage.n_steps):
-            out = dict(stage.step(i))
+            interrupt.check()
+            out = dict(interrupt.call(stage.step, i))
             done = bool(out.pop("done", False))
             for k, v in out.items():
                 reporter.scalar(k, v, i)
+            if stage.n_steps > 1:
+                progress.advance()
             if done:
                 break
-    for k, v in dict(stage.finish()).items():
+    for k, v in dict(interrupt.call(stage.finish)).items():
         reporter.scalar(k, v, 0)
+
+
+#: what an interrupted plain run tells about resuming
+PLAIN_RESUME = ("the plain runner keeps no checkpoints, so a new run starts from the beginning (the Lightning "
+                "runner checkpoints the data passes and resumes them: train.py --runner lightning, then "
+                "--trainer.resume true)")
 
 
 def run_pipeline(
@@ -248,16 +313,32 @@ def run_pipeline(
     evaluation: EvaluationConfig | None = None,
     reporter: Reporter | None = None,
     out_dir: str | Path | None = None,
+    progress: ProgressOptions | None = None,
 ) -> Pipeline:
     """Run all stages in a plain loop (no Lightning). Returns the pipeline (controller, value, metrics, timings).
 
-    With ``out_dir``, figures are written there as PNG and ``metrics.json`` is written at the end.
+    With ``out_dir``, figures are written there as PNG and ``metrics.json`` is written at the end. Each stage
+    logs its start, its end and, every ``progress.every_s`` seconds, a counter (:mod:`sdeoc_torch.progress`).
+    Called from the main thread, SIGINT and SIGTERM stop the run within seconds in any stage (:mod:`sdeoc_torch.
+    interrupt`): :class:`~sdeoc_torch.interrupt.Interrupted` is raised, naming the stage; nothing is kept on disk
+    but the figures already written.
     """
     reporter = reporter if reporter is not None else Reporter(out_dir)
-    for stage in pipeline.stages(system, reporter, evaluation):
-        t0 = time.perf_counter()
-        _run_stage(stage, reporter)
-        pipeline.timings[stage.name] = time.perf_counter() - t0
+    options = progress if progress is not None else ProgressOptions()
+    name: str | None = None
+    with interrupt.SignalScope():
+        try:
+            stages = pipeline.stages(system, reporter, evaluation)
+            while (stage := interrupt.call(next, stages, None)) is not None:
+                name = stage.name
+                t0 = time.perf_counter()
+                with stage_progress(stage, reporter, options) as counter:
+                    _run_stage(stage, reporter, counter)
+                pipeline.timings[stage.name] = time.perf_counter() - t0
+                name = None
+        except interrupt.Interrupted as e:
+            e.stage, e.resume = name, PLAIN_RESUME
+            raise
     pipeline.metrics["wall_time_s"] = dict(pipeline.timings)
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)

@@ -5,6 +5,9 @@
 
 The base :class:`Reporter` keeps scalars in memory and writes figures as PNG files; the Lightning layer's subclass
 also writes TensorBoard events. This module imports neither Lightning nor TensorBoard.
+
+Both runners show a stage's progress through :func:`stage_progress` (:mod:`sdeoc_torch.progress`): every scalar a
+stage reports also appears in its counter, and the counter itself is written as ``progress/<stage>/...`` scalars.
 """
 
 from __future__ import annotations
@@ -16,9 +19,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..interrupt import stop_if_cancelled
 from ..plotting import save_figure
+from ..progress import ProgressOptions, StageProgress, current
 
-__all__ = ["Reporter", "StreamStage", "StepStage", "Stage"]
+__all__ = ["Reporter", "StreamStage", "StepStage", "Stage", "stage_progress"]
 
 
 class Reporter:
@@ -36,11 +41,31 @@ class Reporter:
         self.texts: dict[str, str] = {}
 
     def scalar(self, tag: str, value: float, step: int = 0) -> None:
-        """Record ``value`` under ``tag`` at ``step`` (non-finite values are kept in memory, not logged)."""
+        """Record ``value`` under ``tag`` at ``step`` (non-finite values are kept in memory, not logged).
+
+        The value also shows in the counter of the open stage (:func:`sdeoc_torch.progress.current`). Called from
+        the worker of an interrupted step (:func:`sdeoc_torch.interrupt.call`), it raises
+        :class:`~sdeoc_torch.interrupt.Interrupted`, so that the abandoned computation stops at its next report.
+        """
+        stop_if_cancelled()
         v = float(value)
         self.scalars.setdefault(tag, []).append((int(step), v))
         if math.isfinite(v):
             self._log_scalar(tag, v, int(step))
+        stage = current()
+        if stage is not None and not tag.startswith("progress/"):
+            stage.scalar(tag, v, int(step))
+
+    def progress(self, stage: StageProgress) -> None:
+        """Record a stage's counter: ``progress/<stage>/elapsed_s`` and, when counted, ``progress/<stage>/done``
+        (and ``/fraction`` with a known total), at step = the number of counter periods so far."""
+        name = stage.name
+        self.scalar(f"progress/{name}/elapsed_s", stage.elapsed(), stage.ticks)
+        if stage.done or stage.total:
+            self.scalar(f"progress/{name}/done", float(stage.done), stage.ticks)
+        frac = stage.fraction()
+        if frac is not None:
+            self.scalar(f"progress/{name}/fraction", frac, stage.ticks)
 
     def figure(self, tag: str, fig: Any, step: int = 0) -> None:
         """Save a matplotlib figure as PNG (``figures/<tag>.png``, a leading "figures/" dropped) and forward it."""
@@ -51,6 +76,7 @@ class Reporter:
         self._log_figure(tag, fig, int(step))
 
     def text(self, tag: str, text: str) -> None:
+        """Record a text (an HTML ``<pre>`` table, an error message) under ``tag``."""
         self.texts[tag] = text
         self._log_text(tag, text)
 
@@ -124,3 +150,19 @@ class StepStage:
 
 
 Stage = StreamStage | StepStage
+
+
+def stage_progress(stage: Stage, reporter: Reporter, options: ProgressOptions | None = None,
+                   total: int | None = None) -> StageProgress:
+    """The (unopened) progress of ``stage``: chunks of a stream stage, steps of a step stage with several steps
+    (``total`` overrides, e.g. one rank's share); each counter period is recorded by ``reporter.progress``."""
+    count: int | None = total
+    if isinstance(stage, StreamStage):
+        unit = "chunks"
+        if count is None:
+            count = len(stage.items())
+    else:
+        unit = "steps"
+        if count is None and stage.n_steps > 1:
+            count = stage.n_steps
+    return StageProgress(stage.name, count, unit, options, on_tick=reporter.progress)
