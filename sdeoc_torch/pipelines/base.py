@@ -319,9 +319,9 @@ def run_pipeline(
 
     With ``out_dir``, figures are written there as PNG and ``metrics.json`` is written at the end. Each stage
     logs its start, its end and, every ``progress.every_s`` seconds, a counter (:mod:`sdeoc_torch.progress`).
-    Called from the main thread, SIGINT and SIGTERM stop the run within seconds in any stage (:mod:`sdeoc_torch.
-    interrupt`): :class:`~sdeoc_torch.interrupt.Interrupted` is raised, naming the stage; nothing is kept on disk
-    but the figures already written.
+    Called from the main thread, SIGINT and SIGTERM stop the run within seconds in any stage
+    (:mod:`sdeoc_torch.interrupt`): :class:`~sdeoc_torch.interrupt.Interrupted` is raised, naming the stage;
+    nothing is kept on disk but the figures already written.
     """
     reporter = reporter if reporter is not None else Reporter(out_dir)
     options = progress if progress is not None else ProgressOptions()
