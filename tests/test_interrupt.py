@@ -23,7 +23,10 @@ import pytest
 import torch
 
 from sdeoc_torch import interrupt
+from sdeoc_torch.data import OneStepSampler
 from sdeoc_torch.interrupt import Interrupted, SignalScope
+from sdeoc_torch.pipelines import Pipeline, Reporter, StepStage, run_pipeline
+from sdeoc_torch.systems import ScalarKPI
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
@@ -167,9 +170,6 @@ def test_signal_in_a_data_pass_stops_saves_the_chunks_done_and_resumes(tmp_path)
     assert res.returncode == 0, res.stderr
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert metrics["updates"] == 60
-    from sdeoc_torch.data import OneStepSampler
-    from sdeoc_torch.systems import ScalarKPI
-
     sampler = OneStepSampler(ScalarKPI(), 0.01, 16 * 60, 4, seed=3, max_chunk_elements=16 * 4)
     total = sum(float(c.x.sum()) for c in sampler.chunks(inputs="zero"))
     assert metrics["sum"] == pytest.approx(total, rel=1e-12)
@@ -226,9 +226,6 @@ def test_signal_interrupts_a_call_blocked_in_a_long_call_and_the_scope_restores_
 
 
 def test_run_pipeline_raises_interrupted_naming_the_stage():
-    from sdeoc_torch.pipelines import Pipeline, Reporter, StepStage, run_pipeline
-    from sdeoc_torch.systems import ScalarKPI
-
     release = threading.Event()
 
     def step(_: int) -> dict[str, float]:

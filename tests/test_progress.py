@@ -12,9 +12,12 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from sdeoc_torch.control.lqr import LinearFeedback
 from sdeoc_torch.data import OneStepSampler
+from sdeoc_torch.errors import ValidationError
+from sdeoc_torch.lightning import TensorBoardReporter, TrainerOptions, run_with_trainer
 from sdeoc_torch.pipelines import Pipeline, Reporter, Stage, StepStage, StreamStage, run_pipeline
 from sdeoc_torch.progress import LOGGER_NAME, ProgressOptions, StageProgress, advance, note
 from sdeoc_torch.systems import ScalarKPI
@@ -127,10 +130,6 @@ def test_plain_runner_logs_start_end_and_periodic_counters(counters):
 
 
 def test_lightning_runner_logs_counters_and_writes_them_to_tensorboard(counters, tmp_path):
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    from sdeoc_torch.lightning import TensorBoardReporter, TrainerOptions, run_with_trainer
-
     reporter = TensorBoardReporter(tmp_path)
     opts = TrainerOptions(progress_every_s=0.05, enable_progress_bar=False, checkpoint_every_n_steps=0)
     pipe = _SlowPipeline(counters)
@@ -191,7 +190,7 @@ def test_quick_configs_do_not_turn_progress_off():
 
 
 def test_progress_options_are_checked():
-    from sdeoc_torch.errors import ValidationError
-
     with pytest.raises(ValidationError, match=r"progress\.every_s"):
         ProgressOptions(every_s=0)
+    with pytest.raises(ValidationError, match=r"trainer\.progress_every_s"):
+        TrainerOptions(progress_every_s=-1.0)

@@ -278,9 +278,12 @@ def check_moved_keys(init_args: Mapping[str, Any], moved: Mapping[str, str], whe
                               f"{moved[old[0]].split('.', 1)[1]}: ...}}')")
 
 
-def _run_stage(stage: Stage, reporter: Reporter, progress: StageProgress) -> None:
+def _run_stage(stage: Stage, reporter: Reporter, progress: StageProgress | None = None) -> None:
     """One stage, stoppable between chunks and steps; a step and the finish run through :func:`interrupt.call`
-    (a worker thread), so that a signal is seen within a second even inside a long native call."""
+    (a worker thread), so that a signal is seen within a second even inside a long native call. ``progress``
+    (default: one that shows nothing) counts the chunks and steps."""
+    if progress is None:
+        progress = StageProgress(stage.name, options=ProgressOptions(enabled=False))
     if isinstance(stage, StreamStage):
         for mode, i in stage.items():
             interrupt.check()
