@@ -75,6 +75,7 @@ from torch import Tensor, nn
 
 from ._validation import as_box, as_states, check_int, check_positive
 from .errors import ConvergenceWarning, DivergenceError, ValidationError
+from .progress import note as progress_note
 
 __all__ = ["HJBSolution", "HJBDiagnostics", "GridInterpolant", "solve_hjb_grid", "grid_generator"]
 
@@ -673,6 +674,7 @@ def _policy_iteration(chain: _Chain, U: np.ndarray, stages: Sequence[float], max
             change = float(np.abs(U_new - U).max())
             U = U_new
             total_iter += 1
+            progress_note(iteration=total_iter, discount=float(lam), policy_change=change)
             if change <= stage_tol * (1.0 + float(np.abs(U).max())):
                 converged = True
                 break
