@@ -36,5 +36,7 @@ print(u(x).squeeze(1))
 res = sc.evaluate_controllers(system, {"pf": u, "lqr": sc.lqr_of_linearization(system)},
                               n_paths=200, T=10.0, dt=0.01, seed=0)
 print(res.table())
-sc.save_controller(u, "u.pt")
-print(sc.load_controller("u.pt")(x).squeeze(1))
+sc.save_controller(u, "u.safetensors")                     # tensors + a JSON spec: no pickle
+print(sc.load_controller("u.safetensors")(x).squeeze(1))
+sc.export_controller(u, "u.pt2")                            # a program torch alone runs (no sdeoc_torch needed)
+print(torch.export.load("u.pt2").module()(x).squeeze(1))

@@ -82,7 +82,7 @@ def _trace(prog: nn.Module, x: Tensor) -> torch.export.ExportedProgram:
 
 
 def _write_pt2(ep: torch.export.ExportedProgram, path: Path, info: Mapping[str, Any]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(path.name + ".tmp.pt2")  # torch.export.save warns about names not ending in .pt2
     torch.export.save(ep, tmp, extra_files={INFO_FILE: json.dumps(dict(info))})
     os.replace(tmp, path)  # atomic: never a half-written program under the final name
 

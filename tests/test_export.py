@@ -40,6 +40,13 @@ def _density_law(system, num: int, seed: int) -> DensityController:
     return DensityController(basis, v, W)
 
 
+def _scattered_law(system) -> DensityController:
+    g = torch.Generator().manual_seed(4)
+    basis = sc.GaussianRBF.random((1.5 * system.box).tolist(), 60, 0.5, generator=g)
+    return DensityController(basis, torch.rand(60, generator=g, dtype=F64) + 0.05,
+                             torch.randn(60, system.m, generator=g, dtype=F64))
+
+
 def _controllers() -> dict[str, tuple[torch.nn.Module, object]]:
     """One controller of every exportable library class, with its system (for the state domain D)."""
     duff, scalar = DuffingPF(), ScalarPF()
@@ -54,6 +61,7 @@ def _controllers() -> dict[str, tuple[torch.nn.Module, object]]:
         "BlendedController_scalar": (BlendedController(_density_law(scalar, 41, 2), sc.lqr_of_linearization(scalar),
                                                        LocalDensity.from_radius(torch.ones(1, 1, dtype=F64), 0.5)),
                                      scalar),
+        "DensityController_random_centres": (_scattered_law(duff), duff),  # the (B, K) path, not the grid one
         "PolynomialPolicy": (poly, duff),
         "LinearFeedback": (lqr, duff),
     }

@@ -24,4 +24,7 @@ def test_api_tour_runs_and_the_law_stabilises(tmp_path):
     ratio, stabilised = float(row.group(2)), float(row.group(3))
     # Judged against the grid-HJB optimum on the same noise (outside truth): near-optimal and stabilising.
     assert ratio < 1.10 and stabilised >= 99.0, out.stdout
-    assert (tmp_path / "u.pt").exists()
+    assert (tmp_path / "u.safetensors").exists() and (tmp_path / "u.pt2").exists()
+    # the last two lines print the same law: loaded from safetensors, and run as the exported program
+    loaded, exported = out.stdout.strip().splitlines()[-2:]
+    assert loaded == exported, (loaded, exported)

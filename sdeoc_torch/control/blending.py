@@ -128,11 +128,11 @@ class BlendedController(CheckedModule):
 
     def _weight(self, x: Tensor, rho: Tensor) -> Tensor:
         rl = self.local_density(x)
-        rg = rho.clamp(min=0.0)
-        total = rl + rg
-        safe = torch.where(total > 0, total, torch.ones_like(total))
-        w = torch.where(total > 0, rl / safe, torch.zeros_like(total))
-        return torch.where(torch.isinf(rl), torch.ones_like(w), w)
+        total = rl + rho.clamp(min=0.0)
+        positive = total > 0
+        # scalar branches instead of ones_like/zeros_like: the same values, two (B,) allocations fewer per call
+        w = torch.where(positive, rl / torch.where(positive, total, 1.0), 0.0)
+        return torch.where(torch.isinf(rl), 1.0, w)
 
     def forward(self, x: Tensor) -> Tensor:
         both = getattr(self.global_controller, "control_and_density", None)

@@ -57,7 +57,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from .._validation import check_positive
+from .._validation import as_states, check_positive
 from ..errors import InfeasibleProblemError, SolverError, SolverInaccurateWarning, ValidationError
 from ..options import ProgramOptions, SolverOptions
 from ..progress import note as progress_note
@@ -76,6 +76,7 @@ from .density_data import (
     state_cost_coefficients,
     unpack_generators,
 )
+from .grid_rbf import grid_contract, module_grid, register_grid
 from .program_terms import (
     GENERATOR_CONSTRAINTS,
     POSITIVITY,
@@ -107,8 +108,11 @@ class DensityController(CheckedModule):
         min_density: where ``rho(x) <= min_density`` (far outside the basis, where every bump underflows) the
             controller returns 0 instead of 0/0.
 
-    forward: x ``(B, n)`` -> ``(B, m)``; :meth:`density`: ``(B,)``; :meth:`rho_bar`: ``(B, m)``. The basis checks
-    the input; :meth:`unchecked` skips that.
+    forward: x ``(B, n)`` -> ``(B, m)``; :meth:`density`: ``(B,)``; :meth:`rho_bar`: ``(B, m)``. The input is
+    checked (as the basis checks it); :meth:`unchecked` skips that. A Gaussian RBF basis on a tensor grid (possibly
+    with centres removed, as the program removes those near the origin) is evaluated as products of 1-D factors
+    (:mod:`sdeoc_torch.control.grid_rbf`: ``n_1 + ... + n_n`` exponentials per state instead of ``K``); its centres
+    and widths are then taken as fixed (change them in place and build a new controller).
     """
 
     v: Tensor
@@ -130,23 +134,33 @@ class DensityController(CheckedModule):
         self.register_buffer("v", v_.clone())
         self.register_buffer("W", W_.clone())
         self.min_density = check_positive(min_density, "min_density")
+        self._grid_sizes = register_grid(self, basis)
+
+    def _times(self, x: Tensor, C: Tensor) -> Tensor:
+        """``Psi(x)' C``, ``(B, n) -> (B, M)`` in x's dtype, for ``C`` ``(K, M)``."""
+        if self._grid_sizes is None:
+            psi = basis_features(self.basis, x, self.checks_inputs)
+            return psi @ C.to(dtype=psi.dtype, device=psi.device)
+        if self.checks_inputs:
+            x = as_states(x, len(self._grid_sizes), "x")  # the checks basis(x) makes
+        # the ignore: nn.Module.__getattr__ types the attribute Tensor | Module; register_grid found a GaussianRBF
+        return grid_contract(self.basis, module_grid(self, self._grid_sizes), x, C)  # type: ignore[arg-type]
 
     def density(self, x: Tensor) -> Tensor:
         """``rho(x) = Psi(x)'v``: ``(B, n) -> (B,)``."""
-        return basis_features(self.basis, x, self.checks_inputs) @ self.v.to(dtype=x.dtype, device=x.device)
+        return self._times(x, self.v.unsqueeze(1))[:, 0]
 
     def rho_bar(self, x: Tensor) -> Tensor:
         """``rho_bar(x) = Psi(x)'W``: ``(B, n) -> (B, m)``."""
-        return basis_features(self.basis, x, self.checks_inputs) @ self.W.to(dtype=x.dtype, device=x.device)
+        return self._times(x, self.W)
 
     def control_and_density(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``(u(x), rho(x))`` from one basis evaluation: ``(B, n) -> ((B, m), (B,))`` (blending needs both)."""
-        psi = basis_features(self.basis, x, self.checks_inputs)
-        rho = psi @ self.v.to(dtype=psi.dtype, device=psi.device)
-        rb = psi @ self.W.to(dtype=psi.dtype, device=psi.device)
+        both = self._times(x, torch.cat([self.v.unsqueeze(1), self.W], dim=1))
+        rho, rb = both[:, 0], both[:, 1:]
         ok = rho > self.min_density
-        safe = torch.where(ok, rho, torch.ones_like(rho))
-        u = torch.where(ok.unsqueeze(-1), rb / safe.unsqueeze(-1), torch.zeros_like(rb)).to(x.dtype)
+        # scalar branches instead of ones_like/zeros_like: the same values, two allocations fewer per call
+        u = torch.where(ok.unsqueeze(-1), rb / torch.where(ok, rho, 1.0).unsqueeze(-1), 0.0).to(x.dtype)
         return u, rho.to(x.dtype)
 
     def forward(self, x: Tensor) -> Tensor:
