@@ -143,12 +143,20 @@ class NSDMDOptions:
     Attributes:
         rtol, atol: the certified stop ``gap <= rtol * objective + atol`` (``gap``: the Frank-Wolfe duality gap,
             an upper bound on ``objective - min``).
-        max_iter: FISTA iteration budget; when it runs out a ConvergenceWarning gives the gap reached.
-        check_every: FISTA iterations between two certificate checks (and callback reports).
-        polish: exact face solves -- for "paper" an active-set solve before FISTA, and for both weightings a KKT
-            solve on a support that stopped changing between two checks (kept only when no worse).
-        max_free: the polish KKT solve is skipped on a support with more than this many free entries (its cost
-            grows like the cube of that count).
+        solver: "ipm" (default): a primal-dual interior point on a working set of entries
+            (:mod:`~sdeoc_torch.operators.interior_point`), then ADMM for whatever it leaves uncertified; "fista":
+            accelerated projected gradient with the active-set polish (the solver before the interior point).
+        max_iter: budget of first-order iterations (ADMM or FISTA); when it runs out a ConvergenceWarning gives the
+            gap reached.
+        check_every: first-order iterations between two certificate checks (and callback reports).
+        warmup: "ipm" with the "edmd" weighting: ADMM iterations (stopping early once certified) whose iterate
+            starts the interior point's working set; the dense system of that weighting costs the cube of the
+            working set, so it pays to start from a good one (0: start from the initial point).
+        polish: the exact phase: for "ipm" the interior point (False: ADMM alone), for "fista" an active-set solve
+            before FISTA ("paper") and a KKT solve on every support that stops changing between two checks (kept
+            only when no worse).
+        max_free: the dense ("edmd") interior-point rounds and the "fista" KKT solve are skipped beyond this many
+            free entries (their cost grows like the cube of that count).
     """
 
     rtol: float = 1e-9
@@ -157,13 +165,17 @@ class NSDMDOptions:
     check_every: int = 10
     polish: bool = True
     max_free: int = 4000
+    solver: str = "ipm"
+    warmup: int = 500
 
     def __post_init__(self) -> None:
         _set(self, rtol=check_positive(self.rtol, "nsdmd.rtol", allow_zero=True),
              atol=check_positive(self.atol, "nsdmd.atol", allow_zero=True),
              max_iter=check_int(self.max_iter, "nsdmd.max_iter"),
              check_every=check_int(self.check_every, "nsdmd.check_every"),
-             polish=bool(self.polish), max_free=check_int(self.max_free, "nsdmd.max_free", minimum=0))
+             polish=bool(self.polish), max_free=check_int(self.max_free, "nsdmd.max_free", minimum=0),
+             solver=_choice(self.solver, ("ipm", "fista"), "nsdmd.solver"),
+             warmup=check_int(self.warmup, "nsdmd.warmup", minimum=0))
 
 
 @dataclass(frozen=True)

@@ -4,13 +4,23 @@ The estimate is ``P = P_hat'`` where every row of ``P_hat`` lies on the probabil
 is non-negative with unit column sums. Three ways to pick ``P_hat`` from the Gram matrices
 ``G = E[Psi(x) Psi(x)']``, ``A = E[Psi(x) Psi(y)']`` and ``Lam = ∫ Psi Psi'`` (see :func:`nsdmd`).
 
-Solver (``weighting`` "paper" and "edmd"): both objectives are convex quadratics
+Solvers (``weighting`` "paper" and "edmd"): both objectives are convex quadratics
 ``f(X) = ||Ghat X W - C||_F^2`` with ``Ghat = G Lam^-1`` and ``W = I`` or ``Lam``, i.e.
 ``f(X) = <X, H X S> - 2 <B, X> + c`` with ``H = Ghat'Ghat``, ``S = W W'``, ``B = Ghat' C W'``.
-The Hessian is the Kronecker product ``2 S ⊗ H``, so a gradient ``2 (H X S - B)`` costs two ``K x K``
-GEMMs and the Lipschitz constant is ``2 lambda_max(H) lambda_max(S)`` exactly. We run accelerated
-projected gradient (FISTA) with the gradient-based adaptive restart of O'Donoghue & Candès (2015)
-and stop on the Frank-Wolfe duality gap ``gap(X) = <grad f(X), X> - sum_i min_j grad f(X)_ij``,
+The Hessian is the Kronecker product ``2 S ⊗ H``. ``H`` is often numerically singular (bumps the data do not
+reach; overlapping bumps square cond(G)), which is what the default solver is built for:
+
+* "ipm": a primal-dual interior point on a working set of entries (:mod:`.interior_point`): for "paper" the
+  Newton systems split into one small block per column of ``X``, for "edmd" they are dense on the working set,
+  which an ADMM warm-up chooses. Its iteration count hardly depends on cond(H).
+  ADMM then finishes anything it leaves uncertified (and is the whole solver with ``polish=False``): ``X = Z``
+  splitting with the simplex projection on ``Z`` and the quadratic step solved exactly in the eigenbases of ``H``
+  and ``S`` (cached: each iteration is four ``K x K`` GEMMs).
+* "fista": accelerated projected gradient with the gradient-based adaptive restart of O'Donoghue & Candès
+  (2015), step ``1 / L`` with the exact Lipschitz constant ``L = 2 lambda_max(H) lambda_max(S)``, and exact face
+  solves when the support settles (:mod:`.active_set`); slow on ill-conditioned data.
+
+Every solver stops on the Frank-Wolfe duality gap ``gap(X) = <grad f(X), X> - sum_i min_j grad f(X)_ij``,
 which by convexity bounds ``f(X) - f*`` from above: the reported ``gap`` is a certificate, not a
 heuristic. Iterates are always feasible (each is a simplex projection), so the constraints hold to
 rounding (~1e-15) whatever happens.
@@ -29,12 +39,14 @@ from ..errors import ConvergenceWarning, ValidationError
 from ..options import NSDMDOptions
 from .active_set import _active_set_paper, _polish
 from .edmd import _square
+from .interior_point import _flush, working_set_ipm
 from .simplex import _project_simplex_michelot, project_simplex
 
 __all__ = ["NSDMDResult", "nsdmd", "nsdmd_objective"]
 
 _WEIGHTINGS = ("paper", "edmd", "pinv")
 _POLISH_CHANGE = 0.0  # 0: polish only when the support repeats exactly (measured: looser triggers cost more)
+_ADMM_RHO = 1e-2  # ADMM penalty as a fraction of the Hessian's largest eigenvalue
 
 
 @dataclass
@@ -48,7 +60,8 @@ class NSDMDResult:
     residual: ``(...,)`` certified optimality measure: the Frank-Wolfe duality gap, an upper bound on
        ``objective - min``; NaN for "pinv" (not an optimiser).
     pg_norm: ``(...,)`` projected-gradient norm ``L ||X - proj(X - grad/L)||_F`` (zero iff optimal).
-    iterations: active-set face solves ("paper" with ``polish``) plus FISTA iterations (largest over the batch).
+    iterations: interior-point iterations ("ipm", summed over its rounds) or active-set face solves ("fista" with
+       ``polish``), plus first-order (ADMM or FISTA) iterations; the largest over the batch.
     converged: ``(...,)`` bool, gap <= rtol * objective + atol.
     """
 
@@ -128,22 +141,22 @@ def nsdmd(
         divided by their sums and projected onto the simplex, read directly as ``P'`` (``Lam`` is
         then not used; this is the public-code heuristic, not a least-squares solution).
 
-    ``options`` (:class:`~sdeoc_torch.options.NSDMDOptions`, default ``NSDMDOptions()``): ``rtol``, ``atol``,
-    ``max_iter``, ``check_every``, ``polish``, ``max_free``, each applied to every problem of the batch.
-    The optimiser is FISTA with adaptive restart and a certified stop (module docstring):
-    it stops when ``gap <= rtol * objective + atol``; at ``max_iter`` it warns ConvergenceWarning
-    with the gap reached. Start: ``P0`` if given (projected), else the better (by objective) of the
-    identity (``P ≈ I`` for small dt) and the projected unconstrained least-squares solution.
-    ``polish``: when the support of the iterate stops changing between two checks, solve the
-    equality-constrained QP on that face exactly (KKT system of size ``|support| + K``, skipped when
-    ``|support| > max_free``) and keep it if it is feasible and no worse; the certificate decides.
-    For "paper" with ``polish`` (the default) an exact active-set solve runs first (``active_set._active_set_paper``:
-    primal-dual active set with column-batched face solves, a monotone primal active set after a cycle), and
-    FISTA only continues problems it leaves uncertified.
+    ``options`` (:class:`~sdeoc_torch.options.NSDMDOptions`, default ``NSDMDOptions()``): the solver and its
+    stopping rule, each applied to every problem of the batch. Every solver (module docstring) stops when the
+    Frank-Wolfe certificate passes, ``gap <= rtol * objective + atol``; when the first-order budget ``max_iter``
+    runs out first it warns ConvergenceWarning with the gap reached. The default "ipm": for "edmd", up to
+    ``warmup`` ADMM iterations; then the working-set interior point
+    (:func:`~sdeoc_torch.operators.interior_point.working_set_ipm`, each problem of the batch on its own); then
+    ADMM for up to ``max_iter`` iterations on any problem still uncertified (``polish=False``: ADMM alone).
+    Start: ``P0`` if given (projected), else the better (by objective) of the identity (``P ≈ I`` for small dt)
+    and the projected unconstrained least-squares solution. With ``solver="fista"`` and ``polish`` the previous
+    solver runs: for "paper" an exact active-set solve (``active_set._active_set_paper``), then FISTA with a KKT
+    solve on every support that stops changing between two checks (skipped beyond ``max_free`` free entries, kept
+    when no worse).
     Everything is float64 on the inputs' device.
 
-    ``callback(info)``: called at every check (each active-set face solve, then every ``check_every`` FISTA
-    iterations, after the polish) with
+    ``callback(info)``: called at every check (every ``check_every`` first-order iterations, after each
+    interior-point round or active-set face solve) with
     ``info = {"iteration": int, "objective": list[float], "gap": list[float], "active": int,
     "weighting": str}`` (lists over the flattened batch; ``objective`` is the expanded quadratic, ``gap`` the
     Frank-Wolfe certificate); e.g. a Lightning module logs it. ``history=True`` also keeps those dicts in
@@ -163,11 +176,19 @@ def nsdmd(
         raise ValidationError(f"callback must be callable(info: dict), got {type(callback).__name__}")
     monitor = _Monitor(callback, history, weighting)
     active = torch.ones(X.shape[0], dtype=torch.bool, device=G.device)
-    it0 = 0
-    if cfg.polish and q.S is None:
-        # "paper": exact active-set solve first (column-separable faces); FISTA only finishes what it leaves.
-        it0, active = _active_set_phase(X, q, cfg, monitor)
-    X, it = _fista(X, q, cfg, it0, active, monitor)
+    if cfg.solver == "fista":
+        it = 0
+        if cfg.polish and q.S is None:
+            # "paper": exact active-set solve first (column-separable faces); FISTA only finishes what it leaves.
+            it, active = _exact_phase(X, q, cfg, monitor, 0, active, _active_set_one(X, q, cfg))
+        X, it = _fista(X, q, cfg, it, active, monitor)
+    else:
+        it = 0
+        if cfg.polish and q.S is not None and cfg.warmup:
+            X, it, active = _admm(X, q, cfg, 0, cfg.warmup, active, monitor)
+        if cfg.polish and bool(active.any()):
+            it, active = _exact_phase(X, q, cfg, monitor, it, active, _ipm_one(X, q, cfg))
+        X, it, _ = _admm(X, q, cfg, it, cfg.max_iter, active, monitor)
     res = _result(X, G, A, Lam, q, cfg, weighting, batch, it)
     res.history = monitor.hist if history else None
     return res
@@ -279,14 +300,14 @@ def _quadratic(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor, weighting: s
     b = G.shape[0]
     Ghat, C, W = _quadratic_data(G, A, Lam, weighting)
     H = Ghat.transpose(-1, -2) @ Ghat  # (b, K, K) symmetric PSD
-    H = 0.5 * (H + H.transpose(-1, -2))
+    H = _flush(0.5 * (H + H.transpose(-1, -2)))
     if W is None:
         S = None
         B = Ghat.transpose(-1, -2) @ C
         lam_s = torch.ones(b, dtype=torch.float64, device=G.device)
     else:
         S = W @ W.transpose(-1, -2)
-        S = 0.5 * (S + S.transpose(-1, -2))
+        S = _flush(0.5 * (S + S.transpose(-1, -2)))
         B = Ghat.transpose(-1, -2) @ C @ W.transpose(-1, -2)
         lam_s = torch.linalg.eigvalsh(S)[..., -1]
     c0 = (C**2).sum(dim=(-1, -2))
@@ -318,38 +339,95 @@ def _start(q: _Quadratic, G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor, P
     return X
 
 
-def _active_set_phase(X: torch.Tensor, q: _Quadratic, cfg: NSDMDOptions, monitor: _Monitor) -> tuple[int, torch.Tensor]:
-    """:func:`_active_set_paper` on every problem of the batch (``X`` is updated in place); returns the largest
-    face-solve count and the mask of problems it leaves uncertified."""
+_OneSolve = Callable[[int, Callable[[int, float, float], None] | None], int]
+
+
+def _active_set_one(X: torch.Tensor, q: _Quadratic, cfg: NSDMDOptions) -> _OneSolve:
+    """Problem ``i`` by :func:`_active_set_paper` ("paper"), written into ``X[i]``; returns its face solves."""
+    def solve(i: int, report: Callable[[int, float, float], None] | None) -> int:
+        X[i], n = _active_set_paper(X[i], q.H[i], q.B[i], q.c0[i], _certified_scalar(cfg), report=report)
+        return n
+
+    return solve
+
+
+def _ipm_one(X: torch.Tensor, q: _Quadratic, cfg: NSDMDOptions) -> _OneSolve:
+    """Problem ``i`` by :func:`working_set_ipm`, written into ``X[i]``; returns its interior-point iterations."""
+    def solve(i: int, report: Callable[[int, float, float], None] | None) -> int:
+        S = None if q.S is None else q.S[i]
+        X[i], stats = working_set_ipm(X[i], q.H[i], S, q.B[i], q.c0[i], (cfg.rtol, cfg.atol), cfg.max_free,
+                                      report=report)
+        return stats.iterations
+
+    return solve
+
+
+def _exact_phase(X: torch.Tensor, q: _Quadratic, cfg: NSDMDOptions, monitor: _Monitor, it0: int,
+                 active: torch.Tensor, solve: _OneSolve) -> tuple[int, torch.Tensor]:
+    """``solve`` on every ``active`` problem of the batch (``X`` is updated in place); returns ``it0`` plus the
+    largest count it reports and the mask of problems left uncertified."""
     b = X.shape[0]
     f_cur, grad_x = q.obj_grad(X)
     gap = _fw_gap(X, grad_x)
-    logs: list[list[tuple[int, float, float]]] = []
-    it0 = 0
-    certified = _certified_scalar(cfg)
-    for i in range(b):
-        log: list[tuple[int, float, float]] = []
+    logs: list[list[tuple[int, float, float]]] = [[] for _ in range(b)]
+    n_max = 0
+    for i in active.nonzero().flatten().tolist():
+        log = logs[i]
 
         def report(n: int, f: float, g: float, log: list[tuple[int, float, float]] = log) -> None:
             log.append((n, f, g))
 
-        X[i], n = _active_set_paper(X[i], q.H[i], q.B[i], q.c0[i], certified, report=report if monitor.on else None)
-        logs.append(log)
-        it0 = max(it0, n)
-    # one check per face solve, reported after the batch is solved (each problem holds its last value)
-    for r in sorted({n for log in logs for n, _, _ in log if n < it0}):
+        n_max = max(n_max, solve(i, report if monitor.on else None))
+    # one check per step, reported after the batch is solved (each problem holds its last value)
+    certified = _certified_scalar(cfg)
+    for r in sorted({n for log in logs for n, _, _ in log if n < n_max}):
         fs, gs, act = f_cur.clone(), gap.clone(), 0
         for i, log in enumerate(logs):
             seen_i = [(f, g) for n, f, g in log if n <= r]
             if seen_i:
                 fs[i], gs[i] = seen_i[-1]
-            act += not (seen_i and certified(*seen_i[-1]))
-        monitor.emit(r, fs, gs, torch.arange(b, device=X.device) < act)  # only its count is reported
+            act += bool(active[i]) and not (seen_i and certified(*seen_i[-1]))
+        monitor.emit(it0 + r, fs, gs, torch.arange(b, device=X.device) < act)  # only its count is reported
     f_cur, grad_x = q.obj_grad(X)
     gap = _fw_gap(X, grad_x)
-    active = ~_certified(cfg, f_cur, gap)
-    monitor.emit(it0, f_cur, gap, active)
-    return it0, active
+    active = active & ~_certified(cfg, f_cur, gap)
+    monitor.emit(it0 + n_max, f_cur, gap, active)
+    return it0 + n_max, active
+
+
+def _admm(X: torch.Tensor, q: _Quadratic, cfg: NSDMDOptions, it0: int, budget: int, active: torch.Tensor,
+          monitor: _Monitor) -> tuple[torch.Tensor, int, torch.Tensor]:
+    """ADMM on the ``active`` problems for up to ``budget`` iterations after ``it0``, checked every
+    ``check_every``: ``X = Z`` split, ``Z`` on the simplex rows, the quadratic step ``(2 S ⊗ H + rho I) x = r``
+    solved exactly in the cached eigenbases of ``H`` and ``S``. Returns the (feasible) ``Z``, the last iteration
+    and the problems still uncertified."""
+    lh, Uh = torch.linalg.eigh(q.H)
+    if q.S is None:
+        Us, lam = None, 2.0 * lh.clamp_min(0.0).unsqueeze(-1)  # (b, K, 1): the same for every column
+    else:
+        ls, Us = torch.linalg.eigh(q.S)
+        lam = 2.0 * lh.clamp_min(0.0).unsqueeze(-1) * ls.clamp_min(0.0).unsqueeze(-2)
+    rho = (_ADMM_RHO * lam.amax(dim=(-1, -2), keepdim=True)).clamp_min(1e-300)
+    inv = 1.0 / (lam + rho)
+    Z, U, B2 = X.clone(), torch.zeros_like(X), 2.0 * q.B
+    it = it0
+    for it in range(it0 + 1, it0 + budget + 1) if bool(active.any()) else ():
+        T = Uh.transpose(-1, -2) @ (B2 + rho * (Z - U))
+        T = (T if Us is None else T @ Us) * inv
+        Xn = Uh @ T if Us is None else Uh @ T @ Us.transpose(-1, -2)
+        Zn = _project_simplex_michelot(Xn + U)
+        a3 = active.reshape(-1, 1, 1)
+        U = torch.where(a3, U + Xn - Zn, U)
+        Z = torch.where(a3, Zn, Z)
+        if (it - it0) % cfg.check_every and it != it0 + budget:
+            continue
+        f_cur, grad_x = q.obj_grad(Z)
+        gap = _fw_gap(Z, grad_x)
+        active = active & ~_certified(cfg, f_cur, gap)
+        monitor.emit(it, f_cur, gap, active)
+        if not bool(active.any()):
+            break
+    return Z, it, active
 
 
 def _fista(X: torch.Tensor, q: _Quadratic, cfg: NSDMDOptions, it0: int, active: torch.Tensor, monitor: _Monitor

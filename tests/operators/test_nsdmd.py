@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from sdeoc_torch import ConvergenceWarning, ValidationError
 from sdeoc_torch.operators import nsdmd, nsdmd_objective, project_simplex
 from sdeoc_torch.operators.active_set import _active_set_paper, _column_face_solve
+from sdeoc_torch.operators.interior_point import _ColumnBlocks, _DenseBlock
 from sdeoc_torch.operators.simplex import _project_simplex_michelot
 from sdeoc_torch.options import NSDMDOptions
 
@@ -114,10 +115,11 @@ def test_pinv_is_rownormalised_projection():
     np.testing.assert_allclose(res.P_hat.numpy(), _cvx_projection(Kmat), atol=1e-8)
 
 
-def test_not_converged_warns_with_residual():
+@pytest.mark.parametrize("solver", ["ipm", "fista"])  # without polish: ADMM or FISTA alone
+def test_not_converged_warns_with_residual(solver):
     G, A, Lam = _instance(8, 5)
     with pytest.warns(ConvergenceWarning, match=r"duality gap [0-9.e+-]+ \(relative"):
-        res = nsdmd(G, A, Lam, "edmd", NSDMDOptions(max_iter=3, polish=False))
+        res = nsdmd(G, A, Lam, "edmd", NSDMDOptions(max_iter=3, polish=False, solver=solver))
     assert not bool(res.converged) and float(res.residual) > 0
     assert bool((res.P >= 0).all())  # still feasible
     torch.testing.assert_close(res.P.sum(0), torch.ones(8, dtype=torch.float64), rtol=0, atol=1e-12)
@@ -140,7 +142,8 @@ def test_nsdmd_bad_input():
     with pytest.raises(ValidationError, match="options"):
         nsdmd(G, A, Lam, "paper", {"max_iter": 10})
     for bad, word in ((dict(rtol=-1.0), r"nsdmd\.rtol"), (dict(atol=float("nan")), r"nsdmd\.atol"),
-                      (dict(check_every=0), r"nsdmd\.check_every"), (dict(max_free=-1), r"nsdmd\.max_free")):
+                      (dict(check_every=0), r"nsdmd\.check_every"), (dict(max_free=-1), r"nsdmd\.max_free"),
+                      (dict(solver="newton"), r"nsdmd\.solver"), (dict(warmup=-1), r"nsdmd\.warmup")):
         with pytest.raises(ValidationError, match=word):
             NSDMDOptions(**bad)
     with pytest.raises(ValidationError, match=r"\(\.\.\., K, K\)"):
@@ -155,13 +158,15 @@ def test_callback_and_history_report_the_iterations():
     seen = []
     res = nsdmd(G, A, Lam, "paper", NSDMDOptions(check_every=2), callback=seen.append, history=True)
     assert len(seen) >= 1 and res.history is not None and len(res.history) == len(seen)
-    # one report per active-set face solve (iterations 1, 2, ...), strictly increasing, ending at res.iterations
+    # one report per interior-point round (at its cumulative iteration count), strictly increasing, ending at
+    # res.iterations
     its = [d["iteration"] for d in seen]
     assert its == sorted(set(its)) and its[0] >= 1
-    # FISTA only (no active set): one report every check_every iterations
-    fista = []
-    r2 = nsdmd(G, A, Lam, "paper", NSDMDOptions(check_every=2, polish=False), callback=fista.append)
-    assert all(d["iteration"] % 2 == 0 or d["iteration"] == r2.iterations for d in fista) and len(fista) >= 2
+    # first-order only: one report every check_every iterations
+    for solver in ("ipm", "fista"):  # ADMM, FISTA
+        first = []
+        r2 = nsdmd(G, A, Lam, "paper", NSDMDOptions(check_every=2, polish=False, solver=solver), callback=first.append)
+        assert all(d["iteration"] % 2 == 0 or d["iteration"] == r2.iterations for d in first) and len(first) >= 2
     # the reported objective is the weighted residual of that iterate: the last one equals the result's (outside
     # truth: the residual form nsdmd_objective), and the gap is an upper bound on objective - optimum (cvxpy)
     last = seen[-1]
@@ -226,16 +231,19 @@ def test_active_set_phases_match_cvxpy(max_pdas):
         assert abs(f - ref) <= 1e-7 * ref
 
 
-def test_active_set_and_fista_agree_and_batch():
+def test_solvers_agree_and_batch():
     Gs, As, Lams = zip(*[_instance(10, s, noise=0.1) for s in (5, 6)], strict=True)
     G, A, Lam = torch.stack(Gs), torch.stack(As), torch.stack(Lams)
-    fast = nsdmd(G, A, Lam)  # active set first
-    slow = nsdmd(G, A, Lam, options=NSDMDOptions(polish=False, max_iter=100000))  # FISTA only
-    assert bool(fast.converged.all()) and bool(slow.converged.all())
-    torch.testing.assert_close(fast.objective, slow.objective, rtol=1e-8, atol=0)
+    ipm = nsdmd(G, A, Lam)  # the working-set interior point
+    fast = nsdmd(G, A, Lam, options=NSDMDOptions(solver="fista"))  # active set first
+    slow = nsdmd(G, A, Lam, options=NSDMDOptions(solver="fista", polish=False, max_iter=100000))  # FISTA only
+    admm = nsdmd(G, A, Lam, options=NSDMDOptions(polish=False, max_iter=100000))  # ADMM alone
+    for res in (ipm, fast, slow, admm):
+        assert bool(res.converged.all())
+        torch.testing.assert_close(res.objective, ipm.objective, rtol=1e-8, atol=0)
     for i in range(2):
         ref, _ = _cvx_nsdmd(Gs[i], As[i], Lams[i], "paper")
-        assert abs(float(fast.objective[i]) - ref) <= 1e-6 * ref
+        assert abs(float(ipm.objective[i]) - ref) <= 1e-6 * ref
 
 
 @pytest.mark.parametrize("scale", [1.0, 1e-3, 1e3])
@@ -257,3 +265,73 @@ def test_batched_solve_equals_the_separate_solves(scale):
             torch.testing.assert_close(both.P[i], one.P, rtol=0, atol=1e-12)
             torch.testing.assert_close(both.objective[i], one.objective, rtol=1e-12, atol=0)
             torch.testing.assert_close(both.residual[i], one.residual, rtol=0, atol=1e-12 * float(one.objective))
+
+
+def _ill_instance(K, seed, N=None):
+    """A scalar P-F problem whose outer bumps see no data: centres on [-1.5, 1.5], states on [-1, 1], so G is
+    numerically singular (cond(G) 2e6 at K = 12, 1.6e8 at K = 16, 2e13 at K = 24)."""
+    g = torch.Generator().manual_seed(seed)
+    c = torch.linspace(-1.5, 1.5, K, dtype=torch.float64)
+    s = 3.0 / (K - 1)
+    Lam = torch.exp(-((c[:, None] - c[None, :]) ** 2) / (4 * s * s)) * s * np.sqrt(np.pi)
+    N = N or 20 * K
+    x = torch.rand(N, 1, generator=g, dtype=torch.float64) * 2 - 1
+    y = x + 0.05 * x**3 + 0.1 * x * torch.randn(N, 1, generator=g, dtype=torch.float64)
+    Px, Py = (torch.exp(-((v - c) ** 2) / (2 * s * s)) for v in (x, y))
+    return Px.T @ Px / N, Px.T @ Py / N, Lam
+
+
+@pytest.mark.parametrize("weighting", ["paper", "edmd"])
+@pytest.mark.parametrize("K", [12, 16, 24])
+def test_ipm_certifies_on_ill_conditioned_grams(K, weighting):
+    """The default solver on numerically singular Grams: certified to rtol 1e-9 and no worse than Clarabel's
+    optimum of the same problem (FISTA stalls on the "edmd" ones at K = 16 and 24: relative gap 0.3 after 20000
+    iterations)."""
+    G, A, Lam = _ill_instance(K, K)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = nsdmd(G, A, Lam, weighting)
+    ref, _ = _cvx_nsdmd(G, A, Lam, weighting)
+    f, gap = float(res.objective), float(res.residual)
+    assert bool(res.converged) and gap <= 1e-9 * f
+    assert f <= ref * (1 + 1e-8) + 1e-15
+    assert f - gap <= ref * (1 + 1e-8) + 1e-15  # the certificate's lower bound is consistent with Clarabel
+    assert bool((res.P >= 0).all())
+    torch.testing.assert_close(res.P.sum(0), torch.ones(K, dtype=torch.float64), rtol=0, atol=1e-12)
+
+
+def test_ipm_small_dense_budget_falls_back_to_admm():
+    """A dense working set larger than max_free skips the interior point; ADMM then certifies or warns."""
+    G, A, Lam = _instance(8, 2)
+    res = nsdmd(G, A, Lam, "edmd", NSDMDOptions(max_free=1, warmup=0, max_iter=200000))
+    ref, _ = _cvx_nsdmd(G, A, Lam, "edmd")
+    assert bool(res.converged)
+    assert abs(float(res.objective) - ref) <= 1e-6 * ref + 1e-12
+
+
+def test_interior_point_blocks_equal_dense_linear_algebra():
+    """The column-bucketed "paper" system and the dense "edmd" system: (Q + D)^-1 r and the Schur complement
+    E (Q + D)^-1 E' against numpy on the explicit matrices."""
+    K = 9
+    g = torch.Generator().manual_seed(3)
+    Hm = torch.randn(K, K, generator=g, dtype=torch.float64)
+    H = Hm @ Hm.T / K
+    Sm = torch.randn(K, K, generator=g, dtype=torch.float64)
+    S = Sm @ Sm.T / K + torch.eye(K, dtype=torch.float64)
+    W = torch.rand(K, K, generator=g) < 0.45
+    W[torch.arange(K), torch.arange(K)] = True
+    W[:, 0] = True  # one long column: several buckets
+    cols, rows = W.t().nonzero(as_tuple=True)
+    n = rows.numel()
+    d = torch.rand(n, generator=g, dtype=torch.float64) + 0.1
+    r = torch.randn(n, generator=g, dtype=torch.float64)
+    E = np.zeros((K, n))
+    E[rows.numpy(), np.arange(n)] = 1.0
+    Hn, Sn, rn, cn = H.numpy(), S.numpy(), rows.numpy(), cols.numpy()
+    for blk, Sq in ((_ColumnBlocks(H, rows, cols, K), np.eye(K)), (_DenseBlock(H, S, rows, cols, K), Sn)):
+        Q = 2 * Hn[np.ix_(rn, rn)] * Sq[np.ix_(cn, cn)]
+        M = blk.factor(d)
+        inv = np.linalg.inv(Q + np.diag(d.numpy()))
+        np.testing.assert_allclose(blk.solve(r).numpy(), inv @ r.numpy(), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(M.numpy(), E @ inv @ E.T, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(blk.matvec(r).numpy(), Q @ r.numpy(), rtol=1e-12, atol=1e-14)
