@@ -11,7 +11,8 @@ uniform in 1.5 x D. Each repeat times, back to back (so machine load hits all al
 ``torch.exp`` of a (P, K) float64 matrix (a new output each call, as a forward allocates its own), then ``calls``
 calls of each form; the ratios are per repeat, the table gives their median and the per-call times' median (wall
 and CPU). "generic" is the same law evaluated the way every RBF controller was before the grid factorisation (the
-(P, K) matrix of bumps, then two products).
+(P, K) matrix of bumps, then two products). The 3-D rows time the density law alone on vdp3_pf's 637-RBF basis,
+against one exp of its own (P, 637) matrix.
 """
 
 from __future__ import annotations
@@ -52,6 +53,19 @@ def generic(law: BlendedController) -> BlendedController:
     other = copy.deepcopy(law)
     other.global_controller._grid_sizes = None
     return other
+
+
+def law_3d(seed: int = 3) -> tuple[DensityController, DensityController, torch.Tensor]:
+    """vdp3_pf's basis (7 x 7 x 13 = 637 RBF on [-1.5, 1.5]^2 x [-4, 2], widths 0.75 x spacing): the density law
+    on the grid factorisation and on the (P, K) path, and its box (the states are drawn in it)."""
+    box = [[-1.5, 1.5], [-1.5, 1.5], [-4.0, 2.0]]
+    basis = sc.GaussianRBF.grid(box, [7, 7, 13], width=[0.75 * 0.5] * 3)
+    g = torch.Generator().manual_seed(seed)
+    law = DensityController(basis, torch.rand(basis.K, generator=g, dtype=F64) + 0.05,
+                            torch.randn(basis.K, 1, generator=g, dtype=F64))
+    old = copy.deepcopy(law)
+    old._grid_sizes = None
+    return law.unchecked(), old.unchecked(), torch.tensor(box, dtype=F64)
 
 
 def states(system, count: int, seed: int = 1) -> torch.Tensor:
@@ -104,7 +118,20 @@ def run(args: argparse.Namespace) -> dict:
         load_before = os.getloadavg()
         # arguments in [-50, 0]: no underflow, so the reference exp runs at its full speed
         arg = torch.empty(args.P, K, dtype=F64).uniform_(-50.0, 0.0, generator=torch.Generator().manual_seed(2))
+        grid3, old3, box3 = law_3d()
+        u3 = torch.rand(args.P, 3, generator=torch.Generator().manual_seed(4), dtype=F64)
+        x3 = box3[:, 0] + u3 * (box3[:, 1] - box3[:, 0])
+        arg3 = torch.empty(args.P, grid3.basis.K, dtype=F64).uniform_(-50.0, 0.0)
+        agree["3-D density law, generic vs grid"] = float((grid3(x3) - old3(x3)).abs().max())
         for _ in range(args.repeats):
+            e3_w, e3_c = timed(lambda: torch.exp(arg3), args.calls)
+            for name, fn in (("grid factorisation", lambda: grid3(x3)), ("generic (P, K) path", lambda: old3(x3))):
+                w, c = timed(fn, args.calls)
+                r = rows.setdefault(f"3-D, K = {grid3.basis.K}, B={args.P}: density law, {name}", {})
+                r.setdefault("wall", []).append(w)
+                r.setdefault("cpu", []).append(c)
+                r.setdefault("ratio_cpu", []).append(c / e3_c)
+                r.setdefault("ratio_wall", []).append(w / e3_w)
             exp_w, exp_c = timed(lambda: torch.exp(arg), args.calls)
             rows.setdefault("torch.exp (P, K)", {}).setdefault("wall", []).append(exp_w)
             rows["torch.exp (P, K)"].setdefault("cpu", []).append(exp_c)

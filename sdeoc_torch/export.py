@@ -60,9 +60,10 @@ def state_dim(controller: nn.Module) -> int | None:
 
 
 def _program(controller: nn.Module) -> nn.Module:
-    """A private copy to trace: unchecked, in eval mode, no gradients (its tensors become the program's
-    constants; the caller's module is left as it was)."""
-    prog = copy.deepcopy(unchecked(controller))
+    """A private copy to trace: unchecked, on the CPU, in eval mode, no gradients (its tensors become the program's
+    constants; the caller's module is left as it was). The program runs on the CPU; move the loaded module to run
+    it elsewhere."""
+    prog = copy.deepcopy(unchecked(controller)).to("cpu")
     prog.requires_grad_(False)
     return prog.eval()
 
