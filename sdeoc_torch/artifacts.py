@@ -387,6 +387,9 @@ def _read_legacy_payload(path: Path) -> dict[str, Any]:
 def _read_payload(path: str | os.PathLike) -> dict[str, Any]:
     path = Path(path)
     if not sniff_safetensors(path):
+        if path.suffix == ".pt2":  # the exported program of a run folder, not an artifact
+            raise ArtifactError(f"{path} is a torch.export program (export_controller), not a safetensors artifact: "
+                                f"run it with torch.export.load(path).module(), or load controller.safetensors")
         return _read_legacy_payload(path)
     tensors, meta = read_safetensors(path)
     if meta.get("format") != FORMAT:

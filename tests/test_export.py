@@ -178,6 +178,13 @@ def test_onnx_export_agrees_under_onnxruntime(tmp_path):
             start += B
 
 
+def test_a_program_is_not_an_artifact(exported):
+    _, cases = exported
+    _, path, _, _ = cases["LinearFeedback"]
+    with pytest.raises(ArtifactError, match=r"torch\.export program"):
+        sc.load_controller(path)
+
+
 def test_export_refusals(tmp_path):
     ctrl = LinearFeedback(torch.tensor([[1.0, 2.0]], dtype=F64))
     with pytest.raises(ValidationError, match="format"):
