@@ -14,6 +14,7 @@ from sdeoc_torch.errors import SolverError, ValidationError
 from sdeoc_torch.systems import (
     SYSTEMS,
     ControlAffineSDE,
+    DoubleWellDiscounted,
     DuffingPF,
     LinearSDE,
     Luo2dKPI,
@@ -89,7 +90,7 @@ def test_benchmark_table_definitions(name):
 def test_classes_match_registry_and_overrides():
     assert {k: type(get_system(k)) for k in SYSTEMS} == {
         "scalar_pf": ScalarPF, "duffing_pf": DuffingPF, "vdp3_pf": VanDerPol3PF, "scalar_kpi": ScalarKPI,
-        "luo2d_kpi": Luo2dKPI,
+        "luo2d_kpi": Luo2dKPI, "double_well_discounted": DoubleWellDiscounted,
     }
     s = get_system("scalar_pf", sigma=0, r=2.0)
     assert s.sigma == 0.0 and s.r == 2.0 and s.analytic_exact

@@ -61,9 +61,11 @@ def test_gaussian_rbf_values_positivity_and_batch_invariance(seed, n, K, B):
     assert bool((psi >= 0).all() and (psi <= 1).all())
     xn, cn, sn = x.numpy(), c.numpy(), s.numpy()
     ref = np.exp(-(((xn[:, None, :] - cn[None]) ** 2) / (2 * sn[None] ** 2)).sum(-1))
-    # exp(-d2/2) carries the rounding of d2 (computed by expansion, |x|^2 + |c|^2 scale) times d2's size;
-    # values under sqrt(tiny) = 1.5e-154 are flushed to 0 (the basis' documented contract)
-    scale = (((xn[:, None, :] ** 2 + cn[None] ** 2) / sn[None] ** 2).sum(-1))
+    # exp(-d2/2) carries the rounding of d2 (computed by expansion about the centres' midpoint m: the scale is
+    # |x - m|^2 + |c - m|^2, the basis' documented error model) times d2's size; values under
+    # sqrt(tiny) = 1.5e-154 are flushed to 0 (the basis' documented contract)
+    mid = 0.5 * (cn.max(0) + cn.min(0))
+    scale = ((((xn - mid)[:, None, :] ** 2 + (cn - mid)[None] ** 2) / sn[None] ** 2).sum(-1))
     tol = 1e-15 * (1 + scale) * ref + 1.5e-154
     assert (np.abs(psi.detach().numpy() - ref) <= tol).all()
     rows = torch.cat([basis(x[i : i + 1]) for i in range(B)])
