@@ -320,7 +320,7 @@ class GramAccumulator:
                           meta: list[list[int]], shape: tuple[int, int, int, int]) -> tuple[torch.Tensor, int]:
         """``py`` ``(B, K)``: per state the sum of its successors' features, block by block over the centre range
         ``[k0, k1)`` each block can reach (``meta`` rows ``(k0, k1, clamp)``); also the features evaluated."""
-        B, Rc, rows, lstep = shape
+        B, Rc = shape[:2]
         K, dev = plan.K, lhs_t.device
         need = max(((b1 - b0) * (l1 - l0) * (k1 - k0) for (b0, b1, l0, l1), (k0, k1, _) in zip(blocks, meta,
                     strict=True) if k1 > k0), default=1)
@@ -330,8 +330,6 @@ class GramAccumulator:
         rhs = plan.rhs_t.t()  # (2n + 1, K) view
         lhs = lhs_t.t()  # (M, 2n + 1) view (column-major: BLAS reads it transposed, no copy)
         buf = self._buf
-        # E[i, j] = 1 iff realisation row j of a block belongs to its state i: (rows, rows * lstep)
-        E = torch.block_diag(*[torch.ones(1, lstep, dtype=torch.float64, device=dev)] * rows) if rows <= 16 else None
         n_eval = 0
         for (s0, s1, l0, l1), (k0, k1, cl) in zip(blocks, meta, strict=True):
             if k1 <= k0:
@@ -343,10 +341,9 @@ class GramAccumulator:
             if cl:
                 out.clamp_(min=_ARG_FLOOR, max=0.0)
             out.exp_()
-            if E is not None:  # realisation sum as a GEMM against block-diagonal ones, accumulated in place
-                py[s0:s1, k0:k1].addmm_(E[: s1 - s0, :nr], out)
-            else:  # many short states per block: a strided reduction is cheaper than a large E
-                py[s0:s1, k0:k1] += out.view(s1 - s0, l1 - l0, kk).sum(dim=1)
+            # realisation sum: a strided reduction (a GEMM against block-diagonal ones does 2 * rows flops per
+            # feature and measured up to 1.35x slower in total, benchmarks/SCALING.md)
+            py[s0:s1, k0:k1] += out.view(s1 - s0, l1 - l0, kk).sum(dim=1)
             n_eval += nr * kk
         return py, n_eval
 
