@@ -8,17 +8,21 @@ predictor-corrector solves it (:func:`_mehrotra`). Each Newton system ``(Q + Z/X
 ``K x K`` Schur complement ``E (Q + Z/X)^-1 E'``:
 
 * "paper": ``Q`` is block diagonal by the columns of ``X`` (block ``2 H_FjFj`` for the rows ``F_j`` of column ``j`` in
-  ``W``), so the factorisation is one batched Cholesky of ``(K, m, m)`` blocks, ``m = max_j |F_j|``
-  (:class:`_ColumnBlocks`);
-* "edmd": ``Q`` is dense, one Cholesky of size ``|W|`` (:class:`_DenseBlock`).
+  ``W``): batched Cholesky factorisations of the blocks, columns of similar size padded together
+  (:class:`_ColumnBlocks`), ``sum_j |F_j|^3 / 3 + K^3 / 3`` per iteration;
+* "edmd": ``Q`` is dense, one Cholesky of size ``|W|`` (:class:`_DenseBlock`), ``|W|^3 / 3`` per iteration.
 
 Why an interior point: ``H = Ghat'Ghat`` is often numerically singular (bumps without data, overlapping bumps:
 cond(G) squared), so the face solves of an active-set method hit singular blocks and first-order methods crawl; the
 barrier term ``Z/X > 0`` keeps every system positive definite, and the iteration count hardly depends on cond(H).
-Working set (:func:`working_set_ipm`): the support of the start and the entries of smallest gradient per row; after
-each solve, the entries outside ``W`` with a negative reduced cost ``g_ij - <g_i, x_i>`` enter (the most negative
-first). When none is left the restricted optimum satisfies the optimality conditions of the full problem; the
-caller certifies every answer with the Frank-Wolfe duality gap over all ``K^2`` entries.
+The Newton steps keep the row sums at rounding level (the certificate needs them), see :func:`_newton`.
+
+Working set (:func:`working_set_ipm`): the support of the start and the entries of smallest gradient per row. After
+each round, the entries outside ``W`` with a negative reduced cost ``g_ij - <g_i, x_i>`` enter (the most negative
+first) and the entries that sit at zero leave; the next round restarts from the last point. Rounds before the last
+are solved only to a fraction of the last gap. When no entry enters after a round solved to full accuracy, the
+restricted optimum satisfies the optimality conditions of the full problem; the caller certifies every answer with
+the Frank-Wolfe duality gap over all ``K^2`` entries.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ import torch
 from .simplex import project_simplex
 
 _STEP = 0.995  # fraction of the way to the boundary an interior step may go
-_MAX_IPM = 120  # Mehrotra iterations per working set (typically 20-40)
+_MAX_IPM = 120  # Mehrotra iterations per round: a safety cap, far above what a round needs
 _BUCKET = 0.75  # columns down to this fraction of a bucket's largest share its padded blocks
 _SHIFT = 10.0  # warm start after W changes: x and z are lifted by this many sqrt(mu) off the boundary
 _LEAVE = 0.1  # an entry with x < _LEAVE * z (scaled) at a round's end leaves W (it sits at zero)
@@ -301,12 +305,13 @@ def working_set_ipm(X0: torch.Tensor, H: torch.Tensor, S: torch.Tensor | None, B
     loose = gbest  # the tolerance of the next round: a fraction of the last gap, 0 = full accuracy
     point: _Point | None = None
     rows = cols = torch.empty(0, dtype=torch.long, device=X0.device)
+    changed = True  # W differs from the working set of `point` (entries can enter and leave in the same round)
     while stats.rounds < max_rounds and (S is None or int(W.sum()) <= max_free):
-        if point is None or rows.numel() != int(W.sum()):
+        if changed:
             cols_new, rows_new = W.t().nonzero(as_tuple=True)  # by column, then row (the column blocks' order)
             blk, qv = pb.restrict(rows_new, cols_new)
             point = None if point is None else _warm(point, (rows, cols), (rows_new, cols_new), K)
-            rows, cols = rows_new, cols_new
+            rows, cols, changed = rows_new, cols_new, False
         point, it = _mehrotra(blk, qv, pb.c0 / pb.scale, rows, K, (tol[0], max(tol[1], loose) / pb.scale), point)
         stats.iterations, stats.rounds, stats.size = stats.iterations + it, stats.rounds + 1, rows.numel()
         X = torch.zeros_like(X0)
@@ -326,7 +331,7 @@ def working_set_ipm(X0: torch.Tensor, H: torch.Tensor, S: torch.Tensor | None, B
             loose = 0.0  # the same working set to full accuracy: continue from where it stopped
             continue
         W = (W | add) & ~_leaving(point, rows, cols, K)
-        loose = gap
+        loose, changed = gap, True
     return best, stats
 
 
