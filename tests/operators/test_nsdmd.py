@@ -10,11 +10,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sdeoc_torch import ConvergenceWarning, ValidationError
-from sdeoc_torch.operators import nsdmd, nsdmd_objective, project_simplex
+from sdeoc_torch.bases import GaussianRBF
+from sdeoc_torch.data import OneStepSampler
+from sdeoc_torch.operators import GramAccumulator, nsdmd, nsdmd_objective, project_simplex
 from sdeoc_torch.operators.active_set import _active_set_paper, _column_face_solve
 from sdeoc_torch.operators.interior_point import _ColumnBlocks, _DenseBlock
 from sdeoc_torch.operators.simplex import _project_simplex_michelot
 from sdeoc_torch.options import NSDMDOptions
+from sdeoc_torch.systems import get_system
 
 _TIGHT = dict(tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)  # Clarabel defaults are ~1e-8
 
@@ -335,3 +338,25 @@ def test_interior_point_blocks_equal_dense_linear_algebra():
         np.testing.assert_allclose(blk.solve(r).numpy(), inv @ r.numpy(), rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(M.numpy(), E @ inv @ E.T, rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(blk.matvec(r).numpy(), Q @ r.numpy(), rtol=1e-12, atol=1e-14)
+
+
+def test_ipm_certifies_the_issue_family_at_k200():
+    """The issue's problem family at K = 200 ("paper": RBF grid on [-12, 12], states on [-10, 10], so G is
+    numerically singular). It once ended uncertified (a round where as many entries left the working set as
+    entered kept the old restricted problem). The certificate is recomputed here with numpy from P alone."""
+    basis = GaussianRBF.grid([[-12, 12]], 200)
+    acc = GramAccumulator(basis)
+    for ch in OneStepSampler(get_system("scalar_pf"), 0.01, 2000, 100, seed=0).chunks("zero"):
+        acc.update(ch)
+    G, A, Lam = acc.G, acc.A, basis.gram()
+    res = nsdmd(G, A, Lam, "paper")
+    X = res.P_hat.numpy()
+    assert X.min() >= 0 and np.abs(X.sum(1) - 1).max() < 1e-12
+    Gh = np.linalg.solve(Lam.numpy(), G.numpy().T).T
+    C = np.linalg.solve(Lam.numpy(), A.numpy().T).T
+    R = Gh @ X - C
+    grad = 2 * Gh.T @ R
+    gap = float((grad * X).sum() - grad.min(axis=1).sum())
+    f = float((R**2).sum())
+    assert gap <= 2e-9 * f  # float64 rounding of this recomputation on top of the solver's 1e-9
+    np.testing.assert_allclose(float(res.objective), f, rtol=1e-10)
