@@ -284,8 +284,8 @@ def working_set_ipm(X0: torch.Tensor, H: torch.Tensor, S: torch.Tensor | None, B
                     tol: tuple[float, float], max_free: int, max_rounds: int = 100,
                     report: Callable[[int, float, float], None] | None = None
                     ) -> tuple[torch.Tensor, WorkingSetStats]:
-    """Working-set interior point for one problem from a feasible ``X0`` ``(K, K)``; returns the best feasible ``X``
-    found (rows projected onto the simplex) and its :class:`WorkingSetStats`.
+    """Working-set interior point for one problem from a feasible ``X0`` ``(K, K)``; returns the first certified
+    ``X`` (rows projected onto the simplex), else the one of lowest objective, and its :class:`WorkingSetStats`.
 
     It stops once ``gap <= rtol * max(f, 0) + atol`` (``tol = (rtol, atol)``), when no entry has a negative reduced
     cost after a round solved to full accuracy, before a dense ("edmd") round with more than ``max_free`` entries,
@@ -320,10 +320,10 @@ def working_set_ipm(X0: torch.Tensor, H: torch.Tensor, S: torch.Tensor | None, B
         f, gap, g = pb.fgap(X)
         if report is not None:
             report(stats.iterations, f, gap)
+        if pb.certified(f, gap):
+            return X, stats  # even when an earlier round's objective is lower by rounding: that one is uncertified
         if f <= fbest:
             best, fbest = X, f
-        if pb.certified(f, gap):
-            break
         add = _entering(X, g, W, _GROW[pb.kind], 1e-2 * (tol[0] * max(f, 0.0) + tol[1]) / K)
         if not bool(add.any()):
             if loose == 0.0:

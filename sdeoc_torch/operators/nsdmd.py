@@ -409,7 +409,10 @@ def _admm(X: torch.Tensor, q: _Quadratic, cfg: NSDMDOptions, it0: int, budget: i
         lam = 2.0 * lh.clamp_min(0.0).unsqueeze(-1) * ls.clamp_min(0.0).unsqueeze(-2)
     rho = (_ADMM_RHO * lam.amax(dim=(-1, -2), keepdim=True)).clamp_min(1e-300)
     inv = 1.0 / (lam + rho)
-    Z, U, B2 = X.clone(), torch.zeros_like(X), 2.0 * q.B
+    # scaled dual at its fixed point for Z: the first X-step returns Z and the first Z-step is a projected gradient
+    # step, so a near-optimal start (the interior point's) stays near-optimal instead of being thrown away
+    Z, B2 = X.clone(), 2.0 * q.B
+    U = -q.obj_grad(Z)[1] / rho
     it = it0
     for it in range(it0 + 1, it0 + budget + 1) if bool(active.any()) else ():
         T = Uh.transpose(-1, -2) @ (B2 + rho * (Z - U))
