@@ -28,7 +28,7 @@ from torch import Tensor, nn
 
 from ._validation import as_box, as_states, check_int, check_positive
 from .errors import ValidationError
-from .systems import ControlAffineSDE
+from .systems import ControlAffineSDE, discount_of
 
 __all__ = [
     "OneStepChunk", "OneStepSampler", "SimulationResult", "simulate", "InputSpec", "stream_generator", "grid_counts",
@@ -641,7 +641,7 @@ def _euler_maruyama(system: ControlAffineSDE, controller: Callable[[Tensor], Ten
     diverged = torch.zeros(P, dtype=torch.bool, device=dev)
     diverged_step = torch.full((P,), -1, dtype=torch.long, device=dev)
     zero_u = torch.zeros(P, m, dtype=dtype, device=dev)
-    gamma = float(getattr(system, "discount", 0.0))
+    gamma = discount_of(system)
     for k in range(n_steps + 1):
         u = zero_u if controller is None else _call_controller(controller, x, m, "controller")
         bad_u = ~torch.isfinite(u).all(dim=1)

@@ -43,6 +43,7 @@ from .control.lqr import LinearFeedback
 from .data import simulate
 from .errors import SolverError, ValidationError
 from .reference import HJBSolution, solve_hjb_grid
+from .systems import noise_vanishes_at_origin
 
 __all__ = [
     "ControllerScore",
@@ -486,7 +487,7 @@ class _Protocol:
         if tol is None:
             # with noise that does not vanish at the origin no law holds the state there: "stabilised" then
             # means "did not diverge" (docs/JUDGING.md)
-            vanishes = getattr(system, "noise_vanishes_at_origin", lambda: True)()
+            vanishes = noise_vanishes_at_origin(system)
             tol = 0.05 * float(half.min()) if vanishes else math.inf
         else:
             tol = check_positive(tol, "tol")

@@ -36,6 +36,7 @@ from .options import (
     ProgramOptions,
     SolverOptions,
 )
+from .systems import discount_of
 
 __all__ = ["PFResult", "INITIAL_POLICIES", "local_lqr_from_data", "pf_controller", "pf_control", "pf_generators",
            "initial_policy", "kpi_controller"]
@@ -66,7 +67,7 @@ def local_lqr_from_data(system: Any, design: DataDesign, options: LocalLQROption
                                    n_realizations=options.n_realizations, seed=design.seed + 1,
                                    common_noise=design.common_noise)
     Q = system.q_matrix if system.q_matrix is not None else torch.eye(system.n, dtype=torch.float64)
-    return design_local_lqr(model, Q, system.r, method=options.method, discount=float(getattr(system, "discount", 0.0)))
+    return design_local_lqr(model, Q, system.r, method=options.method, discount=discount_of(system))
 
 
 def pf_controller(generators: Any, basis: nn.Module, system: Any, local: LocalLQR,

@@ -76,6 +76,7 @@ from torch import Tensor, nn
 from ._validation import as_box, as_states, check_int, check_positive
 from .errors import ConvergenceWarning, DivergenceError, ValidationError
 from .progress import note as progress_note
+from .systems import discount_of
 
 __all__ = ["HJBSolution", "HJBDiagnostics", "GridInterpolant", "solve_hjb_grid", "grid_generator"]
 
@@ -572,7 +573,7 @@ def solve_hjb_grid(
     t_start = time.perf_counter()
     n, m, _r = _check_system(system)
     nums = _nums(num, n)
-    lam_final = check_positive(float(getattr(system, "discount", 0.0)) if discount is None else discount,
+    lam_final = check_positive(discount_of(system) if discount is None else discount,
                                "discount", allow_zero=True)
     max_iter = check_int(max_iter, "max_iter")
     tol = check_positive(tol, "tol")

@@ -61,6 +61,7 @@ from .._validation import as_states, check_positive
 from ..errors import InfeasibleProblemError, SolverError, SolverInaccurateWarning, ValidationError
 from ..options import ProgramOptions, SolverOptions
 from ..progress import note as progress_note
+from ..systems import discount_of
 from ..unchecked import CheckedModule
 from .checked import basis_features
 from .density_data import (
@@ -303,7 +304,7 @@ class DensityOCP:
         self.m = m
         self.system = system
         # a discounted cost e^{-gamma t}: the occupation density solves gamma rho - L_u* rho = h0
-        self.discount = float(getattr(system, "discount", 0.0)) if system is not None else 0.0
+        self.discount = discount_of(system)
         if r is None:
             if system is None:
                 raise ValidationError("r is required when no system is given")

@@ -89,6 +89,7 @@ from ..errors import ConvergenceWarning, DivergenceError, ValidationError
 from ..operators import GramAccumulator, edmd, koopman_generator, unit_step_moments
 from ..options import DataDesign, DiscountOptions, MonteCarloCheck, PolicyIterationOptions
 from ..sources import design_sampler
+from ..systems import discount_of, noise_vanishes_at_origin
 from .kpi_result import KPIHistory, KPIResult, PolynomialPolicy, ValueFunction
 
 __all__ = [
@@ -240,8 +241,8 @@ class KoopmanPolicyIteration:
         self.sampler = design_sampler(system, self.design, basis, device=self.device, dtype=self.dtype)
         self._identified = False
         # the problem's own discount: every evaluation solves (Lc - (gamma + lambda) I) W = -b, lambda -> 0
-        self.gamma = float(getattr(system, "discount", 0.0))
-        self._origin_fixed = bool(getattr(system, "noise_vanishes_at_origin", lambda: True)())
+        self.gamma = discount_of(system)
+        self._origin_fixed = noise_vanishes_at_origin(system)
 
     # ------------------------------------------------------------------ data and generators
     def _generator_from(

@@ -18,7 +18,7 @@ r=..., box=...)`` and implement ``f``, ``g``, ``noise`` and (unless ``q_matrix``
 """
 
 from ..riccati import solve_stochastic_care
-from .base import ControlAffineSDE
+from .base import ControlAffineSDE, discount_of, noise_vanishes_at_origin
 from .benchmarks import (
     SYSTEMS,
     DoubleWellDiscounted,
@@ -36,6 +36,8 @@ from .linear import LinearSDE, OrnsteinUhlenbeck
 
 __all__ = [
     "ControlAffineSDE",
+    "discount_of",
+    "noise_vanishes_at_origin",
     "ScalarCubic",
     "ScalarPF",
     "ScalarKPI",

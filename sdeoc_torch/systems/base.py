@@ -13,7 +13,7 @@ from .._validation import as_box, as_states, check_int, check_positive
 from ..errors import ValidationError
 from ..riccati import solve_stochastic_care
 
-__all__ = ["ControlAffineSDE"]
+__all__ = ["ControlAffineSDE", "discount_of", "noise_vanishes_at_origin"]
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -252,3 +252,12 @@ def _identity_or(Q: Any, n: int) -> Tensor:
     return torch.eye(n, dtype=torch.float64) if Q is None else _as_matrix(Q, "Q", (n, n))
 
 
+def discount_of(system: Any) -> float:
+    """The cost's discount rate of ``system`` (0 for None or for a duck-typed system without the attribute)."""
+    return float(getattr(system, "discount", 0.0))
+
+
+def noise_vanishes_at_origin(system: Any) -> bool:
+    """:meth:`ControlAffineSDE.noise_vanishes_at_origin`, True for a duck-typed system without the method."""
+    method = getattr(system, "noise_vanishes_at_origin", None)
+    return True if method is None else bool(method())
