@@ -19,6 +19,8 @@ from sdeoc_torch.systems import (
     LinearSDE,
     Luo2dKPI,
     OrnsteinUhlenbeck,
+    Rotor4D,
+    Rotor6D,
     ScalarCubic,
     ScalarKPI,
     ScalarPF,
@@ -90,7 +92,8 @@ def test_benchmark_table_definitions(name):
 def test_classes_match_registry_and_overrides():
     assert {k: type(get_system(k)) for k in SYSTEMS} == {
         "scalar_pf": ScalarPF, "duffing_pf": DuffingPF, "vdp3_pf": VanDerPol3PF, "scalar_kpi": ScalarKPI,
-        "luo2d_kpi": Luo2dKPI, "double_well_discounted": DoubleWellDiscounted,
+        "luo2d_kpi": Luo2dKPI, "double_well_discounted": DoubleWellDiscounted, "rotor4d": Rotor4D,
+        "rotor6d": Rotor6D,
     }
     s = get_system("scalar_pf", sigma=0, r=2.0)
     assert s.sigma == 0.0 and s.r == 2.0 and s.analytic_exact

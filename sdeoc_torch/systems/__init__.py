@@ -1,4 +1,4 @@
-"""Control-affine SDEs: the base class, the five benchmark problems, linear and Ornstein-Uhlenbeck systems.
+"""Control-affine SDEs: the base class, the benchmark problems, linear and Ornstein-Uhlenbeck systems.
 
 Every system is
 
@@ -33,6 +33,7 @@ from .benchmarks import (
     scalar_cubic_value,
 )
 from .linear import LinearSDE, OrnsteinUhlenbeck
+from .rotor import Rotor4D, Rotor6D, RotorSystem
 
 __all__ = [
     "ControlAffineSDE",
@@ -45,6 +46,9 @@ __all__ = [
     "VanDerPol3PF",
     "Luo2dKPI",
     "DoubleWellDiscounted",
+    "RotorSystem",
+    "Rotor4D",
+    "Rotor6D",
     "LinearSDE",
     "OrnsteinUhlenbeck",
     "SYSTEMS",

@@ -11,6 +11,7 @@ from torch import Tensor
 
 from ..errors import ValidationError
 from .base import ControlAffineSDE, _check_x, _identity_or, _real
+from .rotor import Rotor4D, Rotor6D
 
 __all__ = ["ScalarCubic", "ScalarPF", "ScalarKPI", "DuffingPF", "VanDerPol3PF", "Luo2dKPI", "DoubleWellDiscounted",
            "SYSTEMS", "get_system", "scalar_cubic_policy", "scalar_cubic_value"]
@@ -289,13 +290,16 @@ SYSTEMS: dict[str, type[ControlAffineSDE]] = {
     "scalar_kpi": ScalarKPI,
     "luo2d_kpi": Luo2dKPI,
     "double_well_discounted": DoubleWellDiscounted,
+    "rotor4d": Rotor4D,
+    "rotor6d": Rotor6D,
 }
 
 
 def get_system(name: str, **overrides: Any) -> ControlAffineSDE:
     """One of the benchmark problems by name, with keyword overrides of its constructor (e.g. ``sigma=0``).
 
-    Names: "scalar_pf", "duffing_pf", "vdp3_pf", "scalar_kpi", "luo2d_kpi", "double_well_discounted".
+    Names: "scalar_pf", "duffing_pf", "vdp3_pf", "scalar_kpi", "luo2d_kpi", "double_well_discounted", "rotor4d",
+    "rotor6d".
     """
     if name not in SYSTEMS:
         raise ValidationError(f"name must be one of {sorted(SYSTEMS)}, got {name!r}")
