@@ -9,6 +9,8 @@ Sub-packages and modules, one concept each:
 - :mod:`sdeoc_torch.riccati`: (stochastic) LQR, one implementation returning ``(K, P)``.
 - :mod:`sdeoc_torch.systems`: control-affine SDEs and the benchmark problems.
 - :mod:`sdeoc_torch.data`: one-step Euler-Maruyama data in bounded chunks, closed-loop simulation.
+- :mod:`sdeoc_torch.transitions`: logged transitions ``(x, u) -> y`` (``TransitionData``, ``.npz`` files).
+- :mod:`sdeoc_torch.collect`: logging a system, a Gymnasium environment or a simulator by exploration.
 - :mod:`sdeoc_torch.bases`: ``GaussianRBF`` and ``Monomials`` dictionaries (``nn.Module``).
 - :mod:`sdeoc_torch.operators`: Gram accumulation, ``edmd``, ``nsdmd``, transfer generators.
 - :mod:`sdeoc_torch.control`: ``DensityOCP`` (P-F convex method), ``KoopmanPolicyIteration``, local LQR, blending.
@@ -27,6 +29,7 @@ Optional extras, not imported here so that the package works without them (impor
 from . import errors
 from .artifacts import load_controller, load_value, save_controller, save_value
 from .bases import Basis, GaussianRBF, Monomials, basis_from_spec, width_from_authors_sigma
+from .collect import ExplorationOptions, collect
 from .control import (
     BlendedController,
     DensityController,
@@ -111,6 +114,15 @@ from .systems import (
     VanDerPol3PF,
     get_system,
 )
+from .transitions import (
+    LoggedDataWarning,
+    TransitionData,
+    TransitionDataset,
+    check_box,
+    check_enough,
+    load_transitions,
+    save_transitions,
+)
 
 __version__ = "0.1.0"
 
@@ -142,6 +154,16 @@ __all__ = [
     "lqr",
     "dlqr",
     "design_sampler",
+    # logged data
+    "TransitionData",
+    "TransitionDataset",
+    "LoggedDataWarning",
+    "load_transitions",
+    "save_transitions",
+    "check_enough",
+    "check_box",
+    "ExplorationOptions",
+    "collect",
     # options
     "DataDesign",
     "EstimationOptions",
