@@ -15,6 +15,7 @@ from .generators import (
     unit_step_moments,
 )
 from .gram import GramAccumulator
+from .logged import LOGGED_ESTIMATORS, TransitionAccumulator, generators_from_transitions, solve_transition_moments
 from .nsdmd import NSDMDResult, nsdmd, nsdmd_objective
 from .simplex import project_simplex
 
@@ -44,4 +45,8 @@ __all__ = [
     "design_moments",
     "excitation_modes",
     "unit_step_moments",
+    "LOGGED_ESTIMATORS",
+    "TransitionAccumulator",
+    "generators_from_transitions",
+    "solve_transition_moments",
 ]
