@@ -8,9 +8,11 @@
 * common random numbers: every controller sees the same ``x0`` and the same Brownian increments (per batch one
   seed derived from ``(seed, batch index)``; ``simulate`` draws one ``randn(P, p)`` per step independently of the
   controller);
-* the reference: the grid-HJB optimal policy (:func:`sdeoc_torch.reference.solve_hjb_grid`) simulated on the same
-  noise, giving ``J*``; scores are ``J / J*`` with a paired (delta-method) standard error, plus the mean of the grid
-  value ``V_grid(x0)`` as a cross-check of ``J*``;
+* the reference: the system's exact optimal law where it declares one (``analytic_exact``, any dimension:
+  :class:`~sdeoc_torch.exact.ExactReference`), else the grid-HJB optimal policy
+  (:func:`sdeoc_torch.reference.solve_hjb_grid`), simulated on the same noise, giving ``J*``; scores are
+  ``J / J*`` with a paired (delta-method) standard error, plus the mean of the reference value ``V(x0)`` as a
+  cross-check of ``J*``;
 * the share of paths that end near the origin, ``|x_T|_2 < tol`` (default ``tol = 0.05 * min half-width of D``),
   counting diverged paths as not stabilised;
 * diverged paths (``simulate`` flags a path when ``|x|_inf`` exceeds its bound, default 100 x the box size, or turns
@@ -36,12 +38,13 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from ._validation import as_states, check_int, check_positive
 from .control.lqr import LinearFeedback
 from .data import simulate
 from .errors import SolverError, ValidationError
+from .exact import AnalyticController, ExactErrors, ExactReference, exact_law_errors
 from .reference import HJBSolution, solve_hjb_grid
 from .systems import noise_vanishes_at_origin
 
@@ -58,10 +61,17 @@ __all__ = [
     "baseline_controllers",
     "BASELINES",
     "REFERENCE_NAME",
+    "EXACT_NAME",
+    "ExactReference",
+    "ExactErrors",
+    "exact_law_errors",
 ]
 
 #: name under which the grid-HJB policy appears in the scores
 REFERENCE_NAME = "hjb_grid"
+
+#: name under which the exact optimal law appears in the scores when it is the reference
+EXACT_NAME = "exact_optimum"
 
 #: the baselines :func:`baseline_controllers` can build
 BASELINES = ("lqr_linearization", "lqr_stochastic", "analytic", "hjb")
@@ -73,17 +83,6 @@ _UNAVAILABLE = (SolverError, NotImplementedError, ValidationError)
 # ---------------------------------------------------------------------------------------------------------------
 # baselines
 # ---------------------------------------------------------------------------------------------------------------
-
-
-class AnalyticController(nn.Module):
-    """Wraps ``system.analytic_policy`` as an ``nn.Module`` ``(B, n) -> (B, m)``."""
-
-    def __init__(self, system: Any) -> None:
-        super().__init__()
-        self.system = system
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.system.analytic_policy(x)
 
 
 def lqr_of_linearization(system: Any) -> LinearFeedback:
@@ -275,13 +274,15 @@ class ControllerScore:
 
 @dataclass
 class ReferenceScore:
-    """The reference optimum: ``J*`` (Monte Carlo of the grid-HJB policy on the same noise) and grid diagnostics.
+    """The reference optimum: ``J*`` (Monte Carlo of the reference policy on the same noise) and its diagnostics.
 
     Attributes:
-        J_star, J_star_stderr: Monte Carlo cost of the grid policy.
-        value_mean, value_stderr: mean of ``V_grid(x0)`` over the same x0 (the solver's own prediction of J*; the
-            grid value has an O(h) upwind bias and the MC a truncation at T, so expect agreement to a few %).
-        solver: :meth:`HJBSolution.summary` of the solve.
+        J_star, J_star_stderr: Monte Carlo cost of the reference policy (the grid-HJB policy, or the exact law).
+        value_mean, value_stderr: mean of the reference value ``V(x0)`` over the same x0 (its own prediction of J*;
+            the grid value has an O(h) upwind bias, and the MC a truncation at T and the Euler-Maruyama bias, so
+            expect agreement to a few % for the grid and closer for the exact value).
+        solver: :meth:`HJBSolution.summary` of the solve, or :meth:`ExactReference.summary`.
+        kind: ``"grid_hjb"`` or ``"exact"``.
     """
 
     J_star: float
@@ -289,6 +290,7 @@ class ReferenceScore:
     value_mean: float
     value_stderr: float
     solver: dict[str, Any]
+    kind: str = "grid_hjb"
 
 
 @dataclass
@@ -326,9 +328,11 @@ class EvaluationResult:
         )
         if self.reference is not None:
             ref = self.reference
+            exact = ref.kind == "exact"
             head += (
-                f"\n  J* (MC of grid-HJB policy) = {ref.J_star:.5g} +- {ref.J_star_stderr:.2g};"
-                f" mean V_grid(x0) = {ref.value_mean:.5g} +- {ref.value_stderr:.2g}"
+                f"\n  J* (MC of {'the exact optimal law' if exact else 'grid-HJB policy'}) = {ref.J_star:.5g}"
+                f" +- {ref.J_star_stderr:.2g}; mean {'V*' if exact else 'V_grid'}(x0) = {ref.value_mean:.5g}"
+                f" +- {ref.value_stderr:.2g}"
             )
         cols = f"  {'controller':<22} {'J':>12} {'+-se':>9} {'J/J*':>9} {'+-se':>9} {'stab %':>7} {'div':>6} {'s':>7}"
         lines = [head, cols, "  " + "-" * (len(cols) - 2)]
@@ -365,7 +369,7 @@ def evaluate_controllers(
     T: float = 10.0,
     dt: float = 1e-3,
     seed: int = 0,
-    reference: HJBSolution | bool = True,
+    reference: HJBSolution | ExactReference | bool = True,
     x0: Tensor | None = None,
     tol: float | None = None,
     batch_size: int = 16_384,
@@ -376,17 +380,19 @@ def evaluate_controllers(
 
     Args:
         system: the true SDE (a ``ControlAffineSDE``).
-        controllers: ``{name: callable (B, n) -> (B, m)}`` (``nn.Module`` welcome). The name ``"hjb_grid"`` is
-            reserved for the reference.
+        controllers: ``{name: callable (B, n) -> (B, m)}`` (``nn.Module`` welcome). The names ``"hjb_grid"`` and
+            ``"exact_optimum"`` are reserved for the reference.
         n_paths: Monte Carlo paths (shared by all controllers).
         T, dt: horizon and Euler-Maruyama step.
         seed: seeds x0 (when not given) and the noise of every batch.
-        reference: the grid-HJB reference the scores are relative to, one of
-            ``True`` (default): solve one, ``solve_hjb_grid(system, num=4001)`` in 1-D and ``num=201`` per
-            dimension otherwise (its other settings at their defaults); a solved :class:`HJBSolution`: used as
-            given (other grid settings: pass ``reference=solve_hjb_grid(system, ...)``); ``False``: no reference,
-            so no ratios and no ``"hjb_grid"`` score. ``None`` is refused (ValidationError) rather than read as
-            either: say True or False.
+        reference: the reference the scores are relative to, one of
+            ``True`` (default): the system's exact optimum when its ``analytic_exact`` is true (in any dimension;
+            scored as ``"exact_optimum"``), else a grid-HJB solve, ``solve_hjb_grid(system, num=4001)`` in 1-D
+            and ``num=201`` per dimension otherwise (its other settings at their defaults); a solved
+            :class:`HJBSolution` or an :class:`~sdeoc_torch.exact.ExactReference`: used as given (other grid
+            settings: pass ``reference=solve_hjb_grid(system, ...)``); ``False``: no reference, so no ratios and
+            no reference score. ``None`` is refused (ValidationError) rather than read as either: say True or
+            False.
         x0: optional ``(n_paths, n)`` initial states (default Uniform(D) from ``seed``).
         tol: stabilised means ``|x_T|_2 < tol`` (default 0.05 x the smallest half-width of D; infinite when the
             noise does not vanish at the origin: stabilised then means "did not diverge"). The cost is discounted
@@ -396,7 +402,8 @@ def evaluate_controllers(
         device: where to simulate (default: CPU).
 
     Returns:
-        :class:`EvaluationResult`; the reference policy's own score is ``result["hjb_grid"]`` (ratio 1).
+        :class:`EvaluationResult`; the reference policy's own score is ``result["hjb_grid"]`` (grid) or
+        ``result["exact_optimum"]`` (exact), ratio 1.
     """
     t0 = time.perf_counter()
     _check_arguments(controllers, reference)
@@ -406,16 +413,17 @@ def evaluate_controllers(
     x0 = _initial_states(cfg.box, int(system.n), n_paths, cfg.seed, x0)
     ref = _solved_reference(system, reference)
 
+    ref_name = EXACT_NAME if isinstance(ref, ExactReference) else REFERENCE_NAME
     runs: dict[str, Callable[[Tensor], Tensor]] = {}
     if ref is not None:
-        runs[REFERENCE_NAME] = ref.controller().to(cfg.device)
+        runs[ref_name] = ref.controller().to(cfg.device)
     runs.update(controllers)
     sims = _simulate_all(system, runs, x0, cfg)
 
     ref_score = None
     c_ref = None
     if ref is not None:
-        c_ref = sims.cost[REFERENCE_NAME]
+        c_ref = sims.cost[ref_name]
         v0 = ref.value(x0)
         ref_score = ReferenceScore(
             J_star=float(c_ref.mean()),
@@ -423,8 +431,9 @@ def evaluate_controllers(
             value_mean=float(v0.mean()),
             value_stderr=_stderr(v0, n_paths),
             solver=ref.summary(),
+            kind="exact" if isinstance(ref, ExactReference) else "grid_hjb",
         )
-    scores = {name: _score(name, sims, c_ref, cfg.tol, n_paths) for name in runs}
+    scores = {name: _score(name, sims, c_ref, cfg.tol, n_paths, name == ref_name) for name in runs}
     return EvaluationResult(
         system=str(getattr(system, "name", type(system).__name__)),
         settings=cfg.settings(x0_given),
@@ -441,16 +450,17 @@ def evaluate_controllers(
 
 def _check_arguments(controllers: Any, reference: Any) -> None:
     """The controllers (names, callables) and the reference choice, before anything is solved or simulated."""
-    if not isinstance(reference, (HJBSolution, bool)):
-        raise ValidationError("reference must be a solved HJBSolution, True (solve the default grid reference) or "
-                              f"False (no reference), got {type(reference).__name__}")
+    if not isinstance(reference, (HJBSolution, ExactReference, bool)):
+        raise ValidationError("reference must be a solved HJBSolution, an ExactReference, True (the exact optimum "
+                              "where the system declares one, else the default grid reference) or False (no "
+                              f"reference), got {type(reference).__name__}")
     if not isinstance(controllers, Mapping):
         raise ValidationError(f"controllers must be a dict name -> callable, got {type(controllers).__name__}")
     for name, c in controllers.items():
         if not isinstance(name, str) or not name:
             raise ValidationError(f"controllers keys must be non-empty strings, got {name!r}")
-        if name == REFERENCE_NAME:
-            raise ValidationError(f"controllers: the name {REFERENCE_NAME!r} is reserved for the reference policy")
+        if name in (REFERENCE_NAME, EXACT_NAME):
+            raise ValidationError(f"controllers: the name {name!r} is reserved for the reference policy")
         if not callable(c):
             raise ValidationError(f"controllers[{name!r}] must be callable (B, n) -> (B, m)")
     if not controllers and reference is False:
@@ -522,12 +532,17 @@ def _initial_states(box: Tensor, n: int, n_paths: int, seed: int, x0: Tensor | N
     return x0
 
 
-def _solved_reference(system: Any, reference: HJBSolution | bool) -> HJBSolution | None:
-    """The reference to score against (checked by :func:`_check_arguments`): the given one, a fresh grid solve for
-    True, none for False."""
-    if isinstance(reference, HJBSolution):
+def _solved_reference(system: Any, reference: HJBSolution | ExactReference | bool
+                      ) -> HJBSolution | ExactReference | None:
+    """The reference to score against (checked by :func:`_check_arguments`): the given one; for True the exact
+    optimum where the system declares one, else a fresh grid solve; none for False."""
+    if isinstance(reference, (HJBSolution, ExactReference)):
         return reference
-    return solve_hjb_grid(system, num=4001 if int(system.n) == 1 else 201) if reference else None
+    if not reference:
+        return None
+    if bool(getattr(system, "analytic_exact", False)):
+        return ExactReference(system)
+    return solve_hjb_grid(system, num=4001 if int(system.n) == 1 else 201)
 
 
 @dataclass
@@ -572,7 +587,8 @@ def _stderr(t: Tensor, n_paths: int) -> float:
     return float(t.std(unbiased=True) / math.sqrt(n_paths)) if t.numel() > 1 else float("nan")
 
 
-def _score(name: str, sims: _Simulations, c_ref: Tensor | None, tol: float, n_paths: int) -> ControllerScore:
+def _score(name: str, sims: _Simulations, c_ref: Tensor | None, tol: float, n_paths: int,
+           is_reference: bool = False) -> ControllerScore:
     """The score of controller ``name``; ratios and differences are paired with the reference costs ``c_ref``."""
     c, dv, xf = sims.cost[name], sims.diverged[name], sims.final[name]
     norm = xf.norm(dim=1)
@@ -596,7 +612,7 @@ def _score(name: str, sims: _Simulations, c_ref: Tensor | None, tol: float, n_pa
             f"{nd} of {n_paths} paths diverged (counted as not stabilised; their cost is counted until divergence, "
             "so J is a lower bound)"
         )
-    if name == REFERENCE_NAME and nd:
+    if is_reference and nd:
         notes.append("the reference policy itself diverged on some paths: J* is not an optimum there")
     ok = ~dv
     return ControllerScore(

@@ -27,8 +27,10 @@ from torch import Tensor, nn
 from .. import interrupt
 from .._validation import check_int, check_positive
 from ..data import simulate
+from ..diagnostics import pipeline_diagnostics
 from ..errors import ValidationError
 from ..evaluation import BASELINES, baseline_controllers, evaluate_controllers
+from ..exact import exact_law_errors
 from ..plotting import plot_policy, plot_trajectories, plot_value
 from ..progress import ProgressOptions, StageProgress, advance, note
 from ..progress import current as current_progress
@@ -40,11 +42,16 @@ __all__ = ["EvaluationConfig", "Pipeline", "run_pipeline", "flat_options", "chec
 
 class EvaluationConfig:
     """How the controller is judged (docs/JUDGING.md): x0 ~ U(D), Monte Carlo on the true SDE with common random
-    numbers, J/J* against the grid-HJB optimum (n <= 2), next to the baselines.
+    numbers, J/J* against the system's exact optimum where it declares one (any n), else the grid-HJB optimum
+    (n <= 2), next to the baselines.
 
     Args:
         n_paths: Monte Carlo paths. T: horizon [s]. dt: Euler-Maruyama step [s]. seed: noise seed.
-        reference: solve the grid HJB for J* (only for n <= ``reference_max_dim``).
+        reference: judge against a reference J*: the exact optimum (see ``exact``), else the grid HJB (only for
+            n <= ``reference_max_dim``).
+        exact: when the system's ``analytic_exact`` is true, its exact law is the reference (any n) instead of the
+            grid. Whatever the reference, such a system also gets the relative L2 errors of the learned law and
+            value on 1e4 states ~ U(D) (``metrics["exact_errors"]``, :func:`sdeoc_torch.exact.exact_law_errors`).
         hjb_num: grid nodes per dimension for the reference.
         baselines: which baselines to simulate next to the method (:data:`sdeoc_torch.evaluation.BASELINES`):
             "lqr_linearization" (the deterministic LQR of the linearisation at 0), "lqr_stochastic" (the model's
@@ -65,6 +72,7 @@ class EvaluationConfig:
         # that jsonargparse reads to build the argument from YAML
         baselines: list[str] = ("lqr_linearization", "analytic", "hjb"),  # type: ignore[assignment]
         plot_paths: int = 20,
+        exact: bool = True,
     ) -> None:
         self.n_paths = check_int(n_paths, "evaluation.n_paths")
         self.T = check_positive(T, "evaluation.T")
@@ -78,9 +86,15 @@ class EvaluationConfig:
             raise ValidationError(f"evaluation.baselines must be among {BASELINES}, got {bad}")
         self.baselines = list(baselines)
         self.plot_paths = check_int(plot_paths, "evaluation.plot_paths", minimum=0)
+        self.exact = bool(exact)
+
+    def judges_exact(self, system: Any) -> bool:
+        """Whether the reference is the system's exact optimum."""
+        return self.reference and self.exact and bool(getattr(system, "analytic_exact", False))
 
     def wants_reference(self, system: Any) -> bool:
-        return self.reference and system.n <= self.reference_max_dim
+        """Whether the grid HJB is solved for the reference."""
+        return self.reference and system.n <= self.reference_max_dim and not self.judges_exact(system)
 
 
 class Pipeline:
@@ -118,6 +132,7 @@ class Pipeline:
         yield from self.method_stages(system, reporter)
         if self.controller is None:
             raise ValidationError(f"{type(self).__name__} finished its stages without producing a controller")
+        self.metrics["diagnostics"] = pipeline_diagnostics(self, system)  # warns; records for metrics.json
         if evaluation is not None:
             yield from self._evaluation_stages(system, evaluation)
 
@@ -149,10 +164,15 @@ class Pipeline:
             if self.reference is not None:  # simulated first, by the judge itself (not counted)
                 counter.note(simulating="the grid reference's policy")
             ctrls = {label: _counted(label, c) for label, c in ctrls.items()}
+        # True is the exact optimum here (judges_exact), never a grid solve: that is the reference stage's
+        reference = cfg.judges_exact(system) if self.reference is None else self.reference
         res = evaluate_controllers(system, ctrls, n_paths=cfg.n_paths, T=cfg.T, dt=cfg.dt, seed=cfg.seed,
-                                   reference=False if self.reference is None else self.reference)
+                                   reference=reference)
         self.evaluation_result = res
         self.metrics["evaluation"] = jsonable(res.to_dict())
+        if getattr(system, "analytic_exact", False):
+            errors = exact_law_errors(system, self.controller, self.value, seed=cfg.seed)  # type: ignore[arg-type]
+            self.metrics["exact_errors"] = errors.to_dict()
         self.reporter.text("evaluation", "<pre>" + res.table() + "</pre>")
         out: dict[str, float] = {}
         for label, sc in res.scores.items():
@@ -160,6 +180,9 @@ class Pipeline:
             out[f"eval/{label}/stabilised_share"] = sc.stabilised
             if sc.ratio is not None:
                 out[f"eval/{label}/J_ratio"] = sc.ratio
+        for key, err in self.metrics.get("exact_errors", {}).items():
+            if key.endswith("_rel_l2") and err is not None:
+                out[f"eval/method/{key}"] = err
         return out
 
     def _evaluation_stages(self, system: Any, cfg: EvaluationConfig) -> Iterator[Stage]:
