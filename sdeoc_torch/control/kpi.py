@@ -76,13 +76,12 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 import torch
 from torch import Tensor, nn
 
-from .._validation import check_positive
+from .._validation import as_states, check_positive
 from ..bases import Basis
 from ..data import simulate
 from ..errors import ConvergenceWarning, DivergenceError, ValidationError
@@ -90,7 +89,7 @@ from ..operators import GramAccumulator, edmd, koopman_generator, unit_step_mome
 from ..options import DataDesign, DiscountOptions, MonteCarloCheck, PolicyIterationOptions
 from ..sources import design_sampler
 from ..systems import discount_of, noise_vanishes_at_origin
-from .kpi_result import KPIHistory, KPIResult, PolynomialPolicy, ValueFunction
+from .kpi_result import KPIHistory, KPIResult, PolynomialPolicy, ValueFunction, _History
 
 __all__ = [
     "KoopmanPolicyIteration",
@@ -127,42 +126,6 @@ def _check_bases(system: Any, basis: Any, policy_basis: Any) -> None:
             raise ValidationError(f"{name} must be a sdeoc_torch Basis, got {type(b).__name__}")
         if b.n != system.n:
             raise ValidationError(f"{name}.n = {b.n} does not match system.n = {system.n}")
-
-
-@dataclass
-class _History:
-    """The iterates of one :meth:`KoopmanPolicyIteration.fit`, and the DivergenceError that reports them."""
-
-    policies: list[Tensor]
-    values: list[Tensor] = field(default_factory=list)
-    lambdas: list[float] = field(default_factory=list)
-    abscissae: list[float] = field(default_factory=list)
-    changes: list[float] = field(default_factory=list)
-    residuals: list[float] = field(default_factory=list)
-    spectra: list[Tensor] = field(default_factory=list)
-
-    def record(self, W: Tensor, coef: Tensor, lam: float, s: float, change: float, res: float,
-               spec: Tensor) -> None:
-        self.values.append(W)
-        self.policies.append(coef)
-        self.lambdas.append(lam)
-        self.abscissae.append(s)
-        self.changes.append(change)
-        self.residuals.append(res)
-        self.spectra.append(spec.detach().cpu())
-
-    def fail(self, msg: str, it: int, spec: Tensor | None, lam: float) -> DivergenceError:
-        return DivergenceError(msg, diagnosis={
-            "iteration": it,
-            "stage": "policy iteration",
-            "spectrum": None if spec is None else spec.detach().cpu(),
-            "spectral_abscissa": None if spec is None else float(spec.real.max()),
-            "lambda": lam,
-            "values": torch.stack(self.values) if self.values else None,
-            "policies": torch.stack(self.policies),
-            "lambdas": list(self.lambdas),
-            "spectral_abscissae": list(self.abscissae),
-        })
 
 
 class KoopmanPolicyIteration:
@@ -219,17 +182,31 @@ class KoopmanPolicyIteration:
         callbacks: Sequence[InfoCallback] = (),
         device: torch.device | str | None = None,
     ) -> None:
+        self._configure(system, basis, options, discount, check, policy_basis, callbacks, device)
+        self.design = _option(design, DataDesign, "design", DataDesign(states="uniform"))
+        self.dt = self.design.dt
+        # the initial states are fixed by the design's seed: every input mode and policy sees the same ones
+        self.sampler = design_sampler(system, self.design, basis, device=self.device, dtype=self.dtype)
+        self._origin_fixed = noise_vanishes_at_origin(system)
+        self._given: tuple[Tensor, Tensor, Tensor] | None = None
+        d = self.design
+        self._data_meta: dict[str, Any] = {
+            "n_realizations": d.n_realizations, "dt": d.dt, "common_noise": d.common_noise, "seed": d.seed,
+            "states": d.states, "excitation": d.excitation, "amplitude": d.amplitude}
+
+    def _configure(self, system: Any, basis: Basis, options: PolicyIterationOptions | None,
+                   discount: DiscountOptions | None, check: MonteCarloCheck | None, policy_basis: Basis | None,
+                   callbacks: Sequence[InfoCallback], device: torch.device | str | None) -> None:
+        """What every constructor sets: the problem, the bases and the options."""
         _check_bases(system, basis, policy_basis)
         self.system = system
         self.r = check_positive(system.r, "system.r")
         self.basis = basis
         self.policy_basis = basis if policy_basis is None else policy_basis
         self._same_basis = policy_basis is None or policy_basis is basis or policy_basis.spec() == basis.spec()
-        self.design = _option(design, DataDesign, "design", DataDesign(states="uniform"))
         self.options = _option(options, PolicyIterationOptions, "options")
         self.discount = _option(discount, DiscountOptions, "discount")
         self.check = _option(check, MonteCarloCheck, "check")
-        self.dt = self.design.dt
         self.series_terms = 15 * system.n if self.options.series_terms is None else self.options.series_terms
         for cb in callbacks:
             if not callable(cb):
@@ -237,12 +214,44 @@ class KoopmanPolicyIteration:
         self.callbacks = list(callbacks)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = torch.float64
-        # the initial states are fixed by the design's seed: every input mode and policy sees the same ones
-        self.sampler = design_sampler(system, self.design, basis, device=self.device, dtype=self.dtype)
         self._identified = False
         # the problem's own discount: every evaluation solves (Lc - (gamma + lambda) I) W = -b, lambda -> 0
         self.gamma = discount_of(system)
-        self._origin_fixed = noise_vanishes_at_origin(system)
+
+    @classmethod
+    def from_generators(cls, system: Any, basis: Basis, generators: Any, states: Tensor,
+                        options: PolicyIterationOptions | None = None, discount: DiscountOptions | None = None,
+                        check: MonteCarloCheck | None = None, *, policy_basis: Basis | None = None,
+                        callbacks: Sequence[InfoCallback] = (), device: torch.device | str | None = None,
+                        noise_free_origin: bool | None = None) -> KoopmanPolicyIteration:
+        """Policy iteration on given Koopman generators and sample states: no simulator call at all.
+
+        generators: :class:`~sdeoc_torch.operators.TransferGenerators` of kind "koopman" on ``basis`` (``L0``
+        ``(K, K)``, ``Lg`` ``(m, K, K)``, e.g. :func:`~sdeoc_torch.operators.generators_from_transitions` of a
+        log); states: ``(N, n)`` sample states for the moments (e.g. the log's ``x``). The closed loop of every
+        policy is the projection ``L0 + sum_j Pi(k_j) Lg_j`` (``options.closed_loop`` must be "projected", the
+        default here). ``system``: a ControlAffineSDE or a task with ``n``, ``m``, ``box``, ``q``, ``r`` (and
+        ``discount``); only its cost is read, and ``check.paths > 0`` simulates it (needs ``f``). noise_free_origin:
+        whether the diffusion vanishes at the origin (pins ``V(0) = 0``, ``grad V(0) = 0``); None asks
+        ``system.noise_vanishes_at_origin()`` (which evaluates its noise), True for a task without that method.
+        Other arguments as for the constructor."""
+        self = cls.__new__(cls)
+        options = PolicyIterationOptions(closed_loop="projected") if options is None else options
+        self._configure(system, basis, options, discount, check, policy_basis, callbacks, device)
+        if self.options.closed_loop != "projected":
+            raise ValidationError("from_generators has no simulator for fresh closed-loop data: use "
+                                  "PolicyIterationOptions(closed_loop='projected')")
+        if self.check.paths > 0 and not callable(getattr(system, "f", None)):
+            raise ValidationError("check.paths > 0 simulates the true system, and this task has no dynamics: "
+                                  "pass MonteCarloCheck(paths=0) or a ControlAffineSDE")
+        self._given = _given_generators(generators, states, basis.K, system, self.device)
+        self.dt = check_positive(generators.dt, "generators.dt")
+        self.design = DataDesign(dt=self.dt, states="uniform")  # the Monte Carlo check's seed only; no data drawn
+        fixed = noise_vanishes_at_origin(system) if noise_free_origin is None else noise_free_origin
+        self._origin_fixed = bool(fixed)
+        self._data_meta = {"data": "given generators", "dt": self.dt, "estimator": getattr(generators, "estimator",
+                                                                                              None)}
+        return self
 
     # ------------------------------------------------------------------ data and generators
     def _generator_from(
@@ -250,7 +259,7 @@ class KoopmanPolicyIteration:
     ) -> tuple[Tensor, Tensor | None]:
         """EDMD generator ``(K, K)`` from one pass of one-step data with the given input mode (same initial states
         for every mode; noise common to all modes, or the named fresh stream when ``common_noise`` is False)."""
-        common = self.design.common_noise
+        common = bool(self.design.common_noise)
         acc = GramAccumulator(self.basis, dtype=self.dtype)
         xs: list[Tensor] = []
         for chunk in self.sampler.chunks(inputs=inputs, common_noise=common,
@@ -294,12 +303,12 @@ class KoopmanPolicyIteration:
             # the paper's design, without recombination: Lg_j = L_{e_j} - L0 (recombining would round)
             L0 = per_mode[0]
             return L0, torch.stack([L1 - L0 for L1 in per_mode[1:]]), X
-        unit = unit_step_moments(torch.stack(per_mode), d.excitation, d.amplitude)
+        unit = unit_step_moments(torch.stack(per_mode), str(d.excitation), float(d.amplitude or 1.0))
         return unit[0], unit[1:] - unit[0], X
 
     def identify(self) -> None:
         """Estimate ``L0`` ``(K, K)``, ``Lg`` ``(m, K, K)`` and the sample moments. Called by :meth:`fit`."""
-        self.L0, self.Lg, self.X = self._design_generators()
+        self.L0, self.Lg, self.X = self._design_generators() if self._given is None else self._given
         K, reg = self.basis.K, self.options.reg
         eye = torch.eye(K, dtype=self.dtype, device=self.X.device)
         # moments over the fixed sample states (the paper's "fixed data set uniformly distributed")
@@ -599,7 +608,6 @@ class KoopmanPolicyIteration:
         )
 
     def _result(self, hist: _History, converged: bool, final_s: float) -> KPIResult:
-        d = self.design
         return KPIResult(
             basis=self.basis,
             policy_basis=self.policy_basis,
@@ -617,9 +625,7 @@ class KoopmanPolicyIteration:
             converged=converged,
             final_spectral_abscissa=final_s,
             meta={"closed_loop": self.options.closed_loop, "evaluation": self.options.evaluation,
-                  "discount": self.discount.mode, "n_states": int(self.X.shape[0]), "n_realizations": d.n_realizations,
-                  "dt": d.dt, "common_noise": d.common_noise, "seed": d.seed, "states": d.states,
-                  "excitation": d.excitation, "amplitude": d.amplitude},
+                  "discount": self.discount.mode, "n_states": int(self.X.shape[0]), **self._data_meta},
         )
 
     def monte_carlo_check(self, policy: nn.Module) -> dict[str, float]:
@@ -644,6 +650,21 @@ class KoopmanPolicyIteration:
             "near_origin_share": float(near.double().mean()),
             "mean_cost": float(cost.mean()) if cost.numel() else math.inf,
         }
+
+
+def _given_generators(generators: Any, states: Any, K: int, system: Any,
+                      device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+    """``(L0, Lg, X)`` float64 on ``device`` from given Koopman generators and sample states, checked."""
+    if getattr(generators, "kind", None) != "koopman":
+        raise ValidationError("generators must be TransferGenerators of kind 'koopman' (L0, Lg on the value basis), "
+                              f"got {getattr(generators, 'kind', type(generators).__name__)!r}: estimate them with "
+                              "kind='koopman'")
+    L0, Lg = (t.to(dtype=torch.float64, device=device) for t in (generators.M0, generators.Mg))
+    if L0.shape != (K, K) or Lg.shape != (system.m, K, K):
+        raise ValidationError(f"generators must have L0 ({K}, {K}) and Lg ({system.m}, {K}, {K}) for this basis and "
+                              f"system, got {tuple(L0.shape)} and {tuple(Lg.shape)}")
+    X = as_states(states, system.n, "states", dtype=torch.float64).to(device)
+    return L0, Lg, X
 
 
 def _cholesky(G: Tensor, what: str) -> Tensor:

@@ -12,7 +12,7 @@ from torch import Tensor
 from .._validation import as_states
 from ..artifacts import save_controller, save_value
 from ..bases import Basis
-from ..errors import ValidationError
+from ..errors import DivergenceError, ValidationError
 from ..unchecked import CheckedModule
 from .checked import basis_features
 
@@ -219,3 +219,39 @@ class KPIResult:
             "value_names": self.basis.names,
             "policy_names": self.policy_basis.names,
         }
+
+
+@dataclass
+class _History:
+    """The iterates of one :meth:`KoopmanPolicyIteration.fit`, and the DivergenceError that reports them."""
+
+    policies: list[Tensor]
+    values: list[Tensor] = field(default_factory=list)
+    lambdas: list[float] = field(default_factory=list)
+    abscissae: list[float] = field(default_factory=list)
+    changes: list[float] = field(default_factory=list)
+    residuals: list[float] = field(default_factory=list)
+    spectra: list[Tensor] = field(default_factory=list)
+
+    def record(self, W: Tensor, coef: Tensor, lam: float, s: float, change: float, res: float,
+               spec: Tensor) -> None:
+        self.values.append(W)
+        self.policies.append(coef)
+        self.lambdas.append(lam)
+        self.abscissae.append(s)
+        self.changes.append(change)
+        self.residuals.append(res)
+        self.spectra.append(spec.detach().cpu())
+
+    def fail(self, msg: str, it: int, spec: Tensor | None, lam: float) -> DivergenceError:
+        return DivergenceError(msg, diagnosis={
+            "iteration": it,
+            "stage": "policy iteration",
+            "spectrum": None if spec is None else spec.detach().cpu(),
+            "spectral_abscissa": None if spec is None else float(spec.real.max()),
+            "lambda": lam,
+            "values": torch.stack(self.values) if self.values else None,
+            "policies": torch.stack(self.policies),
+            "lambdas": list(self.lambdas),
+            "spectral_abscissae": list(self.abscissae),
+        })
