@@ -4,6 +4,7 @@ The pipelines (``train.py``), the benchmarks and the API tour all call these, so
 copies:
 
 * :func:`local_lqr_from_data` -- the local (stochastic) LQR fitted from one-step data near the origin;
+* :func:`local_lqr_from_transitions` -- the same local LQR fitted from logged transitions near the origin;
 * :func:`pf_controller` -- the P-F convex program on given generators, blended with a local LQR;
 * :func:`pf_control` -- the whole P-F method from a simulator: generators (data or model), local LQR, program;
 * :func:`initial_policy`, :func:`kpi_controller` -- Koopman policy iteration from a named initial policy.
@@ -22,7 +23,7 @@ from .bases import Basis
 from .control.blending import BlendedController, LocalDensity
 from .control.density_ocp import DensityOCP, DensityOCPSolution
 from .control.kpi import KoopmanPolicyIteration, KPIResult
-from .control.lqr import LinearFeedback, LocalLQR, design_local_lqr, fit_local_linear_model
+from .control.lqr import LinearFeedback, LocalLQR, design_local_lqr, fit_linear_dmd, fit_local_linear_model
 from .control.model_based import galerkin_generators
 from .errors import ValidationError
 from .operators import estimate_generators
@@ -38,7 +39,8 @@ from .options import (
 )
 from .systems import discount_of
 
-__all__ = ["PFResult", "INITIAL_POLICIES", "local_lqr_from_data", "pf_controller", "pf_control", "pf_generators",
+__all__ = ["PFResult", "INITIAL_POLICIES", "local_lqr_from_data",
+           "local_lqr_from_transitions", "pf_controller", "pf_control", "pf_generators",
            "initial_policy", "kpi_controller"]
 
 #: names of the initial policies of :func:`initial_policy`
@@ -136,3 +138,49 @@ def kpi_controller(system: Any, basis: Basis, design: DataDesign | None = None,
     (``.policy()``, ``.value_function()``)."""
     kpi = KoopmanPolicyIteration(system, basis, design, options, discount, check, policy_basis=policy_basis)
     return kpi.fit(initial_policy(system, k0), callback=callback)
+
+
+#: logged transitions needed in the fit box per unknown of the local model (drift row or noise regression)
+_LOCAL_ROWS_PER_UNKNOWN = 10
+
+
+def local_lqr_from_transitions(system: Any, data: Any, options: LocalLQROptions | None = None,
+                               delta: float = 0.0) -> LocalLQR:
+    """The local LQR of :func:`local_lqr_from_data`, fitted on a log instead of designed data.
+
+    The transitions of ``data`` (``x`` ``(N, n)``, ``u`` ``(N, m)``, ``y`` ``(N, n)``, ``dt``:
+    :class:`~sdeoc_torch.transitions.TransitionData`) whose state lies in the box ``[-radius, radius]^n`` around the
+    origin (``radius = options.fit_radius(system, delta)``, the box :func:`local_lqr_from_data` samples) give the
+    local model by least squares of ``(y - x) / dt`` on ``[x, u]`` and its noise operator from the residuals
+    (:func:`~sdeoc_torch.control.fit_linear_dmd` with ``noise_from="residuals"``); the LQR is then designed exactly
+    as there (``options.method``, ``Q = system.q_matrix`` or the identity, ``system.r``, the discount).
+    ``system``: a ControlAffineSDE or a task with ``n``, ``r`` (``box`` when ``delta = 0`` and no
+    ``options.radius``; optional ``q_matrix``, ``discount``): only the cost is read, never the dynamics.
+    ``options.n_states`` and ``options.n_realizations`` do not apply (the log fixes the data).
+
+    Raises ValidationError when fewer than ``10 max(n + m, n (n + 1) / 2 + 1)`` transitions
+    lie in the box (the message gives how many were found and are needed), or when their inputs are a linear
+    function of their states (a feedback without excitation cannot tell ``B`` from ``A``)."""
+    options = LocalLQROptions() if options is None else options
+    radius = options.fit_radius(system, delta)
+    x, u, y = data.x, data.u, data.y
+    n, m = int(x.shape[1]), int(u.shape[1])
+    inside = (x.abs() <= radius).all(dim=1)
+    found, need = int(inside.sum()), _LOCAL_ROWS_PER_UNKNOWN * max(n + m, n * (n + 1) // 2 + 1)
+    if found < need:
+        raise ValidationError(
+            f"the local LQR fit found {found} logged transitions with |x_i| <= {radius:g} (its box around the "
+            f"origin) and needs at least {need} ({_LOCAL_ROWS_PER_UNKNOWN} per unknown of the local model): give a "
+            "larger local.radius, or log more data near the origin")
+    xb, ub, yb = x[inside], u[inside], y[inside]
+    sv = torch.linalg.svdvals(torch.cat([xb, ub], dim=1).to(torch.float64))
+    if not float(sv[-1]) > 1e-8 * float(sv[0]):
+        raise ValidationError(
+            f"the inputs of the {found} logged transitions with |x_i| <= {radius:g} are (nearly) a linear function "
+            "of their states (a feedback without excitation): the local model cannot tell B from A. Log with an "
+            "excitation added to the inputs, or give a larger local.radius")
+    model = fit_linear_dmd(xb, yb, ub, float(data.dt), estimate_noise=options.method == "stochastic",
+                           noise_from="residuals")
+    q_matrix = getattr(system, "q_matrix", None)
+    Q = q_matrix if q_matrix is not None else torch.eye(n, dtype=torch.float64)
+    return design_local_lqr(model, Q, system.r, method=options.method, discount=discount_of(system))

@@ -98,6 +98,7 @@ def fit_linear_dmd(
     u: Tensor,
     dt: float,
     estimate_noise: bool = True,
+    noise_from: str = "realisations",
 ) -> LocalLinearModel:
     """Least-squares fit of ``y = A x + B u`` (the paper's eq. (dmdalgo)) plus the multiplicative-noise operator.
 
@@ -107,6 +108,9 @@ def fit_linear_dmd(
         u: ``(N, m)`` or ``(N, R, m)`` inputs (constant over the realisations of a state).
         dt: sampling step (> 0).
         estimate_noise: fit ``Pi`` from the within-state sample covariance (needs R >= 2).
+        noise_from: "realisations" (the within-state covariance) or "residuals" (``e e' / dt`` of the residuals
+            ``e = y - A x - B u`` of the fit, for logged data with one successor per state; the fitted mean's own
+            error adds ``O(dt)``).
 
     The mean of the R successors is regressed on ``[x, u]`` (no intercept: the origin is an equilibrium). The noise
     operator: ``S_i = Cov_l(y_i^l) / dt`` (unbiased, R - 1) is regressed entrywise on ``{x_c x_d : c <= d}`` and a
@@ -130,7 +134,12 @@ def fit_linear_dmd(
     denom = float(torch.linalg.norm(ybar - x))
     residual = float(torch.linalg.norm(ybar - Z @ sol)) / max(denom, 1e-300)
     Pi = add = None
-    if estimate_noise:
+    if noise_from not in ("realisations", "residuals"):
+        raise ValidationError(f"noise_from must be 'realisations' or 'residuals', got {noise_from!r}")
+    if estimate_noise and noise_from == "residuals":
+        e = y - (Z @ sol).unsqueeze(1)
+        Pi, add = _noise_regression(x, torch.einsum("nla,nlb->nab", e, e) / (y.shape[1] * dt))
+    elif estimate_noise:
         Pi, add = _noise_operator(x, y, ybar, dt)
     return LocalLinearModel(A=A, B=B, dt=dt, noise_operator=Pi, additive_noise=add, residual=residual, n_samples=N)
 
@@ -168,12 +177,17 @@ def _dmd_data(x: Tensor, y: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor]:
 def _noise_operator(x: Tensor, y: Tensor, ybar: Tensor, dt: float) -> tuple[Tensor, Tensor]:
     """``(Pi (n*n, n*n), additive (n, n))`` from the within-state covariance of the successors ``y (N, R, n)``
     around their means ``ybar (N, n)`` (the regression described in :func:`fit_linear_dmd`); needs R >= 2."""
-    N, n = x.shape
     R = y.shape[1]
     if R < 2:
         raise ValidationError("estimate_noise needs at least 2 realisations per state (y of shape (N, R>=2, n))")
     e = y - ybar.unsqueeze(1)
-    S = torch.einsum("nla,nlb->nab", e, e) / ((R - 1) * dt)  # (N, n, n)
+    return _noise_regression(x, torch.einsum("nla,nlb->nab", e, e) / ((R - 1) * dt))
+
+
+def _noise_regression(x: Tensor, S: Tensor) -> tuple[Tensor, Tensor]:
+    """``(Pi, additive)`` from per-state estimates ``S`` ``(N, n, n)`` of ``Cov(y | x) / dt`` (regressed on the
+    quadratic monomials of ``x`` and a constant, as :func:`fit_linear_dmd` describes)."""
+    N, n = x.shape
     iu = torch.triu_indices(n, n)
     feats = torch.cat([(x[:, iu[0]] * x[:, iu[1]]), torch.ones(N, 1, dtype=x.dtype)], dim=1)  # (N, nq + 1)
     coef = torch.linalg.lstsq(feats, S.reshape(N, n * n)).solution  # (nq + 1, n*n)
