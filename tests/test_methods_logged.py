@@ -13,11 +13,12 @@ from sdeoc_torch.errors import ValidationError
 from sdeoc_torch.methods import local_lqr_from_transitions
 from sdeoc_torch.options import LocalLQROptions
 from sdeoc_torch.systems import LinearSDE
+from sdeoc_torch.transitions import TransitionData
 
 F64 = torch.float64
 
 
-def em_log(system: LinearSDE, N: int, dt: float, seed: int, half_width: float = 1.0) -> SimpleNamespace:
+def em_log(system: LinearSDE, N: int, dt: float, seed: int, half_width: float = 1.0) -> TransitionData:
     """Euler-Maruyama transitions of a linear SDE with multiplicative noise sigma C x dW from x ~ U(box) and
     inputs u ~ U(-1, 1) (one successor per state; the true A, B, C are used only here, to make the log)."""
     gen = torch.Generator().manual_seed(seed)
@@ -26,7 +27,7 @@ def em_log(system: LinearSDE, N: int, dt: float, seed: int, half_width: float = 
     u = 2.0 * torch.rand(N, m, generator=gen, dtype=F64) - 1.0
     w = math.sqrt(dt) * torch.randn(N, 1, generator=gen, dtype=F64)
     y = x + (x @ system.A.T + u @ system.B.T) * dt + system.sigma * (x @ system.noise_matrix.T) * w
-    return SimpleNamespace(x=x, u=u, y=y, dt=dt)
+    return TransitionData(x, u, y, dt)
 
 
 @pytest.mark.parametrize("n", [1, 2])
@@ -63,6 +64,6 @@ def test_too_few_transitions_near_the_origin_and_no_excitation() -> None:
     found = int((log.x.abs() <= 0.005).sum())
     with pytest.raises(ValidationError, match=rf"found {found} logged transitions .* needs at least 20 .*radius"):
         local_lqr_from_transitions(system, log, LocalLQROptions(radius=0.005))
-    fed_back = SimpleNamespace(x=log.x, u=-2.0 * log.x, y=log.y, dt=log.dt)  # u = -2 x exactly: no excitation
+    fed_back = TransitionData(log.x, -2.0 * log.x, log.y, log.dt)  # u = -2 x exactly: no excitation
     with pytest.raises(ValidationError, match="excitation"):
         local_lqr_from_transitions(system, fed_back, LocalLQROptions(radius=0.3))

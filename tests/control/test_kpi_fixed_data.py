@@ -15,6 +15,7 @@ from sdeoc_torch.errors import ValidationError
 from sdeoc_torch.operators import generators_from_transitions
 from sdeoc_torch.options import EstimationOptions, MonteCarloCheck, PolicyIterationOptions
 from sdeoc_torch.systems import LinearSDE
+from sdeoc_torch.transitions import TransitionData
 
 F64 = torch.float64
 A, B, S, R = -0.5, 1.0, 0.3, 4.0
@@ -48,7 +49,7 @@ def logged() -> tuple[torch.Tensor, object]:
     x = 2.0 * torch.rand(N, 1, generator=gen, dtype=F64) - 1.0
     u = 2.0 * torch.rand(N, 1, generator=gen, dtype=F64) - 1.0
     y = x + (A * x + B * u) * dt + S * x * math.sqrt(dt) * torch.randn(N, 1, generator=gen, dtype=F64)
-    log = SimpleNamespace(x=x, u=u, y=y, dt=dt)
+    log = TransitionData(x, u, y, dt)
     gens = generators_from_transitions(log, Monomials(1, (1, 2)), kind="koopman",
                                        estimation=EstimationOptions(estimator="edmd", mass_correction=False))
     return x[::20].contiguous(), gens

@@ -22,13 +22,15 @@ from sdeoc_torch.operators import (
 )
 from sdeoc_torch.options import DataDesign, EstimationOptions
 from sdeoc_torch.systems import LinearSDE
+from sdeoc_torch.transitions import TransitionData
 
 F64 = torch.float64
 
 
 @dataclass(frozen=True)
 class Log:
-    """The duck type of a transition log: x (N, n), u (N, m), y (N, n), dt."""
+    """The duck type of a transition log (x (N, n), u (N, m), y (N, n), dt): what the estimator reads of a
+    TransitionData, without its checks (to reach the estimator's own)."""
 
     x: torch.Tensor
     u: torch.Tensor
@@ -81,7 +83,7 @@ def ou_log(a: float, b: float, s: float, dt: float, N: int, seed: int) -> Log:
     be = b * (al - 1.0) / a
     v = s * s * (al * al - 1.0) / (2.0 * a)
     y = al * x + be * u + math.sqrt(v) * torch.randn(N, 1, generator=gen, dtype=F64)
-    return Log(x, u, y, dt)
+    return TransitionData(x, u, y, dt)
 
 
 @pytest.mark.parametrize(("dt", "N"), [(0.02, 200_000), (0.005, 800_000)])
@@ -119,7 +121,7 @@ def test_multiplicative_noise_generator_and_numpy_lstsq() -> None:
     x = 2.0 * torch.rand(N, 1, generator=gen, dtype=F64) - 1.0
     u = signs(N, 1, 1.0, gen)
     y = x + (a * x + b * u) * dt + c * x * math.sqrt(dt) * torch.randn(N, 1, generator=gen, dtype=F64)
-    log = Log(x, u, y, dt)
+    log = TransitionData(x, u, y, dt)
     basis = Monomials(1, (0, 2))
     g = generators_from_transitions(log, basis, kind="koopman", estimation=koopman(), chunk_size=50_000)
     Z, T = design_and_targets(x.numpy(), u.numpy(), y.numpy(), dt, basis)
@@ -151,7 +153,7 @@ def test_two_states_two_inputs_against_closed_form_generator() -> None:
     mu = xn + (xn @ A.T + un @ B.T) * dt
     y = torch.as_tensor(mu) + s * math.sqrt(dt) * torch.randn(N, 2, generator=gen, dtype=F64)
     basis = Monomials(2, (0, 2))  # 1, x1, x2, x1^2, x1 x2, x2^2
-    g = generators_from_transitions(Log(x, u, y, dt), basis, kind="koopman", estimation=koopman())
+    g = generators_from_transitions(TransitionData(x, u, y, dt), basis, kind="koopman", estimation=koopman())
     assert g.m == 2 and g.K == 6
     Z, T = design_and_targets(xn, un, y.numpy(), dt, basis)
     W, se = sandwich_se(Z, T)
