@@ -47,6 +47,7 @@ nav:
   - Judging: JUDGING.md
   - Architecture: ARCHITECTURE.md
   - Bad input: BAD_INPUT.md
+  - Logged data: LOGGED_DATA.md
   - API reference:
       - api/index.md
       - api/errors.md
