@@ -35,6 +35,7 @@ from ..errors import IllConditionedWarning, ValidationError
 from ..options import EstimationOptions
 from .edmd import pf_from_koopman
 from .generators import TransferGenerators, _spec_of, mass_correct
+from .gram import _is_plain_rbf
 
 __all__ = ["LOGGED_ESTIMATORS", "TransitionAccumulator", "generators_from_transitions", "solve_transition_moments"]
 
@@ -97,6 +98,8 @@ class TransitionAccumulator:
         if self.estimator == "edmd":
             return (self.basis(y).to(torch.float64) - P) / self.dt
         e = (y - x).to(torch.float64)
+        if _is_plain_rbf(self.basis):
+            return _rbf_ito_taylor(self.basis, x.to(torch.float64), e, P) / self.dt
         J = self.basis.jacobian(x).to(torch.float64)  # (B, K, n)
         H = self.basis.hessian(x).to(torch.float64)  # (B, K, n, n)
         return (torch.einsum("bkn,bn->bk", J, e) + 0.5 * torch.einsum("bkij,bi,bj->bk", H, e, e)) / self.dt
@@ -161,6 +164,18 @@ class TransitionAccumulator:
     def solve(self, reg: float = 0.0) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
         """``(L0 (K, K), Lg (m, K, K), diagnostics)``: :func:`solve_transition_moments` of these sums."""
         return solve_transition_moments(self.C, self.D, self.m, reg, n_pairs=self.n_pairs)
+
+
+def _rbf_ito_taylor(basis: Any, x: torch.Tensor, e: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
+    """``J(x) e + 1/2 e'H(x) e`` ``(B, K)`` of a Gaussian RBF basis in closed form, without its ``(B, K, n, n)``
+    Hessian: with ``a_k = W_k (x - c_k)``, ``W_k = diag(1 / s_k^2)``, ``J_k e = -psi_k a_k'e`` and
+    ``e'H_k e = psi_k ((a_k'e)^2 - e'W_k e)``; ``a_k'e`` and ``e'W_k e`` are ``(B, 2n) x (2n, K)`` products."""
+    c = basis.centers.detach().to(dtype=torch.float64, device=x.device)
+    w = basis.widths.detach().to(dtype=torch.float64, device=x.device).reciprocal().square()  # (K, n)
+    ref = 0.5 * (c.amax(dim=0) + c.amin(dim=0))  # shift: a_k'e depends on x - c only; keeps the terms small
+    ae = torch.cat([(x - ref) * e, e], dim=1) @ torch.cat([w, -(c - ref) * w], dim=1).t()  # (B, K)
+    ewe = (e * e) @ w.t()
+    return P * (0.5 * (ae * ae - ewe) - ae)
 
 
 def solve_transition_moments(C: torch.Tensor, D: torch.Tensor, m: int, reg: float = 0.0, *,

@@ -243,6 +243,24 @@ def test_pf_form_is_todays_dual_and_mass_correction() -> None:
             assert gp.estimator.endswith("+mass")
 
 
+def test_ito_taylor_target_on_rbfs_is_the_bases_own_derivatives() -> None:
+    """estimator "gedmd" on Gaussian RBFs (a closed form without the Hessian tensor): E[z d'] equals numpy's
+    sum of z (J e + 1/2 e'He)' / dt with J, H from the basis' own jacobian/hessian, for per-centre widths."""
+    gen = torch.Generator().manual_seed(8)
+    centers = 4.0 * torch.rand(12, 2, generator=gen, dtype=F64) - 2.0
+    basis = GaussianRBF(centers, 0.4 + torch.rand(12, 2, generator=gen, dtype=F64))
+    x = 4.0 * torch.rand(500, 2, generator=gen, dtype=F64) - 2.0
+    u = torch.randn(500, 1, generator=gen, dtype=F64)
+    y = x + 0.1 * torch.randn(500, 2, generator=gen, dtype=F64)
+    acc = TransitionAccumulator(basis, 1, 0.01, estimator="gedmd")
+    acc.update(x, u, y)
+    P, J, H = (t.detach().numpy() for t in (basis(x), basis.jacobian(x), basis.hessian(x)))
+    e = (y - x).numpy()
+    d = (np.einsum("bkn,bn->bk", J, e) + 0.5 * np.einsum("bkij,bi,bj->bk", H, e, e)) / 0.01
+    Z = np.concatenate([P, u.numpy() * P], axis=1)
+    np.testing.assert_allclose(acc.D.numpy(), Z.T @ d / 500, rtol=1e-10, atol=1e-12)
+
+
 # --------------------------------------------------------------------------------------- streaming, bad input
 
 
