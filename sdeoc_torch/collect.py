@@ -202,7 +202,7 @@ def _collect_batched(step: Callable, n: int, m: int, dt: float, box: Tensor, bou
             raise ValidationError(f"every episode of {_MAX_EMPTY} rounds diverged on its first step: lower "
                                   "exploration.amplitude, shrink the start box or raise the divergence bound")
         per_episode = max(logged_total / episodes, 1.0)
-    x, u, y, ep = (torch.cat(c) for c in zip(*parts, strict=True))
+    x, u, y, ep = parts[0] if len(parts) == 1 else (torch.cat(c) for c in zip(*parts, strict=True))
     if target is not None:
         x, u, y, ep = x[:target], u[:target], y[:target], ep[:target]
     if x.shape[0] == 0:
