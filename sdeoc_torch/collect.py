@@ -59,9 +59,9 @@ class ExplorationOptions:
             one cut). With neither this nor ``n_episodes`` given: 10 000.
         n_episodes: that many episodes instead (then ``n_transitions`` must be None): up to
             ``n_episodes * episode_length`` transitions, fewer when episodes diverge.
-        start_box: ``(n, 2)`` box of the uniform start states; None: the system's box (a simulator needs one; an
-            environment starts where its ``reset`` puts it, and a given box is passed as ``options={"x0": ...}``,
-            the convention of :class:`sdeoc_torch.envs.SDEEnv`).
+        start_box: ``(n, 2)`` box of the uniform start states, held as a tuple of ``(low, high)`` pairs; None: the
+            system's box (a simulator needs one; an environment starts where its ``reset`` puts it, and a given box
+            is passed as ``options={"x0": ...}``, the convention of :class:`sdeoc_torch.envs.SDEEnv`).
         base_policy: ``(B, n) -> (B, m)`` added to the excitation (None: zero), e.g. a stabilising law.
         seed: seeds the collector's generator (>= 0).
         divergence_bound: a step to ``max_i |y_i|`` above it ends the episode unlogged; None: 100 x the largest
@@ -93,7 +93,9 @@ class ExplorationOptions:
         if self.n_episodes is not None:
             object.__setattr__(self, "n_episodes", check_int(self.n_episodes, "exploration.n_episodes"))
         if self.start_box is not None:
-            object.__setattr__(self, "start_box", as_box(self.start_box, None, "exploration.start_box"))
+            box = as_box(self.start_box, None, "exploration.start_box")
+            # plain numbers, so that options compare and hash as values
+            object.__setattr__(self, "start_box", tuple((float(lo), float(hi)) for lo, hi in box.tolist()))
         if self.base_policy is not None and not callable(self.base_policy):
             raise ValidationError("exploration.base_policy must be callable (B, n) -> (B, m) or None, got "
                                   f"{type(self.base_policy).__name__}")
@@ -231,7 +233,7 @@ def _collect_simulator(step: Callable, opts: ExplorationOptions, dt: float | Non
     if opts.start_box is None:
         raise ValidationError("collect from a simulator needs exploration.start_box, the (n, 2) box of the start "
                               "states (it also gives n)")
-    box = opts.start_box
+    box = as_box(opts.start_box, None, "exploration.start_box")
     bound = opts.divergence_bound if opts.divergence_bound is not None else 100.0 * float(box.abs().max())
     return _collect_batched(step, box.shape[0], check_int(m, "m"), check_positive(dt, "dt"), box, bound, opts)
 
@@ -264,16 +266,15 @@ class _EnvRun:
         self.n, _, _ = _box_space(env.observation_space, "observation_space")
         self.m, self.low, self.high = _box_space(env.action_space, "action_space")
         self.bound = math.inf if opts.divergence_bound is None else opts.divergence_bound
-        if opts.start_box is not None:
-            as_box(opts.start_box, self.n, "exploration.start_box")
+        self.start_box = None if opts.start_box is None else as_box(opts.start_box, self.n, "exploration.start_box")
         self.gen = torch.Generator().manual_seed(opts.seed)
 
     def episode(self, index: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         opts, a = self.opts, self.opts.amplitude
         seed = int(torch.randint(0, _SEED_BOUND, (1,), generator=self.gen))
         reset_opts = None
-        if opts.start_box is not None:
-            b = opts.start_box
+        if self.start_box is not None:
+            b = self.start_box
             x0 = b[:, 0] + (b[:, 1] - b[:, 0]) * torch.rand(self.n, generator=self.gen, dtype=torch.float64)
             reset_opts = {"x0": x0.numpy()}
         obs, _ = self.env.reset(seed=seed, options=reset_opts) if reset_opts else self.env.reset(seed=seed)

@@ -91,7 +91,7 @@ def _first_nonfinite(arrays: dict[str, Tensor]) -> tuple[str, int] | None:
     return bad
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # identity equality: elementwise tensor == has no single truth value
 class TransitionData:
     """N logged transitions ``(x, u) -> y`` of one step ``dt``.
 

@@ -245,3 +245,10 @@ def test_make_logged_data_writes_a_loadable_log(tmp_path, capsys):
     path = mod.main(["--class-path", "sdeoc_torch.systems:DuffingPF", "--n-transitions", "20",
                      "--out", str(tmp_path / "c.npz")])
     assert path["system"] == "duffing_pf" and load_transitions(tmp_path / "c.npz").N == 20
+
+
+def test_options_compare_as_values():
+    a = ExplorationOptions(start_box=torch.tensor([[-1.0, 1.0]]), seed=3)
+    assert a == ExplorationOptions(start_box=[[-1, 1]], seed=3) and a.start_box == ((-1.0, 1.0),)
+    assert a != ExplorationOptions(start_box=[[-1, 2]], seed=3)
+    assert hash(a) == hash(ExplorationOptions(start_box=((-1.0, 1.0),), seed=3))
