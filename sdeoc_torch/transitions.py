@@ -63,17 +63,18 @@ def _as_float_array(value: Any, name: str) -> Tensor:
 
 
 def _as_episode(value: Any, N: int) -> Tensor | None:
+    """Episode ids as int64; floats are accepted when every value is an integer (logs often store ids as floats)."""
     if value is None:
         return None
+    a = value.detach().cpu().numpy() if isinstance(value, Tensor) else np.asarray(value)
+    if a.dtype.kind == "f" and np.isfinite(a).all() and (a == np.round(a)).all():
+        a = a.astype(np.int64)
+    if a.dtype.kind not in "iu":
+        raise ValidationError(f"episode must hold integer ids (one per row), got dtype {a.dtype}"
+                              + (" with non-integer values" if a.dtype.kind == "f" else ""))
+    e = torch.from_numpy(a.astype(np.int64))
     if isinstance(value, Tensor):
-        if value.is_floating_point() or value.dtype == torch.bool or value.is_complex():
-            raise ValidationError(f"episode must hold integer ids, got dtype {value.dtype}")
-        e = value.detach().to(torch.int64)
-    else:
-        a = np.asarray(value)
-        if a.dtype.kind not in "iu":
-            raise ValidationError(f"episode must hold integer ids (one per row), got dtype {a.dtype}")
-        e = torch.from_numpy(a.astype(np.int64))
+        e = e.to(value.device)
     if e.dim() != 1 or e.shape[0] != N:
         raise ValidationError(f"episode must have shape ({N},) (one id per row of x), got {tuple(e.shape)}")
     return e

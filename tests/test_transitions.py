@@ -182,6 +182,15 @@ def test_unequal_lengths_name_the_arrays(tmp_path):
         TransitionData(x, u, y, 0.1, np.arange(9))
 
 
+def test_episode_ids_must_be_integers():
+    x, u, y = _arrays(N=4)
+    assert TransitionData(x, u, y, 0.1, np.array([0.0, 0.0, 1.0, 1.0])).episode.dtype == torch.int64
+    with pytest.raises(ValidationError, match="non-integer values"):
+        TransitionData(x, u, y, 0.1, np.array([0.0, 0.5, 1.0, 1.0]))
+    with pytest.raises(ValidationError, match="integer ids"):
+        TransitionData(x, u, y, 0.1, np.array([True, False, True, False]))
+
+
 def test_input_columns_must_match_the_task(tmp_path):
     x, u, y = _arrays(N=10, m=2)
     with pytest.raises(ValidationError, match=r"u in .* has 2 columns, the task has m = 1"):
