@@ -1,0 +1,19 @@
+# rotor4d (n = 4, two inputs, exact optimum V* = 0.5 |x|^2 and u*), KPI from k0 = 0; judged against the exact
+# optimum (docs/JUDGING.md). Results: benchmarks/DIMENSION.md. Nothing here is tuned to the rotor:
+# * monomials of degree 1..6: KPI must represent q in its value basis (q here is of degree 6; any polynomial cost of
+#   degree <= 6 fits), and the improved law is fitted in the same basis;
+# * N = 20000 states (about 100 per basis function, K = 209), R = 100: the generators of K functions need N >> K;
+# * closed_loop: projected: no fresh data per iteration, so the iteration is deterministic and converges; with
+#   fresh data per iteration the noise of K = 209 coefficients keeps the iterates moving and tol is never met.
+system:
+  class_path: sdeoc_torch.systems.Rotor4D
+method:
+  class_path: sdeoc_torch.pipelines.KPIControl
+  init_args:
+    basis:
+      class_path: sdeoc_torch.basis_factories.MonomialBasis
+      init_args: {degree: [1, 6], include_constant: false}
+    k0: zero
+    policy_iteration: {closed_loop: projected}
+    design: {dt: 0.01, n_states: 20000, n_realizations: 100, states: uniform}
+evaluation: {n_paths: 1000, T: 20.0, dt: 0.01}
