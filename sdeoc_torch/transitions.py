@@ -159,10 +159,12 @@ class TransitionData:
         return self.N
 
     @classmethod
-    def from_trajectories(cls, states: Any, inputs: Any, dt: float) -> TransitionData:
+    def from_trajectories(cls, states: Any, inputs: Any, dt: float, *, nonfinite: str = "error") -> TransitionData:
         """Transitions of E trajectories ``states (E, T + 1, n)`` under ``inputs (E, T, m)``; episode ids are the
-        trajectory index. Rows are in trajectory order, then time order."""
-        x, u, y, episode = _flatten_trajectories(_as_float_array(states, "states"), _as_float_array(inputs, "inputs"))
+        trajectory index. Rows are in trajectory order, then time order. ``nonfinite="drop"`` drops transitions
+        holding NaN or inf (e.g. the padding of trajectories cut short) with a warning counting them."""
+        columns = _flatten_trajectories(_as_float_array(states, "states"), _as_float_array(inputs, "inputs"))
+        x, u, y, episode = _drop_nonfinite(columns, nonfinite, "the trajectories")
         return cls(x, u, y, dt, episode)
 
     def subset(self, rows: Tensor) -> TransitionData:
@@ -300,22 +302,25 @@ def _raw_columns(arrays: dict[str, np.ndarray], path: str) -> tuple[Tensor, Tens
                           "episode) or states, inputs, dt")
 
 
-def _finite_rows(x: Tensor, u: Tensor, y: Tensor, nonfinite: str, path: str) -> Tensor | None:
-    """None when every row is finite; else the mask of finite rows (``drop``, with a warning) or an error."""
+def _drop_nonfinite(columns: tuple[Tensor, Tensor, Tensor, Tensor | None], nonfinite: str,
+                    where: str) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    """The columns without rows holding NaN or inf (``drop``, with a warning counting them), or an error naming the
+    first such row (``error``); ``where`` names the source in messages."""
+    if nonfinite not in NONFINITE_MODES:
+        raise ValidationError(f"nonfinite must be one of {NONFINITE_MODES}, got {nonfinite!r}")
+    x, u, y, episode = columns
     arrays = {"x": x, "u": u, "y": y}
-    if any(t.dim() != 2 for t in arrays.values()) or _first_nonfinite(arrays) is None:
-        return None  # shapes are refused by TransitionData with the array's name
+    if any(t.dim() != 2 for t in arrays.values()) or (bad := _first_nonfinite(arrays)) is None:
+        return columns  # shapes are refused by TransitionData with the array's name
     if nonfinite == "error":
-        name, row = _first_nonfinite(arrays)  # type: ignore[misc]
-        raise ValidationError(f"{name} in {path!r} holds NaN or inf in row {row} (the first such row): clean the "
-                              "log, or load it with nonfinite='drop' to drop such rows")
-    keep = torch.ones(x.shape[0], dtype=torch.bool)
-    for t in arrays.values():
-        keep &= torch.isfinite(t).all(1)
-    dropped = int((~keep).sum())
-    warnings.warn(f"dropped {dropped} of {x.shape[0]} transitions of {path!r} holding NaN or inf",
+        raise ValidationError(f"{bad[0]} in {where} holds NaN or inf in row {bad[1]} (the first such row): clean "
+                              "the log, or read it with nonfinite='drop' to drop such rows")
+    keep = torch.isfinite(x).all(1) & torch.isfinite(u).all(1) & torch.isfinite(y).all(1)
+    if not bool(keep.any()):
+        raise ValidationError(f"every transition of {where} holds NaN or inf: nothing is left to estimate from")
+    warnings.warn(f"dropped {int((~keep).sum())} of {x.shape[0]} transitions of {where} holding NaN or inf",
                   LoggedDataWarning, stacklevel=3)
-    return keep
+    return x[keep], u[keep], y[keep], None if episode is None else episode[keep]
 
 
 def load_transitions(path: str | os.PathLike, *, nonfinite: str = "error", m: int | None = None,
@@ -337,14 +342,9 @@ def load_transitions(path: str | os.PathLike, *, nonfinite: str = "error", m: in
         raise ValidationError(f"nonfinite must be one of {NONFINITE_MODES}, got {nonfinite!r}")
     where = os.fspath(path)
     arrays = _read_npz(path)
-    x, u, y, episode = _raw_columns(arrays, where)
+    columns = _raw_columns(arrays, where)
     dt = _scalar_dt(arrays, where)
-    keep = _finite_rows(x, u, y, nonfinite, where)
-    if keep is not None:
-        if not bool(keep.any()):
-            raise ValidationError(f"every transition of {where!r} holds NaN or inf: nothing is left to estimate from")
-        x, u, y = x[keep], u[keep], y[keep]
-        episode = None if episode is None else episode[keep]
+    x, u, y, episode = _drop_nonfinite(columns, nonfinite, repr(where))
     data = TransitionData(x, u, y, dt, episode)
     if m is not None and data.m != check_int(m, "m"):
         raise ValidationError(f"u in {where!r} has {data.m} columns, the task has m = {m} inputs: log one column "

@@ -164,6 +164,17 @@ def test_nonfinite_rows_are_dropped_with_a_count(tmp_path):
         load_transitions(path, nonfinite="ignore")
 
 
+def test_trajectories_cut_short_are_read_with_drop():
+    states = np.arange(2 * 4 * 1, dtype=float).reshape(2, 4, 1)
+    states[1, 2:] = np.nan  # the second trajectory ended after one step
+    inputs = np.ones((2, 3, 1))
+    with pytest.raises(ValidationError, match=r"y in the trajectories holds NaN or inf in row 4"):
+        TransitionData.from_trajectories(states, inputs, 0.1)
+    with pytest.warns(LoggedDataWarning, match="dropped 2 of 6"):
+        d = TransitionData.from_trajectories(states, inputs, 0.1, nonfinite="drop")
+    assert d.episode.tolist() == [0, 0, 0, 1] and d.y[-1].item() == states[1, 1, 0]
+
+
 def test_all_rows_nonfinite_is_an_error(tmp_path):
     x, u, y = _arrays(N=3)
     x[:] = np.nan
