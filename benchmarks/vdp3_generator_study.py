@@ -58,7 +58,7 @@ QUICK = ["R100_unit_crn_nomargin", "R100_unit_crn", "R100_unit", "R100_sym10"]
 
 
 def basis_for(wf: float | None) -> Any:
-    return RBFGrid([7, 7, 13], box=BOX, width_factor=wf).build(VanDerPol3PF())
+    return RBFGrid([7, 7, 13], box=BOX, scale=1.0, width_factor=wf).build(VanDerPol3PF())
 
 
 def model_generators(basis: Any, wf: float | None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -13,7 +13,17 @@ from .bases import GaussianRBF, Monomials
 from .errors import ValidationError
 from .options import DataDesign
 
-__all__ = ["BasisFactory", "RBFGrid", "MonomialBasis", "build_basis"]
+#: default centres per dimension of :class:`RBFGrid` by state dimension (about 100, 450 and 730 functions; beyond
+#: 3-D a grid is not the recipe: place the centres by the data instead)
+GRID_POINTS_PER_DIM = {1: 97, 2: 21, 3: 9}
+#: default scale of :class:`RBFGrid`'s box about the system's box (room for the paths that leave D)
+GRID_SCALE = 1.8
+#: default width factor (widths = factor x spacing) by state dimension, 1 where not listed (measured on the 1-D and
+#: 2-D benchmarks: benchmarks/RECIPES.md)
+GRID_WIDTH_FACTOR = {1: 0.75}
+
+__all__ = ["GRID_POINTS_PER_DIM", "GRID_SCALE", "GRID_WIDTH_FACTOR", "BasisFactory", "RBFGrid", "MonomialBasis",
+           "build_basis"]
 
 
 class BasisFactory:
@@ -31,20 +41,22 @@ class RBFGrid(BasisFactory):
     """Gaussian RBFs on a regular grid (:meth:`sdeoc_torch.bases.GaussianRBF.grid`).
 
     Args:
-        num_per_dim: centres per dimension (int or one per dimension).
+        num_per_dim: centres per dimension (int or one per dimension); default :data:`GRID_POINTS_PER_DIM` for
+            the system's dimension.
         box: ``(n, 2)`` box of the centres; default the system's box.
         scale: the box (default or given) is scaled by this factor about its centre (e.g. 1.4: a basis
-            box of +-14 around D = +-10).
-        width: standard deviation ``s`` of the Gaussians; default = the grid spacing (``GaussianRBF.grid``).
-        width_factor: if given, ``s = width_factor * spacing`` (ignored when ``width`` is given).
+            box of +-14 around D = +-10); default :data:`GRID_SCALE`.
+        width: standard deviation ``s`` of the Gaussians; default ``width_factor`` times the grid spacing.
+        width_factor: ``s = width_factor * spacing`` (ignored when ``width`` is given); default
+            :data:`GRID_WIDTH_FACTOR` for the system's dimension.
         trainable: centres and widths are trainable parameters (see the learned-basis stage).
     """
 
     def __init__(
         self,
-        num_per_dim: int | list[int] = 25,
+        num_per_dim: int | list[int] | None = None,
         box: list[list[float]] | None = None,
-        scale: float = 1.0,
+        scale: float = GRID_SCALE,
         width: float | None = None,
         width_factor: float | None = None,
         trainable: bool = False,
@@ -67,14 +79,21 @@ class RBFGrid(BasisFactory):
     def grid(self, system: Any) -> GaussianRBF:
         """The grid itself (for a factory that learns, its starting point: what sizes the data box)."""
         box = self.basis_box(system)
-        nums = [self.num_per_dim] * system.n if isinstance(self.num_per_dim, int) else list(self.num_per_dim)
+        num = self.num_per_dim
+        if num is None:
+            if system.n not in GRID_POINTS_PER_DIM:
+                raise ValidationError(f"RBFGrid has no default size in {system.n}-D (a grid grows like k^n): set "
+                                      "basis num_per_dim, or use a basis with centres placed by the data")
+            num = GRID_POINTS_PER_DIM[system.n]
+        nums = [num] * system.n if isinstance(num, int) else list(num)
         if len(nums) != system.n:
             raise ValidationError(f"basis.num_per_dim must be an int or have {system.n} entries, got {nums}")
         nums = [check_int(k, "basis.num_per_dim", minimum=2) for k in nums]
         width: float | Tensor | None = self.width
-        if width is None and self.width_factor is not None:
+        factor = self.width_factor if self.width_factor is not None else GRID_WIDTH_FACTOR.get(system.n)
+        if width is None and factor is not None:
             spacing = (box[:, 1] - box[:, 0]) / torch.tensor([k - 1 for k in nums], dtype=torch.float64)
-            width = spacing * self.width_factor  # per dimension
+            width = spacing * factor  # per dimension
             width = width.reshape(1, -1)
         kw = {"trainable_centers": True, "trainable_widths": True} if self.trainable else {}
         return GaussianRBF.grid(box, nums if system.n > 1 else nums[0], width=width, **kw)
@@ -98,3 +117,4 @@ def build_basis(spec: BasisFactory | nn.Module, system: Any, name: str = "basis"
     if not isinstance(basis, nn.Module) or getattr(basis, "n", None) != system.n:
         raise ValidationError(f"{name} must be a basis on R^{system.n}, got {basis!r}")
     return basis
+

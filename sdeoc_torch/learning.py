@@ -666,9 +666,9 @@ class LearnedRBF(RBFGrid):
     def learning_sampler(self, system: Any, design: DataDesign | None = None) -> OneStepSampler:
         """The sampler of the learning data: the pipeline's design on the grid's box (and margin), with
         ``min(learn_states, design.n_states)`` states."""
-        design = DataDesign() if design is None else design
+        design = (DataDesign() if design is None else design).filled()
         return design_sampler(system, design, self.grid(system), self.basis_box(system),
-                              n_states=min(self.learning.learn_states, design.n_states))
+                              n_states=min(self.learning.learn_states, int(design.n_states or 0)))
 
     def learning_data(self, system: Any, design: DataDesign | None = None) -> OneStepData:
         """The u = 0 one-step data of :meth:`learning_sampler` with all their successors."""

@@ -19,7 +19,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .bases import Basis
+from .bases import Basis, centre_spacing
 from .control.blending import BlendedController, LocalDensity
 from .control.density_ocp import DensityOCP, DensityOCPSolution
 from .control.kpi import KoopmanPolicyIteration, KPIResult
@@ -58,16 +58,17 @@ class PFResult:
 
 
 def local_lqr_from_data(system: Any, design: DataDesign, options: LocalLQROptions | None = None,
-                        delta: float = 0.5) -> LocalLQR:
+                        delta: float = 0.0) -> LocalLQR:
     """Fit a local linear model (with its noise operator) from one-step data in ``[-radius, radius]^n`` and design
     the local LQR (``options.method``). ``radius`` is ``options.fit_radius(system, delta)`` (``delta``: the P-F
     program's, the region it leaves to the local law). The data use the design's step and noise mode and the seed
     ``design.seed + 1`` (independent of the generators' data). ``Q`` is ``system.q_matrix`` (identity when q is not
     quadratic)."""
     options = LocalLQROptions() if options is None else options
+    design = design.filled()
     model = fit_local_linear_model(system, design.dt, options.fit_radius(system, delta), n_states=options.n_states,
                                    n_realizations=options.n_realizations, seed=design.seed + 1,
-                                   common_noise=design.common_noise)
+                                   common_noise=bool(design.common_noise))
     Q = system.q_matrix if system.q_matrix is not None else torch.eye(system.n, dtype=torch.float64)
     return design_local_lqr(model, Q, system.r, method=options.method, discount=discount_of(system))
 
@@ -85,7 +86,7 @@ def pf_controller(generators: Any, basis: nn.Module, system: Any, local: LocalLQ
     ocp = DensityOCP(generators, basis, system, program, solver, h0=h0, forbidden=forbidden,
                      forbidden_tol=forbidden_tol)
     sol = ocp.solve()
-    delta = (ProgramOptions() if program is None else program).delta
+    delta = float(ocp.program.delta or 0.0)  # the program's delta, its rule applied (ProgramOptions.with_basis_spacing)
     level = blend.blend_level(local.P, delta, blend.fit_radius(system, delta))
     density = LocalDensity.from_radius(local.P, level, scale=blend.blend_scale)
     return PFResult(controller=BlendedController(sol.controller, local.controller, density), solution=sol, ocp=ocp,
@@ -96,8 +97,9 @@ def pf_generators(system: Any, basis: nn.Module, design: DataDesign, estimation:
                   box: Any = None) -> Any:
     """The generators of the P-F method: Galerkin generators of the model (``estimation.generators="model"``) or
     :func:`estimate_generators` on the design's data (``box``: the sampling box before the margin)."""
+    estimation = estimation.filled()
     if estimation.generators == "model":
-        return galerkin_generators(system, basis, mass_correction=estimation.mass_correction)
+        return galerkin_generators(system, basis, mass_correction=bool(estimation.mass_correction))
     return estimate_generators(system, basis, design, estimation, kind="pf", box=box)
 
 
@@ -108,9 +110,10 @@ def pf_control(system: Any, basis: nn.Module, design: DataDesign | None = None,
     """The whole P-F method from a simulator: generators (:func:`pf_generators`), local LQR
     (:func:`local_lqr_from_data`), program and blended law (:func:`pf_controller`)."""
     design = DataDesign() if design is None else design
-    estimation = EstimationOptions(mass_correction=True) if estimation is None else estimation
+    estimation = EstimationOptions() if estimation is None else estimation
     generators = pf_generators(system, basis, design, estimation, box)
-    delta = (ProgramOptions() if program is None else program).delta
+    program = (ProgramOptions() if program is None else program).with_basis_spacing(centre_spacing(basis))
+    delta = float(program.delta or 0.0)
     return pf_controller(generators, basis, system, local_lqr_from_data(system, design, local, delta), program,
                          solver, local)
 

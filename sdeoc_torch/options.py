@@ -17,7 +17,7 @@ In YAML each is a nested mapping under its pipeline argument, e.g. ``method.init
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import torch
@@ -27,6 +27,9 @@ from ._validation import check_int, check_positive
 from .errors import ValidationError
 
 __all__ = [
+    "RECIPES",
+    "DESIGN_SIZE",
+    "DELTA_PER_SPACING",
     "STATE_DESIGNS",
     "EXCITATIONS",
     "DataDesign",
@@ -50,6 +53,25 @@ EXCITATIONS = {
 }
 
 
+#: the named recipes: option class -> field -> value. A field left None takes its recipe's value ("plant" unless
+#: ``recipe`` says otherwise); a value given explicitly always wins. "plant": what works on plant-like data (fresh
+#: noise per input mode, a symmetric input design whose amplitude follows a rule (None here: see
+#: :func:`sdeoc_torch.sources.resolve_design`), a data margin of 3 basis widths, gEDMD, mass correction). "paper":
+#: the paper's design (common noise, u in {0, 1}, no margin, EDMD, no mass correction), for reproduction.
+RECIPES: dict[str, dict[str, dict[str, Any]]] = {
+    "plant": {"DataDesign": {"common_noise": False, "excitation": "symmetric", "amplitude": None, "margin": 3.0},
+              "EstimationOptions": {"estimator": "gedmd", "mass_correction": True}},
+    "paper": {"DataDesign": {"common_noise": True, "excitation": "step", "amplitude": 1.0, "margin": 0.0},
+              "EstimationOptions": {"estimator": "edmd", "mass_correction": False}},
+}
+#: the default data size ``(N, R)`` of the P-F method and of :func:`~sdeoc_torch.operators.estimate_generators`
+#: (gEDMD touches the basis at the N states only, so R successors are cheap)
+DESIGN_SIZE = (20000, 1000)
+#: the default radius of ``B_delta`` in units of the basis's centre spacing (median nearest-neighbour distance):
+#: it removes the bump at the origin (or the ring nearest to it) and no other
+DELTA_PER_SPACING = 0.8
+
+
 def _choice(value: Any, allowed: Sequence[str], name: str) -> str:
     if value not in allowed:
         raise ValidationError(f"{name} must be one of {tuple(allowed)}, got {value!r}")
@@ -60,6 +82,18 @@ def _set(obj: Any, **values: Any) -> None:
     """Store checked values on a frozen dataclass (``__post_init__`` normalises types, e.g. list -> tuple)."""
     for k, v in values.items():
         object.__setattr__(obj, k, v)
+
+
+def _filled(obj: Any) -> Any:
+    """``obj`` with its fields left None set from its recipe (a field the recipe leaves to a rule stays None)."""
+    table = RECIPES[obj.recipe][type(obj).__name__]
+    unset = {k: v for k, v in table.items() if getattr(obj, k) is None and v is not None}
+    return replace(obj, **unset) if unset else obj
+
+
+def _with_recipe(obj: Any, recipe: str | None) -> Any:
+    """``obj`` under ``recipe`` (its fields left None will take that recipe's values; None: unchanged)."""
+    return obj if recipe is None or recipe == obj.recipe else replace(obj, recipe=recipe)
 
 
 def excitation_modes(m: int, excitation: str = "step", amplitude: float = 1.0) -> dict[str, Any]:
@@ -94,46 +128,84 @@ class DataDesign:
 
     Attributes:
         dt: sampling step [s].
-        n_states: N initial states (for ``states="grid"`` rounded to ``q^n``).
-        n_realizations: R successors per state.
+        n_states: N initial states (for ``states="grid"`` rounded to ``q^n``); None: the method's default
+            (:meth:`sized`; :data:`DESIGN_SIZE` outside a method).
+        n_realizations: R successors per state; None as for ``n_states``.
         states: initial-state design over the sampling box: "grid" (product midpoint grid), "sobol" (scrambled,
             seeded) or "uniform" (i.i.d.).
         margin: the sampling box is the basis box widened by this many (largest) basis widths on every side.
             The fitted Galerkin projection is w.r.t. the sampled measure: with 0 the outermost bumps have about
-            half their mass where no data are.
-        common_noise: the same noise for every input mode (a simulator can; a plant cannot).
+            half their mass where no data are. Recipe (None): "plant" 3 (0 for a basis without widths), "paper" 0.
+        common_noise: the same noise for every input mode (a simulator can; a plant cannot). Recipe (None):
+            "plant" False, "paper" True.
         excitation: the input design, a key of :data:`EXCITATIONS` ("step": u = 0 and u = a e_j; "symmetric":
-            u = +-a e_j).
+            u = +-a e_j). Recipe (None): "plant" "symmetric", "paper" "step".
         amplitude: the input amplitude ``a`` (with fresh noise the control generator's noise falls like 1/a).
+            Recipe (None): "paper" 1; "plant" the rule of :func:`sdeoc_torch.sources.resolve_design` (the input
+            moves the state a quarter of the basis spacing per step), applied once the system and basis are known.
         seed: seed of all the data (a derived seed is used for the local-LQR data).
         max_chunk_elements: memory bound of a data chunk (entries of its successor tensor).
+        recipe: the :data:`RECIPES` entry that fills the fields left None ("plant" or "paper").
     """
 
     dt: float = 0.01
-    n_states: int = 5000
-    n_realizations: int = 200
+    n_states: int | None = None
+    n_realizations: int | None = None
     states: str = "grid"
-    margin: float = 0.0
-    common_noise: bool = True
-    excitation: str = "step"
-    amplitude: float = 1.0
+    margin: float | None = None
+    common_noise: bool | None = None
+    excitation: str | None = None
+    amplitude: float | None = None
     seed: int = 0
     max_chunk_elements: int = 2**22
+    recipe: str = "plant"
 
     def __post_init__(self) -> None:
-        _set(self, dt=check_positive(self.dt, "design.dt"), n_states=check_int(self.n_states, "design.n_states"),
-             n_realizations=check_int(self.n_realizations, "design.n_realizations"),
+        # fields left None stay None (the recipe's, resolved by filled() / sources.resolve_design where used): a
+        # config round trip then keeps "not given" apart from "given", and a later recipe still applies
+        _set(self, dt=check_positive(self.dt, "design.dt"),
+             n_states=None if self.n_states is None else check_int(self.n_states, "design.n_states"),
+             n_realizations=None if self.n_realizations is None
+             else check_int(self.n_realizations, "design.n_realizations"),
              states=_choice(self.states, STATE_DESIGNS, "design.states"),
-             margin=check_positive(self.margin, "design.margin", allow_zero=True),
-             common_noise=bool(self.common_noise),
-             excitation=_choice(self.excitation, tuple(EXCITATIONS), "design.excitation"),
-             amplitude=check_positive(self.amplitude, "design.amplitude"),
+             margin=None if self.margin is None else check_positive(self.margin, "design.margin", allow_zero=True),
+             common_noise=None if self.common_noise is None else bool(self.common_noise),
+             excitation=None if self.excitation is None else _choice(self.excitation, tuple(EXCITATIONS),
+                                                                      "design.excitation"),
+             amplitude=None if self.amplitude is None else check_positive(self.amplitude, "design.amplitude"),
              seed=check_int(self.seed, "design.seed", minimum=0),
-             max_chunk_elements=check_int(self.max_chunk_elements, "design.max_chunk_elements"))
+             max_chunk_elements=check_int(self.max_chunk_elements, "design.max_chunk_elements"),
+             recipe=_choice(self.recipe, tuple(RECIPES), "design.recipe"))
+
+    def with_recipe(self, recipe: str | None) -> DataDesign:
+        """This design under ``recipe`` (the fields left None take its values; None: unchanged)."""
+        return _with_recipe(self, recipe)
+
+    def filled(self) -> DataDesign:
+        """This design with the fields left None set from its recipe and :data:`DESIGN_SIZE` (the "plant"
+        amplitude stays None: it needs the system and basis, :func:`sdeoc_torch.sources.resolve_design`)."""
+        return _filled(self.sized(*DESIGN_SIZE))
+
+    def sized(self, n_states: int, n_realizations: int) -> DataDesign:
+        """This design with the sizes left None set to these (a method's default data size)."""
+        if self.n_states is not None and self.n_realizations is not None:
+            return self
+        return replace(self, n_states=n_states if self.n_states is None else self.n_states,
+                       n_realizations=n_realizations if self.n_realizations is None else self.n_realizations)
 
     def modes(self, m: int) -> dict[str, Any]:
-        """The input modes of this design (:func:`excitation_modes`)."""
+        """The input modes of this design (:func:`excitation_modes`); the amplitude must be known (see
+        :func:`sdeoc_torch.sources.resolve_design` for the "plant" rule)."""
+        if self.excitation is None or self.amplitude is None:
+            raise ValidationError("design.amplitude is None (the plant recipe's rule): resolve the design for a "
+                                  "system and basis first (sdeoc_torch.sources.resolve_design), or set "
+                                  "design.amplitude")
         return excitation_modes(m, self.excitation, self.amplitude)
+
+    def resolved(self) -> bool:
+        """Whether every field is set (no recipe value or rule left to apply)."""
+        return None not in (self.n_states, self.n_realizations, self.margin, self.common_noise, self.excitation,
+                            self.amplitude)
 
 
 @dataclass(frozen=True)
@@ -188,21 +260,36 @@ class EstimationOptions:
         estimator: a key of :data:`sdeoc_torch.operators.ESTIMATORS`.
         reg: Tikhonov term added to the Gram matrix.
         mass_correction: make P-F generators mass conserving (a reflecting basis box): without it, leaving the
-            box is a free exit for the control program.
+            box is a free exit for the control program. Recipe (None): "plant" True, "paper" False.
         nsdmd: the solver options of the NSDMD estimators (:class:`NSDMDOptions`; the others ignore it).
+        recipe: the :data:`RECIPES` entry that fills the fields left None (``estimator``: "plant" "gedmd",
+            "paper" "edmd").
     """
 
     generators: str = "data"
-    estimator: str = "edmd"
+    estimator: str | None = None
     reg: float = 0.0
-    mass_correction: bool = False
+    mass_correction: bool | None = None
     nsdmd: NSDMDOptions = field(default_factory=NSDMDOptions)
+    recipe: str = "plant"
+
+    def with_recipe(self, recipe: str | None) -> EstimationOptions:
+        """These options under ``recipe`` (the fields left None take its values; None: unchanged)."""
+        return _with_recipe(self, recipe)
+
+    def filled(self, kind: str = "pf") -> EstimationOptions:
+        """These options with the fields left None set from their recipe; for Koopman generators (``kind``
+        "koopman") a mass correction left to the recipe is off (it is a property of P-F generators)."""
+        if kind != "pf" and self.mass_correction is None:
+            return _filled(replace(self, mass_correction=False))
+        return _filled(self)
 
     def __post_init__(self) -> None:
         _set(self, generators=_choice(self.generators, ("data", "model"), "estimation.generators"),
              reg=check_positive(self.reg, "estimation.reg", allow_zero=True),
-             mass_correction=bool(self.mass_correction))
-        if not isinstance(self.estimator, str):
+             mass_correction=None if self.mass_correction is None else bool(self.mass_correction),
+             recipe=_choice(self.recipe, tuple(RECIPES), "estimation.recipe"))
+        if self.estimator is not None and not isinstance(self.estimator, str):
             raise ValidationError(f"estimation.estimator must be a string, got {self.estimator!r}")
         if not isinstance(self.nsdmd, NSDMDOptions):
             raise ValidationError(f"estimation.nsdmd must be an NSDMDOptions (e.g. NSDMDOptions(max_iter=2000)), "
@@ -216,7 +303,8 @@ class ProgramOptions:
     Attributes:
         delta: radius of ``B_delta``: bumps with ``|c_k - delta_center| <= delta`` are removed (0 = none); the
             paper's correction 7 (docs/THEORY.md): an exactly mass-conserving generator makes the equality
-            infeasible otherwise.
+            infeasible otherwise. None (default): :data:`DELTA_PER_SPACING` times the basis's centre spacing
+            (:meth:`with_basis_spacing`).
         delta_center: the equilibrium (default the origin).
         constraint: "equality" or "inequality" (``-(M0 v + Mg W) >= m``).
         control_cost: "perspective" (default), "kappa" (the paper's relaxation, repaired) or "none" (feasibility).
@@ -233,7 +321,7 @@ class ProgramOptions:
             giving both with ``h0_scale != 1`` is refused).
     """
 
-    delta: float = 0.5
+    delta: float | None = None
     delta_center: tuple[float, ...] | None = None
     constraint: str = "equality"
     control_cost: str = "perspective"
@@ -262,7 +350,8 @@ class ProgramOptions:
         if col is not None and not isinstance(col, Tensor):  # explicit points are checked against the basis later
             col = (check_int(col, "program.collocation", minimum=2) if isinstance(col, int)
                    else tuple(check_int(k, "program.collocation", minimum=2) for k in col))
-        _set(self, delta=check_positive(self.delta, "program.delta", allow_zero=True), collocation=col,
+        _set(self, delta=None if self.delta is None else check_positive(self.delta, "program.delta", allow_zero=True),
+             collocation=col,
              delta_center=None if self.delta_center is None else tuple(float(v) for v in self.delta_center),
              input_bound=self.input_bound if not isinstance(self.input_bound, Sequence)
              else tuple(float(v) for v in self.input_bound),
@@ -270,6 +359,16 @@ class ProgramOptions:
              else tuple((float(lo), float(hi)) for lo, hi in self.collocation_box),
              effort=check_positive(self.effort, "program.effort"),
              h0_scale=check_positive(self.h0_scale, "program.h0_scale"))
+
+    def with_basis_spacing(self, spacing: float | None) -> ProgramOptions:
+        """These options with ``delta`` fixed: unchanged when given, else ``DELTA_PER_SPACING * spacing``
+        (``spacing``: the basis's centre spacing, :func:`sdeoc_torch.bases.centre_spacing`; None for a basis
+        without centres, which then needs an explicit ``delta``)."""
+        if self.delta is not None:
+            return self
+        if spacing is None:
+            raise ValidationError("program.delta has no default for a basis without centres: set program.delta")
+        return replace(self, delta=DELTA_PER_SPACING * float(spacing))
 
 
 @dataclass(frozen=True)
@@ -310,7 +409,8 @@ class LocalLQROptions:
         blend_radius: support of the local density ``{x'Px < blend_radius^2}`` (P: the local value matrix); None
             (default): the smallest such level set that contains the ball ``|x| <= 2 delta``, i.e.
             ``2 delta sqrt(lambda_max(P))`` (with the fit radius for ``delta`` when ``delta = 0``).
-        blend_scale: its scale against the global density.
+        blend_scale: its scale against the global density (default large: the local law rules its region up to a
+            thin boundary layer, where it hands over to the global one).
     """
 
     radius: float | None = None
@@ -318,7 +418,7 @@ class LocalLQROptions:
     n_realizations: int = 200
     method: str = "stochastic"
     blend_radius: float | None = None
-    blend_scale: float = 1.0
+    blend_scale: float = 1e6
 
     def __post_init__(self) -> None:
         _set(self, radius=None if self.radius is None else check_positive(self.radius, "local.radius"),

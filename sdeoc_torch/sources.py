@@ -6,17 +6,55 @@ LQR fit) builds its sampler here, so the same design gives the same states, box 
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import torch
 from torch import Tensor
 
 from ._validation import as_box
+from .bases import centre_spacing
 from .data import OneStepSampler
 from .errors import ValidationError
 from .options import DataDesign
 
-__all__ = ["sampling_box", "design_sampler"]
+__all__ = ["AMPLITUDE_STEP_SHARE", "resolve_design", "sampling_box", "design_sampler"]
+
+#: the "plant" recipe's input amplitude: one step of the largest input moves the state (RMS over the box) by this
+#: share of the basis's centre spacing
+AMPLITUDE_STEP_SHARE = 0.25
+
+
+def resolve_design(design: DataDesign, system: Any, basis: Any = None) -> DataDesign:
+    """``design`` with every field set: the values given are kept, the others come from its recipe
+    (:meth:`DataDesign.filled`) and these rules for the system and basis (idempotent):
+
+    * a margin left to the recipe is 0 on a basis without widths (monomials: the margin is measured in widths);
+    * the amplitude left to the rule (None) is ``a = AMPLITUDE_STEP_SHARE * h / (dt * G)``: ``h`` the centre
+      spacing of ``basis`` (:func:`~sdeoc_torch.bases.centre_spacing`; a twentieth of the box's smallest side for a
+      basis without centres), ``G`` the largest over inputs ``j`` of the RMS of ``|g_j(x)|`` over a scrambled
+      Sobol sample of the system's box. Why: for gEDMD on a control-affine system any amplitude is unbiased and the
+      control generator's noise falls like 1/a; a step of a fraction of the spacing keeps one-step (EDMD) data in
+      the range where the basis resolves the move.
+    """
+    if design.margin is None and not hasattr(basis, "widths"):
+        design = replace(design, margin=0.0)
+    design = design.filled()
+    if design.amplitude is not None:
+        return design
+    box = as_box(system.box, system.n, "system.box").to(torch.float64)
+    h = centre_spacing(basis)
+    if h is None:
+        h = float((box[:, 1] - box[:, 0]).min()) / 20.0
+    u01 = torch.quasirandom.SobolEngine(system.n, scramble=True, seed=0).draw(256, dtype=torch.float64)
+    x = box[:, 0] + u01 * (box[:, 1] - box[:, 0])
+    with torch.no_grad():
+        gx = torch.as_tensor(system.g(x), dtype=torch.float64)  # (B, n, m)
+    G = float(gx.pow(2).sum(dim=1).mean(dim=0).sqrt().max())
+    if not G > 0:
+        raise ValidationError(f"{type(system).__name__}.g(x) vanishes on the box: no input moves the state, so the "
+                              "control generators cannot be estimated; set design.amplitude if this is intended")
+    return replace(design, amplitude=AMPLITUDE_STEP_SHARE * h / (design.dt * G))
 
 
 def sampling_box(system: Any, design: DataDesign, basis: Any = None, box: Any = None) -> Tensor | None:
@@ -24,6 +62,7 @@ def sampling_box(system: Any, design: DataDesign, basis: Any = None, box: Any = 
     hull), widened by ``design.margin`` times the largest basis width on every side. None means the system's box.
     """
     out = None if box is None else as_box(box, system.n, "box").to(torch.float64)
+    design = resolve_design(design, system, basis)
     if design.margin == 0:
         return out
     if basis is None or not hasattr(basis, "widths") or not hasattr(basis, "centers"):
@@ -32,7 +71,7 @@ def sampling_box(system: Any, design: DataDesign, basis: Any = None, box: Any = 
     if out is None:
         c = basis.centers.detach().to(torch.float64)
         out = torch.stack([c.min(0).values, c.max(0).values], 1)
-    pad = design.margin * float(basis.widths.detach().max())
+    pad = float(design.margin or 0.0) * float(basis.widths.detach().max())
     return out + torch.tensor([-pad, pad], dtype=torch.float64)
 
 
@@ -43,9 +82,10 @@ def design_sampler(system: Any, design: DataDesign, basis: Any = None, box: Any 
     the design's count and state design, e.g. an explicit ``(N, n)`` tensor)."""
     if not isinstance(design, DataDesign):
         raise ValidationError(f"design must be a DataDesign, got {type(design).__name__}")
+    design = resolve_design(design, system, basis)
     if n_states is None and not isinstance(states, Tensor):
         n_states = design.n_states
-    return OneStepSampler(system, design.dt, n_states, design.n_realizations,
+    return OneStepSampler(system, design.dt, n_states, int(design.n_realizations or 1),
                           states=design.states if states is None else states,
                           seed=design.seed, max_chunk_elements=design.max_chunk_elements, dtype=dtype,
                           device=device, box=sampling_box(system, design, basis, box))

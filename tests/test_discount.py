@@ -85,7 +85,9 @@ def test_local_lqr_design_with_discount_equals_the_closed_form() -> None:
 def test_kpi_with_discount_recovers_the_gain_and_the_value() -> None:
     s = _system()
     res = sc.kpi_controller(s, Monomials(1, degree=(0, 2), include_constant=True),
-                            DataDesign(dt=0.0025, n_states=4000, n_realizations=400, states="grid"), k0="zero")
+                            # common noise: this checks the discounted equation, not the noise design
+                            DataDesign(dt=0.0025, n_states=4000, n_realizations=400, states="grid", recipe="paper"),
+                            k0="zero")
     x = torch.tensor([[-1.5], [-0.75], [0.75], [1.5]], dtype=F64)
     torch.testing.assert_close(res.policy()(x), s.analytic_policy(x), rtol=0.02, atol=0)
     rel = (res.value_function()(x) - s.analytic_value(x)).abs() / s.analytic_value(x)

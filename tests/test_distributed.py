@@ -216,9 +216,10 @@ method:
   class_path: ddp_capture.CapturePF
   init_args:
     dump: {dump}
+    recipe: paper  # the paper's data (common noise, u = 0 / unit step, EDMD Gram sums): compared with direct sums
     basis:
       class_path: sdeoc_torch.basis_factories.RBFGrid
-      init_args: {{num_per_dim: 31, scale: 1.4}}
+      init_args: {{num_per_dim: 31, scale: 1.4, width_factor: 1.0}}
     design: {{n_states: {n}, n_realizations: {r}, max_chunk_elements: {chunk}, seed: 3}}
     local: {{n_states: 100, n_realizations: 20}}
 evaluate: false

@@ -219,7 +219,7 @@ def test_learned_rbf_uses_the_pipelines_own_data_and_returns_a_frozen_basis() ->
     sys_ = get_system("scalar_pf")
     fac = LearnedRBF(9, scale=1.4, learning=BasisLearningOptions(learn_states=100, steps=3, batch_states=50,
                                                                  batch_realizations=5))
-    design = DataDesign(dt=0.01, n_states=300, n_realizations=20, seed=3, states="uniform")
+    design = DataDesign(dt=0.01, n_states=300, n_realizations=20, seed=3, states="uniform", margin=0.0)
     d = fac.learning_data(sys_, design)
     # what PFControl samples for its u = 0 data with the same settings (seed, box, dt, R, N)
     full = as_one_step_data(OneStepSampler(sys_, 0.01, 300, 20, seed=3, box=fac.basis_box(sys_)))

@@ -10,6 +10,7 @@ system:
 method:
   class_path: sdeoc_torch.pipelines.PFControl
   init_args:
+    recipe: paper  # NSDMD fits each input mode separately: the paper's u = 0 / unit-step design
     basis:
       class_path: sdeoc_torch.basis_factories.RBFGrid
       init_args: {num_per_dim: 15, scale: 1.4}

@@ -19,12 +19,14 @@ The authors' code uses ``exp(-|x - c|^2 / sigma^2)``, i.e. ``sigma_authors = sqr
 from .base import Basis, basis_from_spec, inverse_softplus, width_from_authors_sigma
 from .monomials import Monomials
 from .rbf import GaussianRBF
+from .spacing import centre_spacing
 
 __all__ = [
     "Basis",
     "GaussianRBF",
     "Monomials",
     "basis_from_spec",
+    "centre_spacing",
     "width_from_authors_sigma",
     "inverse_softplus",
 ]

@@ -58,6 +58,8 @@ import torch
 from torch import Tensor, nn
 
 from .._validation import as_states, check_positive
+from ..bases import centre_spacing
+from ..diagnostics import config_key
 from ..errors import InfeasibleProblemError, SolverError, SolverInaccurateWarning, ValidationError
 from ..options import ProgramOptions, SolverOptions
 from ..progress import note as progress_note
@@ -95,6 +97,11 @@ __all__ = [
     "DensityOCPSolution",
     "stabilization_program",
 ]
+
+#: what a failed or inaccurate solve can change (the options' config keys)
+_SOLVER_HINT = (f"another solver ({config_key('solver.name')}, {config_key('solver.fallbacks')}: e.g. CLARABEL, "
+                f"SCS), its tolerances ({config_key('solver.options')}), or {config_key('program.constraint')}: "
+                "inequality")
 
 #: the default program of :func:`stabilization_program` (derive others with ``dataclasses.replace``)
 STABILIZATION_PROGRAM = ProgramOptions(constraint="inequality", control_cost="none", effort=1.0)
@@ -263,7 +270,9 @@ class DensityOCP:
         forbidden: ForbiddenSpec = None,
         forbidden_tol: float = 0.0,
     ) -> None:
-        self.program: ProgramOptions = _options(program, ProgramOptions, "program")
+        # delta left to the rule is fixed here, once: B_delta, the collocation set and the blend all read it
+        self.program: ProgramOptions = _options(program, ProgramOptions, "program").with_basis_spacing(
+            centre_spacing(basis))
         self.solver_options: SolverOptions = _options(solver, SolverOptions, "solver")
         check_variants(self.program)
         self._set_generators(generators, M0, Mg, basis, system, r)
@@ -313,7 +322,8 @@ class DensityOCP:
 
     def _remove_b_delta(self) -> None:
         """Drop the bumps centred in ``B_delta`` (paper correction 7, docs/THEORY.md#correction-7)."""
-        self.delta_center, removed = removal_mask(self.basis, self.program.delta, self.program.delta_center)
+        self.delta_center, removed = removal_mask(self.basis, float(self.program.delta or 0.0),
+                                                    self.program.delta_center)
         self.removed = removed
         self.keep = ~removed
         self.kept_index = self.keep.nonzero().reshape(-1)
@@ -483,7 +493,7 @@ class DensityOCP:
                     continue
                 if status == cp.OPTIMAL_INACCURATE or k > 0:
                     warnings.warn(
-                        f"DensityOCP: solution from {s} with status {status} (attempts: {attempts})",
+                        f"DensityOCP: solution from {s} with status {status} (attempts: {attempts}); {_SOLVER_HINT}",
                         SolverInaccurateWarning,
                         stacklevel=2,
                     )
@@ -491,7 +501,8 @@ class DensityOCP:
             # infeasible_inaccurate / unbounded_inaccurate: let the next solver confirm
         if any(st in (cp.INFEASIBLE_INACCURATE, cp.UNBOUNDED_INACCURATE) for _, st in attempts):
             self._raise_infeasible(attempts[-1][1], attempts)
-        raise SolverError(f"DensityOCP: no solver returned a usable solution; attempts: {attempts}",
+        raise SolverError(f"DensityOCP: no solver returned a usable solution; attempts: {attempts}. Change: "
+                          f"{config_key('solver.residual_tol')} when a residual is just above it; {_SOLVER_HINT}",
                           status=attempts[-1][1] if attempts else None, attempts=attempts)
 
     def _point(self) -> tuple[Tensor, Tensor] | None:
@@ -517,8 +528,10 @@ class DensityOCP:
                     "leaves a feasible ray along which the cost decreases")
         else:
             hint = (f"{leaking} leaking columns; none leaking makes the equality with 1'h > 0 infeasible, paper "
-                    "correction 7 (docs/THEORY.md#correction-7). Removing more of B_delta (larger delta), "
-                    "constraint='inequality', a looser input bound or forbidden_tol may restore feasibility")
+                    "correction 7 (docs/THEORY.md#correction-7). Change: a larger "
+                    f"{config_key('program.delta')} (removes more of B_delta), "
+                    f"{config_key('program.constraint')}: inequality, a looser {config_key('program.input_bound')}, "
+                    f"a larger basis box ({config_key('basis.init_args.scale')}) or forbidden_tol")
         raise InfeasibleProblemError(
             f"DensityOCP is {status} (attempts: {attempts}). Diagnostics: K kept = {self.K_kept} of "
             f"{self.basis.K} (delta = {p.delta}); s-weighted column sums s'M0 of the reduced generator: min "

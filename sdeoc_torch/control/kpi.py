@@ -76,6 +76,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from typing import Any, TypeVar
 
 import torch
@@ -84,15 +85,17 @@ from torch import Tensor, nn
 from .._validation import as_states, check_positive
 from ..bases import Basis
 from ..data import simulate
+from ..diagnostics import config_key
 from ..errors import ConvergenceWarning, DivergenceError, ValidationError
 from ..operators import GramAccumulator, edmd, koopman_generator, unit_step_moments
 from ..options import DataDesign, DiscountOptions, MonteCarloCheck, PolicyIterationOptions
-from ..sources import design_sampler
+from ..sources import design_sampler, resolve_design
 from ..systems import discount_of, noise_vanishes_at_origin
 from .kpi_result import KPIHistory, KPIResult, PolynomialPolicy, ValueFunction, _History
 
 __all__ = [
     "KoopmanPolicyIteration",
+    "KPI_DESIGN_SIZE",
     # re-exported: their home was this module before kpi_result.py
     "KPIResult",
     "PolynomialPolicy",
@@ -113,6 +116,17 @@ def _option(value: Any, cls: type[_Option], name: str, default: _Option | None =
     if not isinstance(value, cls):
         raise ValidationError(f"{name} must be a sdeoc_torch.options.{cls.__name__}, got {type(value).__name__}")
     return value
+
+
+KPI_DESIGN_SIZE = (5000, 100)  #: KPI's default ``(N, R)`` (fresh data under every policy: fewer than P-F's)
+
+
+def _kpi_design(design: DataDesign) -> DataDesign:
+    """KPI's design where the config leaves it open: :data:`KPI_DESIGN_SIZE`, u = 0 and the unit steps (EDMD's
+    generators carry an ``O(a^2 dt)`` bias in ``L0`` under u = +-a; the unit step keeps ``O(a dt)`` in ``Lg``)."""
+    return replace(design.sized(*KPI_DESIGN_SIZE),
+                   excitation="step" if design.excitation is None else design.excitation,
+                   amplitude=1.0 if design.amplitude is None else design.amplitude)
 
 
 def _check_bases(system: Any, basis: Any, policy_basis: Any) -> None:
@@ -183,7 +197,8 @@ class KoopmanPolicyIteration:
         device: torch.device | str | None = None,
     ) -> None:
         self._configure(system, basis, options, discount, check, policy_basis, callbacks, device)
-        self.design = _option(design, DataDesign, "design", DataDesign(states="uniform"))
+        self.design = resolve_design(_kpi_design(_option(design, DataDesign, "design", DataDesign(states="uniform"))),
+                                     system, basis)
         self.dt = self.design.dt
         # the initial states are fixed by the design's seed: every input mode and policy sees the same ones
         self.sampler = design_sampler(system, self.design, basis, device=self.device, dtype=self.dtype)
@@ -375,7 +390,9 @@ class KoopmanPolicyIteration:
         if not rel <= q_tol:
             raise ValidationError(
                 f"basis cannot represent q: relative least-squares residual {rel:.3g} > q_tol = {q_tol:g} "
-                f"on the sample states (a quadratic cost needs the degree-2 terms)"
+                f"on the sample states. Change: a value basis that contains q's terms (a quadratic cost needs the "
+                f"degree-2 terms, e.g. MonomialBasis degree [1, 4]), or, for a cost no finite basis holds, accept "
+                f"its projection: {config_key('policy_iteration.q_tol')} above the residual (e.g. {1.5 * rel:.2g})"
             )
 
     # ------------------------------------------------------------------ steps

@@ -126,7 +126,8 @@ def check_contract(name: str, design: DataDesign) -> Estimator:
     A non-linear estimator (NSDMD, pinv) fits each input mode separately, so the modes cannot be recombined: it
     needs the paper's design (``excitation="step"`` with amplitude 1)."""
     est = get_estimator(name)
+    design = design.filled()
     if not est.linear and (design.excitation != "step" or design.amplitude != 1.0):
         raise ValidationError(f"estimator {name!r} fits each input mode separately: it needs "
-                              "design.excitation='step' with design.amplitude=1")
+                              "design.excitation='step' with design.amplitude=1 (the paper's design: recipe: paper)")
     return est

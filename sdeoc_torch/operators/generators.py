@@ -21,10 +21,11 @@ import torch
 
 from .._validation import check_positive
 from ..bases import basis_from_spec
+from ..diagnostics import Diagnostic, check_mass_defect, data_diagnostics, report
 from ..errors import ArtifactError, ValidationError
 from ..options import EXCITATIONS, DataDesign, EstimationOptions, NSDMDOptions
 from ..safetensors_io import read_safetensors, sniff_safetensors, write_safetensors
-from ..sources import design_sampler
+from ..sources import design_sampler, resolve_design
 from .estimators import ESTIMATORS, Estimator, check_contract, get_estimator
 from .gedmd import GeneratorAccumulator
 from .gram import GramAccumulator
@@ -294,9 +295,10 @@ def generators_from_grams(G: torch.Tensor, A: torch.Tensor, Lam: torch.Tensor | 
 
 def make_accumulators(system: Any, basis: Any, design: DataDesign, estimator: Estimator) -> dict[str, Any]:
     """One empty accumulator per input mode of ``design`` (key -> accumulator), of the kind ``estimator`` reads."""
+    design = resolve_design(design, system, basis)
     modes = design.modes(system.m)
     if estimator.accumulator == "generator":
-        diffusion = "sample" if system.sigma > 0 and design.n_realizations > 1 else "none"
+        diffusion = "sample" if system.sigma > 0 and int(design.n_realizations or 1) > 1 else "none"
         return {k: GeneratorAccumulator(basis, design.dt, diffusion=diffusion) for k in modes}
     return {k: GramAccumulator(basis) for k in modes}
 
@@ -308,14 +310,34 @@ def generators_from_accumulators(accumulators: dict[str, Any], basis: Any, desig
 
     The modes are recombined to u = 0 and the unit steps (:func:`design_moments`); with common noise the states
     and so ``G`` are the same in every mode and the first mode's ``G`` is used. ``callback``: NSDMD's
-    per-iteration callback."""
-    G, A, Ed = design_moments(list(accumulators.values()), design.excitation, design.amplitude)
+    per-iteration callback. The data checks of :func:`~sdeoc_torch.diagnostics.data_diagnostics` (and, for P-F
+    generators without the mass correction, :func:`~sdeoc_torch.diagnostics.check_mass_defect`) warn with a
+    :class:`~sdeoc_torch.diagnostics.DiagnosticWarning`; their records are ``diagnostics["diagnostics"]``."""
+    if not design.resolved():
+        raise ValidationError("generators_from_accumulators needs the design its accumulators were filled with, "
+                              "resolved: sdeoc_torch.sources.resolve_design(design, system, basis)")
+    estimation = estimation.filled(kind)
+    G, A, Ed = design_moments(list(accumulators.values()), str(design.excitation), float(design.amplitude or 1.0))
+    first = next(iter(accumulators.values()))
     if design.common_noise:
-        G = next(iter(accumulators.values())).G
+        G = first.G
     Lam = basis.gram().detach().to(torch.float64) if hasattr(basis, "gram") else None
     mass = basis.integral().detach().to(torch.float64) if estimation.mass_correction else None
-    return generators_from_grams(G, A, Lam, design.dt, kind, estimation.estimator, estimation.reg, mass,
-                                 diffusion_part=Ed, nsdmd=estimation.nsdmd, callback=callback)
+    # the checks read the moments and warn; they change no matrix (every mode samples the same state design)
+    found: list[Diagnostic | None] = list(data_diagnostics(first.G, basis, n_states=first.n_states,
+                                                           n_pairs=first.n_pairs, reg=estimation.reg, Lam=Lam))
+    M0, Mg, diag = generators_from_grams(G, A, Lam, design.dt, kind, str(estimation.estimator), estimation.reg, mass,
+                                         diffusion_part=Ed, nsdmd=estimation.nsdmd, callback=callback)
+    if kind == "pf" and mass is None and hasattr(basis, "integral"):
+        found.append(check_mass_defect(M0, basis.integral().detach().to(torch.float64)))
+    records = []
+    for d in found:
+        rec = report(d)
+        if rec is not None:
+            records.append(rec)
+    if records:
+        diag["diagnostics"] = records
+    return M0, Mg, diag
 
 
 def estimate_generators(
@@ -341,19 +363,21 @@ def estimate_generators(
     Returns :class:`TransferGenerators` (M0 ``(K, K)``, Mg ``(m, K, K)``; ``metadata["n_states"]`` holds the N
     used, e.g. a grid rounded to ``q^n``).
 
-    Which design works on plant-like data (fresh noise) is measured in benchmarks/ESTIMATORS.md and
-    benchmarks/PF_CONTROL.md; the defaults are the paper's design.
+    The defaults are the "plant" recipe (:data:`~sdeoc_torch.options.RECIPES`: fresh noise per input mode, a
+    symmetric input design with the amplitude rule of :func:`~sdeoc_torch.sources.resolve_design`, a data margin,
+    gEDMD, mass correction); ``DataDesign(recipe="paper")`` and ``EstimationOptions(recipe="paper")`` give the
+    paper's design.
     """
-    design = DataDesign() if design is None else design
-    estimation = EstimationOptions() if estimation is None else estimation
+    design = resolve_design(DataDesign() if design is None else design, system, basis)
+    estimation = (EstimationOptions() if estimation is None else estimation).filled(kind)
     if estimation.generators != "data":
         raise ValidationError("estimate_generators estimates from data (estimation.generators = 'data'); "
                               "model generators come from sdeoc_torch.control.galerkin_generators")
-    est = check_contract(estimation.estimator, design)
+    est = check_contract(str(estimation.estimator), design)
     sampler = design_sampler(system, design, basis, box, states=states, device=device)
     accs = make_accumulators(system, basis, design, est)
     for key, mode in design.modes(system.m).items():
-        for chunk in sampler.chunks(inputs=mode, common_noise=design.common_noise):
+        for chunk in sampler.chunks(inputs=mode, common_noise=bool(design.common_noise)):
             accs[key].update(chunk)
     M0, Mg, diag = generators_from_accumulators(accs, basis, design, estimation, kind, callback)
     meta = {"system": getattr(system, "name", type(system).__name__), "n_states": sampler.n_states,
@@ -362,5 +386,5 @@ def estimate_generators(
             "mass_correction": estimation.mass_correction, "excitation": design.excitation,
             "step_amplitude": design.amplitude, "diagnostics": diag}
     return TransferGenerators(M0=M0, Mg=Mg, kind=kind, dt=design.dt,
-                              estimator=estimation.estimator + ("+mass" if estimation.mass_correction else ""),
+                              estimator=f"{estimation.estimator}{'+mass' if estimation.mass_correction else ''}",
                               basis_spec=_spec_of(basis), metadata=meta)

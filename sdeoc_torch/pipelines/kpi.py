@@ -45,9 +45,12 @@ class KPIControl(Pipeline):
         basis: value basis (default: monomials of degree 0..3 in 1-D, 1..4 otherwise).
         policy_basis: basis of the policy (default: the value basis).
         k0: initial policy: "zero", "lqr" (the stochastic LQR of the linearisation) or "analytic".
-        design: the one-step data (default N = 500 uniform states, R = 100, common noise: the paper's design).
+        design: the one-step data (default: uniform states, the size of
+            :data:`~sdeoc_torch.control.kpi.KPI_DESIGN_SIZE`, the rest from the recipe).
         policy_iteration, discount, check: :class:`~sdeoc_torch.options.PolicyIterationOptions`,
             :class:`~sdeoc_torch.options.DiscountOptions`, :class:`~sdeoc_torch.options.MonteCarloCheck`.
+        recipe: "plant" or "paper" (:data:`~sdeoc_torch.options.RECIPES`): fills every field of ``design`` the
+            config leaves out (None: the design keeps its own ``recipe``, "plant" by default).
     """
 
     name = "kpi"
@@ -57,15 +60,17 @@ class KPIControl(Pipeline):
         basis: BasisFactory | nn.Module | None = None,
         policy_basis: BasisFactory | nn.Module | None = None,
         k0: str = "zero",
-        design: DataDesign = DataDesign(n_states=500, n_realizations=100, states="uniform"),
+        design: DataDesign = DataDesign(states="uniform"),
         policy_iteration: PolicyIterationOptions = PolicyIterationOptions(),
         discount: DiscountOptions = DiscountOptions(),
         check: MonteCarloCheck = MonteCarloCheck(),
+        recipe: str | None = None,
     ) -> None:
         super().__init__()
         if k0 not in INITIAL_POLICIES:
             raise ValidationError(f"k0 must be one of {INITIAL_POLICIES}, got {k0!r}")
         self.basis_spec, self.policy_basis_spec, self.k0 = basis, policy_basis, k0
+        design = design.with_recipe(recipe)
         self.design, self.options, self.discount, self.check = design, policy_iteration, discount, check
         self.result: Any = None
 

@@ -3,17 +3,19 @@
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping
+from dataclasses import asdict
 from typing import Any, cast
 
 from torch import nn
 
+from ..bases import centre_spacing
 from ..basis_factories import BasisFactory, RBFGrid, build_basis
 from ..control.model_based import galerkin_generators
 from ..methods import local_lqr_from_data, pf_controller
 from ..operators import check_contract, design_moments, edmd, generators_from_accumulators, make_accumulators
 from ..options import DataDesign, EstimationOptions, LocalLQROptions, ProgramOptions, SolverOptions
 from ..plotting import plot_density
-from ..sources import design_sampler
+from ..sources import design_sampler, resolve_design
 from .base import Pipeline, flat_options, jsonable
 from .stages import Reporter, Stage, StepStage, StreamStage
 
@@ -35,7 +37,7 @@ PF_MOVED_KEYS = {
 
 
 def _default_basis() -> RBFGrid:
-    return RBFGrid(25, scale=1.4)
+    return RBFGrid()
 
 
 class PFControl(Pipeline):
@@ -47,13 +49,15 @@ class PFControl(Pipeline):
     pf_controller`), then the common evaluation.
 
     Args:
-        basis: the RBF basis or a factory (default ``RBFGrid(25, scale=1.4)`` per dimension). With a factory the
-            data cover its box (plus ``design.margin`` widths); with a basis, the system's box (or, with a margin,
-            the centres' hull plus the margin).
+        basis: the RBF basis or a factory (default ``RBFGrid()``: its per-dimension default size and box
+            scale). With a factory the data cover its box (plus ``design.margin`` widths); with a basis, the
+            system's box (or, with a margin, the centres' hull plus the margin).
         design: the one-step data (:class:`~sdeoc_torch.options.DataDesign`).
-        estimation: estimator, ridge, mass correction, or model generators (default: EDMD with mass correction).
+        estimation: estimator, ridge, mass correction, or model generators.
         program, solver: the density program and its solve.
         local: the local LQR and its blend region.
+        recipe: "plant" or "paper" (:data:`~sdeoc_torch.options.RECIPES`): fills every field of ``design`` and
+            ``estimation`` that the config leaves out (None: each keeps its own ``recipe``, "plant" by default).
     """
 
     name = "pf"
@@ -62,17 +66,19 @@ class PFControl(Pipeline):
         self,
         basis: BasisFactory | nn.Module | None = None,
         design: DataDesign = DataDesign(),
-        estimation: EstimationOptions = EstimationOptions(mass_correction=True),
+        estimation: EstimationOptions = EstimationOptions(),
         program: ProgramOptions = ProgramOptions(),
         solver: SolverOptions = SolverOptions(),
         local: LocalLQROptions = LocalLQROptions(),
+        recipe: str | None = None,
     ) -> None:
         super().__init__()
         self.basis_spec = basis
+        design, estimation = design.with_recipe(recipe).filled(), estimation.with_recipe(recipe).filled()
         self.design, self.estimation, self.program = design, estimation, program
         self.solver, self.local_options = solver, local
         if estimation.generators == "data":
-            check_contract(estimation.estimator, design)
+            check_contract(str(estimation.estimator), design)
         self.basis: nn.Module | None = None
         self.generators: Any = None
         self.result: Any = None
@@ -86,6 +92,10 @@ class PFControl(Pipeline):
         basis = build_basis(self.basis_spec if self.basis_spec is not None else _default_basis(), system,
                             design=self.design)
         self.basis = basis
+        # the recipe's rules for this system and basis: the input amplitude, B_delta (and so the local LQR's regions)
+        self.design = resolve_design(self.design, system, self._data_basis(system, basis))
+        self.program = self.program.with_basis_spacing(centre_spacing(basis))
+        self.metrics["recipe"] = {"design": jsonable(asdict(self.design)), "delta": self.program.delta}
         reporter.scalar("pf/K", float(cast(int, basis.K)), 0)  # a GaussianRBF-like basis (DensityOCP checks K)
         if self.estimation.generators == "model":
             yield StepStage("generators", 1, lambda _: self._model_generators(system, basis))
@@ -96,12 +106,18 @@ class PFControl(Pipeline):
                         finish=lambda: self._figures(system, reporter))
 
     def _model_generators(self, system: Any, basis: nn.Module) -> dict[str, float]:
-        self.generators = galerkin_generators(system, basis, mass_correction=self.estimation.mass_correction)
+        self.generators = galerkin_generators(system, basis, mass_correction=bool(self.estimation.mass_correction))
         return {"pf/leak0_max": float(self.generators.leak0.abs().max())}
 
+    def _data_basis(self, system: Any, basis: nn.Module) -> nn.Module:
+        """The basis the data are measured against: for a grid factory the grid (for a learned basis, the grid it
+        starts from: the data are drawn before the learning); for a given basis, itself."""
+        spec = self.basis_spec if self.basis_spec is not None else _default_basis()
+        return spec.grid(system) if isinstance(spec, RBFGrid) else basis
+
     def _sampler(self, system: Any, basis: nn.Module) -> Any:
-        """The data cover a grid factory's box widened by the margin in the *grid's* widths (for a learned basis,
-        the grid it starts from: the data are drawn before the learning); for a given basis, its own widths."""
+        """The data cover a grid factory's box widened by the margin in the grid's widths; for a given basis, the
+        margin is in its own widths."""
         spec = self.basis_spec if self.basis_spec is not None else _default_basis()
         if isinstance(spec, RBFGrid):
             return design_sampler(system, self.design, spec.grid(system), spec.basis_box(system))
@@ -110,8 +126,9 @@ class PFControl(Pipeline):
     def _data_stages(self, system: Any, basis: nn.Module) -> Iterator[Stage]:
         sampler = self._sampler(system, basis)
         modes = self.design.modes(system.m)
-        accs = make_accumulators(system, basis, self.design, check_contract(self.estimation.estimator, self.design))
-        yield StreamStage("data", sampler, modes, accs, finish=lambda: {}, common_noise=self.design.common_noise)
+        est = check_contract(str(self.estimation.estimator), self.design)
+        accs = make_accumulators(system, basis, self.design, est)
+        yield StreamStage("data", sampler, modes, accs, finish=lambda: {}, common_noise=bool(self.design.common_noise))
         yield StepStage("generators", 1, lambda _: self._estimate(system, basis, accs))
 
     def _estimate(self, system: Any, basis: nn.Module, accs: Mapping[str, Any]) -> dict[str, float]:
@@ -139,7 +156,8 @@ class PFControl(Pipeline):
 
     def _edmd_residuals(self, accs: Mapping[str, Any], keys: list[str]) -> dict[str, float]:
         """Relative EDMD residual ``|G K - A| / |A|`` per recombined input mode."""
-        G, A, _ = design_moments(list(accs.values()), self.design.excitation, self.design.amplitude)
+        G, A, _ = design_moments(list(accs.values()), str(self.design.excitation),
+                                  float(self.design.amplitude or 1.0))
         out: dict[str, float] = {}
         for i, k in enumerate(keys):
             koopman = edmd(G[i], A[i], reg=self.estimation.reg)
@@ -147,7 +165,8 @@ class PFControl(Pipeline):
         return out
 
     def _local_lqr(self, system: Any) -> dict[str, float]:
-        self.local = local_lqr_from_data(system, self.design, self.local_options, self.program.delta)
+        self.local = local_lqr_from_data(system, self.design, self.local_options,
+                                         float(self.program.delta or 0.0))
         out = {"lqr/model_residual": float(self.local.model.residual)}
         for i, k in enumerate(self.local.K.reshape(-1).tolist()):
             out[f"lqr/K{i}"] = float(k)

@@ -44,8 +44,8 @@ def value_and_policy_bases() -> tuple[Monomials, Monomials]:
 
 
 def uniform(n_states: int, n_realizations: int, dt: float = 0.01, **kw) -> DataDesign:
-    """The KPI default design (i.i.d. uniform states, u = 0 and u = e_j) at the given sizes."""
-    return DataDesign(dt=dt, n_states=n_states, n_realizations=n_realizations, states="uniform", **kw)
+    """The paper's design (i.i.d. uniform states, u = 0 and u = e_j, common noise) at the given sizes."""
+    return DataDesign(dt=dt, n_states=n_states, n_realizations=n_realizations, states="uniform", recipe="paper", **kw)
 
 
 def pi(**kw) -> PolicyIterationOptions:
@@ -227,9 +227,13 @@ def test_series_evaluation_is_a_finite_horizon_value() -> None:
     assert float(w_series[0]) < 0.4 * float(w_inf[0])
 
 
-def test_default_design_is_the_papers_uniform_unit_step_data() -> None:
+def test_default_design_is_uniform_unit_step_data_with_fresh_noise() -> None:
+    # the plant recipe: a plant cannot replay noise; KPI keeps u = 0 and the unit steps (its EDMD's bias under +-a)
     kpi = KoopmanPolicyIteration(lq(), Monomials(1, (1, 2)))
-    assert kpi.design == DataDesign(states="uniform")
+    assert kpi.design == DataDesign(n_states=5000, n_realizations=100, states="uniform", margin=0.0,
+                                    common_noise=False, excitation="step", amplitude=1.0)
+    paper = KoopmanPolicyIteration(lq(), Monomials(1, (1, 2)), DataDesign(states="uniform", recipe="paper"))
+    assert paper.design.common_noise is True and paper.design.margin == 0.0
     assert kpi.sampler.state_design == "uniform" and kpi.sampler.n_states == kpi.design.n_states
     assert list(kpi.design.modes(1).values()) == ["zero", ("step", 0, 1.0)]
     assert kpi.options == PolicyIterationOptions() and kpi.discount == DiscountOptions()
@@ -279,7 +283,7 @@ def test_other_data_designs_reach_the_stochastic_riccati_value(design: dict) -> 
     res = KoopmanPolicyIteration(lq(a, b, s, r), basis, dd, pi(closed_loop="projected"), policy_basis=pbasis).fit()
     assert res.converged and res.meta["n_states"] == 2000
     assert {k: res.meta[k] for k in ("states", "excitation", "amplitude")} == {
-        "states": dd.states, "excitation": dd.excitation, "amplitude": dd.amplitude}
+        "states": dd.states, "excitation": dd.excitation or "step", "amplitude": dd.amplitude or 1.0}
     assert abs(float(res.W[basis.index_of((2,))]) - p) / p < 0.03
 
 

@@ -42,8 +42,8 @@ def test_ornstein_uhlenbeck_spectrum():
     theta, dt = 1.0, 0.05
     system = OrnsteinUhlenbeck(theta=theta, sigma=0.5)
     basis = Monomials(1, degree=(0, 3))
-    gens = estimate_generators(system, basis, DataDesign(dt=dt, n_states=4000, n_realizations=200, seed=1),
-                               kind="koopman")
+    paper = DataDesign(dt=dt, n_states=4000, n_realizations=200, seed=1, recipe="paper")
+    gens = estimate_generators(system, basis, paper, EstimationOptions(recipe="paper"), kind="koopman")
     L0 = gens.L0
     ev = torch.linalg.eigvals(L0).real.sort(descending=True).values
     k = torch.arange(4, dtype=torch.float64)
@@ -89,8 +89,9 @@ def test_control_generator_constant_g(mass):
     system = get_system("scalar_pf")
     basis = GaussianRBF.grid([[-12, 12]], 41)
     with pytest.warns(IllConditionedWarning):  # cond(G) ~1e11 on this overlapping basis: said, not hidden
-        gens = estimate_generators(system, basis, DataDesign(dt=0.01, n_states=3000, n_realizations=40, seed=0),
-                                   EstimationOptions(estimator="edmd", mass_correction=mass), kind="pf")
+        paper = DataDesign(dt=0.01, n_states=3000, n_realizations=40, seed=0, recipe="paper")
+        gens = estimate_generators(system, basis, paper, EstimationOptions(estimator="edmd", mass_correction=mass),
+                                   kind="pf")
     xs = torch.linspace(-6, 6, 121, dtype=torch.float64)[:, None]
     v = torch.exp(-((basis.centers[:, 0] - 1.0) ** 2) / (2 * 1.5**2))
     est = basis(xs) @ (gens.Mg[0] @ v)

@@ -170,8 +170,9 @@ def test_split_realisations_chunking_and_merge_equal_the_whole():
 def test_estimate_generators_gedmd_pf_is_dual_of_koopman_and_pools_diffusion():
     sysm = get_system("scalar_pf")
     basis = GaussianRBF.grid([[-10, 10]], 21)
-    design = DataDesign(dt=0.01, n_states=400, n_realizations=50, states="grid", common_noise=False, seed=3)
-    est = EstimationOptions(estimator="gedmd")
+    design = DataDesign(dt=0.01, n_states=400, n_realizations=50, states="grid", common_noise=False, seed=3,
+                        recipe="paper")
+    est = EstimationOptions(estimator="gedmd", recipe="paper")
     pf = estimate_generators(sysm, basis, design, est, kind="pf")
     kp = estimate_generators(sysm, basis, design, est, kind="koopman")
     Lam = basis.gram()

@@ -34,7 +34,7 @@ def test_pipeline_generators_equal_estimate_generators(estimator, common):
     # the widened box given explicitly (no margin on top): the pipeline's margin must be exactly this box
     ref = estimate_generators(system, basis,
                               DataDesign(dt=0.01, n_states=200, n_realizations=20, common_noise=common, seed=7,
-                                         excitation="symmetric", amplitude=4.0),
+                                         excitation="symmetric", amplitude=4.0, margin=0.0),
                               EstimationOptions(estimator=estimator, mass_correction=True), box=box)
     M0, Mg = pipe.generators
     for got, want in ((M0, ref.M0), (Mg, ref.Mg)):

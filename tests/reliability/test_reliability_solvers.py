@@ -311,7 +311,7 @@ def test_every_way_all_solvers_fail(tiny, monkeypatch, case):
         pattern = r"\('CLARABEL', 'optimal but constraint residual .*\('SCS', '\w+ but constraint residual"
     elif case == "named solver fails, no fallback":
         opts, kw, expect = {"CLARABEL": {"max_iter": 1}}, {"solver": "CLARABEL"}, ["CLARABEL"]
-        pattern = r"attempts: \[\('CLARABEL', 'user_limit'\)\]$"
+        pattern = r"attempts: \[\('CLARABEL', 'user_limit'\)\]\. Change: "
     elif case == "all report infeasible_inaccurate":
         monkeypatch.setattr(cp.Problem, "solve", _fake_status(cp.INFEASIBLE_INACCURATE))
         err = InfeasibleProblemError
@@ -327,6 +327,9 @@ def test_every_way_all_solvers_fail(tiny, monkeypatch, case):
     msg = str(ei.value)
     assert re.search(pattern, msg), msg
     assert [s for s in ("CLARABEL", "SCS") if f"('{s}'," in msg] == expect
+    # the message says what to change, by config keys
+    remedy = "method.init_args.program.delta" if err is InfeasibleProblemError else "method.init_args.solver.name"
+    assert remedy in msg and "method.init_args.program.constraint" in msg, msg
     # a failed solve leaves the object usable: undo the fault and the same instance solves
     monkeypatch.undo()
     if case not in ("both hit iteration limits", "named solver fails, no fallback"):
