@@ -53,6 +53,8 @@ from sdeoc_torch.pipelines import (
     PF_MOVED_KEYS,
     EvaluationConfig,
     KPIControl,
+    LoggedData,
+    LogSource,
     PFControl,
     Pipeline,
     Reporter,
@@ -62,6 +64,7 @@ from sdeoc_torch.pipelines import (
 )
 from sdeoc_torch.progress import ProgressOptions
 from sdeoc_torch.systems import ControlAffineSDE
+from sdeoc_torch.task import Task, check_task_agrees
 
 __all__ = ["build_parser", "main"]
 
@@ -80,7 +83,13 @@ def build_parser() -> ArgumentParser:
                    help="lightning: Trainer per stage (checkpoints, TensorBoard); plain: a simple loop (PNG only)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: leave torch's default)")
     p.add_argument("--float64", type=bool, default=True, help="set torch's default dtype to float64")
-    p.add_subclass_arguments(ControlAffineSDE, "system", required=True, help="the SDE (class_path/init_args)")
+    p.add_subclass_arguments(ControlAffineSDE, "system", required=False,
+                             help="the SDE (class_path/init_args); with --data: the judge (and the cost, without "
+                                  "a task)")
+    p.add_argument("--task", type=dict[str, Any] | None, default=None,
+                   help="a task without dynamics (with --data): {n, m, box, q_matrix or q: 'module:function', r, "
+                        "discount}")
+    p.add_class_arguments(LoggedData, "data", help="a log of transitions to estimate from (--data FILE: data.path)")
     p.add_subclass_arguments(Pipeline, "method", required=True, help="the method (class_path/init_args)")
     p.add_class_arguments(EvaluationConfig, "evaluation", help="closed-loop judging (docs/JUDGING.md)")
     p.add_class_arguments(TrainerOptions, "trainer", help="Lightning Trainer options")
@@ -183,6 +192,51 @@ def _export_program(controller: Any, path: Path, meta: dict[str, Any], probe: to
         return None
 
 
+def _data_shorthand(argv: Sequence[str]) -> list[str]:
+    """``--data FILE`` (and ``--data=FILE``) as ``--data.path FILE``."""
+    out: list[str] = []
+    for a in argv:
+        if a == "--data":
+            out.append("--data.path")
+        elif a.startswith("--data="):
+            out.append("--data.path=" + a.split("=", 1)[1])
+        else:
+            out.append(a)
+    return out
+
+
+def _sources(init: Any, pipeline: Pipeline, parser: ArgumentParser) -> tuple[Any, Any]:
+    """``(system or None, the task the artifacts describe)``; with a log the pipeline gets its
+    :class:`LogSource` (a task of its own, or the cost view of the system, which then judges only)."""
+    system, spec, data = init.system, init.task, init.data
+    if not isinstance(data, LoggedData):
+        data = LoggedData(**dict(data or {}))
+    if data.path is None:
+        if spec is not None:
+            parser.error("a task without dynamics needs a log to estimate from: give --data FILE (or data.path)")
+        if system is None:
+            parser.error("give a system (system.class_path), or a log (--data FILE) with a task or a system")
+        return system, system
+    task = None
+    if spec is not None:
+        try:
+            task = Task(**dict(spec))
+        except TypeError as e:
+            parser.error(f"invalid task: {e} (keys: n, m, box, q_matrix or q, r, discount, name)")
+        except ValidationError as e:
+            parser.error(f"invalid task: {e}")
+    if task is None and system is None:
+        parser.error("a log needs a task (task: {n, m, box, q_matrix or q, r}) or a system whose cost to use")
+    if task is not None and system is not None:
+        try:
+            check_task_agrees(task, system)
+        except ValidationError as e:
+            parser.error(str(e))
+    source = LogSource(data, task)
+    pipeline.use_log(source)
+    return system, system if system is not None else task
+
+
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Parse ``argv``, run, write the artifacts; returns ``{"out": path, "metrics": ..., "pipeline": ...}``.
 
@@ -190,7 +244,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     command is printed and the exit status is 128 + the signal number)."""
     _show_progress()
     parser = build_parser()
-    argv = list(argv) if argv is not None else sys.argv[1:]
+    argv = _data_shorthand(list(argv) if argv is not None else sys.argv[1:])
     try:
         _check_old_keys(argv)
     except ValidationError as e:
@@ -207,7 +261,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         init = parser.instantiate(cfg) if hasattr(parser, "instantiate") else parser.instantiate_classes(cfg)
     except (ValidationError, ValueError, TypeError) as e:
         parser.error(f"invalid configuration: {e}")
-    system, pipeline = init.system, init.method
+    pipeline = init.method
+    try:
+        system, subject = _sources(init, pipeline, parser)
+    except ValidationError as e:
+        parser.error(f"invalid configuration: {e}")
     evaluation: EvaluationConfig | None = init.evaluation if cfg.evaluate else None
     # several processes (--trainer.strategy ddp / devices > 1, torchrun, srun): only global rank 0 writes
     rank_zero = env_is_rank_zero()
@@ -236,9 +294,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         return {"out": out, "metrics": None, "pipeline": pipeline, "paths": {}}
 
     # artifacts
-    probe = system.sample_box(16, generator=torch.Generator().manual_seed(0))
-    meta = {"system": system.name, "system_class": f"{type(system).__module__}.{type(system).__qualname__}",
-            "n": system.n, "m": system.m, "method": type(pipeline).__name__}
+    probe = subject.sample_box(16, generator=torch.Generator().manual_seed(0))
+    meta = {"system": subject.name, "system_class": f"{type(subject).__module__}.{type(subject).__qualname__}",
+            "n": subject.n, "m": subject.m, "method": type(pipeline).__name__}
     paths = {"controller": save_controller(pipeline.controller, out / "controller.safetensors", metadata=meta,
                                            example_input=probe)}
     if pipeline.value is not None:
@@ -247,10 +305,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if program is not None:
         paths["program"] = program
     final = _summary_metrics(pipeline)
-    metrics = {"system": system.name, "method": type(pipeline).__name__, **jsonable(pipeline.metrics),
+    metrics = {"system": subject.name, "method": type(pipeline).__name__, **jsonable(pipeline.metrics),
                "summary": final, "wall_time_s": {**pipeline.timings, "total": total}}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    reporter.hparams({"system": system.name, **pipeline.hparams()}, final)
+    reporter.hparams({"system": subject.name, **pipeline.hparams()}, final)
     reporter.flush()
     if hasattr(reporter, "close"):
         reporter.close()

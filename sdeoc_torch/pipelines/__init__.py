@@ -9,6 +9,7 @@ re-exported here.
 from ..basis_factories import BasisFactory, MonomialBasis, RBFGrid, build_basis
 from .base import EvaluationConfig, Pipeline, check_moved_keys, flat_options, jsonable, run_pipeline
 from .kpi import KPI_MOVED_KEYS, KPIControl
+from .logged import LoggedData, LogSource
 from .pf import PF_MOVED_KEYS, PFControl
 from .stages import Reporter, Stage, StepStage, StreamStage
 
@@ -24,6 +25,8 @@ __all__ = [
     "EvaluationConfig",
     "Pipeline",
     "KPIControl",
+    "LoggedData",
+    "LogSource",
     "PFControl",
     "KPI_MOVED_KEYS",
     "PF_MOVED_KEYS",

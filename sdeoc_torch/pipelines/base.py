@@ -31,10 +31,11 @@ from ..diagnostics import pipeline_diagnostics
 from ..errors import ValidationError
 from ..evaluation import BASELINES, baseline_controllers, evaluate_controllers
 from ..exact import exact_law_errors
-from ..plotting import plot_policy, plot_trajectories, plot_value
+from ..plotting import plot_history, plot_policy, plot_trajectories, plot_value
 from ..progress import ProgressOptions, StageProgress, advance, note
 from ..progress import current as current_progress
 from ..reference import solve_hjb_grid
+from .logged import LogSource
 from .stages import Reporter, Stage, StepStage, StreamStage, stage_progress
 
 __all__ = ["EvaluationConfig", "Pipeline", "run_pipeline", "flat_options", "check_moved_keys", "jsonable"]
@@ -115,6 +116,16 @@ class Pipeline:
         self.system: Any = None
         self.reporter: Reporter = Reporter()
         self.evaluation_result: Any = None
+        self.source: LogSource | None = None
+
+    def use_log(self, source: LogSource) -> Pipeline:
+        """Estimate from a log instead of the simulator (:class:`~sdeoc_torch.pipelines.logged.LogSource`): the
+        method stages then read only the task's cost, and the system a run is given (if any) judges the result.
+        Returns self."""
+        if not isinstance(source, LogSource):
+            raise ValidationError(f"source must be a LogSource, got {type(source).__name__}")
+        self.source = source
+        return self
 
     # -- to implement
     def method_stages(self, system: Any, reporter: Reporter) -> Iterator[Stage]:
@@ -126,15 +137,46 @@ class Pipeline:
 
     # -- common
     def stages(self, system: Any, reporter: Reporter, evaluation: EvaluationConfig | None = None) -> Iterator[Stage]:
-        """All stages: the method's, then (when ``evaluation`` is given) the closed-loop evaluation."""
+        """All stages: the method's, then (when ``evaluation`` is given) the closed-loop evaluation.
+
+        With a log (:meth:`use_log`) the method stages get the task (:meth:`LogSource.task_for`: the cost view of
+        ``system``, or the log's own task), never ``system`` itself; a ``validation`` stage follows them (held-out
+        one-step prediction), and ``system`` -- None for a task alone -- is used for judging only."""
         self.system = system
         self.reporter = reporter
-        yield from self.method_stages(system, reporter)
+        task = system if self.source is None else self.source.task_for(system)
+        yield from self.method_stages(task, reporter)
         if self.controller is None:
             raise ValidationError(f"{type(self).__name__} finished its stages without producing a controller")
-        self.metrics["diagnostics"] = pipeline_diagnostics(self, system)  # warns; records for metrics.json
-        if evaluation is not None:
+        # warns; records for metrics.json (the closed loop needs dynamics: a task alone is noted as unchecked)
+        self.metrics["diagnostics"] = pipeline_diagnostics(self, task if system is None else system)
+        if self.source is not None:
+            yield StepStage("validation", 1, lambda _: self._validate(), finish=lambda: self._validation_figure())
+        if evaluation is not None and system is not None:
             yield from self._evaluation_stages(system, evaluation)
+
+    def held_out_generators(self) -> tuple[Any, Any] | None:
+        """``(generators, basis)`` that the held-out validation judges (a method run on a log returns them; the
+        default None skips the validation)."""
+        return None
+
+    def _validate(self) -> dict[str, float]:
+        fitted = self.held_out_generators()
+        if fitted is None or self.source is None:
+            return {}
+        res = self.source.validate(*fitted)
+        self.metrics["validation"] = res
+        return {"validation/relative_median": res["relative_median"], "validation/relative_max": res["relative_max"],
+                "validation/train_relative_median": res["train_relative_median"]}
+
+    def _validation_figure(self) -> dict[str, float]:
+        res = self.metrics.get("validation")
+        if res:
+            series = {"held out": res["relative"], "training rows": res["train_relative"]}
+            self.reporter.figure("figures/validation", plot_history(
+                series, xlabel="observable k", logy=False,
+                title="one-step prediction error / persistence error, per observable"))
+        return {}
 
     def _baselines(self, system: Any, cfg: EvaluationConfig, with_hjb: bool) -> dict[str, Callable[[Tensor], Tensor]]:
         names = [b for b in cfg.baselines if b != "hjb" or (with_hjb and self.reference is not None)]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator, Mapping
+from dataclasses import replace
 from typing import Any, cast
 
 import torch
@@ -13,10 +14,18 @@ from ..bases import Basis
 from ..basis_factories import BasisFactory, MonomialBasis, build_basis
 from ..control.kpi import KoopmanPolicyIteration
 from ..errors import ValidationError
-from ..methods import INITIAL_POLICIES, initial_policy
-from ..options import DataDesign, DiscountOptions, MonteCarloCheck, PolicyIterationOptions
+from ..methods import INITIAL_POLICIES, initial_policy, local_lqr_from_transitions
+from ..options import (
+    DataDesign,
+    DiscountOptions,
+    EstimationOptions,
+    LocalLQROptions,
+    MonteCarloCheck,
+    PolicyIterationOptions,
+)
 from ..plotting import plot_history, plot_value_iterations
 from .base import EvaluationConfig, Pipeline, flat_options, jsonable
+from .logged import LogSource
 from .stages import Reporter, Stage, StepStage
 
 __all__ = ["KPIControl", "KPI_MOVED_KEYS"]
@@ -51,6 +60,12 @@ class KPIControl(Pipeline):
             :class:`~sdeoc_torch.options.DiscountOptions`, :class:`~sdeoc_torch.options.MonteCarloCheck`.
         recipe: "plant" or "paper" (:data:`~sdeoc_torch.options.RECIPES`): fills every field of ``design`` the
             config leaves out (None: the design keeps its own ``recipe``, "plant" by default).
+        estimation: the estimator of the generators from a log (:meth:`use_log`; default EDMD, ``reg`` of
+            ``policy_iteration``, no mass correction); designed data always use EDMD.
+
+    With a log the stages are ``data``, ``identify``, ``policy_iteration``: L0, Lg are estimated once from the
+    training split and every policy's closed loop is their projection (``policy_iteration.closed_loop`` is
+    "projected"); ``k0: lqr`` is the local LQR fitted on the log.
     """
 
     name = "kpi"
@@ -65,6 +80,7 @@ class KPIControl(Pipeline):
         discount: DiscountOptions = DiscountOptions(),
         check: MonteCarloCheck = MonteCarloCheck(),
         recipe: str | None = None,
+        estimation: EstimationOptions | None = None,
     ) -> None:
         super().__init__()
         if k0 not in INITIAL_POLICIES:
@@ -72,6 +88,9 @@ class KPIControl(Pipeline):
         self.basis_spec, self.policy_basis_spec, self.k0 = basis, policy_basis, k0
         design = design.with_recipe(recipe)
         self.design, self.options, self.discount, self.check = design, policy_iteration, discount, check
+        self.estimation = estimation
+        self.generators: Any = None
+        self.basis: Basis | None = None
         self.result: Any = None
 
     def hparams(self) -> dict[str, Any]:
@@ -84,15 +103,12 @@ class KPIControl(Pipeline):
                                         system, design=self.design))
         pbasis = None if self.policy_basis_spec is None else cast(Basis, build_basis(
             self.policy_basis_spec, system, "policy_basis", self.design))
+        if self.source is not None:  # a log: L0, Lg once from it, the projected closed loop, no simulator call
+            yield from self._logged_stages(system, basis, pbasis, self.source, reporter)
+            return
         kpi = KoopmanPolicyIteration(system, basis, self.design, self.options, self.discount, self.check,
                                      policy_basis=pbasis)
-
-        def log_iteration(info: Mapping[str, Any]) -> None:
-            it = int(info["iteration"])
-            for key in ("change", "spectral_abscissa", "lambda", "residual"):
-                reporter.scalar(f"kpi/{key}", float(info[key]), it)
-            reporter.scalar("kpi/stabilising", float(bool(info["stabilising"])), it)
-            reporter.scalar("kpi/W_norm", float(torch.as_tensor(info["W"]).norm()), it)
+        log_iteration = self._iteration_logger(reporter)
 
         def identify(_: int) -> dict[str, float]:
             kpi.identify()
@@ -104,6 +120,56 @@ class KPIControl(Pipeline):
 
         yield StepStage("identify", 1, identify)
         yield StepStage("policy_iteration", 1, iterate, finish=lambda: self._finish(system, reporter))
+
+    @staticmethod
+    def _iteration_logger(reporter: Reporter) -> Any:
+        def log_iteration(info: Mapping[str, Any]) -> None:
+            it = int(info["iteration"])
+            for key in ("change", "spectral_abscissa", "lambda", "residual"):
+                reporter.scalar(f"kpi/{key}", float(info[key]), it)
+            reporter.scalar("kpi/stabilising", float(bool(info["stabilising"])), it)
+            reporter.scalar("kpi/W_norm", float(torch.as_tensor(info["W"]).norm()), it)
+
+        return log_iteration
+
+    def _logged_stages(self, task: Any, basis: Basis, pbasis: Basis | None, source: LogSource,
+                       reporter: Reporter) -> Iterator[Stage]:
+        """``data`` (read and split the log), ``identify`` (Koopman L0, Lg of the training split, once),
+        ``policy_iteration`` (:meth:`KoopmanPolicyIteration.from_generators` on the training states)."""
+        if self.k0 == "analytic":
+            raise ValidationError("k0 = 'analytic' needs the system's closed-form law, which a log does not give: "
+                                  "use k0: zero or k0: lqr (the local LQR fitted on the log)")
+        options = replace(self.options, closed_loop="projected")  # no simulator for fresh closed-loop data
+        if options != self.options:
+            self.metrics["notes"] = ["policy_iteration.closed_loop = 'data' needs a simulator: the log is used "
+                                     "with the projected closed loop"]
+        estimation = self.estimation if self.estimation is not None else EstimationOptions(
+            estimator="edmd", reg=options.reg, mass_correction=False)
+        holder: dict[str, Any] = {}
+
+        def identify(_: int) -> dict[str, float]:
+            gens = source.generators(basis, "koopman", estimation.filled("koopman"))
+            self.generators, self.basis = gens, basis
+            self.metrics["generators"] = jsonable(gens.metadata)
+            self.metrics["data"] = source.summary()
+            train, _held = source.splits()
+            holder["kpi"] = KoopmanPolicyIteration.from_generators(
+                task, basis, gens, train.x, options, self.discount, self.check, policy_basis=pbasis)
+            return {"kpi/K": float(basis.K), "generators/cond": float(gens.metadata["diagnostics"]["cond"])}
+
+        def iterate(_: int) -> dict[str, float]:
+            k0: Any = None
+            if self.k0 == "lqr":  # the local LQR of the log's transitions near the origin
+                k0 = local_lqr_from_transitions(task, source.splits()[0], LocalLQROptions()).controller
+            self.result = holder["kpi"].fit(k0, callback=self._iteration_logger(reporter))
+            return {"kpi/iterations": float(self.result.iterations), "kpi/converged": float(self.result.converged)}
+
+        yield StepStage("data", 1, lambda _: source.load(int(basis.K)))
+        yield StepStage("identify", 1, identify)
+        yield StepStage("policy_iteration", 1, iterate, finish=lambda: self._finish(task, reporter))
+
+    def held_out_generators(self) -> tuple[Any, Any] | None:
+        return None if self.source is None or self.generators is None else (self.generators, self.basis)
 
     def _evaluation_figures(self, system: Any, reporter: Reporter, cfg: EvaluationConfig) -> dict[str, float]:
         out = super()._evaluation_figures(system, reporter, cfg)

@@ -2,21 +2,25 @@
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Iterator, Mapping
 from dataclasses import asdict
 from typing import Any, cast
 
+import torch
 from torch import nn
 
 from ..bases import centre_spacing
 from ..basis_factories import BasisFactory, RBFGrid, build_basis
 from ..control.model_based import galerkin_generators
-from ..methods import local_lqr_from_data, pf_controller
+from ..errors import ValidationError
+from ..methods import local_lqr_from_data, local_lqr_from_transitions, pf_controller
 from ..operators import check_contract, design_moments, edmd, generators_from_accumulators, make_accumulators
 from ..options import DataDesign, EstimationOptions, LocalLQROptions, ProgramOptions, SolverOptions
 from ..plotting import plot_density
 from ..sources import design_sampler, resolve_design
 from .base import Pipeline, flat_options, jsonable
+from .logged import LogSource
 from .stages import Reporter, Stage, StepStage, StreamStage
 
 __all__ = ["PFControl", "PF_MOVED_KEYS"]
@@ -38,6 +42,11 @@ PF_MOVED_KEYS = {
 
 def _default_basis() -> RBFGrid:
     return RBFGrid()
+
+
+def _centres_box(basis: nn.Module) -> list[list[float]] | None:
+    c = getattr(basis, "centers", None)
+    return None if c is None else torch.stack([c.detach().amin(0), c.detach().amax(0)], 1).tolist()
 
 
 class PFControl(Pipeline):
@@ -89,14 +98,14 @@ class PFControl(Pipeline):
                                                solver=self.solver, local=self.local_options)}
 
     def method_stages(self, system: Any, reporter: Reporter) -> Iterator[Stage]:
-        basis = build_basis(self.basis_spec if self.basis_spec is not None else _default_basis(), system,
-                            design=self.design)
-        self.basis = basis
+        if self.source is not None:  # a log: the data, generators and local LQR from it, no simulator call
+            yield from self._logged_stages(system, self.source, reporter)
+            return
+        basis = self._build_basis(system, self.basis_spec if self.basis_spec is not None else _default_basis(),
+                                  reporter)
         # the recipe's rules for this system and basis: the input amplitude, B_delta (and so the local LQR's regions)
         self.design = resolve_design(self.design, system, self._data_basis(system, basis))
-        self.program = self.program.with_basis_spacing(centre_spacing(basis))
         self.metrics["recipe"] = {"design": jsonable(asdict(self.design)), "delta": self.program.delta}
-        reporter.scalar("pf/K", float(cast(int, basis.K)), 0)  # a GaussianRBF-like basis (DensityOCP checks K)
         if self.estimation.generators == "model":
             yield StepStage("generators", 1, lambda _: self._model_generators(system, basis))
         else:
@@ -104,6 +113,53 @@ class PFControl(Pipeline):
         yield StepStage("local_lqr", 1, lambda _: self._local_lqr(system))
         yield StepStage("program", 1, lambda _: self._program(system, basis),
                         finish=lambda: self._figures(system, reporter))
+
+    def _build_basis(self, system: Any, spec: Any, reporter: Reporter) -> nn.Module:
+        basis = build_basis(spec, system, design=self.design)
+        self.basis = basis
+        self.program = self.program.with_basis_spacing(centre_spacing(basis))
+        reporter.scalar("pf/K", float(cast(int, basis.K)), 0)  # a GaussianRBF-like basis (DensityOCP checks K)
+        return basis
+
+    def _logged_stages(self, task: Any, source: LogSource, reporter: Reporter) -> Iterator[Stage]:
+        """``data`` (read and split the log), ``generators`` (the regression on the training split),
+        ``local_lqr`` (fitted on the logged transitions near the origin), ``program``. An :class:`RBFGrid` without
+        its own box is laid on the box of the logged states (:meth:`LogSource.state_box`, scale 1), so that every
+        bump sees data."""
+        if self.estimation.generators != "data":
+            raise ValidationError("estimation.generators = 'model' needs the model, and a log has none: use "
+                                  "estimation.generators = 'data'")
+        yield StepStage("data", 1, lambda _: source.load())
+        spec = self.basis_spec if self.basis_spec is not None else _default_basis()
+        if isinstance(spec, RBFGrid) and spec.box is None:
+            spec = copy.copy(spec)
+            spec.box, spec.scale = source.state_box().tolist(), 1.0
+        basis = self._build_basis(task, spec, reporter)
+        self.metrics["recipe"] = {"estimation": jsonable(asdict(self.estimation)), "delta": self.program.delta,
+                                  "basis_box": _centres_box(basis)}
+
+        def estimate(_: int) -> dict[str, float]:
+            self.generators = source.generators(basis, "pf", self.estimation)
+            self.metrics["generators"] = jsonable(self.generators.metadata)
+            self.metrics["data"] = source.summary()
+            diag = self.generators.metadata.get("diagnostics", {})
+            out = {"generators/cond": float(diag.get("cond", float("nan")))}
+            if "mass_defect_before" in diag:
+                out["pf/mass_defect_before"] = float(diag["mass_defect_before"])
+            return out
+
+        def local(_: int) -> dict[str, float]:
+            train, _held = source.splits()
+            self.local = local_lqr_from_transitions(task, train, self.local_options, float(self.program.delta or 0.0))
+            return self._local_scalars()
+
+        yield StepStage("generators", 1, estimate)
+        yield StepStage("local_lqr", 1, local)
+        yield StepStage("program", 1, lambda _: self._program(task, basis),
+                        finish=lambda: self._figures(task, reporter))
+
+    def held_out_generators(self) -> tuple[Any, Any] | None:
+        return None if self.source is None else (self.generators, self.basis)
 
     def _model_generators(self, system: Any, basis: nn.Module) -> dict[str, float]:
         self.generators = galerkin_generators(system, basis, mass_correction=bool(self.estimation.mass_correction))
@@ -167,6 +223,9 @@ class PFControl(Pipeline):
     def _local_lqr(self, system: Any) -> dict[str, float]:
         self.local = local_lqr_from_data(system, self.design, self.local_options,
                                          float(self.program.delta or 0.0))
+        return self._local_scalars()
+
+    def _local_scalars(self) -> dict[str, float]:
         out = {"lqr/model_residual": float(self.local.model.residual)}
         for i, k in enumerate(self.local.K.reshape(-1).tolist()):
             out[f"lqr/K{i}"] = float(k)

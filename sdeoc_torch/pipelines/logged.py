@@ -1,0 +1,225 @@
+"""Logged transitions as the data source of a pipeline: the log, its held-out split, what is estimated from it.
+
+A pipeline without a source draws designed one-step data from its simulator; one given a :class:`LogSource`
+(:meth:`~sdeoc_torch.pipelines.Pipeline.use_log`, or ``train.py --data FILE``) estimates everything from the log
+instead -- the generators (:func:`~sdeoc_torch.operators.generators_from_transitions` on the training split, streamed
+in chunks), the local LQR (:func:`~sdeoc_torch.methods.local_lqr_from_transitions`) -- and reads only the cost of the
+task (:class:`~sdeoc_torch.task.Task`), never the dynamics of a system. The held-out episodes judge the fitted
+generators by their one-step prediction error (:meth:`LogSource.validate`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from .._validation import check_int
+from ..errors import ValidationError
+from ..operators import TransferGenerators, generators_from_transitions
+from ..options import EstimationOptions
+from ..progress import advance, note
+from ..progress import current as current_progress
+from ..task import Task, check_task_agrees
+from ..transitions import NONFINITE_MODES, TransitionData, check_box, check_enough, load_transitions
+
+__all__ = ["STATE_BOX_SHARE", "LoggedData", "LogSource"]
+
+#: the share of the logged states (per coordinate) inside the box a basis on the data covers
+STATE_BOX_SHARE = 0.99
+
+
+@dataclass(frozen=True)
+class LoggedData:
+    """Where a log is and how it is read (the top-level ``data:`` block of a config).
+
+    Attributes:
+        path: the ``.npz`` log (:func:`~sdeoc_torch.transitions.load_transitions`); None: no log.
+        held_out: the share of the episodes held out for validation, in (0, 1)
+            (:meth:`~sdeoc_torch.transitions.TransitionData.split`).
+        split_seed: the seed of that split.
+        nonfinite: "error" (refuse a row holding NaN or inf) or "drop" (drop such rows, with a warning).
+        chunk_size: transitions per streamed chunk of the estimation (working memory).
+    """
+
+    path: str | None = None
+    held_out: float = 0.2
+    split_seed: int = 0
+    nonfinite: str = "error"
+    chunk_size: int = 65536
+
+    def __post_init__(self) -> None:
+        if self.path is not None and not isinstance(self.path, str):
+            raise ValidationError(f"data.path must be a file name, got {self.path!r}")
+        if not 0.0 < float(self.held_out) < 1.0:
+            raise ValidationError(f"data.held_out must be a share in (0, 1), got {self.held_out!r}")
+        if self.nonfinite not in NONFINITE_MODES:
+            raise ValidationError(f"data.nonfinite must be one of {NONFINITE_MODES}, got {self.nonfinite!r}")
+        object.__setattr__(self, "held_out", float(self.held_out))
+        object.__setattr__(self, "split_seed", check_int(self.split_seed, "data.split_seed", minimum=0))
+        object.__setattr__(self, "chunk_size", check_int(self.chunk_size, "data.chunk_size"))
+
+
+class _CountedChunks:
+    """A log whose ``chunks`` advance the open stage's counter by one per chunk (same rows, same order)."""
+
+    def __init__(self, data: TransitionData) -> None:
+        self.data = data
+        self.x, self.u, self.y, self.dt = data.x, data.u, data.y, data.dt
+
+    def chunks(self, size: int) -> Iterator[tuple[Tensor, Tensor, Tensor]]:
+        counter = current_progress()
+        if counter is not None:
+            counter.update(0, total=math.ceil(self.data.N / size), unit="chunks")
+        for chunk in self.data.chunks(size):
+            yield chunk
+            advance()
+
+
+class LogSource:
+    """A log as a pipeline's data source.
+
+    Args:
+        data: the log, read when the ``data`` stage runs (:class:`LoggedData`), or a
+            :class:`~sdeoc_torch.transitions.TransitionData` already in memory (then ``options`` sets the split).
+        task: the task (:class:`~sdeoc_torch.task.Task`); None: the cost view of the system the pipeline is run on
+            (:meth:`Task.from_system`). With both, the system is for judging only and must agree with the task.
+        options: the split and chunk size for in-memory ``data`` (default ``LoggedData()``).
+
+    After the ``data`` stage: :attr:`train`, :attr:`held` (the split by episodes), :attr:`task`.
+    """
+
+    def __init__(self, data: LoggedData | TransitionData, task: Task | None = None,
+                 options: LoggedData | None = None) -> None:
+        if isinstance(data, LoggedData):
+            if data.path is None:
+                raise ValidationError("data.path is not set: give the log's file (train.py --data FILE)")
+            self.options, self._data = data, None
+        elif isinstance(data, TransitionData):
+            self.options, self._data = options if options is not None else LoggedData(), data
+        else:
+            raise ValidationError(f"data must be LoggedData (a file) or TransitionData, got {type(data).__name__}")
+        if task is not None and not isinstance(task, Task):
+            raise ValidationError(f"task must be a sdeoc_torch.task.Task, got {type(task).__name__}")
+        self.given_task = task
+        self.task: Task | None = task
+        self.train: TransitionData | None = None
+        self.held: TransitionData | None = None
+
+    def task_for(self, system: Any) -> Task:
+        """The task the method reads: the given one (checked against ``system`` when there is one), else the cost
+        view of ``system``."""
+        if self.given_task is None:
+            if system is None:
+                raise ValidationError("logged data need a task or a system: name a task (n, m, box, q_matrix or q, "
+                                      "r) or a system whose cost to use")
+            self.task = Task.from_system(system)
+        else:
+            if system is not None:
+                check_task_agrees(self.given_task, system)
+            self.task = self.given_task
+        return self.task
+
+    def load(self, K: int | None = None) -> dict[str, float]:
+        """The ``data`` stage: read the log (checked against the task's m and box), split it by episodes, check
+        that the training split has enough transitions for K basis functions (when given)."""
+        task = self._task()
+        if self._data is None:
+            note(reading=str(self.options.path))
+            data = load_transitions(str(self.options.path), nonfinite=self.options.nonfinite, m=task.m, box=task.box)
+        else:
+            data = self._data
+            if data.m != task.m:
+                raise ValidationError(f"the log's u has {data.m} columns, the task has m = {task.m} inputs")
+            check_box(data, task.box)
+        self.train, self.held = data.split(self.options.held_out, self.options.split_seed)
+        if K is not None:
+            check_enough(self.train, K)
+        inside = ((data.x >= task.box[:, 0]) & (data.x <= task.box[:, 1])).all(1).double().mean()
+        return {"data/N": float(data.N), "data/N_train": float(self.train.N), "data/N_held": float(self.held.N),
+                "data/dt": float(data.dt), "data/share_in_box": float(inside),
+                "data/max_abs_u": float(data.u.abs().max())}
+
+    def state_box(self, share: float = STATE_BOX_SHARE) -> Tensor:
+        """``(n, 2)``: per coordinate, the central ``share`` of the training states ``x`` (quantiles ``(1 - share)
+        / 2`` and ``(1 + share) / 2``, so a few far excursions do not stretch it); the box a basis on the data
+        covers."""
+        train, _ = self.splits()
+        step = max(1, train.N // 2**20)  # torch.quantile's input limit; an even subsample is plenty
+        x = train.x[::step].to(torch.float64)
+        lo, hi = (1.0 - share) / 2.0, (1.0 + share) / 2.0
+        q = torch.quantile(x, torch.tensor([lo, hi], dtype=torch.float64, device=x.device), dim=0)  # (2, n)
+        return q.T.contiguous().cpu()
+
+    def summary(self) -> dict[str, Any]:
+        """What was read, for metrics.json."""
+        train, held = self.splits()
+        return {"path": self.options.path, "N_train": train.N, "N_held": held.N, "dt": train.dt,
+                "held_out": self.options.held_out, "split_seed": self.options.split_seed,
+                "state_range": torch.stack([train.x.amin(0), train.x.amax(0)], 1).tolist(),
+                "input_range": torch.stack([train.u.amin(0), train.u.amax(0)], 1).tolist()}
+
+    def generators(self, basis: Any, kind: str, estimation: EstimationOptions) -> TransferGenerators:
+        """The generators of the training split (streamed; the stage's counter counts the chunks)."""
+        train, _ = self.splits()
+        return generators_from_transitions(_CountedChunks(train), basis, kind=kind, estimation=estimation,
+                                           chunk_size=self.options.chunk_size)
+
+    def validate(self, generators: TransferGenerators, basis: Any) -> dict[str, Any]:
+        """One-step prediction of the observables on the held-out episodes: ``psi(y) ~ psi(x) + dt (L0 + sum_j u_j
+        L_j)' psi(x)`` with the Koopman form of ``generators`` (P-F forms are turned back, ``L = Lam^-1 M' Lam``).
+
+        Per observable k: ``rmse`` of that prediction, ``rmse_persistence`` of ``psi(y) ~ psi(x)`` and their ratio
+        ``relative`` (below 1: the generators explain part of the step; the noise of one step bounds what any
+        model can explain). Also the same ratios on as many training rows (``train_relative``), to see
+        over-fitting."""
+        train, held = self.splits()
+        L0, Lg = _koopman_forms(generators, basis)
+        out = {"held": _prediction_errors(held, basis, L0, Lg, self.options.chunk_size)}
+        rows = torch.arange(min(train.N, held.N), device=train.x.device)
+        out["train"] = _prediction_errors(train.subset(rows), basis, L0, Lg, self.options.chunk_size)
+        rel_h, rel_t = out["held"]["relative"], out["train"]["relative"]
+        return {"n_held": held.N, "rmse": out["held"]["rmse"], "rmse_persistence": out["held"]["rmse_persistence"],
+                "relative": rel_h, "train_relative": rel_t,
+                "relative_median": float(torch.tensor(rel_h).median()),
+                "relative_max": float(torch.tensor(rel_h).max()),
+                "train_relative_median": float(torch.tensor(rel_t).median())}
+
+    def _task(self) -> Task:
+        if self.task is None:
+            raise ValidationError("the log's task is not known yet: call task_for(system) first")
+        return self.task
+
+    def splits(self) -> tuple[TransitionData, TransitionData]:
+        """``(train, held)`` of the log (after the ``data`` stage)."""
+        if self.train is None or self.held is None:
+            raise ValidationError("the log is not read yet: run the data stage (LogSource.load) first")
+        return self.train, self.held
+
+
+def _koopman_forms(generators: TransferGenerators, basis: Any) -> tuple[Tensor, Tensor]:
+    M0, Mg = generators.M0.to(torch.float64), generators.Mg.to(torch.float64)
+    if generators.kind == "koopman":
+        return M0, Mg
+    Lam = basis.gram().detach().to(torch.float64)
+    M = torch.cat([M0.unsqueeze(0), Mg])
+    L = torch.linalg.solve(Lam, M.transpose(1, 2) @ Lam)  # the inverse of M = Lam^-1 L' Lam
+    return L[0], L[1:]
+
+
+@torch.no_grad()
+def _prediction_errors(data: TransitionData, basis: Any, L0: Tensor, Lg: Tensor, size: int) -> dict[str, Any]:
+    err = torch.zeros(L0.shape[0], dtype=torch.float64)
+    base = torch.zeros_like(err)
+    for x, u, y in data.chunks(size):
+        P, Py = basis(x).to(torch.float64), basis(y).to(torch.float64)
+        rate = P @ L0 + torch.einsum("bj,bk,jkl->bl", u.to(torch.float64), P, Lg)
+        err += (P + data.dt * rate - Py).square().sum(0)
+        base += (Py - P).square().sum(0)
+    rmse, rmse0 = (err / data.N).sqrt(), (base / data.N).sqrt()
+    rel = torch.where(rmse0 > 0, rmse / rmse0.clamp_min(1e-300), torch.zeros_like(rmse))
+    return {"rmse": rmse.tolist(), "rmse_persistence": rmse0.tolist(), "relative": rel.tolist()}
