@@ -134,8 +134,9 @@ class KPIControl(Pipeline):
 
     def _logged_stages(self, task: Any, basis: Basis, pbasis: Basis | None, source: LogSource,
                        reporter: Reporter) -> Iterator[Stage]:
-        """``data`` (read and split the log), ``identify`` (Koopman L0, Lg of the training split, once),
-        ``policy_iteration`` (:meth:`KoopmanPolicyIteration.from_generators` on the training states)."""
+        """``data`` (read and split the log), ``identify`` (Koopman L0, Lg, once, of the training transitions that
+        start in the task's box: the value is fitted there, and monomial moments would be ruled by far excursions),
+        ``policy_iteration`` (:meth:`KoopmanPolicyIteration.from_generators` on those states)."""
         if self.k0 == "analytic":
             raise ValidationError("k0 = 'analytic' needs the system's closed-form law, which a log does not give: "
                                   "use k0: zero or k0: lqr (the local LQR fitted on the log)")
@@ -148,14 +149,15 @@ class KPIControl(Pipeline):
         holder: dict[str, Any] = {}
 
         def identify(_: int) -> dict[str, float]:
-            gens = source.generators(basis, "koopman", estimation.filled("koopman"))
+            rows = source.in_box(task.box)  # the value is fitted on D; far excursions would rule polynomial moments
+            gens = source.generators(basis, "koopman", estimation.filled("koopman"), rows)
             self.generators, self.basis = gens, basis
             self.metrics["generators"] = jsonable(gens.metadata)
-            self.metrics["data"] = source.summary()
-            train, _held = source.splits()
+            self.metrics["data"] = {**source.summary(), "N_in_box": rows.N}
             holder["kpi"] = KoopmanPolicyIteration.from_generators(
-                task, basis, gens, train.x, options, self.discount, self.check, policy_basis=pbasis)
-            return {"kpi/K": float(basis.K), "generators/cond": float(gens.metadata["diagnostics"]["cond"])}
+                task, basis, gens, rows.x, options, self.discount, self.check, policy_basis=pbasis)
+            return {"kpi/K": float(basis.K), "kpi/N_in_box": float(rows.N),
+                    "generators/cond": float(gens.metadata["diagnostics"]["cond"])}
 
         def iterate(_: int) -> dict[str, float]:
             k0: Any = None

@@ -163,9 +163,21 @@ class LogSource:
                 "state_range": torch.stack([train.x.amin(0), train.x.amax(0)], 1).tolist(),
                 "input_range": torch.stack([train.u.amin(0), train.u.amax(0)], 1).tolist()}
 
-    def generators(self, basis: Any, kind: str, estimation: EstimationOptions) -> TransferGenerators:
-        """The generators of the training split (streamed; the stage's counter counts the chunks)."""
+    def in_box(self, box: Any) -> TransitionData:
+        """The training transitions whose state ``x`` lies in ``box`` (``(n, 2)``); an error when none does."""
         train, _ = self.splits()
+        b = torch.as_tensor(box, dtype=torch.float64).to(train.x.device)
+        inside = ((train.x >= b[:, 0]) & (train.x <= b[:, 1])).all(1)
+        if not bool(inside.any()):
+            raise ValidationError(f"no logged state of the training split lies in the box {b.tolist()}: log states "
+                                  "inside the task's box")
+        return train.subset(inside)
+
+    def generators(self, basis: Any, kind: str, estimation: EstimationOptions,
+                   data: TransitionData | None = None) -> TransferGenerators:
+        """The generators of ``data`` (default the training split; streamed, the stage's counter counts the
+        chunks)."""
+        train = self.splits()[0] if data is None else data
         return generators_from_transitions(_CountedChunks(train), basis, kind=kind, estimation=estimation,
                                            chunk_size=self.options.chunk_size)
 
