@@ -1,0 +1,50 @@
+"""Control-affine systems that are not among the benchmarks, written as a user writes one (docs: README, "your own
+system"), to check that the library's defaults work without hand tuning (benchmarks/RECIPES.md).
+
+Use them from a config with ``system: {class_path: recipe_systems.CubicGain1D}`` and ``PYTHONPATH=benchmarks``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from sdeoc_torch.systems import ControlAffineSDE
+
+
+class CubicGain1D(ControlAffineSDE):
+    """dx = (0.5 x - 0.2 x^3 + (1 + 0.3 x^2) u) dt + 0.4 x dW, q = x^2, r = 1, D = [-3, 3] (open loop unstable at
+    0, stable at +-1.58; a state-dependent input gain; multiplicative noise)."""
+
+    def __init__(self) -> None:
+        super().__init__(n=1, m=1, p=1, sigma=0.4, r=1.0, box=((-3.0, 3.0),), name="cubic_gain_1d",
+                         q_matrix=torch.eye(1, dtype=torch.float64))
+
+    def f(self, x: Tensor) -> Tensor:
+        return 0.5 * x - 0.2 * x**3
+
+    def g(self, x: Tensor) -> Tensor:
+        return (1.0 + 0.3 * x**2).unsqueeze(-1)
+
+    def noise(self, x: Tensor) -> Tensor:
+        return x.unsqueeze(-1)
+
+
+class Pendulum2D(ControlAffineSDE):
+    """x1' = x2, x2' = sin(x1) - 0.2 x2 + (1 + 0.2 cos x1) u; noise 0.3 x1 dW on x2; q = |x|^2, r = 1, D = [-2, 2]^2
+    (an inverted pendulum about its upright position: open loop unstable at 0)."""
+
+    def __init__(self) -> None:
+        super().__init__(n=2, m=1, p=1, sigma=0.3, r=1.0, box=((-2.0, 2.0), (-2.0, 2.0)), name="pendulum_2d",
+                         q_matrix=torch.eye(2, dtype=torch.float64))
+
+    def f(self, x: Tensor) -> Tensor:
+        return torch.stack((x[:, 1], torch.sin(x[:, 0]) - 0.2 * x[:, 1]), dim=-1)
+
+    def g(self, x: Tensor) -> Tensor:
+        gx = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype, device=x.device)
+        gx[:, 1, 0] = 1.0 + 0.2 * torch.cos(x[:, 0])
+        return gx
+
+    def noise(self, x: Tensor) -> Tensor:
+        return torch.stack((torch.zeros_like(x[:, 0]), x[:, 0]), dim=-1).unsqueeze(-1)
