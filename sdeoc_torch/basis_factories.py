@@ -10,6 +10,7 @@ from torch import Tensor, nn
 
 from ._validation import as_box, check_int, check_positive
 from .bases import GaussianRBF, Monomials
+from .bases.placement import PLACEMENTS, place_centers, spacing_widths
 from .errors import ValidationError
 from .options import DataDesign
 
@@ -23,7 +24,7 @@ GRID_SCALE = 1.8
 GRID_WIDTH_FACTOR = {1: 0.75}
 
 __all__ = ["GRID_POINTS_PER_DIM", "GRID_SCALE", "GRID_WIDTH_FACTOR", "BasisFactory", "RBFGrid", "MonomialBasis",
-           "build_basis"]
+           "build_basis", "RBFScattered"]
 
 
 class BasisFactory:
@@ -118,3 +119,49 @@ def build_basis(spec: BasisFactory | nn.Module, system: Any, name: str = "basis"
         raise ValidationError(f"{name} must be a basis on R^{system.n}, got {basis!r}")
     return basis
 
+
+class RBFScattered(BasisFactory):
+    """Gaussian RBFs at data-placed centres (:func:`sdeoc_torch.bases.placement.place_centers`): ``num_centers``
+    centres by seeded k-means or farthest-point sampling on ``n_samples`` states uniform in the basis box, with
+    one width per dimension, ``width_factor`` times the centres' nearest-neighbour spacing
+    (:func:`~sdeoc_torch.bases.placement.spacing_widths`). ``K`` is chosen freely in any dimension (a grid needs
+    ``q^n``).
+
+    Args:
+        num_centers: K (>= 2).
+        placement: "kmeans" or "farthest".
+        box: ``(n, 2)`` box the states are drawn in; default the system's box; scaled by ``scale`` about its centre.
+        scale: as in :class:`RBFGrid`.
+        width_factor: widths ``s_d = width_factor * spacing_d``.
+        n_samples: states drawn for the placement (default ``50 K``).
+        seed: seeds the states and the placement (the same arguments give the same basis).
+        center_at_origin: move the centre nearest to the origin onto it (the equilibrium): the P-F program removes
+            the bumps in ``B_delta`` and mass can leave only through them (a grid recipe has a centre at 0).
+    """
+
+    def __init__(self, num_centers: int = 256, placement: str = "kmeans", box: list[list[float]] | None = None,
+                 scale: float = 1.0, width_factor: float = 1.0, n_samples: int | None = None, seed: int = 0,
+                 center_at_origin: bool = True) -> None:
+        self.num_centers = check_int(num_centers, "basis.num_centers", minimum=2)
+        if placement not in PLACEMENTS:
+            raise ValidationError(f"basis.placement must be one of {PLACEMENTS}, got {placement!r}")
+        self.placement = placement
+        self.box = box
+        self.scale = check_positive(scale, "basis.scale")
+        self.width_factor = check_positive(width_factor, "basis.width_factor")
+        self.n_samples = None if n_samples is None else check_int(n_samples, "basis.n_samples")
+        self.seed = check_int(seed, "basis.seed", minimum=0)
+        self.center_at_origin = bool(center_at_origin)
+
+    def basis_box(self, system: Any) -> Tensor:
+        """The box the states of the placement are drawn in (the given or system box, scaled)."""
+        b = as_box(system.box if self.box is None else self.box, system.n, "basis.box")
+        mid, half = b.mean(1), 0.5 * (b[:, 1] - b[:, 0]) * self.scale
+        return torch.stack([mid - half, mid + half], dim=1)
+
+    def build(self, system: Any, design: DataDesign | None = None) -> nn.Module:
+        box = self.basis_box(system)
+        centers = place_centers(box, self.num_centers, self.placement, self.n_samples, self.seed)
+        if self.center_at_origin:
+            centers[int(centers.norm(dim=1).argmin())] = 0.0
+        return GaussianRBF(centers, self.width_factor * spacing_widths(centers, box))

@@ -23,7 +23,14 @@ from .bases import Basis, centre_spacing
 from .control.blending import BlendedController, LocalDensity
 from .control.density_ocp import DensityOCP, DensityOCPSolution
 from .control.kpi import KoopmanPolicyIteration, KPIResult
-from .control.lqr import LinearFeedback, LocalLQR, design_local_lqr, fit_linear_dmd, fit_local_linear_model
+from .control.lqr import (
+    LinearFeedback,
+    LocalLQR,
+    design_local_lqr,
+    fit_linear_dmd,
+    fit_local_linear_model,
+    state_cost_matrix,
+)
 from .control.model_based import galerkin_generators
 from .errors import ValidationError
 from .operators import estimate_generators
@@ -62,14 +69,14 @@ def local_lqr_from_data(system: Any, design: DataDesign, options: LocalLQROption
     """Fit a local linear model (with its noise operator) from one-step data in ``[-radius, radius]^n`` and design
     the local LQR (``options.method``). ``radius`` is ``options.fit_radius(system, delta)`` (``delta``: the P-F
     program's, the region it leaves to the local law). The data use the design's step and noise mode and the seed
-    ``design.seed + 1`` (independent of the generators' data). ``Q`` is ``system.q_matrix`` (identity when q is not
-    quadratic)."""
+    ``design.seed + 1`` (independent of the generators' data). ``Q`` is
+    :func:`~sdeoc_torch.control.lqr.state_cost_matrix` (``system.q_matrix``, else half the Hessian of q at 0)."""
     options = LocalLQROptions() if options is None else options
     design = design.filled()
     model = fit_local_linear_model(system, design.dt, options.fit_radius(system, delta), n_states=options.n_states,
                                    n_realizations=options.n_realizations, seed=design.seed + 1,
                                    common_noise=bool(design.common_noise))
-    Q = system.q_matrix if system.q_matrix is not None else torch.eye(system.n, dtype=torch.float64)
+    Q = state_cost_matrix(system)
     return design_local_lqr(model, Q, system.r, method=options.method, discount=discount_of(system))
 
 

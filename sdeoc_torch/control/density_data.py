@@ -42,6 +42,11 @@ SourceSpec = Tensor | float | Callable[[Tensor], Tensor] | None
 
 #: default points per dimension of the collocation grid are capped by the dimension (the cost grows like C K)
 _MAX_POINTS_PER_DIM = {1: 2000, 2: 80, 3: 24}
+#: from this dimension on the default collocation is scattered (a grid of q^n points outgrows the program)
+SCATTERED_FROM_DIM = 4
+#: the default scattered collocation: this many points per basis function, at most MAX_SCATTERED_POINTS
+SCATTERED_POINTS_PER_FUNCTION = 8
+MAX_SCATTERED_POINTS = 20_000
 
 
 def as_f64(t: Any, name: str) -> Tensor:
@@ -138,12 +143,24 @@ def _points_per_dimension(collocation: int | Sequence[int] | None, K: int, n: in
     return pers
 
 
+def _scattered_points(cbox: Tensor, C: int) -> tuple[Tensor, Tensor, Tensor]:
+    """``C`` scrambled Sobol points on ``cbox`` (fixed scramble seed: the program is a deterministic function of its
+    data), each weighted with ``volume / C`` (quasi-Monte Carlo quadrature)."""
+    n = cbox.shape[0]
+    u = torch.quasirandom.SobolEngine(n, scramble=True, seed=0).draw(C, dtype=torch.float64)
+    X = cbox[:, 0] + u * (cbox[:, 1] - cbox[:, 0])
+    vol = float((cbox[:, 1] - cbox[:, 0]).prod())
+    return X, cbox, torch.full((C,), vol / C, dtype=torch.float64)
+
+
 def collocation_grid(collocation: Tensor | int | Sequence[int] | None, box: Any,
                      basis: GaussianRBF) -> tuple[Tensor, Tensor, Tensor]:
     """``(X (C, n), box (n, 2), omega (C,))``: the collocation points, their box and quadrature weights.
 
     Explicit points get equal weights (the volume of their hull over C); a grid of ``q_d`` points per dimension on
-    ``box`` (default the centres' hull widened by one width) gets the cell volume ``prod_d h_d``.
+    ``box`` (default the centres' hull widened by one width) gets the cell volume ``prod_d h_d``. By default
+    (``collocation`` None) in ``n >= SCATTERED_FROM_DIM`` dimensions the points are ``min(8 K, 2e4)`` scrambled Sobol
+    points on ``box`` with weights ``volume / C`` instead of a grid.
     """
     n, K = int(basis.n), int(basis.K)
     if isinstance(collocation, Tensor):
@@ -157,6 +174,8 @@ def collocation_grid(collocation: Tensor | int | Sequence[int] | None, box: Any,
         cbox = torch.stack([(centers - widths).min(0).values, (centers + widths).max(0).values], 1)
     else:
         cbox = as_box(box, n, "program.collocation_box")
+    if collocation is None and n >= SCATTERED_FROM_DIM:
+        return _scattered_points(cbox, min(SCATTERED_POINTS_PER_FUNCTION * K, MAX_SCATTERED_POINTS))
     pers = _points_per_dimension(collocation, K, n)
     axes = [torch.linspace(float(cbox[d, 0]), float(cbox[d, 1]), pers[d], dtype=torch.float64) for d in range(n)]
     X = torch.cartesian_prod(*axes).reshape(-1, n)

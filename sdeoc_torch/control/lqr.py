@@ -47,6 +47,7 @@ __all__ = [
     "dlqr",
     "lqr",
     "design_local_lqr",
+    "state_cost_matrix",
 ]
 
 
@@ -335,3 +336,18 @@ def design_local_lqr(
         Pi = model.noise_operator
     K, P = lqr(Ac, Bc, Q, r, noise_operator=Pi)
     return LocalLQR(K=K, P=P, model=model, method=method)
+
+
+def state_cost_matrix(system: ControlAffineSDE) -> Tensor:
+    """``(n, n)`` float64 ``Q`` of the local quadratic cost ``q(x) ~ x'Qx`` near the origin: ``system.q_matrix``
+    when q is quadratic, else half the Hessian of ``system.q`` at 0 (autograd, symmetrised). The local LQR of a
+    non-quadratic cost must use this, not the identity: its gain is the linearisation's optimum only then."""
+    if system.q_matrix is not None:
+        return torch.as_tensor(system.q_matrix, dtype=torch.float64)
+    x0 = torch.zeros(system.n, dtype=torch.float64)
+    H = torch.autograd.functional.hessian(lambda z: system.q(z.unsqueeze(0)).squeeze(0), x0)
+    Q = 0.25 * (H + H.T)
+    if not bool(torch.isfinite(Q).all()):
+        raise ValidationError(f"{system.name}: the Hessian of q at the origin is not finite; give the system a "
+                              "q_matrix (the local quadratic cost)")
+    return Q.detach()

@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from .._validation import check_device, check_finite, check_int, check_positive
+from ..bases import GaussianRBF
 from ..errors import ValidationError
 from .edmd import edmd
 
@@ -43,6 +44,33 @@ def gedmd(G: torch.Tensor, E: torch.Tensor, reg: float = 0.0) -> torch.Tensor:
     The P-F generator on density coefficients is ``Lam^-1 L' Lam`` (:func:`pf_from_koopman` applies unchanged).
     """
     return edmd(G, E, reg=reg)
+
+
+def _closed_form(basis: Any) -> bool:
+    """Whether :func:`_rbf_terms` applies: a fixed float64 :class:`GaussianRBF` (its own class, not a subclass
+    that may redefine the bumps)."""
+    return type(basis) is GaussianRBF and basis.centers.dtype == torch.float64
+
+
+def _rbf_terms(basis: GaussianRBF, x: torch.Tensor, b: torch.Tensor,
+               a: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """``(Psi (B, K), J b (B, K), 1/2 H : a (B, K))`` of Gaussian bumps in closed form, without the Hessian.
+
+    With ``z_k = W_k (x - c_k)`` (``W_k = diag(1/s_k^2)``): ``grad psi_k = -psi_k z_k`` and
+    ``hess psi_k = psi_k (z_k z_k' - W_k)``, so ``J b = -psi (z . b)`` and
+    ``1/2 H : a = 1/2 psi (z' a z - sum_d W_kd a_dd)``: ``O(B K n)`` memory instead of ``O(B K n^2)``."""
+    with torch.no_grad():
+        c = basis.centers.detach().to(dtype=torch.float64, device=x.device)
+        w = basis.widths.detach().to(dtype=torch.float64, device=x.device).reciprocal().square()  # (K, n)
+        xf = x.to(torch.float64)
+        z = (xf[:, None, :] - c[None]) * w  # (B, K, n)
+        psi = basis(xf).to(torch.float64)
+        Lb = -psi * torch.einsum("bkn,bn->bk", z, b)
+        if a is None:
+            return psi, Lb, None
+        za = torch.bmm(z, a)  # (B, K, n): z' a row-wise (a symmetric)
+        quad = (za * z).sum(-1) - torch.diagonal(a, dim1=1, dim2=2) @ w.t()
+        return psi, Lb, 0.5 * psi * quad
 
 
 class GeneratorAccumulator:
@@ -168,12 +196,16 @@ class GeneratorAccumulator:
         """Accumulate states ``x`` ``(B, n)`` with drift ``b`` ``(B, n)`` and diffusion ``a`` ``(B, n, n)``."""
         B, n = x.shape
         K_guess = self.K or 1
-        rows = max(1, self.max_elements // max(1, K_guess * n * n))
+        closed = _closed_form(self.basis)
+        # the closed form holds (b, K, n) pieces, the generic path the (b, K, n, n) Hessian
+        rows = max(1, self.max_elements // max(1, K_guess * n * (2 if closed else n)))
         for r0 in range(0, B, rows):
             xb = x[r0 : r0 + rows]
-            P = self.basis(xb).to(torch.float64)
-            if P.dim() != 2 or P.shape[0] != xb.shape[0]:
-                raise ValidationError(f"basis must map (B, n) -> (B, K); got {tuple(P.shape)}")
+            ab = None if a is None else a[r0 : r0 + rows]
+            if closed:
+                P, Lb, La = _rbf_terms(self.basis, xb, b[r0 : r0 + rows], ab)
+            else:
+                P, Lb, La = self._generic_terms(xb, b[r0 : r0 + rows], ab)
             K = P.shape[1]
             if self.K is not None and K != self.K:
                 raise ValidationError(f"basis returned K = {K} features, expected {self.K}")
@@ -182,16 +214,25 @@ class GeneratorAccumulator:
                 z = torch.zeros(K, K, dtype=torch.float64, device=P.device)
                 self.S_xx, self.S_b, self.S_a = z, z.clone(), z.clone()
             assert self.S_b is not None and self.S_a is not None  # the three sums are set together
-            J = self.basis.jacobian(xb).to(torch.float64)  # (b, K, n)
-            Lb = torch.einsum("bkn,bn->bk", J, b[r0 : r0 + rows])
             self.S_xx.addmm_(P.t(), P)
             self.S_b.addmm_(P.t(), Lb)
-            if a is not None:
-                H = self.basis.hessian(xb).to(torch.float64)  # (b, K, n, n)
-                La = 0.5 * torch.einsum("bkij,bij->bk", H, a[r0 : r0 + rows])
+            if La is not None:
                 self.S_a.addmm_(P.t(), La)
         self.n_states += B
         self.n_pairs += B * R
+
+    def _generic_terms(self, xb: torch.Tensor, b: torch.Tensor,
+                       a: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """``(Psi, J b, 1/2 H : a)`` from the basis's own jacobian and hessian (any basis)."""
+        P = self.basis(xb).to(torch.float64)
+        if P.dim() != 2 or P.shape[0] != xb.shape[0]:
+            raise ValidationError(f"basis must map (B, n) -> (B, K); got {tuple(P.shape)}")
+        J = self.basis.jacobian(xb).to(torch.float64)  # (b, K, n)
+        Lb = torch.einsum("bkn,bn->bk", J, b)
+        if a is None:
+            return P, Lb, None
+        H = self.basis.hessian(xb).to(torch.float64)  # (b, K, n, n)
+        return P, Lb, 0.5 * torch.einsum("bkij,bij->bk", H, a)
 
     # -- results
     def _check_ready(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
