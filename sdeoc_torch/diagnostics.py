@@ -44,6 +44,7 @@ __all__ = [
     "check_gram",
     "check_mass_defect",
     "data_diagnostics",
+    "kpi_remedy",
     "closed_loop_jacobian",
     "check_closed_loop",
     "pipeline_diagnostics",
@@ -83,6 +84,8 @@ CONFIG_KEYS: dict[str, str] = {
     "local.blend_radius": "level of the local law's blend region",
     "policy_iteration.q_tol": "accepted relative residual of q in the value basis",
     "policy_iteration.max_iter": "policy-iteration budget",
+    "policy_iteration.reg": "ridge added to the Gram matrices of policy iteration",
+    "basis.init_args.degree": "degrees of the monomial value basis (MonomialBasis)",
     "k0": "initial policy of policy iteration",
 }
 
@@ -126,18 +129,21 @@ def report(found: Diagnostic | None, stacklevel: int = 2) -> dict[str, Any] | No
     return rec
 
 
-def check_sample_size(n_states: int, n_pairs: int, K: int) -> Diagnostic | None:
+def check_sample_size(n_states: int, n_pairs: int, K: int, remedy: str | None = None) -> Diagnostic | None:
     """Fewer data states than basis functions (``N < K``): the Gram matrix ``(1/N) sum Psi Psi'`` and the moment
     ``A`` have rank at most N, so at least ``K - N`` directions are not identified by the data (a ridge only hides
-    them; more realisations per state do not help). ``n_pairs`` (the transitions ``N R``) goes in the record."""
+    them; more realisations per state do not help). ``n_pairs`` (the transitions ``N R``) goes in the record.
+    ``remedy``: the "Change: ..." text (default: the P-F pipeline's options; :func:`kpi_remedy` for KPI)."""
     if n_states >= K:
         return None
+    if remedy is None:
+        remedy = (f"raise {config_key('design.n_states')} to well above K (e.g. {4 * K}), or use fewer basis "
+                  f"functions ({config_key('basis.init_args.num_per_dim')}); {config_key('estimation.reg')} > 0 "
+                  "only regularises")
     return Diagnostic(
         "too_few_states",
         f"{n_states} data states for K = {K} basis functions: the Gram matrix has rank <= {n_states}, so "
-        f"{K - n_states} directions are not identified by the data. Change: raise {config_key('design.n_states')} "
-        f"to well above K (e.g. {4 * K}), or use fewer basis functions "
-        f"({config_key('basis.init_args.num_per_dim')}); {config_key('estimation.reg')} > 0 only regularises",
+        f"{K - n_states} directions are not identified by the data. Change: {remedy}",
         {"n_states": int(n_states), "n_pairs": int(n_pairs), "K": int(K)})
 
 
@@ -179,10 +185,11 @@ def check_coverage(G_diag: Tensor, centers: Tensor, norm: Tensor | None = None,
          "centre_box": box, "empty_index": empty.nonzero().reshape(-1).tolist()})
 
 
-def check_gram(G: Tensor, reg: float = 0.0, n_states: int | None = None,
-               cond_max: float = COND_MAX) -> Diagnostic | None:
+def check_gram(G: Tensor, reg: float = 0.0, n_states: int | None = None, cond_max: float = COND_MAX,
+               remedy: str | None = None) -> Diagnostic | None:
     """A numerically singular data Gram matrix: ``cond(G + reg I) > cond_max``. The message gives the numerical
-    rank (eigenvalues above ``K eps`` times the largest) and the condition number."""
+    rank (eigenvalues above ``K eps`` times the largest), the condition number and a ridge that repairs it;
+    ``remedy``: the "Change: ..." text after that ridge (default: the P-F pipeline's options)."""
     Gs = 0.5 * (G + G.transpose(-1, -2)).detach().to(torch.float64)
     K = Gs.shape[-1]
     ev = torch.linalg.eigvalsh(Gs + reg * torch.eye(K, dtype=torch.float64, device=Gs.device))
@@ -196,13 +203,14 @@ def check_gram(G: Tensor, reg: float = 0.0, n_states: int | None = None,
     rank = int((ev > hi * K * torch.finfo(torch.float64).eps).sum()) if hi > 0 else 0
     data = "" if n_states is None else f" from N = {n_states} states"
     suggest = max(1e-8 * hi, 1e-300)  # cond about 1e8: far from singular, a small bias
+    if remedy is None:
+        remedy = (f"{config_key('estimation.reg')} = {suggest:.1g} (1e-8 times the largest eigenvalue), fewer or "
+                  f"wider basis functions ({config_key('basis.init_args.num_per_dim')}, "
+                  f"{config_key('basis.init_args.width_factor')}), or more data ({config_key('design.n_states')})")
     return Diagnostic(
         "singular_gram",
         f"the data Gram matrix (K = {K}{data}) is numerically singular: rank {rank} of {K}, cond(G + reg I) = "
-        f"{cond:.3g} > {cond_max:.1g} with reg = {reg:g}. Change: {config_key('estimation.reg')} (e.g. "
-        f"{suggest:.1g}, 1e-8 times the largest eigenvalue), fewer or wider basis functions "
-        f"({config_key('basis.init_args.num_per_dim')}, {config_key('basis.init_args.width_factor')}), or more "
-        f"data ({config_key('design.n_states')})",
+        f"{cond:.3g} > {cond_max:.1g} with reg = {reg:g}; a ridge of {suggest:.1g} repairs it. Change: {remedy}",
         {"K": K, "rank": rank, "cond": cond, "reg": float(reg), "eig_max": hi, "eig_min": lo,
          "n_states": n_states, "suggested_reg": suggest})
 
@@ -244,6 +252,13 @@ def data_diagnostics(G: Tensor, basis: Any, *, n_states: int, n_pairs: int, reg:
         out.append(check_coverage(G.diagonal(), centers, None if Lam is None else Lam.diagonal()))
     out.append(check_gram(G, reg, n_states))
     return [d for d in out if d is not None]
+
+
+def kpi_remedy(K: int) -> str:
+    """The "Change: ..." text of :func:`check_sample_size` and :func:`check_gram` for Koopman policy iteration
+    (``K`` value functions): its ridge, its design and its (monomial) value basis."""
+    return (f"{config_key('policy_iteration.reg')} > 0, more states ({config_key('design.n_states')}, e.g. "
+            f"{4 * K}), or a smaller value basis ({config_key('basis.init_args.degree')})")
 
 
 def _closed_loop(system: Any, controller: Callable[[Tensor], Tensor]) -> Callable[[Tensor], Tensor]:

@@ -74,6 +74,15 @@ def test_fewer_states_than_functions_warns_with_the_rank_bound_and_the_key():
     json.dumps(diag["diagnostics"])  # JSON-able, as metrics.json needs
 
 
+def test_kpi_remedies_name_its_own_options():
+    d = dg.check_sample_size(10, 100, 14, remedy=dg.kpi_remedy(14))
+    assert "method.init_args.policy_iteration.reg" in d.message and "estimation.reg" not in d.message
+    G = torch.zeros(3, 3, dtype=torch.float64)
+    G[0, 0] = 1.0
+    g = dg.check_gram(G, remedy=dg.kpi_remedy(3))
+    assert g.values["rank"] == 1 and "method.init_args.basis.init_args.degree" in g.message
+
+
 def test_enough_states_is_silent():
     assert dg.check_sample_size(100, 800, 25) is None
     assert dg.check_sample_size(40, 40, 40) is None
@@ -280,8 +289,11 @@ system: {class_path: sdeoc_torch.systems.ScalarKPI}
 method:
   class_path: sdeoc_torch.pipelines.KPIControl
   init_args:
+    basis:
+      class_path: sdeoc_torch.basis_factories.MonomialBasis
+      init_args: {degree: [1, 3], include_constant: false}
     k0: lqr
-    policy_iteration: {q_tol: 0.02, max_iter: 7}
+    policy_iteration: {q_tol: 0.02, max_iter: 7, reg: 1.0e-9}
 """
 
 
@@ -303,6 +315,7 @@ def test_every_key_a_message_names_is_accepted_from_yaml(tmp_path, train_module)
     assert pf.local_options.radius == 0.3 and pf.local_options.blend_radius == 1.2
     assert pf.basis_spec.num_per_dim == 21 and pf.basis_spec.width_factor == 0.9
     assert kpi.options.q_tol == 0.02 and kpi.options.max_iter == 7 and kpi.k0 == "lqr"
+    assert kpi.options.reg == 1e-9 and tuple(kpi.basis_spec.degree) == (1, 3)
 
 
 def _yaml_keys(text: str) -> set[str]:
@@ -352,12 +365,11 @@ def test_train_py_user_sees_the_message_and_metrics_json_holds_it(tmp_path, trai
 
 
 def test_kpi_q_message_names_q_tol(tmp_path, train_module):
-    text = KPI_KEYS.replace("policy_iteration: {q_tol: 0.02, max_iter: 7}", """policy_iteration: {max_iter: 3}
-    basis:
-      class_path: sdeoc_torch.basis_factories.MonomialBasis
-      init_args: {degree: [1, 1], include_constant: false}
-    design: {n_states: 50, n_realizations: 5, states: uniform}""") + \
+    text = KPI_KEYS.replace("degree: [1, 3]", "degree: [1, 1]").replace(
+        "policy_iteration: {q_tol: 0.02, max_iter: 7, reg: 1.0e-9}",
+        "policy_iteration: {max_iter: 3}\n    design: {n_states: 50, n_realizations: 5, states: uniform}") + \
         "trainer: {enable_progress_bar: false, checkpoint_every_n_steps: 0}\n"
+    assert "degree: [1, 1]" in text and "max_iter: 3" in text
     path = tmp_path / "kpi.yaml"
     path.write_text(textwrap.dedent(text))
     with pytest.raises(ValidationError, match=r"cannot represent q.*method\.init_args\.policy_iteration\.q_tol") as ei:
