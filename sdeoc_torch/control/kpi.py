@@ -85,12 +85,12 @@ from torch import Tensor, nn
 from .._validation import as_states, check_positive
 from ..bases import Basis
 from ..data import simulate
-from ..diagnostics import config_key
 from ..errors import ConvergenceWarning, DivergenceError, ValidationError
 from ..operators import GramAccumulator, edmd, koopman_generator, unit_step_moments
 from ..options import DataDesign, DiscountOptions, MonteCarloCheck, PolicyIterationOptions
 from ..sources import design_sampler, resolve_design
 from ..systems import discount_of, noise_vanishes_at_origin
+from .kpi_cost import check_q_residual
 from .kpi_result import KPIHistory, KPIResult, PolynomialPolicy, ValueFunction, _History
 
 __all__ = [
@@ -386,14 +386,8 @@ class KoopmanPolicyIteration:
         num = self._moment(lambda phi, x: ((phi @ bq - self.system.q(x)) ** 2).sum().reshape(1, 1))[0, 0]
         den = self._moment(lambda phi, x: (self.system.q(x) ** 2).sum().reshape(1, 1))[0, 0]
         rel = float((num / den.clamp_min(1e-300)).sqrt())
-        q_tol = self.options.q_tol
-        if not rel <= q_tol:
-            raise ValidationError(
-                f"basis cannot represent q: relative least-squares residual {rel:.3g} > q_tol = {q_tol:g} "
-                f"on the sample states. Change: a value basis that contains q's terms (a quadratic cost needs the "
-                f"degree-2 terms, e.g. MonomialBasis degree [1, 4]), or, for a cost no finite basis holds, accept "
-                f"its projection: {config_key('policy_iteration.q_tol')} above the residual (e.g. {1.5 * rel:.2g})"
-            )
+        self._data_meta["q_residual"] = rel  # in KPIResult.meta: how far the cost KPI optimises is from q
+        check_q_residual(rel, self.options.q_tol)
 
     # ------------------------------------------------------------------ steps
     def initial_policy(self, k0: Tensor | Callable[[Tensor], Tensor] | None) -> Tensor:

@@ -189,6 +189,7 @@ class KPIControl(Pipeline):
         self.value = res.value_function()
         s = res.summary()
         self.metrics["kpi"] = jsonable(s)
+        self.metrics["kpi"]["q_residual"] = res.meta.get("q_residual")  # > 0: KPI optimised q's projection
         ref = system.analytic_value if getattr(system, "analytic_exact", False) else None
         iterates = [res.value_function(i) for i in range(res.iterations)]
         title = f"{system.name}: KPI value W_i per iteration" + (" (red: analytic V*)" if ref is not None else "")
