@@ -305,7 +305,9 @@ def check_closed_loop(system: Any, controller: Callable[[Tensor], Tensor],
     Threshold: with discount ``gamma`` (``system.discount``, default 0) the cost is ``E int e^{-gamma t} (q +
     r |u|^2) dt``; near 0 the linearised state grows like ``e^{a t}`` and a quadratic ``q`` like ``e^{2 a t}``,
     so the integrand behaves like ``e^{(2 a - gamma) t}``: the cost is finite iff ``a < gamma / 2`` (for
-    ``gamma = 0``: iff the linearisation is asymptotically stable). ``remedies``: the options to name (default:
+    ``gamma = 0``: iff the linearisation is asymptotically stable). The optimal law passes: near 0 it is the LQR
+    of the linearisation for ``A - (gamma / 2) I``, whose closed loop ``A - B K - (gamma / 2) I`` is Hurwitz, i.e.
+    ``a < gamma / 2``. ``remedies``: the options to name (default:
     the P-F pipeline's local LQR and ``program.delta``). A law that is not finite at 0 fires as well."""
     gamma = discount_of(system)
     J, how = closed_loop_jacobian(system, controller)

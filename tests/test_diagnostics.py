@@ -24,7 +24,7 @@ from sdeoc_torch.operators import (
     generators_from_grams,
 )
 from sdeoc_torch.options import DataDesign, EstimationOptions
-from sdeoc_torch.systems import LinearSDE, ScalarPF
+from sdeoc_torch.systems import LinearSDE, ScalarPF, get_system
 
 
 def _codes(records) -> list[str]:
@@ -233,6 +233,21 @@ def test_spectral_abscissa_against_the_discounted_threshold(k, gamma, fires):
         assert d.values["spectral_abscissa"] == pytest.approx(1 - k, abs=1e-12)
         assert d.values["threshold"] == pytest.approx(gamma / 2)
         assert "method.init_args.local.radius" in d.message and "method.init_args.program.delta" in d.message
+
+
+def test_the_discounted_lqr_passes_and_a_weaker_gain_fails():
+    """The threshold gamma / 2 is the one the optimal law meets: the stochastic LQR of the discounted double well
+    (Riccati of A - gamma / 2 I) passes, a tenth of its gain, which leaves the unstable x1 direction, fails."""
+    system = get_system("double_well_discounted")
+    K, _ = system.stochastic_lqr()
+    assert dg.check_closed_loop(system, LinearFeedback(K)) is None
+    A, B = system.linearization()
+    a_opt = float(torch.linalg.eigvals(A - B @ K).real.max())
+    assert a_opt < system.discount / 2
+    d = dg.check_closed_loop(system, LinearFeedback(0.1 * K))
+    assert d is not None
+    assert d.values["spectral_abscissa"] == pytest.approx(float(torch.linalg.eigvals(A - 0.1 * B @ K).real.max()),
+                                                          abs=1e-9)
 
 
 def test_closed_loop_jacobian_of_a_2d_system_and_the_fallback():
