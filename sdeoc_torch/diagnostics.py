@@ -325,11 +325,12 @@ def check_closed_loop(system: Any, controller: Callable[[Tensor], Tensor],
     values.update(spectral_abscissa=a, eigenvalues_real=eig.real.tolist(), eigenvalues_imag=eig.imag.tolist())
     if a < limit:
         return None
-    cond = "a >= 0: not asymptotically stable" if gamma == 0 else f"a >= gamma / 2 = {limit:g}"
+    cond = ("a >= 0: not asymptotically stable" if gamma == 0 else
+            f"a >= gamma / 2 = {limit:g}: the state leaves the origin faster than the discount forgives")
     return Diagnostic(
         "not_stabilising_at_origin",
         f"the returned law does not stabilise the origin: the closed-loop linearisation at 0 ({how}) has spectral "
-        f"abscissa a = {a:.4g} ({cond}; the cost near 0 is then infinite). Change: {remedies}", values)
+        f"abscissa a = {a:.4g} ({cond}; the linearised cost is infinite). Change: {remedies}", values)
 
 
 def _kpi_remedies() -> str:
