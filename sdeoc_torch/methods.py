@@ -13,13 +13,13 @@ copies:
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from .bases import Basis, centre_spacing
+from .bases import Basis, Monomials, centre_spacing
 from .control.blending import BlendedController, LocalDensity
 from .control.density_ocp import DensityOCP, DensityOCPSolution
 from .control.kpi import KoopmanPolicyIteration, KPIResult
@@ -32,6 +32,7 @@ from .control.lqr import (
     state_cost_matrix,
 )
 from .control.model_based import galerkin_generators
+from .data import OneStepSampler
 from .errors import ValidationError
 from .operators import estimate_generators
 from .options import (
@@ -46,7 +47,8 @@ from .options import (
 )
 from .systems import discount_of
 
-__all__ = ["PFResult", "INITIAL_POLICIES", "local_lqr_from_data",
+__all__ = ["PFResult", "INITIAL_POLICIES", "LINEAR_TOLERANCE", "REGION_LADDER", "linear_region", "resolve_program",
+           "local_lqr_from_data",
            "local_lqr_from_transitions", "pf_controller", "pf_control", "pf_generators",
            "initial_policy", "kpi_controller"]
 
@@ -78,6 +80,62 @@ def local_lqr_from_data(system: Any, design: DataDesign, options: LocalLQROption
                                    common_noise=bool(design.common_noise))
     Q = state_cost_matrix(system)
     return design_local_lqr(model, Q, system.r, method=options.method, discount=discount_of(system))
+
+
+#: the region left to the local LQR is linear to this relative accuracy (see :func:`linear_region`)
+LINEAR_TOLERANCE = 0.015
+#: candidate half-widths of that region, in centre spacings (the first is the spacing rule of ``program.delta``)
+REGION_LADDER = (0.8, 1.2, 1.6, 2.0, 2.5)
+
+
+def _nonlinearity(system: Any, design: DataDesign, radius: float, n_states: int, n_realizations: int) -> float:
+    """Relative RMS of the part of the drift on ``[-radius, radius]^n`` that a cubic polynomial explains beyond a
+    linear one, from u = 0 one-step data (the drift of each state is the mean of its R successors; the noise of
+    those means, estimated from their spread, is subtracted so that noise does not read as curvature)."""
+    n = int(system.n)
+    sampler = OneStepSampler(system, design.dt, n_states, n_realizations, states="sobol", seed=design.seed + 2,
+                             box=[[-radius, radius]] * n, max_chunk_elements=n_states * n_realizations * n)
+    xs, drifts, noise_var = [], [], []
+    for ch in sampler.chunks(inputs="zero", common_noise=False):
+        steps = (ch.y - ch.x.unsqueeze(1)) / design.dt  # (B, R, n)
+        xs.append(ch.x)
+        drifts.append(steps.mean(dim=1))
+        noise_var.append(steps.var(dim=1).sum(dim=1) / steps.shape[1])  # variance of each state's mean drift
+    x, d = torch.cat(xs).to(torch.float64), torch.cat(drifts).to(torch.float64)
+    cubic = Monomials(n, degree=(1, 3))(x)
+    lin = x
+    fit_lin = lin @ torch.linalg.lstsq(lin, d).solution
+    fit_cub = cubic @ torch.linalg.lstsq(cubic, d).solution
+    extra = cubic.shape[1] - n  # regressors beyond the linear ones: each soaks up noise of one mean per column
+    excess = float((fit_cub - fit_lin).pow(2).sum()) - extra * float(torch.cat(noise_var).mean())
+    return max(excess, 0.0) ** 0.5 / max(float(fit_lin.pow(2).sum()) ** 0.5, 1e-300)
+
+
+def linear_region(system: Any, design: DataDesign, spacing: float, *, n_states: int = 2000,
+                  n_realizations: int = 200) -> float:
+    """The half-width left to the local LQR (``program.delta`` when left to the rule): the largest ``f * spacing``,
+    ``f`` in :data:`REGION_LADDER`, whose box around the origin has a drift linear to :data:`LINEAR_TOLERANCE`
+    (:func:`_nonlinearity`, from the system's one-step data only); the smallest when none is. Why: a larger
+    region lets the local law act where it is accurate; beyond it the P-F law is needed."""
+    design = design.filled()
+    best = REGION_LADDER[0] * float(spacing)
+    for f in REGION_LADDER[1:]:
+        if _nonlinearity(system, design, f * float(spacing), n_states, n_realizations) > LINEAR_TOLERANCE:
+            break
+        best = f * float(spacing)
+    return best
+
+
+def resolve_program(program: ProgramOptions | None, basis: Any, system: Any = None,
+                    design: DataDesign | None = None) -> ProgramOptions:
+    """``program`` with ``delta`` fixed: as given; else, for a basis with centres, :func:`linear_region` from the
+    simulator ``system``'s data, or the spacing rule ``DELTA_PER_SPACING * spacing`` (its smallest value) when there
+    is no simulator (``system`` None, e.g. logged data)."""
+    program = ProgramOptions() if program is None else program
+    spacing = centre_spacing(basis)
+    if program.delta is not None or spacing is None or system is None:
+        return program.with_basis_spacing(spacing)
+    return replace(program, delta=linear_region(system, DataDesign() if design is None else design, spacing))
 
 
 def pf_controller(generators: Any, basis: nn.Module, system: Any, local: LocalLQR,
@@ -119,7 +177,7 @@ def pf_control(system: Any, basis: nn.Module, design: DataDesign | None = None,
     design = DataDesign() if design is None else design
     estimation = EstimationOptions() if estimation is None else estimation
     generators = pf_generators(system, basis, design, estimation, box)
-    program = (ProgramOptions() if program is None else program).with_basis_spacing(centre_spacing(basis))
+    program = resolve_program(program, basis, system, design)
     delta = float(program.delta or 0.0)
     return pf_controller(generators, basis, system, local_lqr_from_data(system, design, local, delta), program,
                          solver, local)

@@ -42,7 +42,8 @@ KPI_MOVED_KEYS = {
 
 
 def _default_basis(n: int) -> MonomialBasis:
-    return MonomialBasis(degree=(0, 3), include_constant=True) if n == 1 else MonomialBasis((1, 4))
+    # 1-D: degree 4 (measured: 3 left a cubic system's law driving into its stable points, benchmarks/RECIPES.md)
+    return MonomialBasis(degree=(0, 4), include_constant=True) if n == 1 else MonomialBasis((1, 4))
 
 
 class KPIControl(Pipeline):
@@ -51,7 +52,7 @@ class KPIControl(Pipeline):
     Stages: ``identify`` (generators from the design's data), ``policy_iteration``, then the common evaluation.
 
     Args:
-        basis: value basis (default: monomials of degree 0..3 in 1-D, 1..4 otherwise).
+        basis: value basis (default: monomials of degree 0..4 in 1-D, 1..4 otherwise).
         policy_basis: basis of the policy (default: the value basis).
         k0: initial policy: "zero", "lqr" (the stochastic LQR of the linearisation) or "analytic".
         design: the one-step data (default: uniform states, the size of

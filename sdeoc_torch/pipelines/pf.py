@@ -10,11 +10,10 @@ from typing import Any, cast
 import torch
 from torch import nn
 
-from ..bases import centre_spacing
 from ..basis_factories import BasisFactory, RBFGrid, build_basis
 from ..control.model_based import galerkin_generators
 from ..errors import ValidationError
-from ..methods import local_lqr_from_data, local_lqr_from_transitions, pf_controller
+from ..methods import local_lqr_from_data, local_lqr_from_transitions, pf_controller, resolve_program
 from ..operators import check_contract, design_moments, edmd, generators_from_accumulators, make_accumulators
 from ..options import DataDesign, EstimationOptions, LocalLQROptions, ProgramOptions, SolverOptions
 from ..plotting import plot_density
@@ -117,7 +116,8 @@ class PFControl(Pipeline):
     def _build_basis(self, system: Any, spec: Any, reporter: Reporter) -> nn.Module:
         basis = build_basis(spec, system, design=self.design)
         self.basis = basis
-        self.program = self.program.with_basis_spacing(centre_spacing(basis))
+        # the region left to the local LQR from the simulator's data; a log has none: the spacing rule
+        self.program = resolve_program(self.program, basis, system if self.source is None else None, self.design)
         reporter.scalar("pf/K", float(cast(int, basis.K)), 0)  # a GaussianRBF-like basis (DensityOCP checks K)
         return basis
 
