@@ -20,6 +20,11 @@ import pytest
 import torch
 import yaml
 
+from sdeoc_torch.control.kpi import KPI_DESIGN_SIZE
+from sdeoc_torch.options import DESIGN_SIZE
+from sdeoc_torch.pipelines.kpi import _default_basis as kpi_default_basis
+from sdeoc_torch.pipelines.pf import _default_basis as pf_default_basis
+
 REPO = Path(__file__).resolve().parents[1]
 DOCS = sorted([REPO / "README.md", *(REPO / "docs").glob("*.md")])
 THEORY = REPO / "docs" / "THEORY.md"
@@ -150,28 +155,33 @@ def _import(path: str) -> Any:
     return getattr(importlib.import_module(module), name)
 
 
-def _design_value(init_args: dict[str, Any], key: str) -> Any:
+def _design_value(init_args: dict[str, Any], key: str, default: Any) -> Any:
     """``method.init_args.design.<key>`` (nested layout; ``design`` may itself be ``class_path``/``init_args``),
-    falling back to the flat ``method.init_args.<key>``."""
+    falling back to the flat ``method.init_args.<key>``, then to the method's default."""
     design = init_args.get("design")
     if isinstance(design, dict):
         inner = design.get("init_args", design)
         if isinstance(inner, dict) and key in inner:
             return inner[key]
-    assert key in init_args, f"neither design.{key} nor {key} under method.init_args"
-    return init_args[key]
+    return init_args.get(key, default)
 
 
 def _config_facts(path: Path) -> dict[str, Any]:
     """Problem name, basis size K, N and R of a config, read from the YAML (system and basis built by class path)."""
     cfg = yaml.safe_load(path.read_text(encoding="utf-8"))
     system = _import(cfg["system"]["class_path"])(**(cfg["system"].get("init_args") or {}))
-    args = cfg["method"]["init_args"]
-    spec = args["basis"]
-    basis = _import(spec["class_path"])(**(spec.get("init_args") or {})).build(system)
+    args = cfg["method"].get("init_args") or {}
+    kpi = cfg["method"]["class_path"].endswith("KPIControl")
+    if "basis" in args:  # else the method's default basis and data size (a config naming only system and method)
+        spec = args["basis"]
+        factory = _import(spec["class_path"])(**(spec.get("init_args") or {}))
+    else:
+        factory = kpi_default_basis(system.n) if kpi else pf_default_basis()
+    basis = factory.build(system)
     K = int(basis(torch.zeros(1, system.n, dtype=torch.float64)).shape[-1])
-    return {"problem": system.name, "K": K, "N": int(_design_value(args, "n_states")),
-            "R": int(_design_value(args, "n_realizations"))}
+    N, R = KPI_DESIGN_SIZE if kpi else DESIGN_SIZE
+    return {"problem": system.name, "K": K, "N": int(_design_value(args, "n_states", N)),
+            "R": int(_design_value(args, "n_realizations", R))}
 
 
 def _column(row: dict[str, str], prefix: str) -> str:
@@ -192,6 +202,9 @@ def test_readme_config_table_matches_the_configs():
         k_match = re.search(r"(\d+) (?:RBF|monomials)", _column(row, "basis"))
         assert k_match, f"basis cell states no size (e.g. '96 RBF', '14 monomials'): {row}"
         sizes = re.findall(r"(\d+(?:\.\d+)?(?:e\d+)?) x (\d+(?:\.\d+)?(?:e\d+)?)", _column(row, "data"))
+        logged = all("data" in yaml.safe_load((REPO / "configs" / f).read_text(encoding="utf-8")) for f in files)
+        if logged and not sizes:  # a config that reads a log (top-level data:): its size is the log's
+            sizes = [("nan", "nan")]
         assert len(sizes) in (1, len(files)), f"data cell must give one N x R or one per config file: {row}"
         if len(sizes) == 1:
             sizes = sizes * len(files)
@@ -201,6 +214,8 @@ def test_readme_config_table_matches_the_configs():
                       "N": float(n_txt), "R": float(r_txt)}
             for key, value in stated.items():
                 actual = facts[key]
+                if isinstance(value, float) and math.isnan(value):
+                    continue
                 same = value == actual if isinstance(value, str) else math.isclose(value, actual)
                 if not same:
                     bad.append(f"{name}: README says {key} = {value}, the YAML gives {actual}")
