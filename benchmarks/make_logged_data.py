@@ -77,7 +77,8 @@ def _summary(system: ControlAffineSDE, data: TransitionData, args: argparse.Name
         "base_policy": args.base_policy, "seed": args.seed, "max_abs_u": float(data.u.abs().max()),
         "share_in_box": float(inside.double().mean()),
         "share_low_half_per_axis": [float(v) for v in (data.x < mid).double().mean(0)],
-        "seconds": round(seconds, 3), "out": args.out,
+        "seconds": round(seconds, 3), "out": Path(args.out).name, "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
     }
 
 
