@@ -6,6 +6,17 @@
     python train.py --config configs/duffing_pf.yaml --print_config
     python train.py --config configs/vdp3_pf.yaml --out runs/vdp3 --trainer.accelerator gpu --trainer.devices 4
 
+From a log of transitions (an ``.npz`` file, :mod:`sdeoc_torch.transitions`) instead of the simulator:
+
+    python train.py --config configs/duffing_pf_logged.yaml --data log.npz --out runs/logged
+
+``--data FILE`` is short for ``--data.path FILE``; a top-level ``data:`` block sets the held-out share of the
+episodes (``held_out``), the split's ``split_seed`` and what to do with non-finite rows (``nonfinite: error|drop``).
+The method then reads only the cost of the task: a top-level ``task: {n, m, box, q_matrix or q: "module:function",
+r, discount}`` (:class:`sdeoc_torch.task.Task`, no dynamics), or the named ``system``'s cost. With both, the system
+judges only and must have the task's n, m and box. Without a system there is no Monte Carlo judging: the
+``validation`` stage's held-out one-step prediction error (``metrics.json["validation"]``) is the report.
+
 Several processes (``--trainer.devices N`` / ``--trainer.num_nodes M``, strategy "ddp"): each reduces a disjoint
 shard of the initial states, the Gram sums are all-reduced (float64 sums, int64 counts), the later stages run on
 every rank and rank 0 writes the outputs. Lightning starts the N local processes itself; under ``torchrun
