@@ -104,8 +104,8 @@ def _nonlinearity(system: Any, design: DataDesign, radius: float, n_states: int,
     x, d = torch.cat(xs).to(torch.float64), torch.cat(drifts).to(torch.float64)
     cubic = Monomials(n, degree=(1, 3))(x)
     lin = x
-    fit_lin = lin @ torch.linalg.lstsq(lin, d).solution
-    fit_cub = cubic @ torch.linalg.lstsq(cubic, d).solution
+    fit_lin = lin @ torch.linalg.lstsq(lin, d, driver="gelsd").solution
+    fit_cub = cubic @ torch.linalg.lstsq(cubic, d, driver="gelsd").solution
     extra = cubic.shape[1] - n  # regressors beyond the linear ones: each soaks up noise of one mean per column
     excess = float((fit_cub - fit_lin).pow(2).sum()) - extra * float(torch.cat(noise_var).mean())
     return max(excess, 0.0) ** 0.5 / max(float(fit_lin.pow(2).sum()) ** 0.5, 1e-300)
