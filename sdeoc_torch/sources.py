@@ -2,6 +2,12 @@
 
 Every consumer of designed data (``estimate_generators``, the P-F and KPI pipelines, the learned basis, the local
 LQR fit) builds its sampler here, so the same design gives the same states, box and noise everywhere.
+
+Logged data are the other kind of source: a file read by :func:`~sdeoc_torch.transitions.load_transitions`, or a
+plant (a system, a Gymnasium environment, a black-box simulator) logged by exploration with
+:func:`~sdeoc_torch.collect.collect`, whose registry of source kinds is :data:`~sdeoc_torch.collect.COLLECTORS`.
+Both give :class:`~sdeoc_torch.transitions.TransitionData` and are re-exported here, so that every data source is
+found in one place.
 """
 
 from __future__ import annotations
@@ -14,11 +20,14 @@ from torch import Tensor
 
 from ._validation import as_box
 from .bases import centre_spacing
+from .collect import COLLECTORS, ExplorationOptions, collect, register_collector
 from .data import OneStepSampler
 from .errors import ValidationError
 from .options import DataDesign
+from .transitions import TransitionData, load_transitions
 
-__all__ = ["AMPLITUDE_STEP_SHARE", "resolve_design", "sampling_box", "design_sampler"]
+__all__ = ["AMPLITUDE_STEP_SHARE", "resolve_design", "sampling_box", "design_sampler", "load_transitions", "collect",
+           "COLLECTORS", "register_collector", "ExplorationOptions", "TransitionData"]
 
 #: the "plant" recipe's input amplitude: one step of the largest input moves the state (RMS over the box) by this
 #: share of the basis's centre spacing
