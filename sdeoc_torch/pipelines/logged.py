@@ -27,10 +27,13 @@ from ..progress import current as current_progress
 from ..task import Task, check_task_agrees
 from ..transitions import NONFINITE_MODES, TransitionData, check_box, check_enough, load_transitions
 
-__all__ = ["STATE_BOX_SHARE", "LoggedData", "LogSource"]
+__all__ = ["STATE_BOX_SHARE", "VALIDATION_ROWS", "LoggedData", "LogSource"]
 
 #: the share of the logged states (per coordinate) inside the box a basis on the data covers
 STATE_BOX_SHARE = 0.99
+#: at most this many held-out (and as many training) transitions are predicted by the validation: its error
+#: estimates are then precise to a fraction of a percent, at a cost that does not grow with the log
+VALIDATION_ROWS = 2**18
 
 
 @dataclass(frozen=True)
@@ -187,12 +190,14 @@ class LogSource:
 
         Per observable k: ``rmse`` of that prediction, ``rmse_persistence`` of ``psi(y) ~ psi(x)`` and their ratio
         ``relative`` (below 1: the generators explain part of the step; the noise of one step bounds what any
-        model can explain). Also the same ratios on as many training rows (``train_relative``), to see
-        over-fitting."""
+        model can explain), on the first :data:`VALIDATION_ROWS` held-out transitions at most. Also the same
+        ratios on as many training rows (``train_relative``), to see over-fitting."""
         train, held = self.splits()
         L0, Lg = _koopman_forms(generators, basis)
+        n_rows = min(held.N, train.N, VALIDATION_ROWS)
+        held = held.subset(torch.arange(n_rows, device=held.x.device))
         out = {"held": _prediction_errors(held, basis, L0, Lg, self.options.chunk_size)}
-        rows = torch.arange(min(train.N, held.N), device=train.x.device)
+        rows = torch.arange(n_rows, device=train.x.device)
         out["train"] = _prediction_errors(train.subset(rows), basis, L0, Lg, self.options.chunk_size)
         rel_h, rel_t = out["held"]["relative"], out["train"]["relative"]
         return {"n_held": held.N, "rmse": out["held"]["rmse"], "rmse_persistence": out["held"]["rmse_persistence"],
