@@ -4,7 +4,10 @@
 #   degree <= 6 fits), and the improved law is fitted in the same basis;
 # * N = 20000 states (about 100 per basis function, K = 209), R = 100: the generators of K functions need N >> K;
 # * closed_loop: projected: no fresh data per iteration, so the iteration is deterministic and converges; with
-#   fresh data per iteration the noise of K = 209 coefficients keeps the iterates moving and tol is never met.
+#   fresh data per iteration the noise of K = 209 coefficients keeps the iterates moving and tol is never met;
+# * common_noise: true (any simulator can; a plant cannot): the control generators are differences of the estimates
+#   of two input modes; with fresh noise per mode their noise can leave the projected closed loop of a good law
+#   slightly unstable (spectral abscissa > 0), and then the discount continuation never ends.
 system:
   class_path: sdeoc_torch.systems.Rotor4D
 method:
@@ -15,5 +18,5 @@ method:
       init_args: {degree: [1, 6], include_constant: false}
     k0: zero
     policy_iteration: {closed_loop: projected}
-    design: {dt: 0.01, n_states: 20000, n_realizations: 100, states: uniform}
+    design: {dt: 0.01, n_states: 20000, n_realizations: 100, states: uniform, common_noise: true}
 evaluation: {n_paths: 1000, T: 20.0, dt: 0.01}
