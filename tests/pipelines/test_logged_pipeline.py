@@ -109,7 +109,7 @@ def test_kpi_from_a_log_through_train_py(tmp_path, luo_log, train_module) -> Non
     assert 0 < metrics["data"]["N_in_box"] <= metrics["data"]["N_train"]
     assert metrics["generators"]["data"] == "transitions"
     score = metrics["evaluation"]["scores"]["method"]
-    # luo2d's exact optimum is known (analytic_exact): the judge's J* is the Monte Carlo of that law
+    # J* is the Monte Carlo of the grid-HJB law on the same paths
     assert score["stabilised"] == 1.0
     assert score["ratio"] < 1.05
     assert (tmp_path / "run" / "value.safetensors").is_file()
