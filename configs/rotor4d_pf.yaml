@@ -2,7 +2,8 @@
 # the data: 400 Gaussian RBFs at seeded k-means centres of states uniform in 1.8 x D (the library's basis scale:
 # room for the paths that leave D), one width per dimension equal to the centres' nearest-neighbour spacing, a
 # centre on the equilibrium. The rest is the plant recipe (fresh noise per input mode, symmetric inputs whose
-# amplitude follows the library's rule, gEDMD with the mass correction, B_delta from the centre spacing, the local stochastic LQR blended in) on N = 4e4 scrambled Sobol states, R = 100, and the
+# amplitude follows the library's rule, gEDMD with the mass correction, B_delta from the centre spacing, the local
+# stochastic LQR blended in) on N = 4e4 scrambled Sobol states, R = 100, and the
 # default scattered collocation of 4-D (8 Sobol points per basis function). The data margin is 1 width, not the
 # recipe's 3: with widths = spacing, 3 widths double the data box in every dimension, and in 4-D most states then
 # fall where no bump is (measured: J/J* 1.103 with 3, 1.076 with 1). Nothing here is specific to the rotor:
