@@ -46,7 +46,7 @@ def _kpi(q_tol: float) -> KoopmanPolicyIteration:
 
 
 def test_non_polynomial_cost_is_refused_by_default():
-    with pytest.raises(ValidationError, match="basis cannot represent q.*q_tol"):
+    with pytest.raises(ValidationError, match=r"basis cannot represent q.*q_tol"):
         _kpi(1e-6).fit()
 
 
