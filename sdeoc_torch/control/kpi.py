@@ -85,6 +85,7 @@ from torch import Tensor, nn
 from .._validation import as_states, check_positive
 from ..bases import Basis
 from ..data import simulate
+from ..diagnostics import check_gram, check_sample_size, kpi_remedy, report
 from ..errors import ConvergenceWarning, DivergenceError, ValidationError
 from ..operators import GramAccumulator, edmd, koopman_generator, unit_step_moments
 from ..options import DataDesign, DiscountOptions, MonteCarloCheck, PolicyIterationOptions
@@ -328,6 +329,9 @@ class KoopmanPolicyIteration:
         eye = torch.eye(K, dtype=self.dtype, device=self.X.device)
         # moments over the fixed sample states (the paper's "fixed data set uniformly distributed")
         self.G = self._moment(lambda phi, x: phi.T @ phi) + reg * eye
+        N = int(self.X.shape[0])  # N < K and a singular G: a warning with what to change (sdeoc_torch.diagnostics)
+        self.diagnostics = [r for r in (report(check_sample_size(N, N, K, kpi_remedy(K))),
+                                        report(check_gram(self.G, 0.0, N, remedy=kpi_remedy(K)))) if r is not None]
         self._G_chol = _cholesky(self.G, "G = E[Phi Phi'] over the sample states")
         self._check_q()
         if not self._same_basis:

@@ -113,6 +113,7 @@ class KPIControl(Pipeline):
 
         def identify(_: int) -> dict[str, float]:
             kpi.identify()
+            self.metrics["identify"] = {"diagnostics": kpi.diagnostics}  # moved to metrics["diagnostics"]
             return {"kpi/K": float(basis.K)}
 
         def iterate(_: int) -> dict[str, float]:
