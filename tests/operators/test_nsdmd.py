@@ -39,9 +39,10 @@ def test_projection_properties_and_cvxpy(K, seed, scale):
     # Optimality (variational inequality): <v - p, q - p> <= 0 for every vertex q = e_j of the simplex.
     gapv = (V - P) - ((V - P) * P).sum(-1, keepdim=True)
     assert float(gapv.max()) <= 1e-10 * (1 + scale)
-    # Clarabel's own error grows with the scale of V (seen: 4.0e-8 at scale 32, K = 10, seed 1053, where the
-    # variational inequality above certifies P to 1e-10 (1 + scale))
-    np.testing.assert_allclose(P.numpy(), _cvx_projection(V.numpy()), atol=3e-9 * (1 + scale))
+    # Clarabel's own error grows with the scale of V (seen: 4.0e-8 at scale 32, K = 10, seed 1053; 1.2e-8 at scale
+    # 1.1, K = 10, seed 348, an interior-point zero returned as 1.2e-8), where the variational inequality above
+    # certifies P to 1e-10 (1 + scale): the comparison allows the solver's accuracy, the certificate is the check
+    np.testing.assert_allclose(P.numpy(), _cvx_projection(V.numpy()), atol=3e-8 * (1 + scale))
 
 
 def test_projection_batched_and_bad_input():
