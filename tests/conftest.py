@@ -14,8 +14,13 @@ from types import ModuleType
 
 import pytest
 import torch
+from hypothesis import settings
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+
+# property tests draw the same examples on every run (a CI run must not depend on the day's random examples)
+settings.register_profile("repo", derandomize=True)
+settings.load_profile("repo")
 
 
 def _ensure_repo_root_on_path() -> None:
