@@ -34,6 +34,13 @@ __all__ = ["AMPLITUDE_STEP_SHARE", "resolve_design", "sampling_box", "design_sam
 AMPLITUDE_STEP_SHARE = 0.25
 
 
+def _margin(design: DataDesign, basis: Any) -> float:
+    """The design's margin: as given, else its recipe's (0 on a basis without widths)."""
+    if design.margin is not None:
+        return float(design.margin)
+    return 0.0 if not hasattr(basis, "widths") else float(design.filled().margin or 0.0)
+
+
 def resolve_design(design: DataDesign, system: Any, basis: Any = None) -> DataDesign:
     """``design`` with every field set: the values given are kept, the others come from its recipe
     (:meth:`DataDesign.filled`) and these rules for the system and basis (idempotent):
@@ -46,9 +53,7 @@ def resolve_design(design: DataDesign, system: Any, basis: Any = None) -> DataDe
       control generator's noise falls like 1/a; a step of a fraction of the spacing keeps one-step (EDMD) data in
       the range where the basis resolves the move.
     """
-    if design.margin is None and not hasattr(basis, "widths"):
-        design = replace(design, margin=0.0)
-    design = design.filled()
+    design = replace(design, margin=_margin(design, basis)).filled()
     if design.amplitude is not None:
         return design
     box = as_box(system.box, system.n, "system.box").to(torch.float64)
@@ -71,8 +76,8 @@ def sampling_box(system: Any, design: DataDesign, basis: Any = None, box: Any = 
     hull), widened by ``design.margin`` times the largest basis width on every side. None means the system's box.
     """
     out = None if box is None else as_box(box, system.n, "box").to(torch.float64)
-    design = resolve_design(design, system, basis)
-    if design.margin == 0:
+    margin = _margin(design, basis)  # only the margin: the amplitude rule is not needed for the box
+    if margin == 0:
         return out
     if basis is None or not hasattr(basis, "widths") or not hasattr(basis, "centers"):
         raise ValidationError("design.margin is measured in basis widths: it needs a basis with centers and widths "
@@ -80,7 +85,7 @@ def sampling_box(system: Any, design: DataDesign, basis: Any = None, box: Any = 
     if out is None:
         c = basis.centers.detach().to(torch.float64)
         out = torch.stack([c.min(0).values, c.max(0).values], 1)
-    pad = float(design.margin or 0.0) * float(basis.widths.detach().max())
+    pad = margin * float(basis.widths.detach().max())
     return out + torch.tensor([-pad, pad], dtype=torch.float64)
 
 

@@ -172,12 +172,11 @@ class PFControl(Pipeline):
         return spec.grid(system) if isinstance(spec, RBFGrid) else basis
 
     def _sampler(self, system: Any, basis: nn.Module) -> Any:
-        """The data cover a grid factory's box widened by the margin in the grid's widths; for a given basis, the
-        margin is in its own widths."""
+        """The data cover a grid factory's box widened by the margin in the grid's widths (:meth:`_data_basis`);
+        for a given basis, the centres' hull widened by the margin in its own widths."""
         spec = self.basis_spec if self.basis_spec is not None else _default_basis()
-        if isinstance(spec, RBFGrid):
-            return design_sampler(system, self.design, spec.grid(system), spec.basis_box(system))
-        return design_sampler(system, self.design, basis)
+        box = spec.basis_box(system) if isinstance(spec, RBFGrid) else None
+        return design_sampler(system, self.design, self._data_basis(system, basis), box)
 
     def _data_stages(self, system: Any, basis: nn.Module) -> Iterator[Stage]:
         sampler = self._sampler(system, basis)
