@@ -21,7 +21,7 @@ import torch
 import sdeoc_torch as sc
 from sdeoc_torch.basis_factories import RBFGrid
 from sdeoc_torch.data import OneStepSampler
-from sdeoc_torch.methods import local_lqr_from_data, pf_controller, resolve_program
+from sdeoc_torch.methods import pf_control
 from sdeoc_torch.options import DataDesign, EstimationOptions
 from sdeoc_torch.sources import resolve_design
 from sdeoc_torch.systems import get_system
@@ -75,10 +75,7 @@ def run(name: str, grids: list[str], n_paths: int, ridge: float) -> list[dict]:
         kw = {"box": spec.basis_box(system)}
         koop = sc.estimate_generators(system, basis, design, est, kind="koopman", **kw)
         score = held_out_score(system, basis, design, koop.M0, koop.Mg, ridge)
-        gens = sc.estimate_generators(system, basis, design, est, kind="pf", **kw)
-        program = resolve_program(None, basis, system, design)
-        local = local_lqr_from_data(system, design, None, float(program.delta))
-        ctrl = pf_controller(gens, basis, system, local, program).controller
+        ctrl = pf_control(system, basis, design, est, box=kw["box"]).controller  # the library's P-F recipe
         ev = sc.evaluate_controllers(system, {"pf": ctrl}, n_paths=n_paths, T=15.0, dt=0.005, seed=0)
         rows.append({"system": name, "num_per_dim": int(k), "width_factor": float(wf), "K": int(basis.K),
                      "score": score, "ratio": ev["pf"].ratio, "ratio_stderr": ev["pf"].ratio_stderr,

@@ -151,7 +151,7 @@ def pf_controller(generators: Any, basis: nn.Module, system: Any, local: LocalLQ
     ocp = DensityOCP(generators, basis, system, program, solver, h0=h0, forbidden=forbidden,
                      forbidden_tol=forbidden_tol)
     sol = ocp.solve()
-    delta = float(ocp.program.delta or 0.0)  # the program's delta, its rule applied (ProgramOptions.with_basis_spacing)
+    delta = float(ocp.program.delta or 0.0)  # the program's delta as the program applied it
     level = blend.blend_level(local.P, delta, blend.fit_radius(system, delta))
     density = LocalDensity.from_radius(local.P, level, scale=blend.blend_scale)
     return PFResult(controller=BlendedController(sol.controller, local.controller, density), solution=sol, ocp=ocp,
