@@ -253,7 +253,8 @@ def section_luo2d() -> dict[str, Any]:
     return out
 
 
-SCALAR_DEFAULT = {"degree": (0, 4), "n_states": 5000, "n_realizations": 100, "dt": 0.0025}  # configs/scalar_kpi.yaml
+# configs/scalar_kpi_paper.yaml
+SCALAR_DEFAULT = {"degree": (0, 4), "n_states": 5000, "n_realizations": 100, "dt": 0.0025}
 SCALAR_PAPER = {"degree": (0, 3), "n_states": 500, "n_realizations": 100, "dt": 0.01}  # the paper's
 
 

@@ -7,12 +7,12 @@
 Writes benchmarks/out/bench_operators.json and prints one JSON line per row. Gram rows (:func:`gram_throughput`):
 n = 1..4, 2e5 pairs each, against two exp floors. NSDMD problems (``--cases``, the
 issue's, scalar_pf one-step data dx = 0.01 x^3 dt + 0.5 x dW, dt = 0.01, u = 0): ``paperK`` / ``edmdK`` -- Gaussian
-RBF grid on [-12, 12], widths = spacing, N = 2000 uniform states on [-10, 10], R = 100 (the outer bumps see no
-data: G is numerically singular); ``edmd96cfg`` -- the basis and data design of configs/scalar_pf.yaml (96 RBF on
-+-18, widths 0.75 x spacing, N = 3000 grid states over the basis box + 3 widths, R = 200). Each is solved by the
-default solver, by cvxpy/Clarabel (default tolerances, in a child process capped at ``--cvxpy-cap-s``; only cases
-in ``--cvxpy-cases``) and by the previous solver ``solver="fista"`` (``--fista-cases``), one after the other in
-the same run. ``--K``: the older family (RBF grid on [-10, 10], N = 20 K, R = 100, "paper").
+RBF grid on [-12, 12], widths = spacing, N = 2000 uniform states on [-10, 10], R = 100 (the outer bumps see no data:
+G is numerically singular); ``edmd96cfg`` -- the basis and data design configs/scalar_pf.yaml had in session 3 (96
+RBF on +-18, widths 0.75 x spacing, N = 3000 grid states over the basis box + 3 widths, R = 200). Each is solved by
+the default solver, by cvxpy/Clarabel (default tolerances, in a child process capped at ``--cvxpy-cap-s``; only cases
+in ``--cvxpy-cases``) and by the previous solver ``solver="fista"`` (``--fista-cases``), one after the other in the
+same run. ``--K``: the older family (RBF grid on [-10, 10], N = 20 K, R = 100, "paper").
 """
 
 from __future__ import annotations
@@ -57,7 +57,8 @@ def issue_problem(K: int, N: int = 2000, R: int = 100, seed: int = 0):
 
 
 def config_problem():
-    """The Grams of configs/scalar_pf.yaml's basis and data design, u = 0 mode (NSDMD fits each mode alone)."""
+    """The Grams of session 3's configs/scalar_pf.yaml basis and data design, u = 0 mode (NSDMD fits each mode
+    alone); the config now names only system and method."""
     system = get_system("scalar_pf")
     basis = RBFGrid(num_per_dim=96, scale=1.8, width_factor=0.75).build(system)
     design = DataDesign(dt=0.01, n_states=3000, n_realizations=200, margin=3.0, common_noise=False,

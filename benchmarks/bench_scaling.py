@@ -13,16 +13,16 @@ a second (warm) call's. The exponent of a curve is the least-squares slope of lo
 its rows. Problems:
 
 * nsdmd "paper": the issue's family (RBF grid on [-12, 12], widths = spacing, N = 2000 uniform states on
-  [-10, 10], R = 100, scalar_pf, u = 0; numerically singular G); "edmd": the basis and data design of
-  configs/scalar_pf.yaml with K bumps (basis box +-18, widths 0.75 x spacing, N = 3000 grid states over the basis
-  box + 3 widths, R = 200);
+  [-10, 10], R = 100, scalar_pf, u = 0; numerically singular G); "edmd": the basis and data design that
+  configs/scalar_pf.yaml had in session 3, with K bumps (basis box +-18, widths 0.75 x spacing, N = 3000 grid
+  states over the basis box + 3 widths, R = 200);
 * edmd: the EDMD solve ``(G + reg I)^-1 A`` alone on an SPD ``G`` (its cost does not depend on the data);
-* program: the scalar_pf recipe of configs/scalar_pf.yaml (gEDMD generators with the mass correction, inputs
+* program: the scalar_pf recipe of session 3's configs/scalar_pf.yaml (gEDMD generators with the mass correction, inputs
   +-10, delta 0.5, the default collocation) with an odd number K of bumps (one at the origin for B_delta to
   remove), solved by Clarabel (defaults) and by SCS (eps 1e-6, at most 2e4 iterations), no fallback: time of the
   solve (cvxpy compilation included), its status, and the time of building the problem; program2d: the same for
   duffing_pf (an odd RBF grid of sqrt(K) per dimension on 1.5 x its box, N = 20 K grid states, R = 100, delta
-  0.3, residual check 1e-3 as in configs/duffing_pf.yaml);
+  0.3, residual check 1e-3 as in session 3's configs/duffing_pf.yaml);
 * gram: :class:`~sdeoc_torch.operators.GramAccumulator` over N * R pairs fed in chunks of 2e5 pairs: n = 1 the
   issue's 1-D case (K = 100), n = 2..4 a tensor grid on [-1, 1]^n (10^2, 5^3, 4^4 bumps) with y = x + 0.05 N(0, I).
 

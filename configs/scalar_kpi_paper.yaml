@@ -1,6 +1,6 @@
 # scalar_kpi judged with more paths. The paper (docs/BENCHMARKS.md) uses monomials x^0..x^3, N = 5e2, R = 1e2,
-# dt = 0.01, k0 = LQR; that basis cannot hold the x^4 part of V (benchmarks/KPI.md, paper-basis row). The default here,
-# as in scalar_kpi.yaml, is x^0..x^4, N = 5000, R = 100, dt = 0.0025. For the paper's run set basis degree [0, 3],
+# dt = 0.01, k0 = LQR; that basis cannot hold the x^4 part of V (benchmarks/KPI.md, paper-basis row). The default here
+# is x^0..x^4, N = 5000, R = 100, dt = 0.0025 (scalar_kpi.yaml now names only system and method). For the paper's run set basis degree [0, 3],
 # design.n_states 500, design.dt 0.01.
 system:
   class_path: sdeoc_torch.systems.ScalarKPI

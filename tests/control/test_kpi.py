@@ -155,7 +155,7 @@ def test_scalar_kpi_value_within_2pct_of_grid_reference() -> None:
     # Truth: the grid HJB solver, Richardson-extrapolated over h = 0.02 / 0.01 on [-10, 10] (first order in h: the
     # raw h = 0.01 grid is 2% high). Measured: this pair matches the h = 0.01 / 0.005 pair to 0.03% on these points,
     # which matches h = 0.005 / 0.0025 to 1e-4 and, at sigma = 0, the closed form V* to 1e-4 (benchmarks/KPI.md).
-    # The default of configs/scalar_kpi.yaml (x^0..x^4, N = 5000, dt = 0.0025) measured a worst
+    # The design of configs/scalar_kpi_paper.yaml (x^0..x^4, N = 5000, dt = 0.0025) measured a worst
     # case of 1.1% over 9 seeds; the paper's basis x^0..x^3 at N = 500, dt = 0.01 is 7.1-7.9% off.
     system = get_system("scalar_kpi")
     coarse, fine = solve_hjb_grid(system, num=1001, margin=1.0), solve_hjb_grid(system, num=2001, margin=1.0)
