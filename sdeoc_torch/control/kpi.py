@@ -56,7 +56,7 @@ constant function removed). If the policy is not stabilising (spectral abscissa 
 discounted, ``(Lc - lambda I) W = -b``, which is the value ``E int e^{-lambda t} (q + r|k|^2) dt`` and is well posed
 for ``lambda > s``. ``lambda`` starts above ``s`` and is multiplied by ``discount.decay`` per iteration, but never
 below ``s + discount.margin`` while the policy is not stabilising, and is set to 0 once under ``discount.floor``.
-Only undiscounted iterations can declare convergence.
+Only undiscounted iterations can declare convergence (the schedule: :mod:`sdeoc_torch.control.kpi_discount`).
 
 What the algorithm guarantees: every returned policy has finite coefficients; the last evaluated policy had a
 closed-loop generator with spectral abscissa ``< 0`` and the evaluation was undiscounted (``lambda = 0``); the
@@ -92,6 +92,7 @@ from ..options import DataDesign, DiscountOptions, MonteCarloCheck, PolicyIterat
 from ..sources import design_sampler, resolve_design
 from ..systems import discount_of, noise_vanishes_at_origin
 from .kpi_cost import check_q_residual
+from .kpi_discount import discount_for, next_schedule, stop_unconverged
 from .kpi_result import KPIHistory, KPIResult, PolynomialPolicy, ValueFunction, _History
 
 __all__ = [
@@ -524,7 +525,7 @@ class KoopmanPolicyIteration:
         hist = _History(policies=[self.initial_policy(k0)])
         converged = self._iterate(hist, callbacks)
         if not converged:
-            self._stop_unconverged(hist)
+            stop_unconverged(hist, self.options.max_iter, self.options.tol)
         coef = hist.policies[-1]
         final_spec = self.spectrum(self.projected_generator(coef))
         final_s = float(final_spec.real.max()) - self.gamma
@@ -555,7 +556,7 @@ class KoopmanPolicyIteration:
             spec = self.spectrum(Lc)
             s = float(spec.real.max()) - self.gamma  # the abscissa of the discounted generator Lc - gamma I
             stabilising = s < 0.0
-            lam, sched = self._discount_for(it, s, sched, hist, spec)
+            lam, sched = discount_for(self.discount, self.options.strict, it, s, sched, hist, spec)
             W, res, new_coef = self._evaluate_and_improve(Lc, coef, lam, it, hist, spec)
             change = math.inf if not hist.values else float((W - hist.values[-1]).norm() / max(1.0, float(W.norm())))
             hist.record(W, new_coef, lam, s, change, res, spec)
@@ -566,32 +567,8 @@ class KoopmanPolicyIteration:
             coef = new_coef
             if lam == 0.0 and stabilising and change < self.options.tol:
                 return True
-            sched = self.discount.decay * lam
-            if sched < self.discount.floor:
-                sched = 0.0
+            sched = next_schedule(self.discount, lam)
         return False
-
-    def _discount_for(self, it: int, s: float, sched: float, hist: _History, spec: Tensor) -> tuple[float, float]:
-        """``(lambda, schedule)`` of iteration ``it`` with spectral abscissa ``s`` (see the module docstring)."""
-        d = self.discount
-        stabilising = s < 0.0
-        if d.mode == "none":
-            if not stabilising and self.options.strict:
-                raise hist.fail(
-                    f"KPI iteration {it}: policy is not stabilising (closed-loop generator spectral abscissa "
-                    f"{s:.4g} >= 0); plain policy iteration needs a stabilising policy. Use discount='auto'.",
-                    it, spec, 0.0,
-                )
-            return 0.0, sched
-        if it == 0:
-            if d.lambda0 is not None:
-                sched = d.lambda0 if (d.mode == "continuation" or not stabilising) else 0.0
-            elif d.mode == "continuation":
-                sched = 3.0
-            else:
-                sched = 0.0 if stabilising else max(2.0 * s, s + d.margin)
-        lam = max(sched, s + d.margin) if not stabilising else sched
-        return lam, sched
 
     def _evaluate_and_improve(self, Lc: Tensor, coef: Tensor, lam: float, it: int, hist: _History,
                               spec: Tensor) -> tuple[Tensor, float, Tensor]:
@@ -605,22 +582,6 @@ class KoopmanPolicyIteration:
         if not bool(torch.isfinite(new_coef).all()):
             raise hist.fail(f"KPI iteration {it}: improved policy is not finite", it, spec, lam)
         return W, res, new_coef
-
-    def _stop_unconverged(self, hist: _History) -> None:
-        """After ``max_iter`` without convergence: raise unless the last iteration was undiscounted and
-        stabilising, then warn."""
-        max_iter = self.options.max_iter
-        if hist.lambdas[-1] > 0.0 or hist.abscissae[-1] >= 0.0:
-            raise hist.fail(
-                f"KPI did not reach a stabilising undiscounted policy in {max_iter} iterations "
-                f"(last lambda {hist.lambdas[-1]:.4g}, spectral abscissa {hist.abscissae[-1]:.4g})",
-                len(hist.values) - 1, hist.spectra[-1], hist.lambdas[-1],
-            )
-        warnings.warn(
-            f"KPI stopped at max_iter = {max_iter} with change {hist.changes[-1]:.3g} >= tol = {self.options.tol:g}",
-            ConvergenceWarning,
-            stacklevel=3,  # the caller of fit
-        )
 
     def _result(self, hist: _History, converged: bool, final_s: float) -> KPIResult:
         return KPIResult(
