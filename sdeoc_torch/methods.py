@@ -53,7 +53,7 @@ __all__ = ["PFResult", "INITIAL_POLICIES", "LINEAR_TOLERANCE", "REGION_LADDER", 
            "initial_policy", "kpi_controller"]
 
 #: names of the initial policies of :func:`initial_policy`
-INITIAL_POLICIES = ("zero", "lqr", "analytic")
+INITIAL_POLICIES = ("zero", "lqr", "local_lqr", "analytic")
 
 
 @dataclass
@@ -183,10 +183,12 @@ def pf_control(system: Any, basis: nn.Module, design: DataDesign | None = None,
                          solver, local)
 
 
-def initial_policy(system: Any, k0: str | Tensor | Callable[[Tensor], Tensor] | None) -> Any:
+def initial_policy(system: Any, k0: str | Tensor | Callable[[Tensor], Tensor] | None,
+                   design: DataDesign | None = None) -> Any:
     """``k0`` for :meth:`KoopmanPolicyIteration.fit`: "zero" (None), "lqr" (the stochastic LQR of the
-    linearisation, :meth:`ControlAffineSDE.stochastic_lqr`), "analytic" (the system's closed-form law), or a
-    coefficient tensor / callable passed through."""
+    linearisation, :meth:`ControlAffineSDE.stochastic_lqr`), "local_lqr" (the local LQR fitted from one-step data
+    near the origin, :func:`local_lqr_from_data` with ``design``'s step, noise mode and seed: no model needed),
+    "analytic" (the system's closed-form law), or a coefficient tensor / callable passed through."""
     if not isinstance(k0, str):
         return k0
     if k0 not in INITIAL_POLICIES:
@@ -195,6 +197,8 @@ def initial_policy(system: Any, k0: str | Tensor | Callable[[Tensor], Tensor] | 
         return None
     if k0 == "lqr":
         return LinearFeedback(system.stochastic_lqr()[0])
+    if k0 == "local_lqr":
+        return local_lqr_from_data(system, DataDesign() if design is None else design).controller
     return system.analytic_policy
 
 

@@ -452,7 +452,9 @@ class PolicyIterationOptions:
     """Koopman policy iteration (:class:`~sdeoc_torch.control.KoopmanPolicyIteration`).
 
     Attributes:
-        closed_loop: "data" (fresh one-step data under each policy) or "projected" (``L0 + sum_j Pi(k_j) Lg_j``).
+        closed_loop: "data" (fresh one-step data under each policy), "projected" (``L0 + sum_j Pi(k_j) Lg_j``) or
+            "pointwise" (generator-EDMD moments with the policy multiplied in at each sample state, from the
+            design's data only: :mod:`sdeoc_torch.control.kpi_pointwise`).
         evaluation: "lstsq", "solve" or "series" (the paper's truncated series).
         series_terms: terms of the series (default ``15 n``).
         max_iter: iteration budget (default 200: room for the discount continuation to finish from a
@@ -475,7 +477,8 @@ class PolicyIterationOptions:
     strict: bool = True
 
     def __post_init__(self) -> None:
-        _set(self, closed_loop=_choice(self.closed_loop, ("data", "projected"), "policy_iteration.closed_loop"),
+        _set(self, closed_loop=_choice(self.closed_loop, ("data", "projected", "pointwise"),
+                                               "policy_iteration.closed_loop"),
              evaluation=_choice(self.evaluation, ("lstsq", "solve", "series"), "policy_iteration.evaluation"),
              series_terms=None if self.series_terms is None
              else check_int(self.series_terms, "policy_iteration.series_terms", minimum=0),
@@ -492,7 +495,8 @@ class DiscountOptions:
 
     Attributes:
         mode: "auto" (discount only while the policy is not stabilising), "continuation" (always start
-            discounted) or "none" (plain policy iteration).
+            discounted), "fixed" (``lambda0 decay^i`` whatever the spectrum, which then tests nothing: check the
+            law on paths) or "none" (plain policy iteration).
         lambda0: first discount (default ``max(2 s0, s0 + margin)`` for a non-stabilising ``k0`` with spectral
             abscissa ``s0``; 3.0 for "continuation").
         decay: factor per iteration (0 < decay < 1). margin: ``lambda >= s + margin`` while ``s >= 0``.
@@ -509,7 +513,7 @@ class DiscountOptions:
         decay = check_positive(self.decay, "discount.decay")
         if decay >= 1.0:
             raise ValidationError(f"discount.decay must be in (0, 1), got {self.decay!r}")
-        _set(self, mode=_choice(self.mode, ("auto", "continuation", "none"), "discount.mode"), decay=decay,
+        _set(self, mode=_choice(self.mode, ("auto", "continuation", "fixed", "none"), "discount.mode"), decay=decay,
              lambda0=None if self.lambda0 is None else check_positive(self.lambda0, "discount.lambda0",
                                                                       allow_zero=True),
              margin=check_positive(self.margin, "discount.margin"),

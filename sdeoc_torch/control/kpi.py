@@ -20,7 +20,10 @@ one-step Euler-Maruyama data (a :class:`~sdeoc_torch.options.DataDesign`):
   ``g k`` changes). With data-driven ``Lg_j`` the closed loop is *not* ``L0 + sum_j k_j Lg_j`` in coefficient space:
   ``k_j (g_j . grad phi)`` is a product of two functions, so it is projected back onto the basis with the
   multiplication operator ``Pi(k_j) = G^{-1} E[Phi k_j Phi']``, giving ``Lc = L0 + sum_j Pi(k_j) Lg_j``
-  (``G = E[Phi Phi']`` over the sample states). No new data is needed per iteration.
+  (``G = E[Phi Phi']`` over the sample states). No new data is needed per iteration;
+* or **pointwise** (``closed_loop="pointwise"``): generator-EDMD moments of the design's data with ``k_j(x)``
+  multiplied in at every sample state, ``Lc = G^{-1} E[Phi (A0 + sum_j k_j Ag_j)']`` (no projection of the
+  product, no one-step or amplitude bias; :mod:`sdeoc_torch.control.kpi_pointwise`).
 
 Policy evaluation solves ``(Lc - lambda I) W = -b`` subject to ``V(0) = Phi(0)'W = 0`` and (``zero_gradient``,
 default) ``grad V(0) = 0`` -- true for every value of a stabilising policy, since ``V >= 0`` with ``V(0) = 0`` has its
@@ -93,6 +96,7 @@ from ..sources import design_sampler, resolve_design
 from ..systems import discount_of, noise_vanishes_at_origin
 from .kpi_cost import check_q_residual
 from .kpi_discount import discount_for, next_schedule, stop_unconverged
+from .kpi_pointwise import PointwiseGenerators
 from .kpi_result import KPIHistory, KPIResult, PolynomialPolicy, ValueFunction, _History
 
 __all__ = [
@@ -123,9 +127,12 @@ def _option(value: Any, cls: type[_Option], name: str, default: _Option | None =
 KPI_DESIGN_SIZE = (5000, 100)  #: KPI's default ``(N, R)`` (fresh data under every policy: fewer than P-F's)
 
 
-def _kpi_design(design: DataDesign) -> DataDesign:
+def _kpi_design(design: DataDesign, pointwise: bool = False) -> DataDesign:
     """KPI's design where the config leaves it open: :data:`KPI_DESIGN_SIZE`, u = 0 and the unit steps (EDMD's
-    generators carry an ``O(a^2 dt)`` bias in ``L0`` under u = +-a; the unit step keeps ``O(a dt)`` in ``Lg``)."""
+    generators carry an ``O(a^2 dt)`` bias in ``L0`` under u = +-a; the unit step keeps ``O(a dt)`` in ``Lg``);
+    for the pointwise closed loop (no amplitude bias) the input design is the recipe's."""
+    if pointwise:
+        return design.sized(*KPI_DESIGN_SIZE)
     return replace(design.sized(*KPI_DESIGN_SIZE),
                    excitation="step" if design.excitation is None else design.excitation,
                    amplitude=1.0 if design.amplitude is None else design.amplitude)
@@ -199,8 +206,9 @@ class KoopmanPolicyIteration:
         device: torch.device | str | None = None,
     ) -> None:
         self._configure(system, basis, options, discount, check, policy_basis, callbacks, device)
-        self.design = resolve_design(_kpi_design(_option(design, DataDesign, "design", DataDesign(states="uniform"))),
-                                     system, basis)
+        pointwise = self.options.closed_loop == "pointwise"
+        self.design = resolve_design(_kpi_design(_option(design, DataDesign, "design", DataDesign(states="uniform")),
+                                                 pointwise), system, basis)
         self.dt = self.design.dt
         # the initial states are fixed by the design's seed: every input mode and policy sees the same ones
         self.sampler = design_sampler(system, self.design, basis, device=self.device, dtype=self.dtype)
@@ -232,6 +240,7 @@ class KoopmanPolicyIteration:
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = torch.float64
         self._identified = False
+        self._pointwise: PointwiseGenerators | None = None  # set by identify for closed_loop = "pointwise"
         # the problem's own discount: every evaluation solves (Lc - (gamma + lambda) I) W = -b, lambda -> 0
         self.gamma = discount_of(system)
 
@@ -325,7 +334,13 @@ class KoopmanPolicyIteration:
 
     def identify(self) -> None:
         """Estimate ``L0`` ``(K, K)``, ``Lg`` ``(m, K, K)`` and the sample moments. Called by :meth:`fit`."""
-        self.L0, self.Lg, self.X = self._design_generators() if self._given is None else self._given
+        pointwise = self._given is None and self.options.closed_loop == "pointwise"
+        if pointwise:
+            self._pointwise = PointwiseGenerators(self.basis, self.sampler, self.design.modes(self.system.m),
+                                                  self.system.m, bool(self.design.common_noise), self.dtype)
+            self.X = self._pointwise.X
+        else:
+            self.L0, self.Lg, self.X = self._design_generators() if self._given is None else self._given
         K, reg = self.basis.K, self.options.reg
         eye = torch.eye(K, dtype=self.dtype, device=self.X.device)
         # moments over the fixed sample states (the paper's "fixed data set uniformly distributed")
@@ -334,6 +349,9 @@ class KoopmanPolicyIteration:
         self.diagnostics = [r for r in (report(check_sample_size(N, N, K, kpi_remedy(K))),
                                         report(check_gram(self.G, 0.0, N, remedy=kpi_remedy(K)))) if r is not None]
         self._G_chol = _cholesky(self.G, "G = E[Phi Phi'] over the sample states")
+        if self._pointwise is not None:  # the generators of u = 0 and of the inputs' vector fields
+            self.L0 = torch.cholesky_solve(self._pointwise.moment(None), self._G_chol)
+            self.Lg = torch.cholesky_solve(self._pointwise.control_moments(), self._G_chol)
         self._check_q()
         if not self._same_basis:
             Kp = self.policy_basis.K
@@ -462,6 +480,9 @@ class KoopmanPolicyIteration:
         """Closed-loop generator ``(K, K)`` of ``u = Phi_p' coef``: fresh data or projection (``closed_loop``)."""
         if self.options.closed_loop == "projected":
             return self.projected_generator(coef)
+        if self._pointwise is not None:  # the policy multiplied in at every sample state (kpi_pointwise)
+            k = self._policy_values(coef, self.X, self._pointwise.Phi)
+            return torch.cholesky_solve(self._pointwise.moment(k), self._G_chol)
         policy = PolynomialPolicy(self.policy_basis, coef)
         return self._generator_from(policy, noise_stream=f"kpi-policy-{iteration}")[0]
 
@@ -525,11 +546,12 @@ class KoopmanPolicyIteration:
         hist = _History(policies=[self.initial_policy(k0)])
         converged = self._iterate(hist, callbacks)
         if not converged:
-            stop_unconverged(hist, self.options.max_iter, self.options.tol)
+            stop_unconverged(hist, self.options.max_iter, self.options.tol, self.discount.mode == "fixed")
         coef = hist.policies[-1]
-        final_spec = self.spectrum(self.projected_generator(coef))
+        final_spec = self.spectrum(self.closed_loop_generator(coef, -1) if self._pointwise is not None
+                                   else self.projected_generator(coef))
         final_s = float(final_spec.real.max()) - self.gamma
-        if final_s >= 0.0:
+        if final_s >= 0.0 and self.discount.mode != "fixed":
             raise hist.fail(
                 f"KPI: the returned policy's projected closed-loop generator is not stable (abscissa {final_s:.4g})",
                 len(hist.values), final_spec, 0.0,
@@ -555,7 +577,7 @@ class KoopmanPolicyIteration:
                 raise hist.fail(f"KPI iteration {it}: closed-loop generator is not finite", it, None, sched)
             spec = self.spectrum(Lc)
             s = float(spec.real.max()) - self.gamma  # the abscissa of the discounted generator Lc - gamma I
-            stabilising = s < 0.0
+            stabilising = s < 0.0 or self.discount.mode == "fixed"  # "fixed": the spectrum is not a test
             lam, sched = discount_for(self.discount, self.options.strict, it, s, sched, hist, spec)
             W, res, new_coef = self._evaluate_and_improve(Lc, coef, lam, it, hist, spec)
             change = math.inf if not hist.values else float((W - hist.values[-1]).norm() / max(1.0, float(W.norm())))

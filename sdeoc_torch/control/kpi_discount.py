@@ -5,6 +5,11 @@ A policy that is not stabilising (closed-loop spectral abscissa ``s >= 0``) is e
 multiplied by ``decay`` per iteration, never falls below ``s + margin`` while the policy is not stabilising, and is
 set to 0 once under ``floor``. Only undiscounted iterations can declare convergence; a run that ends discounted or
 not stabilising raises.
+
+``mode = "fixed"`` runs the same schedule from ``lambda0`` (default 3) without the spectrum: on a dictionary
+whose Galerkin projection is not dissipative in the sample measure (Gaussian RBFs on the box) the projected
+closed loop of a stabilising law can have eigenvalues with positive real part, so the spectrum is no test there;
+the returned law is then to be checked on paths (:class:`~sdeoc_torch.options.MonteCarloCheck`).
 """
 
 from __future__ import annotations
@@ -33,6 +38,10 @@ def discount_for(d: DiscountOptions, strict: bool, it: int, s: float, sched: flo
                 it, spec, 0.0,
             )
         return 0.0, sched
+    if d.mode == "fixed":  # lambda0 decay^it whatever the spectrum says (the returned law is checked by paths)
+        if it == 0:
+            sched = 3.0 if d.lambda0 is None else d.lambda0
+        return sched, sched
     if it == 0:
         if d.lambda0 is not None:
             sched = d.lambda0 if (d.mode == "continuation" or not stabilising) else 0.0
@@ -50,10 +59,10 @@ def next_schedule(d: DiscountOptions, lam: float) -> float:
     return 0.0 if sched < d.floor else sched
 
 
-def stop_unconverged(hist: Any, max_iter: int, tol: float) -> None:
-    """After ``max_iter`` without convergence: raise unless the last iteration was undiscounted and stabilising,
-    then warn."""
-    if hist.lambdas[-1] > 0.0 or hist.abscissae[-1] >= 0.0:
+def stop_unconverged(hist: Any, max_iter: int, tol: float, fixed: bool = False) -> None:
+    """After ``max_iter`` without convergence: raise unless the last iteration was undiscounted and stabilising
+    (``fixed``: the spectrum is not a test, only undiscounted), then warn."""
+    if hist.lambdas[-1] > 0.0 or (hist.abscissae[-1] >= 0.0 and not fixed):
         raise hist.fail(
             f"KPI did not reach a stabilising undiscounted policy in {max_iter} iterations "
             f"(last lambda {hist.lambdas[-1]:.4g}, spectral abscissa {hist.abscissae[-1]:.4g})",
