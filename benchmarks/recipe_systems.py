@@ -48,3 +48,43 @@ class Pendulum2D(ControlAffineSDE):
 
     def noise(self, x: Tensor) -> Tensor:
         return torch.stack((torch.zeros_like(x[:, 0]), x[:, 0]), dim=-1).unsqueeze(-1)
+
+
+class TwoInput2D(ControlAffineSDE):
+    """x1' = x2 + 0.3 sin(2 x1) + u1, x2' = -x1 + 0.4 x2 - 0.2 x2^3 + (1 + 0.2 x1^2) u2; noise 0.2 x dW (one Wiener
+    process per coordinate); q = |x|^2, r = 1, D = [-2, 2]^2 (two inputs, an unstable focus at 0, a limit cycle)."""
+
+    def __init__(self) -> None:
+        super().__init__(n=2, m=2, p=2, sigma=0.2, r=1.0, box=((-2.0, 2.0), (-2.0, 2.0)), name="two_input_2d",
+                         q_matrix=torch.eye(2, dtype=torch.float64))
+
+    def f(self, x: Tensor) -> Tensor:
+        x1, x2 = x[:, 0], x[:, 1]
+        return torch.stack((x2 + 0.3 * torch.sin(2.0 * x1), -x1 + 0.4 * x2 - 0.2 * x2**3), dim=-1)
+
+    def g(self, x: Tensor) -> Tensor:
+        gx = torch.zeros(x.shape[0], 2, 2, dtype=x.dtype, device=x.device)
+        gx[:, 0, 0] = 1.0
+        gx[:, 1, 1] = 1.0 + 0.2 * x[:, 0] ** 2
+        return gx
+
+    def noise(self, x: Tensor) -> Tensor:
+        return torch.diag_embed(x)
+
+
+class TanhGain1D(ControlAffineSDE):
+    """dx = (x - 0.5 tanh(2 x) + 0.3 x^2 + (1 / (1 + x^2)) u) dt + 0.3 x dW, q = 2 x^2, r = 0.5, D = [-2, 2]
+    (an asymmetric drift, an input gain that fades away from 0)."""
+
+    def __init__(self) -> None:
+        super().__init__(n=1, m=1, p=1, sigma=0.3, r=0.5, box=((-2.0, 2.0),), name="tanh_gain_1d",
+                         q_matrix=2.0 * torch.eye(1, dtype=torch.float64))
+
+    def f(self, x: Tensor) -> Tensor:
+        return x - 0.5 * torch.tanh(2.0 * x) + 0.3 * x**2
+
+    def g(self, x: Tensor) -> Tensor:
+        return (1.0 / (1.0 + x**2)).unsqueeze(-1)
+
+    def noise(self, x: Tensor) -> Tensor:
+        return x.unsqueeze(-1)

@@ -22,7 +22,7 @@ import yaml
 
 from sdeoc_torch.control.kpi import KPI_DESIGN_SIZE
 from sdeoc_torch.options import DESIGN_SIZE
-from sdeoc_torch.pipelines.kpi import _default_basis as kpi_default_basis
+from sdeoc_torch.pipelines import KPIControl
 from sdeoc_torch.pipelines.pf import _default_basis as pf_default_basis
 
 REPO = Path(__file__).resolve().parents[1]
@@ -176,7 +176,7 @@ def _config_facts(path: Path) -> dict[str, Any]:
         spec = args["basis"]
         factory = _import(spec["class_path"])(**(spec.get("init_args") or {}))
     else:
-        factory = kpi_default_basis(system.n) if kpi else pf_default_basis()
+        factory = KPIControl().resolve(system.n).basis if kpi else pf_default_basis()
     basis = factory.build(system)
     K = int(basis(torch.zeros(1, system.n, dtype=torch.float64)).shape[-1])
     N, R = KPI_DESIGN_SIZE if kpi else DESIGN_SIZE
@@ -199,7 +199,7 @@ def test_readme_config_table_matches_the_configs():
         files = re.findall(r"`([\w.-]+\.yaml)`", _column(row, "config"))
         assert files, f"row names no config file: {row}"
         named += files
-        k_match = re.search(r"(\d+) (?:RBF|monomials)", _column(row, "basis"))
+        k_match = re.search(r"(\d+) (?:RBF|monomials|functions)", _column(row, "basis"))
         assert k_match, f"basis cell states no size (e.g. '96 RBF', '14 monomials'): {row}"
         sizes = re.findall(r"(\d+(?:\.\d+)?(?:e\d+)?) x (\d+(?:\.\d+)?(?:e\d+)?)", _column(row, "data"))
         logged = all("data" in yaml.safe_load((REPO / "configs" / f).read_text(encoding="utf-8")) for f in files)

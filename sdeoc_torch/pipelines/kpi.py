@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator, Mapping
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any, cast
 
 import torch
@@ -14,6 +14,7 @@ from ..bases import Basis
 from ..basis_factories import BasisFactory, MonomialBasis, build_basis
 from ..control.kpi import KoopmanPolicyIteration
 from ..errors import ValidationError
+from ..kpi_basis import KPIDictionary
 from ..methods import INITIAL_POLICIES, initial_policy, local_lqr_from_transitions
 from ..options import (
     DataDesign,
@@ -42,8 +43,24 @@ KPI_MOVED_KEYS = {
 
 
 def _default_basis(n: int) -> MonomialBasis:
-    # 1-D: degree 4 (measured: 3 left a cubic system's law driving into its stable points, benchmarks/RECIPES.md)
+    """The monomial value basis left out (n > 2, or a log): degree 1..4, 0..4 in 1-D (measured: 3 left a cubic
+    system's law driving into its stable points, benchmarks/RECIPES.md)."""
     return MonomialBasis(degree=(0, 4), include_constant=True) if n == 1 else MonomialBasis((1, 4))
+
+
+@dataclass(frozen=True)
+class _Resolved:
+    """What a KPIControl run uses, with every field the config left out filled (:meth:`KPIControl.resolve`)."""
+
+    basis: BasisFactory | nn.Module
+    k0: str
+    options: PolicyIterationOptions
+    discount: DiscountOptions
+    check: MonteCarloCheck
+
+
+#: the dictionary recipe's check of the returned law on paths (the spectrum tests nothing there)
+DICTIONARY_CHECK_PATHS = 256
 
 
 class KPIControl(Pipeline):
@@ -52,13 +69,21 @@ class KPIControl(Pipeline):
     Stages: ``identify`` (generators from the design's data), ``policy_iteration``, then the common evaluation.
 
     Args:
-        basis: value basis (default: monomials of degree 0..4 in 1-D, 1..4 otherwise).
+        basis: value basis (default: :class:`~sdeoc_torch.kpi_basis.KPIDictionary` for n <= 2, monomials of degree
+            1..4 otherwise).
         policy_basis: basis of the policy (default: the value basis).
-        k0: initial policy: "zero", "lqr" (the stochastic LQR of the linearisation) or "analytic".
+        k0: initial policy: "zero", "lqr" (the stochastic LQR of the linearisation), "local_lqr" (the local LQR
+            fitted from data) or "analytic".
         design: the one-step data (default: uniform states, the size of
             :data:`~sdeoc_torch.control.kpi.KPI_DESIGN_SIZE`, the rest from the recipe).
         policy_iteration, discount, check: :class:`~sdeoc_torch.options.PolicyIterationOptions`,
             :class:`~sdeoc_torch.options.DiscountOptions`, :class:`~sdeoc_torch.options.MonteCarloCheck`.
+
+    Left out with the default basis in 1-D and 2-D (the dictionary recipe): ``k0 = "local_lqr"``, the pointwise
+    closed loop (:mod:`sdeoc_torch.control.kpi_pointwise`) on the design's u = +-a data, the fixed discount
+    schedule (``mode = "fixed"``: the projected spectrum of an RBF dictionary is no stability test) and a Monte
+    Carlo check of the returned law on :data:`DICTIONARY_CHECK_PATHS` paths. Otherwise: ``k0 = "zero"`` and the
+    option classes' defaults.
         recipe: "plant" or "paper" (:data:`~sdeoc_torch.options.RECIPES`): fills every field of ``design`` the
             config leaves out (None: the design keeps its own ``recipe``, "plant" by default).
         estimation: the estimator of the generators from a log (:meth:`use_log`; default EDMD, ``reg`` of
@@ -75,39 +100,58 @@ class KPIControl(Pipeline):
         self,
         basis: BasisFactory | nn.Module | None = None,
         policy_basis: BasisFactory | nn.Module | None = None,
-        k0: str = "zero",
+        k0: str | None = None,
         design: DataDesign = DataDesign(states="uniform"),
-        policy_iteration: PolicyIterationOptions = PolicyIterationOptions(),
-        discount: DiscountOptions = DiscountOptions(),
-        check: MonteCarloCheck = MonteCarloCheck(),
+        policy_iteration: PolicyIterationOptions | None = None,
+        discount: DiscountOptions | None = None,
+        check: MonteCarloCheck | None = None,
         recipe: str | None = None,
         estimation: EstimationOptions | None = None,
     ) -> None:
         super().__init__()
-        if k0 not in INITIAL_POLICIES:
+        if k0 is not None and k0 not in INITIAL_POLICIES:
             raise ValidationError(f"k0 must be one of {INITIAL_POLICIES}, got {k0!r}")
         self.basis_spec, self.policy_basis_spec, self.k0 = basis, policy_basis, k0
         design = design.with_recipe(recipe)
         self.design, self.options, self.discount, self.check = design, policy_iteration, discount, check
         self.estimation = estimation
+        self.resolved: _Resolved | None = None
         self.generators: Any = None
         self.basis: Basis | None = None
         self.result: Any = None
 
+    def resolve(self, n: int) -> _Resolved:
+        """The run's basis, ``k0`` and options for an ``n``-dimensional system (see the class docstring)."""
+        # a log has no per-state realisations for the pointwise closed loop: it keeps the monomial defaults
+        dictionary = self.basis_spec is None and n <= 2 and self.source is None
+        return _Resolved(
+            basis=self.basis_spec if self.basis_spec is not None else (
+                KPIDictionary() if dictionary else _default_basis(n)),
+            k0=self.k0 if self.k0 is not None else ("local_lqr" if dictionary else "zero"),
+            options=self.options if self.options is not None else PolicyIterationOptions(
+                closed_loop="pointwise" if dictionary else "data"),
+            discount=self.discount if self.discount is not None else DiscountOptions(
+                mode="fixed" if dictionary else "auto"),
+            check=self.check if self.check is not None else MonteCarloCheck(
+                paths=DICTIONARY_CHECK_PATHS if dictionary else 0))
+
     def hparams(self) -> dict[str, Any]:
-        return {"method": "kpi", "k0": self.k0, **flat_options(design=self.design, policy_iteration=self.options,
-                                                               discount=self.discount, check=self.check)}
+        r = self.resolved
+        opts = (PolicyIterationOptions(), DiscountOptions(), MonteCarloCheck()) if r is None else (
+            r.options, r.discount, r.check)
+        return {"method": "kpi", "k0": self.k0 if r is None else r.k0,
+                **flat_options(design=self.design, policy_iteration=opts[0], discount=opts[1], check=opts[2])}
 
     def method_stages(self, system: Any, reporter: Reporter) -> Iterator[Stage]:
+        self.resolved = res = self.resolve(int(system.n))
         # build_basis guarantees an nn.Module on R^n; KoopmanPolicyIteration refuses one that is not a Basis
-        basis = cast(Basis, build_basis(self.basis_spec if self.basis_spec is not None else _default_basis(system.n),
-                                        system, design=self.design))
+        basis = cast(Basis, build_basis(res.basis, system, design=self.design))
         pbasis = None if self.policy_basis_spec is None else cast(Basis, build_basis(
             self.policy_basis_spec, system, "policy_basis", self.design))
         if self.source is not None:  # a log: L0, Lg once from it, the projected closed loop, no simulator call
-            yield from self._logged_stages(system, basis, pbasis, self.source, reporter)
+            yield from self._logged_stages(system, basis, pbasis, self.source, reporter, res)
             return
-        kpi = KoopmanPolicyIteration(system, basis, self.design, self.options, self.discount, self.check,
+        kpi = KoopmanPolicyIteration(system, basis, self.design, res.options, res.discount, res.check,
                                      policy_basis=pbasis)
         log_iteration = self._iteration_logger(reporter)
 
@@ -117,7 +161,7 @@ class KPIControl(Pipeline):
             return {"kpi/K": float(basis.K)}
 
         def iterate(_: int) -> dict[str, float]:
-            self.result = kpi.fit(initial_policy(system, self.k0), callback=log_iteration)
+            self.result = kpi.fit(initial_policy(system, res.k0, kpi.design), callback=log_iteration)
             return {"kpi/iterations": float(self.result.iterations), "kpi/converged": float(self.result.converged)}
 
         yield StepStage("identify", 1, identify)
@@ -135,15 +179,15 @@ class KPIControl(Pipeline):
         return log_iteration
 
     def _logged_stages(self, task: Any, basis: Basis, pbasis: Basis | None, source: LogSource,
-                       reporter: Reporter) -> Iterator[Stage]:
+                       reporter: Reporter, res: _Resolved) -> Iterator[Stage]:
         """``data`` (read and split the log), ``identify`` (Koopman L0, Lg, once, of the training transitions that
         start in the task's box: the value is fitted there, and monomial moments would be ruled by far excursions),
         ``policy_iteration`` (:meth:`KoopmanPolicyIteration.from_generators` on those states)."""
-        if self.k0 == "analytic":
+        if res.k0 == "analytic":
             raise ValidationError("k0 = 'analytic' needs the system's closed-form law, which a log does not give: "
                                   "use k0: zero or k0: lqr (the local LQR fitted on the log)")
-        options = replace(self.options, closed_loop="projected")  # no simulator for fresh closed-loop data
-        if options != self.options:
+        options = replace(res.options, closed_loop="projected")  # no simulator for fresh closed-loop data
+        if options != res.options:
             self.metrics["notes"] = ["policy_iteration.closed_loop = 'data' needs a simulator: the log is used "
                                      "with the projected closed loop"]
         estimation = self.estimation if self.estimation is not None else EstimationOptions(
@@ -157,13 +201,13 @@ class KPIControl(Pipeline):
             self.metrics["generators"] = jsonable(gens.metadata)
             self.metrics["data"] = {**source.summary(), "N_in_box": rows.N}
             holder["kpi"] = KoopmanPolicyIteration.from_generators(
-                task, basis, gens, rows.x, options, self.discount, self.check, policy_basis=pbasis)
+                task, basis, gens, rows.x, options, res.discount, res.check, policy_basis=pbasis)
             return {"kpi/K": float(basis.K), "kpi/N_in_box": float(rows.N),
                     "generators/cond": float(gens.metadata["diagnostics"]["cond"])}
 
         def iterate(_: int) -> dict[str, float]:
             k0: Any = None
-            if self.k0 == "lqr":  # the local LQR of the log's transitions near the origin
+            if res.k0 in ("lqr", "local_lqr"):  # the local LQR of the log's transitions near the origin
                 k0 = local_lqr_from_transitions(task, source.splits()[0], LocalLQROptions()).controller
             self.result = holder["kpi"].fit(k0, callback=self._iteration_logger(reporter))
             return {"kpi/iterations": float(self.result.iterations), "kpi/converged": float(self.result.converged)}

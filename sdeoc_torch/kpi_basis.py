@@ -1,0 +1,54 @@
+"""KPI's default value dictionary in 1-D and 2-D: low-degree monomials next to Gaussian RBFs on the box.
+
+Monomials alone (the KPI default before) fit polynomial problems only: a drift with ``sin x1`` or a value with
+wells between the origin and the box edge is not held by degree 4, and higher degrees make the moments blow up.
+The dictionary here holds
+
+* the monomials of degree 0..2 (``degree``): a quadratic cost ``x'Qx`` exactly (KPI must represent q), the
+  constant (the generator's exact zero mode, removed from the spectrum) and the linear laws (a local LQR start);
+* Gaussian RBFs on a regular grid over the system's box D (where KPI's data lie: the centres do not reach past
+  the states), ``num_per_dim`` per dimension, widths by the library's grid rule
+  (:data:`~sdeoc_torch.basis_factories.GRID_WIDTH_FACTOR`: 0.75 spacings in 1-D, one spacing otherwise).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from torch import nn
+
+from ._validation import check_int
+from .bases import Monomials
+from .bases.stacked import StackedBasis
+from .basis_factories import BasisFactory, RBFGrid
+from .errors import ValidationError
+from .options import DataDesign
+
+__all__ = ["KPI_GRID_POINTS", "KPIDictionary"]
+
+#: RBF centres per dimension of :class:`KPIDictionary` (1-D and 2-D; a grid grows like k^n)
+KPI_GRID_POINTS = 9
+
+
+class KPIDictionary(BasisFactory):
+    """Monomials of degree ``degree`` stacked with a ``num_per_dim``-per-dimension Gaussian RBF grid on the
+    system's box (module docstring); ``K = C(n + 2, 2) + num_per_dim^n`` with the defaults.
+
+    Args:
+        num_per_dim: RBF centres per dimension (default :data:`KPI_GRID_POINTS`).
+        degree: ``(lo, hi)`` of the monomials (default ``(0, 2)``).
+        width_factor: RBF width in grid spacings (default the library's grid rule for the dimension).
+    """
+
+    def __init__(self, num_per_dim: int = KPI_GRID_POINTS, degree: tuple[int, int] | list[int] = (0, 2),
+                 width_factor: float | None = None) -> None:
+        self.num_per_dim = check_int(num_per_dim, "basis.num_per_dim", minimum=2)
+        self.degree = (int(degree[0]), int(degree[1]))
+        self.width_factor = width_factor
+
+    def build(self, system: Any, design: DataDesign | None = None) -> nn.Module:
+        if int(system.n) > 2:
+            raise ValidationError(f"KPIDictionary is a grid, for n <= 2 (got n = {system.n}): in higher dimensions "
+                                  "use monomials (MonomialBasis) or RBFs placed by the data (RBFScattered)")
+        rbf = RBFGrid(num_per_dim=self.num_per_dim, scale=1.0, width_factor=self.width_factor).grid(system)
+        return StackedBasis([Monomials(int(system.n), self.degree), rbf])
