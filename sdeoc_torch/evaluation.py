@@ -10,7 +10,8 @@
   controller);
 * the reference: the system's exact optimal law where it declares one (``analytic_exact``, any dimension:
   :class:`~sdeoc_torch.exact.ExactReference`), else the grid-HJB optimal policy
-  (:func:`sdeoc_torch.reference.solve_hjb_grid`), simulated on the same noise, giving ``J*``; scores are
+  (:func:`sdeoc_torch.reference.solve_hjb_grid`, or :func:`sdeoc_torch.reference_wide.solve_hjb_wide` for a
+  diffusion whose cross terms Kushner's scheme cannot represent), simulated on the same noise, giving ``J*``; scores are
   ``J / J*`` with a paired (delta-method) standard error, plus the mean of the reference value ``V(x0)`` as a
   cross-check of ``J*``;
 * the share of paths that end near the origin, ``|x_T|_2 < tol`` (default ``tol = 0.05 * min half-width of D``),
@@ -45,7 +46,8 @@ from .control.lqr import LinearFeedback
 from .data import simulate
 from .errors import SolverError, ValidationError
 from .exact import AnalyticController, ExactErrors, ExactReference, exact_law_errors
-from .reference import HJBSolution, solve_hjb_grid
+from .reference import HJBSolution
+from .reference_wide import solve_reference
 from .systems import noise_vanishes_at_origin
 
 __all__ = [
@@ -387,8 +389,9 @@ def evaluate_controllers(
         seed: seeds x0 (when not given) and the noise of every batch.
         reference: the reference the scores are relative to, one of
             ``True`` (default): the system's exact optimum when its ``analytic_exact`` is true (in any dimension;
-            scored as ``"exact_optimum"``), else a grid-HJB solve, ``solve_hjb_grid(system, num=4001)`` in 1-D
-            and ``num=201`` per dimension otherwise (its other settings at their defaults); a solved
+            scored as ``"exact_optimum"``), else a grid-HJB solve, ``solve_reference(system)``
+            (:mod:`sdeoc_torch.reference_wide`: 4001 nodes in 1-D and 201 per dimension otherwise, Kushner's scheme
+            or, where the diffusion's cross terms refuse it, the wide stencil); a solved
             :class:`HJBSolution` or an :class:`~sdeoc_torch.exact.ExactReference`: used as given (other grid
             settings: pass ``reference=solve_hjb_grid(system, ...)``); ``False``: no reference, so no ratios and
             no reference score. ``None`` is refused (ValidationError) rather than read as either: say True or
@@ -542,7 +545,7 @@ def _solved_reference(system: Any, reference: HJBSolution | ExactReference | boo
         return None
     if bool(getattr(system, "analytic_exact", False)):
         return ExactReference(system)
-    return solve_hjb_grid(system, num=4001 if int(system.n) == 1 else 201)
+    return solve_reference(system)  # Kushner's grid, or the wide stencil where cross-diffusion refuses Kushner's
 
 
 @dataclass

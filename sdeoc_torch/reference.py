@@ -17,44 +17,42 @@ the generator ``L^u`` of a continuous-time Markov chain replaces the diffusion:
 * diffusion by central second differences: rate ``a_dd / (2 h_d^2)`` to both ``d`` neighbours;
 * cross terms ``a_de`` (d != e) by Kushner's diagonally-dominant scheme: rate ``|a_de| / (2 h_d h_e)`` to the two
   diagonal neighbours along ``sign(a_de)``, the same amount taken off the four axis rates. The scheme is monotone
-  only where ``a_dd / h_d^2 >= sum_e |a_de| / (h_d h_e)``; where that fails :class:`ValidationError` is raised
-  (refine/stretch the grid or use another solver). The benchmark problems (docs/BENCHMARKS.md) have noise on one
-  coordinate only, so ``a`` is diagonal and the restriction never binds there.
+  only where ``a_dd / h_d^2 >= sum_e |a_de| / (h_d h_e)``; where that fails :class:`CrossDiffusionError` is raised
+  (:mod:`sdeoc_torch.reference_wide` has a monotone scheme for any diffusion, e.g. double_well_discounted's).
 
 All rates are non-negative, so ``lambda I - L^u`` is an M-matrix and the scheme is monotone, stable and
 convergent (first order in ``h`` where the drift dominates, second order where diffusion dominates).
 
-Boundary: *reflecting*. A jump that would leave the box is suppressed (the neighbour index is clamped to the
-node itself). The continuous analogue is a state reflected at the box edge for free; this biases the value
-*downwards* near the edge wherever the optimally controlled (or the noise-driven) motion points outwards: the
-wall does for nothing what the control would have to pay for, and the upwinded outward gradient at the edge is
-zero, so the computed policy there is too weak (it may even be 0: "let the wall push back"). The error decays
-into the interior over a boundary layer (wider where the diffusion ``a`` is large against the drift); hence
-``margin``: solve on a box larger than the domain ``D`` of interest (default ``margin = 1``: half-widths doubled)
-and trust only ``D``. The policy tends to 0 at the grid edge itself (Neumann condition V' = 0 of the reflecting
-wall); how the policy at the edge of D settles as the margin grows is measured in benchmarks/REFERENCE.md.
+Boundary: *reflecting*. A jump that would leave the box is suppressed (the neighbour index is clamped to the node
+itself). The continuous analogue is a state reflected at the box edge for free; this biases the value *downwards* near
+the edge wherever the optimally controlled (or the noise-driven) motion points outwards: the wall does for nothing
+what the control would have to pay for, and the upwinded outward gradient at the edge is zero, so the computed policy
+there is too weak (it may even be 0: "let the wall push back"). The error decays into the interior over a boundary
+layer (wider where the diffusion ``a`` is large against the drift); hence ``margin``: solve on a box larger than the
+domain ``D`` of interest (default ``margin = 1``: half-widths doubled) and trust only ``D``. The policy tends to 0 at
+the grid edge itself (Neumann condition V' = 0 of the reflecting wall); how the policy at the edge of D settles as the
+margin grows is measured in benchmarks/REFERENCE.md.
 
-Origin: the grid is built to contain ``x = 0`` as a node, which is made *absorbing* with ``V(0) = 0``
-(Dirichlet), unless the problem is discounted and the origin is not a fixed point (see below). Why: the problem is
-undiscounted with ``q(0) = 0``. For the systems this project targets
-``f(0) = 0`` and ``noise(0) = 0`` (multiplicative noise), so the origin is an exact fixed point of the optimally
-controlled diffusion and ``V(0) = 0`` holds exactly; the absorbing node makes the undiscounted linear systems
-non-singular under every policy that reaches the origin, with an ``O(h^2)`` error only near it (the cost near 0 is
-``O(|x|^2)``). A vanishing-discount normalisation would be needed instead when the noise does not vanish at the
-origin (then the undiscounted cost is infinite, the meaningful quantity is the ergodic cost); the solver then
-warns, and the result is the cost until the chain first hits the origin node, not an ergodic relative value. With
-a discount ``lambda > 0`` (the system's ``discount``) such a problem is well posed as it stands: the origin is then an
-ordinary node and ``(lambda I - L^u)`` is a non-singular M-matrix for every policy.
+Origin: the grid is built to contain ``x = 0`` as a node, which is made *absorbing* with ``V(0) = 0`` (Dirichlet),
+unless the problem is discounted and the origin is not a fixed point (see below). Why: the problem is undiscounted
+with ``q(0) = 0``. For the systems this project targets ``f(0) = 0`` and ``noise(0) = 0`` (multiplicative noise), so
+the origin is an exact fixed point of the optimally controlled diffusion and ``V(0) = 0`` holds exactly; the absorbing
+node makes the undiscounted linear systems non-singular under every policy that reaches the origin, with an ``O(h^2)``
+error only near it (the cost near 0 is ``O(|x|^2)``). A vanishing-discount normalisation would be needed instead when
+the noise does not vanish at the origin (then the undiscounted cost is infinite, the meaningful quantity is the
+ergodic cost); the solver then warns, and the result is the cost until the chain first hits the origin node, not an
+ergodic relative value. With a discount ``lambda > 0`` (the system's ``discount``) such a problem is well posed as it
+stands: the origin is then an ordinary node and ``(lambda I - L^u)`` is a non-singular M-matrix for every policy.
 
 Solution method: Howard policy iteration. Policy evaluation is one sparse linear solve
-(:func:`scipy.sparse.linalg.spsolve`); improvement minimises, node by node and *exactly*, the discrete
-Hamiltonian ``r|u|^2 + sum_d [b_d^+ D_d^+ V - b_d^- D_d^- V]`` with the upwinded one-sided differences (piecewise
-quadratic in each input: its minimum is a stationary point of one sign pattern, a kink or a bound; all
-candidates are evaluated), optionally under box input bounds. For ``m > 1`` inputs a few exact coordinate sweeps
-are made (improvement is still monotone). The unconstrained stationary point of a piece is the familiar
-``u = -(1/2r) g' grad V`` with the upwinded gradient. Because ``u = 0`` need not stabilise (e.g. ``x' = 0.01 x^3``),
-policy iteration starts from a discounted problem and walks the discount down (``continuation``) to ``discount``;
-each stage starts from the previous stage's policy.
+(:func:`scipy.sparse.linalg.spsolve`); improvement minimises, node by node and *exactly*, the discrete Hamiltonian
+``r|u|^2 + sum_d [b_d^+ D_d^+ V - b_d^- D_d^- V]`` with the upwinded one-sided differences (piecewise quadratic in
+each input: its minimum is a stationary point of one sign pattern, a kink or a bound; all candidates are evaluated),
+optionally under box input bounds. For ``m > 1`` inputs a few exact coordinate sweeps are made (improvement is still
+monotone). The unconstrained stationary point of a piece is the familiar ``u = -(1/2r) g' grad V`` with the upwinded
+gradient. Because ``u = 0`` need not stabilise (e.g. ``x' = 0.01 x^3``), policy iteration starts from a discounted
+problem and walks the discount down (``continuation``) to ``discount``; each stage starts from the previous stage's
+policy.
 """
 
 from __future__ import annotations
@@ -65,7 +63,7 @@ import time
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import scipy.sparse as sp
@@ -78,7 +76,12 @@ from .errors import ConvergenceWarning, DivergenceError, ValidationError
 from .progress import note as progress_note
 from .systems import discount_of
 
-__all__ = ["HJBSolution", "HJBDiagnostics", "GridInterpolant", "solve_hjb_grid", "grid_generator"]
+__all__ = ["HJBSolution", "HJBDiagnostics", "GridInterpolant", "CrossDiffusionError", "solve_hjb_grid",
+           "grid_generator"]
+
+
+class CrossDiffusionError(ValidationError):
+    """Cross-diffusion too strong for Kushner's monotone scheme on the grid (``solve_hjb_wide`` takes any)."""
 
 
 class GridInterpolant(nn.Module):
@@ -179,6 +182,7 @@ class HJBSolution:
     diagnostics: HJBDiagnostics
     discount: float
     system_name: str = ""
+    scheme: ClassVar[str] = "kushner"  # the discretisation, in summary() (another solver's subclass names its own)
     _value_interp: GridInterpolant | None = field(default=None, repr=False)
     _policy_interp: GridInterpolant | None = field(default=None, repr=False)
 
@@ -250,6 +254,7 @@ class HJBSolution:
             "converged": self.converged,
             "stages": [list(s) for s in self.stages],
             "discount": self.discount,
+            "scheme": self.scheme,
             "runtime_s": self.runtime_s,
         }
 
@@ -306,7 +311,7 @@ class _Chain:
         if N > max_nodes:
             raise ValidationError(f"num gives {N} nodes > max_nodes = {max_nodes}")
         self.N = N
-        self.hs = hs = np.array([a[1] - a[0] for a in axes])
+        self.hs = np.array([a[1] - a[0] for a in axes])
         mesh = np.meshgrid(*axes, indexing="ij")
         self.X = np.stack([mm.reshape(-1) for mm in mesh], axis=1)  # (N, n)
         self.Xt = torch.as_tensor(self.X, dtype=torch.float64)
@@ -320,7 +325,7 @@ class _Chain:
         for name, arr in (("f", self.F), ("g", self.G), ("noise", S), ("q", self.Qc)):
             if not np.isfinite(arr).all():
                 raise ValidationError(f"system.{name} is not finite on the grid box {box.tolist()}")
-        self.a = a = np.einsum("nip,njp->nij", S, S)
+        self.a = np.einsum("nip,njp->nij", S, S)
 
         # neighbour indices; reflecting boundary = clamp the index (a jump out of the box stays put)
         idx = np.stack(np.unravel_index(np.arange(N), self.shape), axis=1)  # (N, n)
@@ -338,8 +343,19 @@ class _Chain:
             unit[d] = -1
             self.minus.append(flat(unit))
         # policy-independent diffusion rates: (target index array, rate array) pairs
-        self.diff_targets: list[np.ndarray] = []
-        self.diff_rates: list[np.ndarray] = []
+        self.diff_targets, self.diff_rates = self._diffusion_rates(S, flat)
+        self.rows_all = np.arange(N)
+        self.not_origin = self.rows_all != self.origin
+        # the origin node is absorbing (V(0) = 0) unless solve_hjb_grid finds a discounted problem whose origin is
+        # not a fixed point (additive noise): then V(0) > 0 and every node is a plain node
+        self.absorbing = True
+
+    def _diffusion_rates(self, S: np.ndarray, flat: Callable[[Sequence[int]], np.ndarray]
+                         ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Kushner's rates of the diffusion ``a = S S'`` (``S`` ``(N, n, p)``): ``(targets, rates)`` pairs."""
+        targets: list[np.ndarray] = []
+        rates: list[np.ndarray] = []
+        n, a, hs = self.n, self.a, self.hs
         axis_rate = [a[:, d, d] / (2 * hs[d] ** 2) for d in range(n)]
         for d, e in itertools.combinations(range(n), 2):
             ade = a[:, d, e]
@@ -350,26 +366,22 @@ class _Chain:
             for sd, se, rate in ((1, 1, pos), (-1, -1, pos), (1, -1, neg), (-1, 1, neg)):
                 off = [0] * n
                 off[d], off[e] = sd, se
-                self.diff_targets.append(flat(off))
-                self.diff_rates.append(rate)
+                targets.append(flat(off))
+                rates.append(rate)
             axis_rate[d] = axis_rate[d] - c
             axis_rate[e] = axis_rate[e] - c
         for d in range(n):
             worst = float(axis_rate[d].min())
             scale = float(np.abs(a[:, d, d]).max()) / (2 * hs[d] ** 2) + 1e-300
             if worst < -1e-12 * scale:
-                raise ValidationError(
+                raise CrossDiffusionError(
                     f"system: the diffusion's cross terms are too strong for the monotone scheme on this grid "
                     f"(a_dd/h_d^2 < sum |a_de|/(h_d h_e) in dimension {d}, worst axis rate {worst:.3g}); "
-                    "change the grid spacings (num) or use a solver for non-diagonally-dominant diffusions"
+                    "change the grid spacings (num) or use sdeoc_torch.reference_wide.solve_hjb_wide (any diffusion)"
                 )
-            self.diff_targets += [self.plus[d], self.minus[d]]
-            self.diff_rates += [np.maximum(axis_rate[d], 0.0), np.maximum(axis_rate[d], 0.0)]
-        self.rows_all = np.arange(N)
-        self.not_origin = self.rows_all != self.origin
-        # the origin node is absorbing (V(0) = 0) unless solve_hjb_grid finds a discounted problem whose origin is
-        # not a fixed point (additive noise): then V(0) > 0 and every node is a plain node
-        self.absorbing = True
+            targets += [self.plus[d], self.minus[d]]
+            rates += [np.maximum(axis_rate[d], 0.0), np.maximum(axis_rate[d], 0.0)]
+        return targets, rates
 
     def drift(self, U: np.ndarray) -> np.ndarray:
         return self.F + np.einsum("nij,nj->ni", self.G, U)
@@ -565,42 +577,46 @@ def solve_hjb_grid(
         arrays, ``V``, ``U`` and diagnostics.
 
     Raises:
-        ValidationError: bad arguments, origin outside the box, or cross-diffusion too strong for the monotone
-            scheme on this grid.
+        ValidationError: bad arguments or origin outside the box; :class:`CrossDiffusionError` (a subclass) for
+            a cross-diffusion too strong for the monotone scheme on this grid.
         DivergenceError: the final (undiscounted) policy evaluation is singular or not finite, i.e. the policy
             found does not drive the chain to the origin from every node.
     """
     t_start = time.perf_counter()
-    n, m, _r = _check_system(system)
-    nums = _nums(num, n)
-    lam_final = check_positive(discount_of(system) if discount is None else discount,
-                               "discount", allow_zero=True)
-    max_iter = check_int(max_iter, "max_iter")
-    tol = check_positive(tol, "tol")
-    b = _grid_box(system, box, margin)
-    levels = [check_positive(c, "continuation") for c in continuation]
-    stages = sorted({c for c in levels if c > lam_final}, reverse=True)
-    stages.append(lam_final)
-    ulo, uhi = _bounds(u_bounds, m)
+    nums, b, stages, bounds = _checked_setup(system, num, box, margin, u_bounds, discount, continuation)
     chain = _Chain(system, nums, b, check_int(max_nodes, "max_nodes"))
+    return _solve_chain(system, chain, stages, (check_int(max_iter, "max_iter"), check_positive(tol, "tol")),
+                        bounds, initial_policy, t_start)
+
+
+def _checked_setup(system: Any, num: Any, box: Any, margin: float, u_bounds: Any, discount: float | None,
+                   continuation: Sequence[float]) -> tuple[list[int], Tensor, list[float], Any]:
+    """The checked arguments of a grid solve: ``(nodes per dimension, grid box, discount stages ending with the
+    problem's, (low, high) input bounds)``."""
+    n, m, _r = _check_system(system)
+    lam_final = check_positive(discount_of(system) if discount is None else discount, "discount", allow_zero=True)
+    levels = [check_positive(c, "continuation") for c in continuation]
+    stages = [*sorted({c for c in levels if c > lam_final}, reverse=True), lam_final]
+    return _nums(num, n), _grid_box(system, box, margin), stages, _bounds(u_bounds, m)
+
+
+def _solve_chain(system: Any, chain: _Chain, stages: list[float], limits: tuple[int, float],
+                 bounds: tuple[np.ndarray, np.ndarray], initial_policy: Callable[[Tensor], Tensor] | None,
+                 t_start: float) -> HJBSolution:
+    """Policy iteration on ``chain`` through the discount ``stages`` (the last is the problem's), ``limits =
+    (max_iter, tol)``; the origin is absorbing unless the problem is discounted and the origin is not fixed."""
+    lam_final, (max_iter, tol), (ulo, uhi) = stages[-1], limits, bounds
     not_fixed = np.abs(chain.F[chain.origin]).max() > 1e-12 or np.abs(chain.a[chain.origin]).max() > 1e-12
     chain.absorbing = not (not_fixed and lam_final > 0)
     if not_fixed and chain.absorbing:
-        warnings.warn(
-            "f(0) != 0 or noise(0) != 0: the origin is not a fixed point; the absorbing origin node gives the cost "
-            "until the chain first reaches it, not an ergodic relative value",
-            ConvergenceWarning,
-            stacklevel=2,
-        )
+        warnings.warn("f(0) != 0 or noise(0) != 0: the origin is not a fixed point; the absorbing origin node gives "
+                      "the cost until the chain first reaches it, not an ergodic relative value", ConvergenceWarning,
+                      stacklevel=3)
     U = _initial_grid_policy(chain, initial_policy, ulo, uhi)
     run = _policy_iteration(chain, U, stages, max_iter, tol, (ulo, uhi))
     if not run.converged:
-        warnings.warn(
-            f"policy iteration stopped after {max_iter} steps at discount {lam_final:g} with policy change "
-            f"{run.change:.3g}",
-            ConvergenceWarning,
-            stacklevel=2,
-        )
+        warnings.warn(f"policy iteration stopped after {max_iter} steps at discount {lam_final:g} with policy change "
+                      f"{run.change:.3g}", ConvergenceWarning, stacklevel=3)
     return _solution(system, chain, run, lam_final, (ulo, uhi), t_start)
 
 

@@ -34,7 +34,7 @@ from ..exact import exact_law_errors
 from ..plotting import plot_history, plot_policy, plot_trajectories, plot_value
 from ..progress import ProgressOptions, StageProgress, advance, note
 from ..progress import current as current_progress
-from ..reference import solve_hjb_grid
+from ..reference_wide import SCHEMES, solve_reference
 from .logged import LogSource
 from .stages import Reporter, Stage, StepStage, StreamStage, stage_progress
 
@@ -54,6 +54,8 @@ class EvaluationConfig:
             grid. Whatever the reference, such a system also gets the relative L2 errors of the learned law and
             value on 1e4 states ~ U(D) (``metrics["exact_errors"]``, :func:`sdeoc_torch.exact.exact_law_errors`).
         hjb_num: grid nodes per dimension for the reference.
+        hjb_scheme: the grid reference's scheme (:func:`sdeoc_torch.reference_wide.solve_reference`): "auto"
+            (Kushner's, or the wide stencil where the diffusion's cross terms refuse it), "kushner" or "wide".
         baselines: which baselines to simulate next to the method (:data:`sdeoc_torch.evaluation.BASELINES`):
             "lqr_linearization" (the deterministic LQR of the linearisation at 0), "lqr_stochastic" (the model's
             stochastic LQR everywhere), "analytic" (where the system has one) and "hjb" (the grid reference).
@@ -74,6 +76,7 @@ class EvaluationConfig:
         baselines: list[str] = ("lqr_linearization", "analytic", "hjb"),  # type: ignore[assignment]
         plot_paths: int = 20,
         exact: bool = True,
+        hjb_scheme: str = "auto",
     ) -> None:
         self.n_paths = check_int(n_paths, "evaluation.n_paths")
         self.T = check_positive(T, "evaluation.T")
@@ -88,6 +91,9 @@ class EvaluationConfig:
         self.baselines = list(baselines)
         self.plot_paths = check_int(plot_paths, "evaluation.plot_paths", minimum=0)
         self.exact = bool(exact)
+        if hjb_scheme not in SCHEMES:
+            raise ValidationError(f"evaluation.hjb_scheme must be one of {SCHEMES}, got {hjb_scheme!r}")
+        self.hjb_scheme = hjb_scheme
 
     def judges_exact(self, system: Any) -> bool:
         """Whether the reference is the system's exact optimum."""
@@ -189,7 +195,7 @@ class Pipeline:
     def _solve_reference(self, system: Any, cfg: EvaluationConfig) -> dict[str, float]:
         if self.reference is None:
             note(grid=f"{cfg.hjb_num} nodes per dimension")
-            self.reference = solve_hjb_grid(system, num=cfg.hjb_num)
+            self.reference = solve_reference(system, num=cfg.hjb_num, scheme=cfg.hjb_scheme)
         s = self.reference.summary()
         self.metrics["reference"] = s
         return {"reference/residual": float(s["residual"]), "reference/iterations": float(s["iterations"])}
