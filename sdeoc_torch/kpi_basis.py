@@ -1,4 +1,5 @@
-"""KPI's default value dictionary in 1-D and 2-D: low-degree monomials next to Gaussian RBFs on the box.
+"""KPI's default value dictionary in 1-D and 2-D: low-degree monomials next to Gaussian RBFs on the box; and the
+cost itself as one more function where the dictionary does not hold it (:func:`with_cost_feature`).
 
 Monomials alone (the KPI default before) fit polynomial problems only: a drift with ``sin x1`` or a value with
 wells between the origin and the box edge is not held by degree 4, and higher degrees make the moments blow up.
@@ -15,16 +16,19 @@ from __future__ import annotations
 
 from typing import Any
 
+import torch
 from torch import nn
 
 from ._validation import check_int
-from .bases import Monomials
+from .bases import Basis, Monomials
+from .bases.cost_feature import CostFeature
 from .bases.stacked import StackedBasis
 from .basis_factories import BasisFactory, RBFGrid
+from .control.kpi_cost import Q_REPRESENTED
 from .errors import ValidationError
 from .options import DataDesign
 
-__all__ = ["KPI_GRID_POINTS", "KPIDictionary"]
+__all__ = ["KPI_GRID_POINTS", "KPIDictionary", "with_cost_feature"]
 
 #: RBF centres per dimension of :class:`KPIDictionary` (1-D and 2-D; a grid grows like k^n)
 KPI_GRID_POINTS = 9
@@ -52,3 +56,22 @@ class KPIDictionary(BasisFactory):
                                   "use monomials (MonomialBasis) or RBFs placed by the data (RBFScattered)")
         rbf = RBFGrid(num_per_dim=self.num_per_dim, scale=1.0, width_factor=self.width_factor).grid(system)
         return StackedBasis([Monomials(int(system.n), self.degree), rbf])
+
+
+#: sample states of the check whether a basis holds q (seeded; the KPI data are drawn later, by the design)
+_Q_CHECK_STATES = 2000
+
+
+def with_cost_feature(basis: Basis, system: Any, seed: int = 0) -> tuple[Basis, Basis | None]:
+    """``(value basis, policy basis)``: ``(basis, None)`` when ``basis`` holds ``system.q`` (relative
+    least-squares residual at most :data:`~sdeoc_torch.control.kpi_cost.Q_REPRESENTED` on 2000 seeded states
+    uniform in the box), else ``(basis + [q], basis)``: ``q`` as one more value function
+    (:class:`~sdeoc_torch.bases.cost_feature.CostFeature`) and the law in ``basis`` (fitted by least squares), so
+    that the law can be saved while the value holds the cost exactly."""
+    x = system.sample_box(_Q_CHECK_STATES, generator=torch.Generator().manual_seed(seed))
+    phi, q = basis(x), system.q(x)
+    fit = phi @ torch.linalg.lstsq(phi, q[:, None], driver="gelsd").solution
+    rel = float((fit[:, 0] - q).norm() / q.norm().clamp_min(1e-300))
+    if rel <= Q_REPRESENTED:
+        return basis, None
+    return StackedBasis([basis, CostFeature(system)]), basis

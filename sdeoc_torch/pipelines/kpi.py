@@ -14,7 +14,7 @@ from ..bases import Basis
 from ..basis_factories import BasisFactory, MonomialBasis, build_basis
 from ..control.kpi import KoopmanPolicyIteration
 from ..errors import ValidationError
-from ..kpi_basis import KPIDictionary
+from ..kpi_basis import KPIDictionary, with_cost_feature
 from ..methods import INITIAL_POLICIES, initial_policy, local_lqr_from_transitions
 from ..options import (
     DataDesign,
@@ -70,7 +70,7 @@ class KPIControl(Pipeline):
 
     Args:
         basis: value basis (default: :class:`~sdeoc_torch.kpi_basis.KPIDictionary` for n <= 2, monomials of degree
-            1..4 otherwise).
+            1..4 otherwise; with a log monomials of degree 0..4 in 1-D, 1..4 otherwise).
         policy_basis: basis of the policy (default: the value basis).
         k0: initial policy: "zero", "lqr" (the stochastic LQR of the linearisation), "local_lqr" (the local LQR
             fitted from data) or "analytic".
@@ -79,11 +79,13 @@ class KPIControl(Pipeline):
         policy_iteration, discount, check: :class:`~sdeoc_torch.options.PolicyIterationOptions`,
             :class:`~sdeoc_torch.options.DiscountOptions`, :class:`~sdeoc_torch.options.MonteCarloCheck`.
 
-    Left out with the default basis in 1-D and 2-D (the dictionary recipe): ``k0 = "local_lqr"``, the pointwise
+    Left out with the default basis (the dictionary recipe; designed data): ``k0 = "local_lqr"``, the pointwise
     closed loop (:mod:`sdeoc_torch.control.kpi_pointwise`) on the design's u = +-a data, the fixed discount
     schedule (``mode = "fixed"``: the projected spectrum of an RBF dictionary is no stability test) and a Monte
-    Carlo check of the returned law on :data:`DICTIONARY_CHECK_PATHS` paths. Otherwise: ``k0 = "zero"`` and the
-    option classes' defaults.
+    Carlo check of the returned law on :data:`DICTIONARY_CHECK_PATHS` paths; where the default basis does not hold
+    q, q itself is one more value function and the law is fitted in the default basis
+    (:func:`~sdeoc_torch.kpi_basis.with_cost_feature`; the value is then not saved). A config naming its basis, or
+    a log: ``k0 = "zero"`` and the option classes' defaults.
         recipe: "plant" or "paper" (:data:`~sdeoc_torch.options.RECIPES`): fills every field of ``design`` the
             config leaves out (None: the design keeps its own ``recipe``, "plant" by default).
         estimation: the estimator of the generators from a log (:meth:`use_log`; default EDMD, ``reg`` of
@@ -116,6 +118,7 @@ class KPIControl(Pipeline):
         self.design, self.options, self.discount, self.check = design, policy_iteration, discount, check
         self.estimation = estimation
         self.resolved: _Resolved | None = None
+        self._value_saved = True  # False when the default value basis carries q itself
         self.generators: Any = None
         self.basis: Basis | None = None
         self.result: Any = None
@@ -123,10 +126,10 @@ class KPIControl(Pipeline):
     def resolve(self, n: int) -> _Resolved:
         """The run's basis, ``k0`` and options for an ``n``-dimensional system (see the class docstring)."""
         # a log has no per-state realisations for the pointwise closed loop: it keeps the monomial defaults
-        dictionary = self.basis_spec is None and n <= 2 and self.source is None
+        dictionary = self.basis_spec is None and self.source is None
         return _Resolved(
             basis=self.basis_spec if self.basis_spec is not None else (
-                KPIDictionary() if dictionary else _default_basis(n)),
+                KPIDictionary() if dictionary and n <= 2 else _default_basis(n)),
             k0=self.k0 if self.k0 is not None else ("local_lqr" if dictionary else "zero"),
             options=self.options if self.options is not None else PolicyIterationOptions(
                 closed_loop="pointwise" if dictionary else "data"),
@@ -148,6 +151,12 @@ class KPIControl(Pipeline):
         basis = cast(Basis, build_basis(res.basis, system, design=self.design))
         pbasis = None if self.policy_basis_spec is None else cast(Basis, build_basis(
             self.policy_basis_spec, system, "policy_basis", self.design))
+        self._value_saved = True
+        if self.basis_spec is None and self.source is None:  # the default basis, plus q where it does not hold q
+            basis, base = with_cost_feature(basis, system, self.design.seed)
+            if base is not None:
+                pbasis = base if pbasis is None else pbasis
+                self._value_saved = False
         if self.source is not None:  # a log: L0, Lg once from it, the projected closed loop, no simulator call
             yield from self._logged_stages(system, basis, pbasis, self.source, reporter, res)
             return
@@ -232,7 +241,11 @@ class KPIControl(Pipeline):
     def _finish(self, system: Any, reporter: Reporter) -> dict[str, float]:
         res = self.result
         self.controller = res.policy()
-        self.value = res.value_function()
+        self.value = res.value_function() if self._value_saved else None
+        if not self._value_saved:
+            self.metrics.setdefault("notes", []).append(
+                "the value basis holds q itself (CostFeature), which an artifact cannot rebuild: the law is saved, "
+                "the value is not")
         s = res.summary()
         self.metrics["kpi"] = jsonable(s)
         self.metrics["kpi"]["q_residual"] = res.meta.get("q_residual")  # > 0: KPI optimised q's projection
