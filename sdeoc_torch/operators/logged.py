@@ -184,8 +184,10 @@ def solve_transition_moments(C: torch.Tensor, D: torch.Tensor, m: int, reg: floa
     ``D = E[z d']`` ``((m + 1) K, K)``: ``[L0; Lg_1; ...] = (C + reg I)^-1 D`` by Cholesky.
 
     Raises ValidationError when ``n_pairs < (m + 1) K`` (fewer transitions than unknowns per observable) or when
-    ``C + reg I`` is rank deficient (condition number above 1e14, as float64 resolves it); warns
-    (IllConditionedWarning) above 1e10. diagnostics: ``cond`` (of ``C + reg I``)."""
+    ``C + reg I`` with a given ``reg > 0`` is rank deficient (condition number above 1e14, as float64 resolves
+    it); with ``reg = 0`` a rank-deficient ``C`` gets the smallest ridge that brings its condition number to 1e10
+    (``lambda_max / 1e10``, with an IllConditionedWarning; ``diagnostics["reg_auto"]``). Warns
+    (IllConditionedWarning) above 1e10. diagnostics: ``cond`` (of the matrix solved)."""
     m = check_int(m, "m")
     reg = check_positive(reg, "reg", allow_zero=True)
     if (C.dim() != 2 or C.shape[0] != C.shape[1] or C.shape[0] % (m + 1)
@@ -196,19 +198,35 @@ def solve_transition_moments(C: torch.Tensor, D: torch.Tensor, m: int, reg: floa
     K = size // (m + 1)
     if n_pairs is not None:
         _check_count(n_pairs, K, m)
-    Cs = C.to(torch.float64) + reg * torch.eye(size, dtype=torch.float64, device=C.device)
+    eye = torch.eye(size, dtype=torch.float64, device=C.device)
+    Cs = C.to(torch.float64) + reg * eye
     ev = torch.linalg.eigvalsh(Cs)
     cond = float(ev[-1] / ev[0]) if float(ev[0]) > 0 else float("inf")
+    diag: dict[str, Any] = {}
+    silent = [j for j in range(m) if not float(C[(j + 1) * K:(j + 2) * K].abs().max()) > 0]
+    if silent:
+        raise ValidationError(f"input(s) {silent} are zero in every transition of the log, so it carries nothing "
+                              "about their effect (their L_j cannot be estimated): log transitions whose inputs vary")
+    if not cond <= _MAX_COND and reg == 0.0:
+        # no ridge asked for and none would do without one: the smallest that brings cond to the warning level
+        diag["reg_auto"] = float(ev[-1]) / _WARN_COND
+        warnings.warn(f"the stacked Gram E[z z'] of z = [psi(x), u_j psi(x)] ((m + 1) K = {size}) is rank "
+                      f"deficient (cond = {cond:.3e}): the regression uses the ridge {diag['reg_auto']:.3e} "
+                      f"(lambda_max / {_WARN_COND:g}); set estimation.reg to choose another", IllConditionedWarning,
+                      stacklevel=3)
+        Cs = Cs + diag["reg_auto"] * eye
+        ev = torch.linalg.eigvalsh(Cs)
+        cond = float(ev[-1] / ev[0]) if float(ev[0]) > 0 else float("inf")
     if not cond <= _MAX_COND:
         raise ValidationError(
             f"the stacked Gram E[z z'] of z = [psi(x), u_j psi(x)] ((m + 1) K = {size}) is rank deficient: "
             f"cond = {cond:.3e} with reg = {reg:g}. Use more transitions (covering the box), inputs that vary "
             "independently of the state, fewer basis functions, or a larger estimation.reg")
-    if cond > _WARN_COND:
+    if cond > _WARN_COND * (1.0 + 1e-6):
         warnings.warn(f"the stacked Gram E[z z'] is ill-conditioned: cond = {cond:.3e} with reg = {reg:g}",
                       IllConditionedWarning, stacklevel=3)
     W = torch.cholesky_solve(D.to(torch.float64), torch.linalg.cholesky(Cs))  # ((m + 1) K, K)
-    return W[:K].contiguous(), W[K:].reshape(m, K, K).contiguous(), {"cond": cond}
+    return W[:K].contiguous(), W[K:].reshape(m, K, K).contiguous(), {"cond": cond, **diag}
 
 
 def _check_count(N: int, K: int, m: int) -> None:

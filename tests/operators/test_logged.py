@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from sdeoc_torch.bases import GaussianRBF, Monomials
-from sdeoc_torch.errors import ValidationError
+from sdeoc_torch.errors import IllConditionedWarning, ValidationError
 from sdeoc_torch.operators import (
     TransitionAccumulator,
     estimate_generators,
@@ -281,6 +281,28 @@ def test_chunking_and_merge_do_not_change_the_sums() -> None:
         torch.testing.assert_close(acc.D, one.D, rtol=1e-12, atol=1e-12)
 
 
+def test_rank_deficient_regression_gets_the_smallest_ridge() -> None:
+    """x in {-1, 1} makes x^2 the constant: the stacked Gram is singular. With no ridge asked for, the regression
+    takes lambda_max / 1e10 (warned, recorded) and still fits the data; a ridge that is given is kept, and a
+    singular matrix with it refused."""
+    a, b, dt, N = -0.5, 1.0, 0.01, 4000
+    gen = torch.Generator().manual_seed(5)
+    x = torch.where(torch.rand(N, 1, generator=gen) < 0.5, -1.0, 1.0).to(F64)
+    u = signs(N, 1, 1.0, gen)
+    y = x + (a * x + b * u) * dt
+    log = TransitionData(x, u, y, dt)
+    basis = Monomials(1, (0, 2))
+    with pytest.warns(IllConditionedWarning, match="uses the ridge"):
+        g = generators_from_transitions(log, basis, kind="koopman", estimation=koopman())
+    diag = g.metadata["diagnostics"]
+    assert diag["reg_auto"] > 0 and diag["cond"] <= 1.0001e10
+    P, Py = basis(x), basis(y)
+    fit = P + dt * (P @ g.L0 + u * (P @ g.Lg[0]))
+    assert float((fit - Py).abs().max()) < 1e-6 * float(Py.abs().max())  # still reproduces the steps
+    with pytest.raises(ValidationError, match="rank deficient"):
+        generators_from_transitions(log, basis, kind="koopman", estimation=koopman(reg=1e-30))
+
+
 def test_bad_input_says_what_to_change() -> None:
     basis = Monomials(1, (0, 2))
     log = _rbf_log(1000)
@@ -288,7 +310,7 @@ def test_bad_input_says_what_to_change() -> None:
         generators_from_transitions(Log(log.x[:5], log.u[:5], log.y[:5], 0.01), basis, kind="koopman",
                                     estimation=koopman())
     zero_u = Log(log.x, torch.zeros_like(log.u), log.y, 0.01)  # u psi vanishes: the inputs carry nothing
-    with pytest.raises(ValidationError, match=r"rank deficient.*estimation\.reg"):
+    with pytest.raises(ValidationError, match=r"zero in every transition.*inputs vary"):
         generators_from_transitions(zero_u, basis, kind="koopman", estimation=koopman())
     with pytest.raises(ValidationError, match="NSDMD"):
         generators_from_transitions(log, basis, kind="koopman", estimation=koopman(estimator="nsdmd"))
