@@ -46,7 +46,8 @@ def state_dim(controller: nn.Module) -> int | None:
     n = getattr(controller, "n", None)
     if isinstance(n, int) and not isinstance(n, bool):
         return n
-    for attr in ("basis", "system", "global_controller", "local_controller", "local_density"):
+    for attr in ("basis", "system", "global_controller", "local_controller", "local_density", "inner", "fallback",
+                 "weight"):
         sub = getattr(controller, attr, None)
         if sub is not None and sub is not controller:
             found = state_dim(sub)

@@ -30,6 +30,7 @@ __all__ = [
     "RECIPES",
     "DESIGN_SIZE",
     "DELTA_PER_SPACING",
+    "COVERAGE_SHARE",
     "STATE_DESIGNS",
     "EXCITATIONS",
     "DataDesign",
@@ -70,6 +71,9 @@ DESIGN_SIZE = (20000, 1000)
 #: the default radius of ``B_delta`` in units of the basis's centre spacing (median nearest-neighbour distance):
 #: it removes the bump at the origin (or the ring nearest to it) and no other
 DELTA_PER_SPACING = 0.8
+#: the hand-over to the local LQR where data are thin (LocalLQROptions.coverage_share): a basis function counts as
+#: covered when its data mass is at least this share of the median function's
+COVERAGE_SHARE = 0.1
 
 
 def _choice(value: Any, allowed: Sequence[str], name: str) -> str:
@@ -411,6 +415,11 @@ class LocalLQROptions:
             ``2 delta sqrt(lambda_max(P))`` (with the fit radius for ``delta`` when ``delta = 0``).
         blend_scale: its scale against the global density (default large: the local law rules its region up to a
             thin boundary layer, where it hands over to the global one).
+        coverage_share: where the estimation data do not reach, the law is handed over to the local LQR
+            (:class:`~sdeoc_torch.control.coverage.CoveredController`): a basis function counts as covered when its
+            data mass is at least this share of the median function's; 0 turns the hand-over off. None (default):
+            :data:`COVERAGE_SHARE` for a log, off for designed data (their states
+            cover the basis box and a margin beyond it by construction).
     """
 
     radius: float | None = None
@@ -419,6 +428,7 @@ class LocalLQROptions:
     method: str = "stochastic"
     blend_radius: float | None = None
     blend_scale: float = 1e6
+    coverage_share: float | None = None
 
     def __post_init__(self) -> None:
         _set(self, radius=None if self.radius is None else check_positive(self.radius, "local.radius"),
@@ -427,7 +437,15 @@ class LocalLQROptions:
              method=_choice(self.method, ("stochastic", "continuous", "discrete"), "local.method"),
              blend_radius=None if self.blend_radius is None
              else check_positive(self.blend_radius, "local.blend_radius"),
-             blend_scale=check_positive(self.blend_scale, "local.blend_scale"))
+             blend_scale=check_positive(self.blend_scale, "local.blend_scale"),
+             coverage_share=None if self.coverage_share is None
+             else check_positive(self.coverage_share, "local.coverage_share", allow_zero=True))
+
+    def coverage_for(self, logged: bool) -> float:
+        """The coverage share in use: ``coverage_share``, or the rule of its docstring (0: no hand-over)."""
+        if self.coverage_share is not None:
+            return self.coverage_share
+        return COVERAGE_SHARE if logged else 0.0
 
     def fit_radius(self, system: Any, delta: float) -> float:
         """The half-width of the fit box: ``radius``, or the rule of its docstring."""

@@ -1,6 +1,7 @@
 """Controller synthesis: Koopman policy iteration, P-F convex programs, local LQR, blending."""
 
 from .blending import BlendedController, LocalDensity
+from .coverage import CoverageWeight, CoveredController
 from .density_ocp import (
     STABILIZATION_PROGRAM,
     DensityController,
@@ -24,6 +25,8 @@ from .lqr import (
 from .model_based import GalerkinGenerators, galerkin_generators, quadrature_rule
 
 __all__ = [
+    "CoverageWeight",
+    "CoveredController",
     "KoopmanPolicyIteration",
     "KPIHistory",
     "KPIResult",

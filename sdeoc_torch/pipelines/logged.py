@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from .._validation import check_int
+from ..diagnostics import COVERAGE_MIN
 from ..errors import ValidationError
 from ..operators import TransferGenerators, generators_from_transitions
 from ..options import EstimationOptions
@@ -157,6 +158,32 @@ class LogSource:
         lo, hi = (1.0 - share) / 2.0, (1.0 + share) / 2.0
         q = torch.quantile(x, torch.tensor([lo, hi], dtype=torch.float64, device=x.device), dim=0)  # (2, n)
         return q.T.contiguous().cpu()
+
+    def basis_box(self, box: Any) -> Tensor:
+        """``(n, 2)``: the box a basis on the log covers, the smallest holding both :meth:`state_box` and the task's
+        ``box`` (where the law is wanted; functions there that the log misses are pruned, :meth:`covered_basis`,
+        and the law hands over to the local one, :class:`~sdeoc_torch.control.coverage.CoveredController`)."""
+        sb, tb = self.state_box(), torch.as_tensor(box, dtype=torch.float64).cpu()
+        return torch.stack([torch.minimum(sb[:, 0], tb[:, 0]), torch.maximum(sb[:, 1], tb[:, 1])], dim=1)
+
+    def covered_basis(self, basis: Any, threshold: float = COVERAGE_MIN) -> tuple[Any, int]:
+        """``(basis, removed)``: ``basis`` without the functions the training states (almost) miss -- data mass
+        ``sum_i psi_k(x_i)^2`` over the function's own ``int psi_k^2`` below ``threshold`` times the largest --
+        whose generator columns the regression cannot estimate (a rank-deficient Gram otherwise). Bases without
+        ``remove`` and ``gram`` come back as they are."""
+        if not (callable(getattr(basis, "remove", None)) and callable(getattr(basis, "gram", None))):
+            return basis, 0
+        train, _ = self.splits()
+        step = max(1, train.N // VALIDATION_ROWS)  # an even subsample sees every function the log covers
+        mass = torch.zeros(int(basis.K), dtype=torch.float64)
+        with torch.no_grad():
+            for x, _u, _y in train.chunks(self.options.chunk_size * step):
+                mass += basis(x[::step]).to(torch.float64).square().sum(0).cpu()
+            rel = mass / basis.gram().detach().to(torch.float64).diagonal().cpu().clamp_min(1e-300)
+        empty = rel < threshold * rel.max()
+        if not bool(empty.any()) or bool(empty.all()):
+            return basis, 0
+        return basis.remove(empty), int(empty.sum())
 
     def summary(self) -> dict[str, Any]:
         """What was read, for metrics.json."""

@@ -11,6 +11,7 @@ import torch
 from torch import nn
 
 from ..basis_factories import BasisFactory, RBFGrid, build_basis
+from ..control.coverage import CoverageWeight, CoveredController
 from ..control.model_based import galerkin_generators
 from ..errors import ValidationError
 from ..methods import local_lqr_from_data, local_lqr_from_transitions, pf_controller, resolve_program
@@ -41,6 +42,13 @@ PF_MOVED_KEYS = {
 
 def _default_basis() -> RBFGrid:
     return RBFGrid()
+
+
+def _box_sample(box: Any, n_states: int = 4096, seed: int = 0) -> torch.Tensor:
+    """``(n_states, n)`` states uniform in ``box`` (``(n, 2)``) from their own seed (a summary statistic's sample)."""
+    b = torch.as_tensor(box, dtype=torch.float64)
+    gen = torch.Generator().manual_seed(seed)
+    return b[:, 0] + (b[:, 1] - b[:, 0]) * torch.rand(n_states, b.shape[0], generator=gen, dtype=torch.float64)
 
 
 def _centres_box(basis: nn.Module) -> list[list[float]] | None:
@@ -133,10 +141,11 @@ class PFControl(Pipeline):
         spec = self.basis_spec if self.basis_spec is not None else _default_basis()
         if isinstance(spec, RBFGrid) and spec.box is None:
             spec = copy.copy(spec)
-            spec.box, spec.scale = source.state_box().tolist(), 1.0
-        basis = self._build_basis(task, spec, reporter)
+            spec.box, spec.scale = source.basis_box(task.box).tolist(), 1.0
+        basis, removed = source.covered_basis(self._build_basis(task, spec, reporter))
+        self.basis = basis
         self.metrics["recipe"] = {"estimation": jsonable(asdict(self.estimation)), "delta": self.program.delta,
-                                  "basis_box": _centres_box(basis)}
+                                  "basis_box": _centres_box(basis), "removed_without_data": removed}
 
         def estimate(_: int) -> dict[str, float]:
             self.generators = source.generators(basis, "pf", self.estimation)
@@ -155,8 +164,24 @@ class PFControl(Pipeline):
 
         yield StepStage("generators", 1, estimate)
         yield StepStage("local_lqr", 1, local)
-        yield StepStage("program", 1, lambda _: self._program(task, basis),
+        yield StepStage("program", 1, lambda _: self._covered_program(task, basis, source),
                         finish=lambda: self._figures(task, reporter))
+
+    def _covered_program(self, task: Any, basis: nn.Module, source: LogSource) -> dict[str, float]:
+        """The program on a log's generators, its law handed over to the local LQR where the log's states do not
+        reach (:class:`CoveredController`; ``local.coverage_share``)."""
+        out = self._program(task, basis)
+        share = self.local_options.coverage_for(logged=True)
+        if share > 0:
+            train, _held = source.splits()
+            chunks = (x for x, _u, _y in train.chunks(source.options.chunk_size))
+            weight = CoverageWeight.from_states(basis, chunks, share)
+            self.controller = CoveredController(self.result.controller, self.local.controller, weight)
+            covered = weight(_box_sample(task.box)).mean()
+            self.metrics["program"]["coverage"] = {"share": share, "floor": weight.floor,
+                                                   "mean_weight_on_box": float(covered)}
+            out["program/coverage_on_box"] = float(covered)
+        return out
 
     def held_out_generators(self) -> tuple[Any, Any] | None:
         return None if self.source is None else (self.generators, self.basis)

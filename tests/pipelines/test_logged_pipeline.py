@@ -13,9 +13,10 @@ import pytest
 import torch
 
 import sdeoc_torch as st
+from sdeoc_torch.control import BlendedController, CoveredController
 from sdeoc_torch.evaluation import evaluate_controllers
 from sdeoc_torch.operators import generators_from_transitions
-from sdeoc_torch.options import EstimationOptions
+from sdeoc_torch.options import EstimationOptions, LocalLQROptions
 from sdeoc_torch.pipelines import LoggedData, LogSource, PFControl, RBFGrid, run_pipeline
 from sdeoc_torch.progress import current
 from sdeoc_torch.systems import DuffingPF, Luo2dKPI
@@ -90,11 +91,14 @@ def test_pf_from_a_log_through_train_py(tmp_path, duffing_log, train_module) -> 
     assert metrics["generators"]["mass_correction"] is True
     assert len(metrics["validation"]["relative"]) == 36
     # the basis lies on the central 99% of the logged states, per axis (numpy's quantiles of the whole log: the
-    # split moves them a little), not on the default 1.8 x D = [-3.6, 3.6]^2
+    # split moves them a little), widened to hold D = [-2, 2]^2, not on the default 1.8 x D = [-3.6, 3.6]^2
     box = torch.tensor(metrics["recipe"]["basis_box"])
     x = np.load(duffing_log)["x"]
-    expected = torch.tensor(np.quantile(x, [0.005, 0.995], axis=0).T)
+    q = np.quantile(x, [0.005, 0.995], axis=0).T
+    expected = torch.tensor(np.stack([np.minimum(q[:, 0], -2.0), np.maximum(q[:, 1], 2.0)], axis=1))
     assert torch.allclose(box, expected, atol=0.15)
+    # the law hands over to the local LQR only where the log is thin: most of D is covered
+    assert 0.5 < metrics["program"]["coverage"]["mean_weight_on_box"] <= 1.0
     ev = metrics["evaluation"]["scores"]["method"]
     assert ev["stabilised"] >= 0.9
     assert (tmp_path / "run" / "controller.safetensors").is_file()
@@ -189,6 +193,29 @@ def test_estimation_never_calls_the_system(duffing_log) -> None:
     # the law judged afterwards by a normal system
     res = evaluate_controllers(DuffingPF(), {"method": pipe.controller}, n_paths=40, T=4.0, dt=0.01, seed=2)
     assert math.isfinite(res.scores["method"].J) and res.scores["method"].stabilised >= 0.5
+
+
+def test_a_log_that_covers_part_of_the_box(tmp_path) -> None:
+    """Episodes that start in the left half of D and stay there under small inputs: the functions on the right
+    that see no data are pruned (the regression could not estimate them), and the law is the local LQR where the
+    log never went and the P-F law where it is dense."""
+    system = DuffingPF()
+    opts = st.ExplorationOptions(amplitude=1.0, hold=5, episode_length=50, n_transitions=30000, seed=4,
+                                 start_box=[[-2.0, 0.3], [-1.0, 1.0]])
+    log = st.collect(system, opts, dt=0.01)
+    assert float(log.x[:, 0].max()) < 1.0  # the log never reaches the right of D
+    pipe = PFControl(basis=RBFGrid(num_per_dim=8)).use_log(LogSource(log))
+    cfg = st.pipelines.EvaluationConfig(n_paths=20, T=2.0, dt=0.01, hjb_num=[31, 31], plot_paths=0, baselines=[])
+    run_pipeline(pipe, system, evaluation=cfg)
+    assert pipe.metrics["recipe"]["removed_without_data"] > 0
+    ctrl = pipe.controller
+    assert isinstance(ctrl, CoveredController)
+    right = torch.tensor([[1.8, 0.0], [1.8, 1.5], [2.0, -1.0]], dtype=torch.float64)
+    assert float(ctrl.weight(right).max()) < 0.5  # mostly the local LQR where the log never went
+    assert float(ctrl.weight(log.x[:5000]).median()) > 0.95  # the P-F law where the log is
+    off = PFControl(basis=RBFGrid(num_per_dim=8), local=LocalLQROptions(coverage_share=0.0)).use_log(LogSource(log))
+    run_pipeline(off, system, evaluation=cfg)
+    assert isinstance(off.controller, BlendedController)
 
 
 def test_task_refuses_dynamics_and_reads_its_cost() -> None:
