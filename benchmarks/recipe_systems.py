@@ -88,3 +88,24 @@ class TanhGain1D(ControlAffineSDE):
 
     def noise(self, x: Tensor) -> Tensor:
         return x.unsqueeze(-1)
+
+
+class VanDerPol2D(ControlAffineSDE):
+    """x1' = x2, x2' = -x1 + 0.8 (1 - x1^2) x2 + u; noise 0.2 x1 dW on x2; q = x1^2 + 0.5 x2^2, r = 0.5,
+    D = [-2.5, 2.5]^2 (the unstable focus of a Van der Pol oscillator, its limit cycle inside D)."""
+
+    def __init__(self) -> None:
+        super().__init__(n=2, m=1, p=1, sigma=0.2, r=0.5, box=((-2.5, 2.5), (-2.5, 2.5)), name="van_der_pol_2d",
+                         q_matrix=torch.diag(torch.tensor([1.0, 0.5], dtype=torch.float64)))
+
+    def f(self, x: Tensor) -> Tensor:
+        x1, x2 = x[:, 0], x[:, 1]
+        return torch.stack((x2, -x1 + 0.8 * (1.0 - x1**2) * x2), dim=-1)
+
+    def g(self, x: Tensor) -> Tensor:
+        gx = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype, device=x.device)
+        gx[:, 1, 0] = 1.0
+        return gx
+
+    def noise(self, x: Tensor) -> Tensor:
+        return torch.stack((torch.zeros_like(x[:, 0]), x[:, 0]), dim=-1).unsqueeze(-1)
