@@ -1,6 +1,7 @@
 # double_well_discounted with Koopman policy iteration (see double_well_discounted_pf.yaml for the problem): the
 # discount is the final evaluation's, (Lc - gamma I) W = -b; with additive noise V(0) > 0, so the basis holds the
-# constant (monomials of degree 0..4). No grid reference (cross diffusion): judged against the LQR baselines.
+# constant (monomials of degree 0..4). Judged against J* of the wide-stencil grid reference (the cross diffusion
+# refuses Kushner's scheme; benchmarks/DISCOUNT.md).
 system:
   class_path: sdeoc_torch.systems.DoubleWellDiscounted
 method:
@@ -12,4 +13,4 @@ method:
     k0: zero
     design: {dt: 0.005, n_states: 5000, n_realizations: 100, states: uniform}
     policy_iteration: {max_iter: 60}
-evaluation: {n_paths: 500, T: 10.0, dt: 0.005, reference: false, baselines: [lqr_linearization, lqr_stochastic], plot_paths: 10}
+evaluation: {n_paths: 500, T: 10.0, dt: 0.005, baselines: [lqr_linearization, lqr_stochastic], plot_paths: 10}
