@@ -173,17 +173,23 @@ class LogSource:
         ``remove`` and ``gram`` come back as they are."""
         if not (callable(getattr(basis, "remove", None)) and callable(getattr(basis, "gram", None))):
             return basis, 0
-        train, _ = self.splits()
-        step = max(1, train.N // VALIDATION_ROWS)  # an even subsample sees every function the log covers
         mass = torch.zeros(int(basis.K), dtype=torch.float64)
         with torch.no_grad():
-            for x, _u, _y in train.chunks(self.options.chunk_size * step):
-                mass += basis(x[::step]).to(torch.float64).square().sum(0).cpu()
+            for x in self.state_sample():
+                mass += basis(x).to(torch.float64).square().sum(0).cpu()
             rel = mass / basis.gram().detach().to(torch.float64).diagonal().cpu().clamp_min(1e-300)
         empty = rel < threshold * rel.max()
         if not bool(empty.any()) or bool(empty.all()):
             return basis, 0
         return basis.remove(empty), int(empty.sum())
+
+    def state_sample(self, rows: int = VALIDATION_ROWS) -> Iterator[Tensor]:
+        """About ``rows`` evenly spaced training states ``x``, in chunks (an even subsample sees every region the
+        log covers, at a cost that does not grow with the log)."""
+        train, _ = self.splits()
+        step = max(1, train.N // check_int(rows, "rows"))
+        for x, _u, _y in train.chunks(self.options.chunk_size * step):
+            yield x[::step]
 
     def summary(self) -> dict[str, Any]:
         """What was read, for metrics.json."""

@@ -173,9 +173,7 @@ class PFControl(Pipeline):
         out = self._program(task, basis)
         share = self.local_options.coverage_for(logged=True)
         if share > 0:
-            train, _held = source.splits()
-            chunks = (x for x, _u, _y in train.chunks(source.options.chunk_size))
-            weight = CoverageWeight.from_states(basis, chunks, share)
+            weight = CoverageWeight.from_states(basis, source.state_sample(), share)
             self.controller = CoveredController(self.result.controller, self.local.controller, weight)
             covered = weight(_box_sample(task.box)).mean()
             self.metrics["program"]["coverage"] = {"share": share, "floor": weight.floor,
