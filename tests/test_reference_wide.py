@@ -17,7 +17,8 @@ import torch
 
 import sdeoc_torch as sc
 from sdeoc_torch.errors import ValidationError
-from sdeoc_torch.reference import CrossDiffusionError, _grid_box, solve_hjb_grid
+from sdeoc_torch.pipelines import EvaluationConfig, Pipeline
+from sdeoc_torch.reference import CrossDiffusionError, HJBSolution, _grid_box, solve_hjb_grid
 from sdeoc_torch.reference_wide import (
     WideHJBSolution,
     _corners,
@@ -151,6 +152,27 @@ def test_2d_cross_diffusion_lq_value_and_law_converge(linear_2d_solutions: dict)
     assert errs[-1][0] < 0.1 and errs[-1][1] < 0.03
 
 
+def test_3d_cross_diffusion_lq_converges() -> None:
+    """Three states, a correlated additive noise in all three (``a = 0.25 C``, C not diagonally dominant)."""
+    C = np.array([[0.5, 0.6, 0.0], [0.6, 1.0, 0.3], [0.0, 0.3, 0.5]])
+    s = LinearSDE(A=[[0.3, 1.0, 0.0], [-0.5, -0.4, 0.2], [0.0, 0.0, -1.0]], B=[[0.0], [1.0], [1.0]], r=1.0,
+                  sigma=0.5, noise="additive", noise_matrix=np.linalg.cholesky(C).tolist(), box=[[-2.0, 2.0]] * 3,
+                  discount=1.0)
+    g = torch.linspace(-1.0, 1.0, 9, dtype=F64)
+    X = torch.cartesian_prod(g, g, g)
+    v_star, u_star = s.analytic_value(X), s.analytic_policy(X)
+    errs = []
+    for num in (13, 25):  # h = 2/3 and 1/3
+        sol = solve_hjb_wide(s, num=num)
+        assert sol.converged
+        errs.append((_rel(sol.value(X), v_star), _rel(sol.policy(X), u_star)))
+    assert errs[0][0] / errs[1][0] > 1.6 and errs[0][1] / errs[1][1] > 1.5, errs
+
+
+def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float(torch.linalg.norm(a - b) / torch.linalg.norm(b))
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # against Kushner's scheme, a nonlinear discounted problem
 # ---------------------------------------------------------------------------------------------------------------
@@ -185,6 +207,16 @@ def test_judge_uses_the_wide_reference_for_double_well_discounted() -> None:
                                   T=2.0, dt=0.01, seed=0, reference=ref)
     assert res.reference is not None and res.reference.solver["scheme"] == "wide_stencil"
     assert res["hjb_grid"].ratio == pytest.approx(1.0) and res["zero"].ratio > 1.0  # u = 0 is not optimal
+
+
+def test_pipeline_reference_stage_uses_the_scheme_asked_for() -> None:
+    s = _MildCrossDoubleWell()  # Kushner's scheme accepts it: "auto" gives Kushner's, "wide" the wide stencil
+    for scheme, kind in (("auto", HJBSolution), ("wide", WideHJBSolution)):
+        pipe = Pipeline()
+        pipe._solve_reference(s, EvaluationConfig(hjb_num=21, hjb_scheme=scheme))
+        assert type(pipe.reference) is kind and pipe.metrics["reference"]["scheme"] == kind.scheme
+    with pytest.raises(ValidationError, match="hjb_scheme"):
+        EvaluationConfig(hjb_scheme="upwind")
 
 
 def test_bad_input() -> None:
