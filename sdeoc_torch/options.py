@@ -545,14 +545,21 @@ class MonteCarloCheck:
     Attributes:
         paths: paths from ``x0 ~ U(box)``. T: horizon [s]. dt: Euler-Maruyama step (default the data step).
         max_diverged: a DivergenceError is raised when a larger share of the paths diverges.
+        min_near_origin: with noise that vanishes at the origin, a DivergenceError is raised when a smaller share
+            of the paths ends within 5% of the box's largest side of the origin (0: off; a law that holds paths
+            away from the origin without letting them diverge passes ``max_diverged``).
     """
 
     paths: int = 0
     T: float = 20.0
     dt: float | None = None
     max_diverged: float = 0.01
+    min_near_origin: float = 0.0
 
     def __post_init__(self) -> None:
         _set(self, paths=check_int(self.paths, "check.paths", minimum=0), T=check_positive(self.T, "check.T"),
              dt=None if self.dt is None else check_positive(self.dt, "check.dt"),
-             max_diverged=check_positive(self.max_diverged, "check.max_diverged", allow_zero=True))
+             max_diverged=check_positive(self.max_diverged, "check.max_diverged", allow_zero=True),
+             min_near_origin=check_positive(self.min_near_origin, "check.min_near_origin", allow_zero=True))
+        if self.min_near_origin > 1.0:
+            raise ValidationError(f"check.min_near_origin is a share in [0, 1], got {self.min_near_origin!r}")

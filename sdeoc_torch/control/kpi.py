@@ -565,6 +565,12 @@ class KoopmanPolicyIteration:
                     f"closed-loop paths diverged (allowed {100 * self.check.max_diverged:.2f}%)",
                     len(hist.values), final_spec, 0.0,
                 )
+            if self._origin_fixed and result.mc["near_origin_share"] < self.check.min_near_origin:
+                raise hist.fail(
+                    f"KPI: Monte Carlo check failed, {100 * result.mc['near_origin_share']:.2f}% of "
+                    f"{self.check.paths} closed-loop paths end near the origin (required "
+                    f"{100 * self.check.min_near_origin:.2f}%)", len(hist.values), final_spec, 0.0,
+                )
         return result
 
     def _iterate(self, hist: _History, callbacks: list[InfoCallback]) -> bool:

@@ -59,8 +59,10 @@ class _Resolved:
     check: MonteCarloCheck
 
 
-#: the dictionary recipe's check of the returned law on paths (the spectrum tests nothing there)
+#: the dictionary recipe's check of the returned law on paths (the spectrum tests nothing there): how many, and the
+#: share that must end near the origin when the noise vanishes there
 DICTIONARY_CHECK_PATHS = 256
+DICTIONARY_NEAR_ORIGIN = 0.99
 
 
 class KPIControl(Pipeline):
@@ -82,7 +84,8 @@ class KPIControl(Pipeline):
     Left out with the default basis (the dictionary recipe; designed data): ``k0 = "local_lqr"``, the pointwise
     closed loop (:mod:`sdeoc_torch.control.kpi_pointwise`) on the design's u = +-a data, the fixed discount
     schedule (``mode = "fixed"``: the projected spectrum of an RBF dictionary is no stability test) and a Monte
-    Carlo check of the returned law on :data:`DICTIONARY_CHECK_PATHS` paths; where the default basis does not hold
+    Carlo check of the returned law on :data:`DICTIONARY_CHECK_PATHS` paths (at most 1% diverged and, with noise
+    that vanishes at 0, :data:`DICTIONARY_NEAR_ORIGIN` of them near the origin); where the default basis does not hold
     q, q itself is one more value function and the law is fitted in the default basis
     (:func:`~sdeoc_torch.kpi_basis.with_cost_feature`; the value is then not saved). A config naming its basis, or
     a log: ``k0 = "zero"`` and the option classes' defaults.
@@ -135,8 +138,9 @@ class KPIControl(Pipeline):
                 closed_loop="pointwise" if dictionary else "data"),
             discount=self.discount if self.discount is not None else DiscountOptions(
                 mode="fixed" if dictionary else "auto"),
-            check=self.check if self.check is not None else MonteCarloCheck(
-                paths=DICTIONARY_CHECK_PATHS if dictionary else 0))
+            check=self.check if self.check is not None else (
+                MonteCarloCheck(paths=DICTIONARY_CHECK_PATHS, min_near_origin=DICTIONARY_NEAR_ORIGIN)
+                if dictionary else MonteCarloCheck()))
 
     def hparams(self) -> dict[str, Any]:
         r = self.resolved

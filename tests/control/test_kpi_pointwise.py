@@ -76,3 +76,20 @@ def test_fixed_schedule_ignores_the_spectrum() -> None:
     assert discount_for(d, True, 0, 5.0, 0.0, None, torch.zeros(1)) == (2.0, 2.0)  # s = 5 would raise lambda
     assert discount_for(d, True, 3, 5.0, 0.5, None, torch.zeros(1)) == (0.5, 0.5)
     assert discount_for(DiscountOptions(mode="fixed"), True, 0, -1.0, 0.0, None, torch.zeros(1)) == (3.0, 3.0)
+
+
+def test_the_check_refuses_a_law_whose_paths_do_not_reach_the_origin() -> None:
+    # the LQ law stabilises, but in T = 0.05 s no path from U([-1, 1]) gets within 0.1 of the origin
+    from sdeoc_torch.errors import DivergenceError
+    from sdeoc_torch.options import MonteCarloCheck
+
+    basis = Monomials(1, (1, 2))
+    kpi = KoopmanPolicyIteration(lq(), basis, design(excitation="symmetric", amplitude=2.0),
+                                 PolicyIterationOptions(closed_loop="pointwise"), None,
+                                 MonteCarloCheck(paths=64, T=0.05, min_near_origin=0.99))
+    with pytest.raises(DivergenceError, match="near the origin"):
+        kpi.fit()
+    ok = KoopmanPolicyIteration(lq(), basis, design(excitation="symmetric", amplitude=2.0),
+                                PolicyIterationOptions(closed_loop="pointwise"), None,
+                                MonteCarloCheck(paths=64, T=20.0, min_near_origin=0.99)).fit()
+    assert ok.mc["near_origin_share"] >= 0.99

@@ -31,6 +31,7 @@ def test_pipeline_fills_the_dictionary_recipe_only_for_what_is_left_out() -> Non
     r = KPIControl().resolve(2)
     assert isinstance(r.basis, KPIDictionary) and r.k0 == "local_lqr"
     assert (r.options.closed_loop, r.discount.mode, r.check.paths > 0) == ("pointwise", "fixed", True)
+    assert r.check.min_near_origin > 0.9
     named = KPIControl(basis=MonomialBasis((1, 4))).resolve(2)
     assert (named.k0, named.options.closed_loop, named.discount.mode, named.check.paths) == ("zero", "data", "auto", 0)
     high = KPIControl().resolve(4)  # monomials 1..4, the same recipe
