@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from .._validation import check_int
+from ..basis_factories import GRID_SCALE
 from ..diagnostics import COVERAGE_MIN
 from ..errors import ValidationError
 from ..operators import TransferGenerators, generators_from_transitions
@@ -159,12 +160,17 @@ class LogSource:
         q = torch.quantile(x, torch.tensor([lo, hi], dtype=torch.float64, device=x.device), dim=0)  # (2, n)
         return q.T.contiguous().cpu()
 
-    def basis_box(self, box: Any) -> Tensor:
-        """``(n, 2)``: the box a basis on the log covers, the smallest holding both :meth:`state_box` and the task's
-        ``box`` (where the law is wanted; functions there that the log misses are pruned, :meth:`covered_basis`,
-        and the law hands over to the local one, :class:`~sdeoc_torch.control.coverage.CoveredController`)."""
+    def basis_box(self, box: Any, scale: float = GRID_SCALE) -> Tensor:
+        """``(n, 2)``: the box a basis on the log covers: :meth:`state_box` cut to ``scale`` times the task's ``box``
+        about its centre (the designed recipe's basis box: a log that wanders far from the task's box does not thin
+        the basis over it), then widened to hold ``box`` itself (where the law is wanted; functions there that the
+        log misses are pruned, :meth:`covered_basis`, and the law hands over to the local one,
+        :class:`~sdeoc_torch.control.coverage.CoveredController`)."""
         sb, tb = self.state_box(), torch.as_tensor(box, dtype=torch.float64).cpu()
-        return torch.stack([torch.minimum(sb[:, 0], tb[:, 0]), torch.maximum(sb[:, 1], tb[:, 1])], dim=1)
+        mid, half = tb.mean(dim=1), 0.5 * scale * (tb[:, 1] - tb[:, 0])
+        lo = torch.minimum(torch.maximum(sb[:, 0], mid - half), tb[:, 0])
+        hi = torch.maximum(torch.minimum(sb[:, 1], mid + half), tb[:, 1])
+        return torch.stack([lo, hi], dim=1)
 
     def covered_basis(self, basis: Any, threshold: float = COVERAGE_MIN) -> tuple[Any, int]:
         """``(basis, removed)``: ``basis`` without the functions the training states (almost) miss -- data mass
