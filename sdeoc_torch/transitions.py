@@ -32,6 +32,8 @@ from ._validation import as_box, check_int, check_positive
 from .errors import SDEOCWarning, ValidationError
 
 __all__ = [
+    "WEIGHT_CAP",
+    "uniformising_weights",
     "TransitionData",
     "TransitionDataset",
     "LoggedDataWarning",
@@ -394,3 +396,34 @@ def check_enough(data: TransitionData, K: int, *, minimum: int | None = None) ->
                               f"regression needs at least {need} ((m + 1) K with m = {data.m}); log more "
                               "transitions or use a smaller basis")
     return data.N
+
+
+#: the largest regression weight :func:`uniformising_weights` gives (relative to the median cell's)
+WEIGHT_CAP = 20.0
+
+
+def uniformising_weights(x: Tensor, box: Any, cells: int = 576, cap: float = WEIGHT_CAP) -> Tensor:
+    """``(N,)`` regression weights that make the states ``x`` ``(N, n)`` look uniform on ``box`` ``(n, 2)``:
+    ``w_i = min(cap, c_med / c(x_i))`` normalised to mean 1, with ``c(x_i)`` the number of states in ``x_i``'s cell of
+    a grid of about ``cells`` equal cells on ``box`` (states outside count in the nearest cell) and ``c_med`` the
+    median count of the occupied cells.
+
+    Why: a regression on logged states projects in the log's state density, while the P-F generators on density
+    coefficients are the duals ``Lam^-1 L' Lam`` under the Lebesgue measure on the basis' box; reweighting the
+    regression towards the uniform measure makes the two agree where the log crowds some regions and thins others
+    (a stabilising base policy, a pendulum that falls). ``cap`` bounds the variance the rare cells add."""
+    x = torch.as_tensor(x, dtype=torch.float64)
+    b = torch.as_tensor(box, dtype=torch.float64).to(x.device)
+    if x.dim() != 2 or b.shape != (x.shape[1], 2) or not bool((b[:, 1] > b[:, 0]).all()):
+        raise ValidationError(f"x must be (N, n) and box (n, 2) with low < high, got {tuple(x.shape)} and "
+                              f"{tuple(b.shape)}")
+    n = x.shape[1]
+    per_dim = max(2, round(float(cells) ** (1.0 / n)))
+    idx = ((x - b[:, 0]) / (b[:, 1] - b[:, 0]) * per_dim).floor().clamp(0, per_dim - 1).long()
+    flat = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
+    for d in range(n):
+        flat = flat * per_dim + idx[:, d]
+    per_cell = torch.bincount(flat, minlength=per_dim**n).to(torch.float64)
+    w = (per_cell[per_cell > 0].median() / per_cell[flat]).clamp(max=float(cap))
+    return w / w.mean()
+

@@ -54,8 +54,8 @@ class TransitionAccumulator:
         estimator: "edmd" (finite difference of the features) or "gedmd" (Ito-Taylor form), see the module.
         max_elements: bound on the entries of one block's regressors (working memory).
 
-    Attributes: ``C`` ``((m + 1) K, (m + 1) K)`` ``(1/N) sum z z'``; ``D`` ``((m + 1) K, K)`` ``(1/N) sum z d'``;
-    ``n_pairs`` (N); ``K``.
+    Attributes: ``C`` ``((m + 1) K, (m + 1) K)`` ``sum w z z' / sum w``; ``D`` ``((m + 1) K, K)`` ``sum w z d' / sum w``
+    (``w``: the transitions' regression weights, 1 unless given); ``n_pairs`` (N); ``weight_sum``; ``K``.
     """
 
     def __init__(self, basis: Any, m: int, dt: float, estimator: str = "edmd", max_elements: int = 2**22) -> None:
@@ -78,6 +78,7 @@ class TransitionAccumulator:
         self.S_zz: torch.Tensor | None = None
         self.S_zd: torch.Tensor | None = None
         self.n_pairs = 0
+        self.weight_sum = 0.0
 
     def _check(self, x: torch.Tensor, u: torch.Tensor, y: torch.Tensor) -> None:
         for t, nm in ((x, "x"), (u, "u"), (y, "y")):
@@ -105,9 +106,14 @@ class TransitionAccumulator:
         return (torch.einsum("bkn,bn->bk", J, e) + 0.5 * torch.einsum("bkij,bi,bj->bk", H, e, e)) / self.dt
 
     @torch.no_grad()
-    def update(self, x: torch.Tensor, u: torch.Tensor, y: torch.Tensor) -> None:
-        """Add transitions ``x`` ``(B, n)``, ``u`` ``(B, m)``, ``y`` ``(B, n)``."""
+    def update(self, x: torch.Tensor, u: torch.Tensor, y: torch.Tensor, weight: torch.Tensor | None = None) -> None:
+        """Add transitions ``x`` ``(B, n)``, ``u`` ``(B, m)``, ``y`` ``(B, n)``, each with the regression weight
+        ``weight`` ``(B,)`` (>= 0; None: 1)."""
         self._check(x, u, y)
+        if weight is not None:
+            weight = torch.as_tensor(weight, dtype=torch.float64, device=x.device).reshape(-1)
+            if weight.shape[0] != x.shape[0] or not bool(((weight >= 0) & torch.isfinite(weight)).all()):
+                raise ValidationError(f"weight must be ({x.shape[0]},) finite values >= 0")
         n = x.shape[1]
         per_row = (self.K or 1) * (self.m + 1 + (n * n if self.estimator == "gedmd" else 0))
         rows = max(1, self.max_elements // per_row)
@@ -119,12 +125,16 @@ class TransitionAccumulator:
             K = self.K = P.shape[1]
             z = torch.cat([P, (ub.unsqueeze(2) * P.unsqueeze(1)).reshape(P.shape[0], self.m * K)], dim=1)
             d = self._targets(xb, yb, P)
+            if weight is not None:
+                root = weight[r0:r0 + rows].sqrt().unsqueeze(1)
+                z, d = z * root, d * root
             if self.S_zz is None or self.S_zd is None:
                 self.S_zz = torch.zeros(z.shape[1], z.shape[1], dtype=torch.float64, device=z.device)
                 self.S_zd = torch.zeros(z.shape[1], K, dtype=torch.float64, device=z.device)
             self.S_zz.addmm_(z.t(), z)
             self.S_zd.addmm_(z.t(), d)
         self.n_pairs += x.shape[0]
+        self.weight_sum += float(x.shape[0]) if weight is None else float(weight.sum())
 
     def _ready(self) -> tuple[torch.Tensor, torch.Tensor]:
         if self.S_zz is None or self.S_zd is None or self.n_pairs == 0:
@@ -134,13 +144,13 @@ class TransitionAccumulator:
     @property
     def C(self) -> torch.Tensor:
         """``((m + 1) K, (m + 1) K)`` ``(1/N) sum z z'`` (symmetric)."""
-        S = self._ready()[0] / self.n_pairs
+        S = self._ready()[0] / self.weight_sum
         return 0.5 * (S + S.t())
 
     @property
     def D(self) -> torch.Tensor:
         """``((m + 1) K, K)`` ``(1/N) sum z d'``."""
-        return self._ready()[1] / self.n_pairs
+        return self._ready()[1] / self.weight_sum
 
     def merge(self, other: TransitionAccumulator) -> TransitionAccumulator:
         """Add another accumulator's sums into this one (in place; returns self): same m, dt, estimator, K."""
@@ -159,6 +169,7 @@ class TransitionAccumulator:
             self.S_zz += other.S_zz.to(self.S_zz)
             self.S_zd += other.S_zd.to(self.S_zd)
         self.n_pairs += other.n_pairs
+        self.weight_sum += other.weight_sum
         return self
 
     def solve(self, reg: float = 0.0) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
@@ -280,7 +291,7 @@ def _pf_forms(L0: torch.Tensor, Lg: torch.Tensor, basis: Any, correct: bool,
 
 def generators_from_transitions(data: Any, basis: Any, *, kind: str = "pf",
                                 estimation: EstimationOptions | None = None,
-                                chunk_size: int = 65536) -> TransferGenerators:
+                                chunk_size: int = 65536, weights: torch.Tensor | None = None) -> TransferGenerators:
     """Control generators from a log of transitions (the regression of :mod:`~sdeoc_torch.operators.logged`).
 
     data: transitions with ``x`` ``(N, n)``, ``u`` ``(N, m)``, ``y`` ``(N, n)`` tensors and ``dt``
@@ -289,7 +300,8 @@ def generators_from_transitions(data: Any, basis: Any, *, kind: str = "pf",
     ``jacobian``/``hessian`` for estimator "gedmd"). kind: "pf" (``M0``, ``Mg`` on density coefficients, the
     duals ``Lam^-1 L' Lam``) or "koopman" (``L0``, ``Lg``). estimation: the estimator ("edmd": finite difference,
     or "gedmd": Ito-Taylor form), ``reg`` (Tikhonov term on the stacked Gram) and ``mass_correction`` (kind "pf").
-    chunk_size: transitions per streamed chunk.
+    chunk_size: transitions per streamed chunk. weights: ``(N,)`` regression weights of the transitions in the
+    order of ``data`` (None: equal), e.g. :func:`~sdeoc_torch.transitions.uniformising_weights`.
 
     Returns :class:`TransferGenerators` (``metadata["n_transitions"]``, ``["diagnostics"]["cond"]``). Raises
     ValidationError when N < (m + 1) K or the stacked Gram is rank deficient (the message says what to change).
@@ -309,12 +321,16 @@ def generators_from_transitions(data: Any, basis: Any, *, kind: str = "pf",
     acc = TransitionAccumulator(basis, m, dt, str(estimation.estimator))
     if acc.K is not None:  # before the data pass
         _check_count(N, acc.K, m)
+    if weights is not None and int(torch.as_tensor(weights).numel()) != N:
+        raise ValidationError(f"weights must have one entry per transition (N = {N})")
+    start = 0
     for x, u, y in _chunks(data, check_int(chunk_size, "chunk_size")):
-        acc.update(x, u, y)
+        acc.update(x, u, y, None if weights is None else weights[start:start + x.shape[0]])
+        start += x.shape[0]
     L0, Lg, diag = acc.solve(estimation.reg)
     M0, Mg = (L0, Lg) if kind == "koopman" else _pf_forms(L0, Lg, basis, correct, diag)
     meta = {"data": "transitions", "n_transitions": N, "n_states": N, "reg": estimation.reg,
-            "mass_correction": correct, "diagnostics": diag}
+            "weighted": weights is not None, "mass_correction": correct, "diagnostics": diag}
     return TransferGenerators(M0=M0, Mg=Mg, kind=kind, dt=dt,
                               estimator=f"{estimation.estimator}_transitions"
                               + ("+mass" if correct else ""),

@@ -27,7 +27,14 @@ from ..options import EstimationOptions
 from ..progress import advance, note
 from ..progress import current as current_progress
 from ..task import Task, check_task_agrees
-from ..transitions import NONFINITE_MODES, TransitionData, check_box, check_enough, load_transitions
+from ..transitions import (
+    NONFINITE_MODES,
+    TransitionData,
+    check_box,
+    check_enough,
+    load_transitions,
+    uniformising_weights,
+)
 
 __all__ = ["STATE_BOX_SHARE", "VALIDATION_ROWS", "LoggedData", "LogSource"]
 
@@ -218,10 +225,17 @@ class LogSource:
     def generators(self, basis: Any, kind: str, estimation: EstimationOptions,
                    data: TransitionData | None = None) -> TransferGenerators:
         """The generators of ``data`` (default the training split; streamed, the stage's counter counts the
-        chunks)."""
+        chunks). P-F generators regress with :func:`~sdeoc_torch.transitions.uniformising_weights` on the box of
+        the basis' centres (the duals ``Lam^-1 L' Lam`` assume the uniform measure there)."""
         train = self.splits()[0] if data is None else data
+        weights = None
+        if kind == "pf":
+            centres = getattr(basis, "centers", None)
+            box = (torch.stack([centres.detach().amin(0), centres.detach().amax(0)], 1)
+                   if isinstance(centres, Tensor) and centres.dim() == 2 else self.state_box())
+            weights = uniformising_weights(train.x, box.to(torch.float64))
         return generators_from_transitions(_CountedChunks(train), basis, kind=kind, estimation=estimation,
-                                           chunk_size=self.options.chunk_size)
+                                           chunk_size=self.options.chunk_size, weights=weights)
 
     def validate(self, generators: TransferGenerators, basis: Any) -> dict[str, Any]:
         """One-step prediction of the observables on the held-out episodes: ``psi(y) ~ psi(x) + dt (L0 + sum_j u_j

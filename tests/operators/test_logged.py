@@ -22,7 +22,7 @@ from sdeoc_torch.operators import (
 )
 from sdeoc_torch.options import DataDesign, EstimationOptions
 from sdeoc_torch.systems import LinearSDE
-from sdeoc_torch.transitions import TransitionData
+from sdeoc_torch.transitions import TransitionData, uniformising_weights
 
 F64 = torch.float64
 
@@ -279,6 +279,54 @@ def test_chunking_and_merge_do_not_change_the_sums() -> None:
         assert acc.n_pairs == 5000
         torch.testing.assert_close(acc.C, one.C, rtol=1e-12, atol=1e-14)
         torch.testing.assert_close(acc.D, one.D, rtol=1e-12, atol=1e-12)
+
+
+def test_weighted_regression_is_numpy_weighted_least_squares() -> None:
+    """Transition weights w: the estimate is numpy's least squares of sqrt(w) T on sqrt(w) Z (to 1e-10), whatever the
+    chunking; equal weights give the unweighted estimate; bad weights are refused."""
+    a, b, c, dt, N = -0.8, 1.2, 0.5, 0.01, 50_000
+    gen = torch.Generator().manual_seed(7)
+    x = 2.0 * torch.rand(N, 1, generator=gen, dtype=F64) - 1.0
+    u = signs(N, 1, 1.0, gen)
+    y = x + (a * x + b * u) * dt + c * x * math.sqrt(dt) * torch.randn(N, 1, generator=gen, dtype=F64)
+    log = TransitionData(x, u, y, dt)
+    basis = Monomials(1, (0, 3))
+    w = 0.2 + torch.rand(N, generator=gen, dtype=F64) * (1.0 + 3.0 * x[:, 0].abs())
+    g = generators_from_transitions(log, basis, kind="koopman", estimation=koopman(), chunk_size=7_000, weights=w)
+    Z, T = design_and_targets(x.numpy(), u.numpy(), y.numpy(), dt, basis)
+    root = np.sqrt(w.numpy())[:, None]
+    W = np.linalg.lstsq(Z * root, T * root, rcond=None)[0]
+    np.testing.assert_allclose(stack(g), W, rtol=1e-10, atol=1e-10)
+    plain = generators_from_transitions(log, basis, kind="koopman", estimation=koopman())
+    same = generators_from_transitions(log, basis, kind="koopman", estimation=koopman(),
+                                       weights=torch.full((N,), 3.0, dtype=F64))
+    np.testing.assert_allclose(stack(same), stack(plain), rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValidationError, match="one entry per transition"):
+        generators_from_transitions(log, basis, kind="koopman", estimation=koopman(), weights=w[:10])
+    with pytest.raises(ValidationError, match="finite values >= 0"):
+        generators_from_transitions(log, basis, kind="koopman", estimation=koopman(), weights=-w)
+
+
+def test_uniformising_weights() -> None:
+    """States crowded at one end of the box: the weights equalise the mass per cell up to the cap, have mean 1, and
+    are 1 for states that are already uniform."""
+    gen = torch.Generator().manual_seed(8)
+    uniform = 4.0 * torch.rand(40_000, 2, generator=gen, dtype=F64) - 2.0
+    w = uniformising_weights(uniform, [[-2.0, 2.0], [-2.0, 2.0]])
+    assert abs(float(w.mean()) - 1.0) < 1e-12 and float((w - 1.0).abs().max()) < 0.6
+    corner = 0.5 * torch.rand(40_000, 2, generator=gen, dtype=F64) - 2.0  # extra mass in one cell
+    crowded = torch.cat([uniform, corner])
+    w = uniformising_weights(crowded, [[-2.0, 2.0], [-2.0, 2.0]], cells=64, cap=20.0)
+    cell = ((crowded + 2.0) / 0.5).floor().clamp(0, 7).long()
+    flat = cell[:, 0] * 8 + cell[:, 1]
+    mass = torch.zeros(64, dtype=F64).index_add_(0, flat, w)
+    assert float(mass.max() / mass.min()) < 1.2  # about equal weighted mass in every cell
+    lonely = torch.cat([uniform[uniform[:, 0] > -1.5], torch.tensor([[-1.9, -1.9]], dtype=F64)])  # one state in a cell
+    w = uniformising_weights(lonely, [[-2.0, 2.0], [-2.0, 2.0]], cells=64, cap=20.0)
+    ordinary = w[(lonely[:, 0] > 0.0) & (lonely[:, 0] < 0.5) & (lonely[:, 1] > 0.0) & (lonely[:, 1] < 0.5)]
+    assert float(w[-1] / ordinary.median()) == pytest.approx(20.0, rel=0.1)  # capped, not 600 x the others
+    with pytest.raises(ValidationError, match="low < high"):
+        uniformising_weights(uniform, [[2.0, -2.0], [-2.0, 2.0]])
 
 
 def test_rank_deficient_regression_gets_the_smallest_ridge() -> None:
