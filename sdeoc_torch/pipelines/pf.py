@@ -44,13 +44,6 @@ def _default_basis() -> RBFGrid:
     return RBFGrid()
 
 
-def _box_sample(box: Any, n_states: int = 4096, seed: int = 0) -> torch.Tensor:
-    """``(n_states, n)`` states uniform in ``box`` (``(n, 2)``) from their own seed (a summary statistic's sample)."""
-    b = torch.as_tensor(box, dtype=torch.float64)
-    gen = torch.Generator().manual_seed(seed)
-    return b[:, 0] + (b[:, 1] - b[:, 0]) * torch.rand(n_states, b.shape[0], generator=gen, dtype=torch.float64)
-
-
 def _centres_box(basis: nn.Module) -> list[list[float]] | None:
     c = getattr(basis, "centers", None)
     return None if c is None else torch.stack([c.detach().amin(0), c.detach().amax(0)], 1).tolist()
@@ -175,7 +168,7 @@ class PFControl(Pipeline):
         if share > 0:
             weight = CoverageWeight.from_states(basis, source.state_sample(), share)
             self.controller = CoveredController(self.result.controller, self.local.controller, weight)
-            covered = weight(_box_sample(task.box)).mean()
+            covered = weight(task.sample_box(4096, torch.Generator().manual_seed(0))).mean()  # a summary's sample
             self.metrics["program"]["coverage"] = {"share": share, "floor": weight.floor,
                                                    "mean_weight_on_box": float(covered)}
             out["program/coverage_on_box"] = float(covered)
