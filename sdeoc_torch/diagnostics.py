@@ -41,6 +41,7 @@ __all__ = [
     "report",
     "check_sample_size",
     "check_coverage",
+    "relative_coverage",
     "check_gram",
     "check_mass_defect",
     "data_diagnostics",
@@ -147,6 +148,17 @@ def check_sample_size(n_states: int, n_pairs: int, K: int, remedy: str | None = 
         {"n_states": int(n_states), "n_pairs": int(n_pairs), "K": int(K)})
 
 
+def relative_coverage(G_diag: Tensor, norm: Tensor | None = None) -> Tensor:
+    """``(K,)`` the data mass each basis function sees, ``G_kk / norm_k``, over the best-covered function's (all
+    zeros when no function sees data); :func:`check_coverage` calls a function "without data" below
+    :data:`COVERAGE_MIN`. G_diag, norm: as :func:`check_coverage` (any positive multiple of ``G_kk`` gives the same)."""
+    d = G_diag.detach().to(torch.float64).cpu()
+    if norm is not None:
+        d = d / norm.detach().to(torch.float64).cpu().clamp_min(1e-300)
+    top = float(d.max())
+    return d / top if top > 0 else torch.zeros_like(d)
+
+
 def check_coverage(G_diag: Tensor, centers: Tensor, norm: Tensor | None = None,
                    threshold: float = COVERAGE_MIN) -> Diagnostic | None:
     """Basis functions with (almost) no data: ``G_kk / norm_k`` below ``threshold`` times its largest value.
@@ -156,15 +168,11 @@ def check_coverage(G_diag: Tensor, centers: Tensor, norm: Tensor | None = None,
     the data density seen by each function whatever its width (default: 1). Compared with the best-covered
     function, so that a basis mostly outside the data is caught too. The message gives the count, the bounding box
     of the empty centres and the emptiest ones."""
-    d = G_diag.detach().to(torch.float64).cpu()
-    if norm is not None:
-        d = d / norm.detach().to(torch.float64).cpu().clamp_min(1e-300)
-    top = float(d.max())
-    if not top > 0:
+    rel = relative_coverage(G_diag, norm)
+    if not float(rel.max()) > 0:
         return Diagnostic("no_data", "the data Gram matrix is zero: no data state reaches any basis function. "
                           f"Change: the basis box ({config_key('basis.init_args.scale')}) or the data box "
-                          f"({config_key('design.margin')}) so that they overlap", {"K": int(d.numel())})
-    rel = d / top
+                          f"({config_key('design.margin')}) so that they overlap", {"K": int(rel.numel())})
     empty = rel < threshold
     count = int(empty.sum())
     if count == 0:
@@ -176,12 +184,12 @@ def check_coverage(G_diag: Tensor, centers: Tensor, norm: Tensor | None = None,
     examples = ", ".join("(" + ", ".join(f"{v:.3g}" for v in c[k].tolist()) + ")" for k in worst.tolist())
     return Diagnostic(
         "empty_basis_functions",
-        f"{count} of {d.numel()} basis functions have almost no data (sampled mass < {threshold:g} of the best "
+        f"{count} of {rel.numel()} basis functions have almost no data (sampled mass < {threshold:g} of the best "
         f"covered one; least {float(rel.min()):.2e}, e.g. centres {examples}), centres within {box_txt}: their "
         f"generator columns are guessed, not estimated. Change: widen the data box ({config_key('design.margin')}), "
         f"shrink the basis box ({config_key('basis.init_args.scale')}) or widen the functions "
         f"({config_key('basis.init_args.width_factor')})",
-        {"count": count, "K": int(d.numel()), "threshold": threshold, "min_relative_mass": float(rel.min()),
+        {"count": count, "K": int(rel.numel()), "threshold": threshold, "min_relative_mass": float(rel.min()),
          "centre_box": box, "empty_index": empty.nonzero().reshape(-1).tolist()})
 
 

@@ -20,7 +20,7 @@ from torch import Tensor
 
 from .._validation import check_int
 from ..basis_factories import GRID_SCALE
-from ..diagnostics import COVERAGE_MIN
+from ..diagnostics import COVERAGE_MIN, relative_coverage
 from ..errors import ValidationError
 from ..operators import TransferGenerators, generators_from_transitions
 from ..options import EstimationOptions
@@ -190,8 +190,7 @@ class LogSource:
         with torch.no_grad():
             for x in self.state_sample():
                 mass += basis(x).to(torch.float64).square().sum(0).cpu()
-            rel = mass / basis.gram().detach().to(torch.float64).diagonal().cpu().clamp_min(1e-300)
-        empty = rel < threshold * rel.max()
+            empty = relative_coverage(mass, basis.gram().diagonal()) < threshold
         if not bool(empty.any()) or bool(empty.all()):
             return basis, 0
         return basis.remove(empty), int(empty.sum())
