@@ -233,7 +233,7 @@ def solve_transition_moments(C: torch.Tensor, D: torch.Tensor, m: int, reg: floa
             f"the stacked Gram E[z z'] of z = [psi(x), u_j psi(x)] ((m + 1) K = {size}) is rank deficient: "
             f"cond = {cond:.3e} with reg = {reg:g}. Use more transitions (covering the box), inputs that vary "
             "independently of the state, fewer basis functions, or a larger estimation.reg")
-    if cond > _WARN_COND * (1.0 + 1e-6):
+    if cond > _WARN_COND and "reg_auto" not in diag:  # the automatic ridge warned already
         warnings.warn(f"the stacked Gram E[z z'] is ill-conditioned: cond = {cond:.3e} with reg = {reg:g}",
                       IllConditionedWarning, stacklevel=3)
     W = torch.cholesky_solve(D.to(torch.float64), torch.linalg.cholesky(Cs))  # ((m + 1) K, K)
