@@ -112,16 +112,27 @@ def test_ou_generator_from_exact_one_step_samples(dt: float, N: int) -> None:
     np.testing.assert_allclose(est[:, 0], 0.0, atol=1e-9)  # the constant's generator is zero
 
 
+#: (a, b, c, dt) of the multiplicative-noise SDE dx = (a x + b u) dt + c x dW of :func:`multiplicative_log`
+MULT = (-0.8, 1.2, 0.5, 0.01)
+
+
+def multiplicative_log(N: int, seed: int) -> tuple[TransitionData, torch.Generator]:
+    """N Euler-Maruyama steps of the MULT SDE from x ~ U[-1, 1], u = +-1; the generator, to draw more from it."""
+    a, b, c, dt = MULT
+    gen = torch.Generator().manual_seed(seed)
+    x = 2.0 * torch.rand(N, 1, generator=gen, dtype=F64) - 1.0
+    u = signs(N, 1, 1.0, gen)
+    y = x + (a * x + b * u) * dt + c * x * math.sqrt(dt) * torch.randn(N, 1, generator=gen, dtype=F64)
+    return TransitionData(x, u, y, dt), gen
+
+
 def test_multiplicative_noise_generator_and_numpy_lstsq() -> None:
     """dx = a x dt + b u dt + c x dW by Euler-Maruyama: L x^2 = 2 a x^2 + 2 b x u + c^2 x^2 (+ the EM step's
     a^2 x^2 dt, 2 a b x u dt, b^2 u^2 dt, all in the span); the estimate equals numpy lstsq to 1e-10 and the two
     regression targets ("edmd", "gedmd") agree exactly on quadratics ((x + e)^2 - x^2 = 2 x e + e^2)."""
-    a, b, c, dt, N = -0.8, 1.2, 0.5, 0.01, 400_000
-    gen = torch.Generator().manual_seed(2)
-    x = 2.0 * torch.rand(N, 1, generator=gen, dtype=F64) - 1.0
-    u = signs(N, 1, 1.0, gen)
-    y = x + (a * x + b * u) * dt + c * x * math.sqrt(dt) * torch.randn(N, 1, generator=gen, dtype=F64)
-    log = TransitionData(x, u, y, dt)
+    a, b, c, dt = MULT
+    log, _ = multiplicative_log(400_000, seed=2)
+    x, u, y = log.x, log.u, log.y
     basis = Monomials(1, (0, 2))
     g = generators_from_transitions(log, basis, kind="koopman", estimation=koopman(), chunk_size=50_000)
     Z, T = design_and_targets(x.numpy(), u.numpy(), y.numpy(), dt, basis)
@@ -284,12 +295,9 @@ def test_chunking_and_merge_do_not_change_the_sums() -> None:
 def test_weighted_regression_is_numpy_weighted_least_squares() -> None:
     """Transition weights w: the estimate is numpy's least squares of sqrt(w) T on sqrt(w) Z (to 1e-10), whatever the
     chunking; equal weights give the unweighted estimate; bad weights are refused."""
-    a, b, c, dt, N = -0.8, 1.2, 0.5, 0.01, 50_000
-    gen = torch.Generator().manual_seed(7)
-    x = 2.0 * torch.rand(N, 1, generator=gen, dtype=F64) - 1.0
-    u = signs(N, 1, 1.0, gen)
-    y = x + (a * x + b * u) * dt + c * x * math.sqrt(dt) * torch.randn(N, 1, generator=gen, dtype=F64)
-    log = TransitionData(x, u, y, dt)
+    dt, N = MULT[3], 50_000
+    log, gen = multiplicative_log(N, seed=7)
+    x, u, y = log.x, log.u, log.y
     basis = Monomials(1, (0, 3))
     w = 0.2 + torch.rand(N, generator=gen, dtype=F64) * (1.0 + 3.0 * x[:, 0].abs())
     g = generators_from_transitions(log, basis, kind="koopman", estimation=koopman(), chunk_size=7_000, weights=w)
