@@ -87,13 +87,13 @@ from torch import Tensor, nn
 
 from .._validation import as_states, check_positive
 from ..bases import Basis
-from ..data import simulate
 from ..diagnostics import check_gram, check_sample_size, kpi_remedy, report
 from ..errors import ConvergenceWarning, DivergenceError, ValidationError
 from ..operators import GramAccumulator, edmd, koopman_generator, unit_step_moments
 from ..options import DataDesign, DiscountOptions, MonteCarloCheck, PolicyIterationOptions
 from ..sources import design_sampler, resolve_design
 from ..systems import discount_of, noise_vanishes_at_origin
+from .closed_loop import check_seed, closed_loop_score
 from .kpi_cost import check_q_residual
 from .kpi_discount import discount_for, next_schedule, stop_unconverged
 from .kpi_pointwise import PointwiseGenerators
@@ -635,25 +635,9 @@ class KoopmanPolicyIteration:
     def monte_carlo_check(self, policy: nn.Module) -> dict[str, float]:
         """Simulate the closed loop on the true SDE from ``x0 ~ U(box)`` (``check.paths`` paths, horizon
         ``check.T``, step ``check.dt`` or the data step): share of diverged paths, share ending within 5% of the
-        box size of the origin, mean cost."""
-        paths, seed = self.check.paths, self.design.seed + 7919
-        gen = torch.Generator(device="cpu").manual_seed(seed)
-        box = torch.as_tensor(self.system.box, dtype=self.dtype)
-        u = torch.rand(paths, self.system.n, generator=gen, dtype=self.dtype)
-        x0 = (box[:, 0] + u * (box[:, 1] - box[:, 0])).to(self.device)
-        with torch.no_grad():
-            sim = simulate(self.system, policy, x0, self.check.T, self.check.dt or self.dt, seed=seed)
-        diverged = sim.diverged.to(torch.bool)
-        radius = 0.05 * float((box[:, 1] - box[:, 0]).max())
-        xf = torch.nan_to_num(sim.x_final, nan=math.inf)
-        near = (xf.norm(dim=1) < radius) & ~diverged
-        cost = sim.cost[~diverged]
-        return {
-            "paths": float(paths),
-            "diverged_share": float(diverged.double().mean()),
-            "near_origin_share": float(near.double().mean()),
-            "mean_cost": float(cost.mean()) if cost.numel() else math.inf,
-        }
+        box size of the origin, mean cost (:func:`~sdeoc_torch.control.closed_loop.closed_loop_score`)."""
+        return closed_loop_score(self.system, policy, self.check.paths, self.check.T, self.check.dt or self.dt,
+                                 check_seed(self.design.seed), dtype=self.dtype, device=self.device)
 
 
 def _given_generators(generators: Any, states: Any, K: int, system: Any,
