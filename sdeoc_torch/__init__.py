@@ -89,6 +89,7 @@ from .operators import (
     register_estimator,
 )
 from .options import (
+    BasisSelection,
     DataDesign,
     DiscountOptions,
     EstimationOptions,
@@ -174,6 +175,7 @@ __all__ = [
     "PolicyIterationOptions",
     "DiscountOptions",
     "MonteCarloCheck",
+    "BasisSelection",
     # recipes
     "PFResult",
     "pf_control",

@@ -10,6 +10,7 @@ its dotted name):
 * :class:`ProgramOptions`, :class:`SolverOptions` -- the P-F density program and how it is solved.
 * :class:`LocalLQROptions` -- the local LQR near the origin and the region where it is blended in.
 * :class:`PolicyIterationOptions`, :class:`DiscountOptions`, :class:`MonteCarloCheck` -- Koopman policy iteration.
+* :class:`BasisSelection` -- the P-F default basis's box chosen among candidates by a closed-loop Monte Carlo.
 
 In YAML each is a nested mapping under its pipeline argument, e.g. ``method.init_args.design.n_states``.
 """
@@ -42,6 +43,9 @@ __all__ = [
     "PolicyIterationOptions",
     "DiscountOptions",
     "MonteCarloCheck",
+    "BOX_SCALE_CANDIDATES",
+    "DEGREE_CANDIDATES",
+    "BasisSelection",
     "excitation_modes",
 ]
 
@@ -317,8 +321,10 @@ class ProgramOptions:
         input_bound: None, a float M (all channels) or one per channel: ``|u_j| <= M_j``.
         input_bound_mode: "coefficients" (``|w_jk| <= M_j v_k``: holds everywhere) or "collocation".
         collocation: points per dimension of the collocation grid (an int or one per dimension); default
-            ``3 K^(1/n)`` per dimension (capped), on ``collocation_box``. In Python also an explicit ``(C, n)``
-            Tensor of points (equal weights on their hull; kept as given, checked by the program).
+            ``c K^(1/n)`` per dimension, c = 3 in 1-D and 2 otherwise (capped; ``COLLOCATION_PER_SPACING``), on
+            ``collocation_box``. In Python
+            also an explicit ``(C, n)`` Tensor of points (equal weights on their hull; kept as given, checked by
+            the program).
         collocation_box: ``(n, 2)`` box of the collocation grid (default the centres' hull widened by one width).
         effort: weight of ``|W|_1`` when ``control_cost="none"``.
         h0_scale: the source is ``h0 = h0_scale * Psi'1`` on the kept centres (an explicit ``h0`` replaces it;
@@ -563,3 +569,64 @@ class MonteCarloCheck:
              min_near_origin=check_positive(self.min_near_origin, "check.min_near_origin", allow_zero=True))
         if self.min_near_origin > 1.0:
             raise ValidationError(f"check.min_near_origin is a share in [0, 1], got {self.min_near_origin!r}")
+
+
+#: box scales (about D) of the P-F default grid tried by :class:`BasisSelection` in 1-D and 2-D: the library's
+#: 1.8 (room for the paths that leave D and for the edge of a reflecting basis box) and D itself (all functions
+#: where the judged paths start). Neither wins everywhere (benchmarks/RECIPES.md, "Box selection").
+BOX_SCALE_CANDIDATES = (1.8, 1.0)
+#: monomial degrees of KPI's default dictionary tried by :class:`BasisSelection` in 1-D and 2-D: 0..2 (a quadratic
+#: cost, the linear laws) and 0..4 (more of a law far from linear; on some systems its moments break the iteration)
+DEGREE_CANDIDATES = ((0, 2), (0, 4))
+
+
+@dataclass(frozen=True)
+class BasisSelection:
+    """The default basis chosen among candidates by the closed loop on the simulator (P-F: the grid's box; KPI:
+    the monomial degrees of its dictionary).
+
+    Each candidate is the whole method on its basis (P-F: data, generators, local LQR, program; KPI:
+    identification, policy iteration and KPI's own check); the closed loop of each law is simulated from the same
+    states and noise (``check``: paths from ``x0 ~ U(D)``, horizon, step) and the law with the fewest diverged
+    paths, then the lowest mean cost, is kept. A KPI candidate that fails (a DivergenceError) is left out; when all
+    fail the first one's error is raised. Every candidate is reported (``metrics["basis_selection"]``).
+
+    Attributes:
+        scales: P-F: the box scales of the grid tried. None (default): :data:`BOX_SCALE_CANDIDATES` when the
+            config names no basis, the data come from a simulator and n <= 2; otherwise no selection (nor with one
+            scale or none).
+        degrees: KPI: ``(lo, hi)`` monomial degrees of :class:`~sdeoc_torch.kpi_basis.KPIDictionary` tried. None
+            (default): :data:`DEGREE_CANDIDATES` under the same conditions.
+        check: the closed-loop Monte Carlo (its ``max_diverged`` and ``min_near_origin`` are not used here).
+    """
+
+    scales: tuple[float, ...] | None = None
+    degrees: tuple[tuple[int, int], ...] | None = None
+    check: MonteCarloCheck = MonteCarloCheck(paths=256)
+
+    def __post_init__(self) -> None:
+        if self.scales is not None:
+            _set(self, scales=tuple(check_positive(s, "selection.scales") for s in self.scales))
+        if self.degrees is not None:
+            degrees = tuple((check_int(lo, "selection.degrees", minimum=0), check_int(hi, "selection.degrees"))
+                            for lo, hi in self.degrees)
+            if any(lo > hi for lo, hi in degrees):
+                raise ValidationError(f"selection.degrees are (lo, hi) pairs with lo <= hi, got {self.degrees!r}")
+            _set(self, degrees=degrees)
+        if not isinstance(self.check, MonteCarloCheck):
+            raise ValidationError(f"selection.check must be a MonteCarloCheck, got {type(self.check).__name__}")
+        if self.check.paths < 1:
+            raise ValidationError("selection.check.paths must be >= 1 (turn the selection off with scales: [] "
+                                  "or degrees: [])")
+
+    def scales_for(self, n: int, default_basis: bool, simulator: bool) -> tuple[float, ...]:
+        """P-F: the scales to try (empty or one: no selection)."""
+        if self.scales is not None:
+            return self.scales
+        return BOX_SCALE_CANDIDATES if default_basis and simulator and n <= 2 else ()
+
+    def degrees_for(self, n: int, default_basis: bool, simulator: bool) -> tuple[tuple[int, int], ...]:
+        """KPI: the dictionary degrees to try (empty or one: no selection)."""
+        if self.degrees is not None:
+            return self.degrees
+        return DEGREE_CANDIDATES if default_basis and simulator and n <= 2 else ()

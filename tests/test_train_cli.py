@@ -298,6 +298,21 @@ trainer: {enable_progress_bar: false, checkpoint_every_n_steps: 0}
 """
 
 
+def test_cli_pf_box_selection_from_the_config(tmp_path, train_module):
+    """``selection`` reaches PFControl from YAML; the Lightning runner runs every candidate's stages and the run
+    keeps one (every candidate reported in metrics.json)."""
+    text = TINY_PF_MODEL.replace("    local: {n_states: 100, n_realizations: 50}\n",
+                                 "    local: {n_states: 100, n_realizations: 50}\n"
+                                 "    selection: {scales: [1.4, 1.0], check: {paths: 32, T: 5.0}}\n")
+    out = tmp_path / "sel"
+    train_module.main(["--config", str(_write(tmp_path, text)), "--out", str(out), "--evaluate", "false"])
+    m = json.loads((out / "metrics.json").read_text())
+    record = m["basis_selection"]
+    assert [c["scale"] for c in record["candidates"]] == [1.4, 1.0] and record["chosen_scale"] in (1.4, 1.0)
+    assert {"program", "box1_program", "closed_loop", "box1_closed_loop", "selection"} <= set(m["wall_time_s"])
+    assert load_controller(out / "controller.safetensors") is not None
+
+
 def test_cli_pf_model_based_matches_hjb_away_from_origin(tmp_path, train_module):
     """Model-based generators: the P-F law agrees with the independent grid-HJB optimum for |x| in [3, 8]."""
     from sdeoc_torch.reference import solve_hjb_grid

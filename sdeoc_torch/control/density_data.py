@@ -40,6 +40,10 @@ ForbiddenSpec = Tensor | Sequence | Callable[[Tensor], Tensor] | None
 #: None (``h0_scale * 1``), a float ``a`` (``a * 1``), ``(K,)`` / ``(K',)`` coefficients, or ``(B, n) -> (B,)``
 SourceSpec = Tensor | float | Callable[[Tensor], Tensor] | None
 
+#: default points of the collocation grid per centre spacing, by dimension (``ceil(c K^(1/n))`` per dimension; 2
+#: where not listed). 2-D went from 3 to 2: the same laws at a third of the program's time (benchmarks/RECIPES.md,
+#: "Basis selection by the closed loop"); 1-D keeps 3, where the program is cheap and 2 lets the law wiggle
+COLLOCATION_PER_SPACING = {1: 3}
 #: default points per dimension of the collocation grid are capped by the dimension (the cost grows like C K)
 _MAX_POINTS_PER_DIM = {1: 2000, 2: 80, 3: 24}
 #: from this dimension on the default collocation is scattered (a grid of q^n points outgrows the program)
@@ -133,7 +137,7 @@ def removal_mask(basis: GaussianRBF, delta: float, delta_center: Sequence[float]
 
 def _points_per_dimension(collocation: int | Sequence[int] | None, K: int, n: int) -> list[int]:
     if collocation is None:
-        per = math.ceil(3 * K ** (1.0 / n))
+        per = math.ceil(COLLOCATION_PER_SPACING.get(n, 2) * K ** (1.0 / n))
         return [min(per, _MAX_POINTS_PER_DIM.get(n, 10))] * n
     if isinstance(collocation, int):
         return [collocation] * n

@@ -12,11 +12,13 @@ from torch import nn
 
 from ..bases import Basis
 from ..basis_factories import BasisFactory, MonomialBasis, build_basis
+from ..control.closed_loop import best_closed_loop, check_seed, closed_loop_score
 from ..control.kpi import KoopmanPolicyIteration
-from ..errors import ValidationError
+from ..errors import DivergenceError, ValidationError
 from ..kpi_basis import KPIDictionary, with_cost_feature
 from ..methods import INITIAL_POLICIES, initial_policy, local_lqr_from_transitions
 from ..options import (
+    BasisSelection,
     DataDesign,
     DiscountOptions,
     EstimationOptions,
@@ -93,6 +95,10 @@ class KPIControl(Pipeline):
             config leaves out (None: the design keeps its own ``recipe``, "plant" by default).
         estimation: the estimator of the generators from a log (:meth:`use_log`; default EDMD, ``reg`` of
             ``policy_iteration``, no mass correction); designed data always use EDMD.
+        selection: the default dictionary's monomial degrees chosen by the closed loop on the simulator
+            (:class:`~sdeoc_torch.options.BasisSelection`; by default with designed data in 1-D and 2-D). Each
+            candidate runs ``identify`` and ``policy_iteration``, the later ones prefixed ``degree<lo>-<hi>_``, then
+            ``selection`` keeps the best.
 
     With a log the stages are ``data``, ``identify``, ``policy_iteration``: L0, Lg are estimated once from the
     training split and every policy's closed loop is their projection (``policy_iteration.closed_loop`` is
@@ -112,6 +118,7 @@ class KPIControl(Pipeline):
         check: MonteCarloCheck | None = None,
         recipe: str | None = None,
         estimation: EstimationOptions | None = None,
+        selection: BasisSelection = BasisSelection(),
     ) -> None:
         super().__init__()
         if k0 is not None and k0 not in INITIAL_POLICIES:
@@ -119,7 +126,11 @@ class KPIControl(Pipeline):
         self.basis_spec, self.policy_basis_spec, self.k0 = basis, policy_basis, k0
         design = design.with_recipe(recipe)
         self.design, self.options, self.discount, self.check = design, policy_iteration, discount, check
-        self.estimation = estimation
+        self.estimation, self.selection = estimation, selection
+        if selection.degrees and basis is not None:
+            raise ValidationError("selection.degrees choose the degrees of the default dictionary, and the config "
+                                  "names its basis: remove selection.degrees or the basis")
+        self._candidates: dict[tuple[int, int], dict[str, Any]] = {}
         self.resolved: _Resolved | None = None
         self._value_saved = True  # False when the default value basis carries q itself
         self.generators: Any = None
@@ -151,19 +162,39 @@ class KPIControl(Pipeline):
 
     def method_stages(self, system: Any, reporter: Reporter) -> Iterator[Stage]:
         self.resolved = res = self.resolve(int(system.n))
-        # build_basis guarantees an nn.Module on R^n; KoopmanPolicyIteration refuses one that is not a Basis
-        basis = cast(Basis, build_basis(res.basis, system, design=self.design))
-        pbasis = None if self.policy_basis_spec is None else cast(Basis, build_basis(
-            self.policy_basis_spec, system, "policy_basis", self.design))
-        self._value_saved = True
-        if self.basis_spec is None and self.source is None:  # the default basis, plus q where it does not hold q
-            basis, base = with_cost_feature(basis, system, self.design.seed)
-            if base is not None:
-                pbasis = base if pbasis is None else pbasis
-                self._value_saved = False
         if self.source is not None:  # a log: L0, Lg once from it, the projected closed loop, no simulator call
+            basis, pbasis, _ = self._bases(system, res.basis)
             yield from self._logged_stages(system, basis, pbasis, self.source, reporter, res)
             return
+        degrees = self.selection.degrees_for(int(system.n), self.basis_spec is None, simulator=True)
+        if len(degrees) < 2:
+            spec = KPIDictionary(degree=degrees[0]) if degrees else res.basis
+            yield from self._designed_stages(system, spec, res, reporter, "", None)
+            return
+        for i, degree in enumerate(degrees):
+            prefix = "" if i == 0 else f"degree{degree[0]}-{degree[1]}_"
+            yield from self._designed_stages(system, KPIDictionary(degree=degree), res, reporter, prefix, degree)
+        yield StepStage("selection", 1, lambda _: self._select(), finish=lambda: self._finish(system, reporter))
+
+    def _bases(self, system: Any, spec: Any) -> tuple[Basis, Basis | None, bool]:
+        """``(value basis, policy basis, value saved)``; the default basis gets q where it does not hold q."""
+        # build_basis guarantees an nn.Module on R^n; KoopmanPolicyIteration refuses one that is not a Basis
+        basis = cast(Basis, build_basis(spec, system, design=self.design))
+        pbasis = None if self.policy_basis_spec is None else cast(Basis, build_basis(
+            self.policy_basis_spec, system, "policy_basis", self.design))
+        if self.basis_spec is not None or self.source is not None:
+            return basis, pbasis, True
+        basis, base = with_cost_feature(basis, system, self.design.seed)
+        if base is None:
+            return basis, pbasis, True
+        return basis, base if pbasis is None else pbasis, False
+
+    def _designed_stages(self, system: Any, spec: Any, res: _Resolved, reporter: Reporter, prefix: str,
+                         candidate: tuple[int, int] | None) -> Iterator[Stage]:
+        """``identify`` and ``policy_iteration`` on data from the simulator (names prefixed); for a candidate of
+        the selection the law is scored instead of finished, and a DivergenceError is recorded, not raised."""
+        basis, pbasis, value_saved = self._bases(system, spec)
+        self._value_saved = value_saved
         kpi = KoopmanPolicyIteration(system, basis, self.design, res.options, res.discount, res.check,
                                      policy_basis=pbasis)
         log_iteration = self._iteration_logger(reporter)
@@ -174,11 +205,46 @@ class KPIControl(Pipeline):
             return {"kpi/K": float(basis.K)}
 
         def iterate(_: int) -> dict[str, float]:
-            self.result = kpi.fit(initial_policy(system, res.k0, kpi.design), callback=log_iteration)
+            try:
+                self.result = kpi.fit(initial_policy(system, res.k0, kpi.design), callback=log_iteration)
+            except DivergenceError as e:
+                if candidate is None:
+                    raise
+                self._candidates[candidate] = {"error": e, "K": int(basis.K)}
+                return {}
+            if candidate is not None:
+                self._score_candidate(system, candidate, int(basis.K), value_saved)
             return {"kpi/iterations": float(self.result.iterations), "kpi/converged": float(self.result.converged)}
 
-        yield StepStage("identify", 1, identify)
-        yield StepStage("policy_iteration", 1, iterate, finish=lambda: self._finish(system, reporter))
+        yield StepStage(f"{prefix}identify", 1, identify)
+        yield StepStage(f"{prefix}policy_iteration", 1, iterate,
+                        finish=(lambda: self._finish(system, reporter)) if candidate is None else lambda: {})
+
+    def _score_candidate(self, system: Any, degree: tuple[int, int], K: int, value_saved: bool) -> None:
+        check = self.selection.check
+        score = closed_loop_score(system, self.result.policy(), check.paths, check.T,
+                                  check.dt or float(self.design.dt), check_seed(self.design.seed))
+        self._candidates[degree] = {"score": score, "K": K, "result": self.result, "value_saved": value_saved,
+                                    "identify": self.metrics["identify"]}
+
+    def _select(self) -> dict[str, float]:
+        """Keep the candidate with the fewest diverged paths, then the lowest mean cost (one that raised is left
+        out; if all raised, the first one's error); report every one."""
+        scored = {d: c["score"] for d, c in self._candidates.items() if "score" in c}
+        if not scored:
+            raise next(iter(self._candidates.values()))["error"]
+        best = best_closed_loop(scored)
+        chosen = self._candidates[best]
+        self.result, self._value_saved = chosen["result"], chosen["value_saved"]
+        self.metrics["identify"] = chosen["identify"]
+        self.metrics["basis_selection"] = {
+            "rule": "fewest diverged paths, then lowest mean cost, of each law's closed loop on the simulator; a "
+                    "candidate whose policy iteration raised is left out",
+            "chosen_degree": list(best), "paths": self.selection.check.paths, "T": self.selection.check.T,
+            "candidates": [{"degree": list(d), "K": c["K"], **(c["score"] if "score" in c else
+                                                               {"error": str(c["error"])})}
+                           for d, c in self._candidates.items()]}
+        return {"selection/chosen_degree_hi": float(best[1])}
 
     @staticmethod
     def _iteration_logger(reporter: Reporter) -> Any:

@@ -11,12 +11,13 @@ import torch
 from torch import nn
 
 from ..basis_factories import BasisFactory, RBFGrid, build_basis
+from ..control.closed_loop import best_closed_loop, check_seed, closed_loop_score
 from ..control.coverage import CoverageWeight, CoveredController
 from ..control.model_based import galerkin_generators
 from ..errors import ValidationError
 from ..methods import local_lqr_from_data, local_lqr_from_transitions, pf_controller, resolve_program
 from ..operators import check_contract, design_moments, edmd, generators_from_accumulators, make_accumulators
-from ..options import DataDesign, EstimationOptions, LocalLQROptions, ProgramOptions, SolverOptions
+from ..options import BasisSelection, DataDesign, EstimationOptions, LocalLQROptions, ProgramOptions, SolverOptions
 from ..plotting import plot_density
 from ..sources import design_sampler, resolve_design
 from .base import Pipeline, flat_options, jsonable
@@ -44,6 +45,15 @@ def _default_basis() -> RBFGrid:
     return RBFGrid()
 
 
+def _scaled(spec: Any, scales: tuple[float, ...]) -> Any:
+    """``spec`` with its box scaled by the one scale given (a copy; ``spec`` itself when none is given)."""
+    if not scales:
+        return spec
+    out = copy.copy(spec)
+    out.scale = scales[0]
+    return out
+
+
 def _centres_box(basis: nn.Module) -> list[list[float]] | None:
     c = getattr(basis, "centers", None)
     return None if c is None else torch.stack([c.detach().amin(0), c.detach().amax(0)], 1).tolist()
@@ -67,6 +77,11 @@ class PFControl(Pipeline):
         local: the local LQR and its blend region.
         recipe: "plant" or "paper" (:data:`~sdeoc_torch.options.RECIPES`): fills every field of ``design`` and
             ``estimation`` that the config leaves out (None: each keeps its own ``recipe``, "plant" by default).
+        selection: the grid's box chosen among scales by the closed loop on the simulator
+            (:class:`~sdeoc_torch.options.BasisSelection`; by default for the default grid in 1-D and 2-D with
+            designed data). Each candidate runs the stages above, the later ones prefixed ``box<scale>_``, then
+            ``box<scale>_closed_loop`` scores it (the first candidate's: ``closed_loop``) and ``selection`` keeps
+            the best.
     """
 
     name = "pf"
@@ -80,14 +95,22 @@ class PFControl(Pipeline):
         solver: SolverOptions = SolverOptions(),
         local: LocalLQROptions = LocalLQROptions(),
         recipe: str | None = None,
+        selection: BasisSelection = BasisSelection(),
     ) -> None:
         super().__init__()
         self.basis_spec = basis
         design, estimation = design.with_recipe(recipe).filled(), estimation.with_recipe(recipe).filled()
         self.design, self.estimation, self.program = design, estimation, program
-        self.solver, self.local_options = solver, local
+        self.solver, self.local_options, self.selection = solver, local, selection
         if estimation.generators == "data":
             check_contract(str(estimation.estimator), design)
+        if selection.scales and basis is not None and not isinstance(basis, RBFGrid):
+            raise ValidationError("selection.scales scale the box of an RBFGrid, and the basis is a "
+                                  f"{type(basis).__name__}: remove selection.scales or use an RBFGrid basis")
+        # each candidate of the selection resolves the design and program afresh from what was given
+        self._given = (design, program)
+        self._spec: Any = basis
+        self._candidates: dict[float, dict[str, Any]] = {}
         self.basis: nn.Module | None = None
         self.generators: Any = None
         self.result: Any = None
@@ -101,18 +124,58 @@ class PFControl(Pipeline):
         if self.source is not None:  # a log: the data, generators and local LQR from it, no simulator call
             yield from self._logged_stages(system, self.source, reporter)
             return
-        basis = self._build_basis(system, self.basis_spec if self.basis_spec is not None else _default_basis(),
-                                  reporter)
+        spec = self.basis_spec if self.basis_spec is not None else _default_basis()
+        scales = self.selection.scales_for(int(system.n), self.basis_spec is None, simulator=True)
+        if len(scales) < 2:
+            yield from self._designed_stages(system, _scaled(spec, scales), reporter, "", figures=True)
+            return
+        for i, scale in enumerate(scales):
+            prefix = "" if i == 0 else f"box{scale:g}_"
+            yield from self._designed_stages(system, _scaled(spec, (scale,)), reporter, prefix, figures=False)
+            yield StepStage(f"{prefix}closed_loop", 1, lambda _, s=scale: self._score_candidate(system, s))
+        yield StepStage("selection", 1, lambda _: self._select(), finish=lambda: self._figures(system, reporter))
+
+    def _designed_stages(self, system: Any, spec: Any, reporter: Reporter, prefix: str, figures: bool
+                         ) -> Iterator[Stage]:
+        """One run of the method on data drawn from the simulator, with basis ``spec`` (stage names prefixed)."""
+        self._spec = spec
+        self.design, self.program = self._given
+        basis = self._build_basis(system, spec, reporter)
         # the recipe's rules for this system and basis: the input amplitude, B_delta (and so the local LQR's regions)
         self.design = resolve_design(self.design, system, self._data_basis(system, basis))
         self.metrics["recipe"] = {"design": jsonable(asdict(self.design)), "delta": self.program.delta}
         if self.estimation.generators == "model":
-            yield StepStage("generators", 1, lambda _: self._model_generators(system, basis))
+            yield StepStage(f"{prefix}generators", 1, lambda _: self._model_generators(system, basis))
         else:
-            yield from self._data_stages(system, basis)
-        yield StepStage("local_lqr", 1, lambda _: self._local_lqr(system))
-        yield StepStage("program", 1, lambda _: self._program(system, basis),
-                        finish=lambda: self._figures(system, reporter))
+            yield from self._data_stages(system, basis, prefix)
+        yield StepStage(f"{prefix}local_lqr", 1, lambda _: self._local_lqr(system))
+        yield StepStage(f"{prefix}program", 1, lambda _: self._program(system, basis),
+                        finish=(lambda: self._figures(system, reporter)) if figures else lambda: {})
+
+    #: what one candidate of the selection leaves behind (restored for the one kept)
+    _CANDIDATE_STATE = ("_spec", "basis", "design", "program", "generators", "local", "result", "controller")
+    _CANDIDATE_METRICS = ("recipe", "generators", "program")
+
+    def _score_candidate(self, system: Any, scale: float) -> dict[str, float]:
+        check = self.selection.check
+        score = closed_loop_score(system, self.controller, check.paths, check.T, check.dt or float(self.design.dt),
+                                  check_seed(self.design.seed))
+        self._candidates[scale] = {"score": score, "state": {k: getattr(self, k) for k in self._CANDIDATE_STATE},
+                                   "metrics": {k: self.metrics.get(k) for k in self._CANDIDATE_METRICS}}
+        return {f"selection/box{scale:g}/{k}": v for k, v in score.items() if k != "paths"}
+
+    def _select(self) -> dict[str, float]:
+        """Keep the candidate with the fewest diverged paths, then the lowest mean cost; report every one."""
+        best = best_closed_loop({s: c["score"] for s, c in self._candidates.items()})
+        for k, v in self._candidates[best]["state"].items():
+            setattr(self, k, v)
+        self.metrics.update(self._candidates[best]["metrics"])
+        self.metrics["basis_selection"] = {
+            "rule": "fewest diverged paths, then lowest mean cost, of each law's closed loop on the simulator",
+            "chosen_scale": best, "paths": self.selection.check.paths, "T": self.selection.check.T,
+            "candidates": [{"scale": s, "K": int(c["state"]["result"].ocp.K_kept),
+                            "delta": c["state"]["program"].delta, **c["score"]} for s, c in self._candidates.items()]}
+        return {"selection/chosen_scale": float(best)}
 
     def _build_basis(self, system: Any, spec: Any, reporter: Reporter) -> nn.Module:
         basis = build_basis(spec, system, design=self.design)
@@ -184,23 +247,22 @@ class PFControl(Pipeline):
     def _data_basis(self, system: Any, basis: nn.Module) -> nn.Module:
         """The basis the data are measured against: for a grid factory the grid (for a learned basis, the grid it
         starts from: the data are drawn before the learning); for a given basis, itself."""
-        spec = self.basis_spec if self.basis_spec is not None else _default_basis()
-        return spec.grid(system) if isinstance(spec, RBFGrid) else basis
+        return self._spec.grid(system) if isinstance(self._spec, RBFGrid) else basis
 
     def _sampler(self, system: Any, basis: nn.Module) -> Any:
         """The data cover a grid factory's box widened by the margin in the grid's widths (:meth:`_data_basis`);
         for a given basis, the centres' hull widened by the margin in its own widths."""
-        spec = self.basis_spec if self.basis_spec is not None else _default_basis()
-        box = spec.basis_box(system) if isinstance(spec, RBFGrid) else None
+        box = self._spec.basis_box(system) if isinstance(self._spec, RBFGrid) else None
         return design_sampler(system, self.design, self._data_basis(system, basis), box)
 
-    def _data_stages(self, system: Any, basis: nn.Module) -> Iterator[Stage]:
+    def _data_stages(self, system: Any, basis: nn.Module, prefix: str = "") -> Iterator[Stage]:
         sampler = self._sampler(system, basis)
         modes = self.design.modes(system.m)
         est = check_contract(str(self.estimation.estimator), self.design)
         accs = make_accumulators(system, basis, self.design, est)
-        yield StreamStage("data", sampler, modes, accs, finish=lambda: {}, common_noise=bool(self.design.common_noise))
-        yield StepStage("generators", 1, lambda _: self._estimate(system, basis, accs))
+        yield StreamStage(f"{prefix}data", sampler, modes, accs, finish=lambda: {},
+                          common_noise=bool(self.design.common_noise))
+        yield StepStage(f"{prefix}generators", 1, lambda _: self._estimate(system, basis, accs))
 
     def _estimate(self, system: Any, basis: nn.Module, accs: Mapping[str, Any]) -> dict[str, float]:
         keys = ["zero"] + [f"step{j}" for j in range(system.m)]  # the modes after the design's recombination

@@ -1,5 +1,6 @@
-"""KPIControl's defaults in 1-D and 2-D: the value dictionary (monomials and RBF) holds a quadratic cost, and the
-dictionary recipe fills only the fields a config leaves out."""
+"""KPIControl's defaults in 1-D and 2-D: the value dictionary (monomials and RBF) holds a quadratic cost, the
+dictionary recipe fills only the fields a config leaves out, and the dictionary's degrees are chosen by the closed
+loop."""
 
 from __future__ import annotations
 
@@ -8,11 +9,13 @@ import torch
 
 from sdeoc_torch.bases import Monomials
 from sdeoc_torch.basis_factories import MonomialBasis
-from sdeoc_torch.errors import ValidationError
+from sdeoc_torch.control.closed_loop import best_closed_loop, check_seed, closed_loop_score
+from sdeoc_torch.errors import DivergenceError, ValidationError
 from sdeoc_torch.kpi_basis import KPIDictionary, with_cost_feature
-from sdeoc_torch.options import PolicyIterationOptions
-from sdeoc_torch.pipelines import KPIControl
-from sdeoc_torch.systems import get_system
+from sdeoc_torch.options import BasisSelection, DataDesign, MonteCarloCheck, PolicyIterationOptions
+from sdeoc_torch.pipelines import KPIControl, Reporter
+from sdeoc_torch.pipelines.base import _run_stage
+from sdeoc_torch.systems import ScalarKPI, get_system
 
 
 def test_dictionary_holds_a_quadratic_cost_and_refuses_three_dimensions() -> None:
@@ -50,3 +53,40 @@ def test_q_joins_the_value_basis_only_where_the_basis_does_not_hold_it() -> None
     duffing = get_system("duffing_pf")
     basis = KPIDictionary().build(duffing)
     assert with_cost_feature(basis, duffing) == (basis, None)
+
+
+def test_dictionary_selection_keeps_the_degrees_whose_closed_loop_scores_best() -> None:
+    system = ScalarKPI()
+    check = MonteCarloCheck(paths=32, T=5.0)
+    pipe = KPIControl(design=DataDesign(states="uniform", n_states=400, n_realizations=40),
+                      selection=BasisSelection(degrees=((0, 2), (0, 4)), check=check))
+    reporter = Reporter()
+    pipe.reporter = reporter
+    names = []
+    for stage in pipe.method_stages(system, reporter):
+        _run_stage(stage, reporter)
+        names.append(stage.name)
+    assert names == ["identify", "policy_iteration", "degree0-4_identify", "degree0-4_policy_iteration", "selection"]
+    record = pipe.metrics["basis_selection"]
+    scores = {tuple(c["degree"]): c for c in record["candidates"]}
+    assert tuple(record["chosen_degree"]) == best_closed_loop(scores)
+    # the kept law is the chosen candidate's: it scores the same on the same draws
+    again = closed_loop_score(system, pipe.controller, 32, 5.0, float(pipe.design.dt), check_seed(pipe.design.seed))
+    assert again == {k: scores[tuple(record["chosen_degree"])][k] for k in again}
+
+
+def test_a_candidate_that_raised_is_left_out_and_all_raising_raises_the_first() -> None:
+    pipe = KPIControl()
+    first, second = DivergenceError("first failed"), DivergenceError("second failed")
+    pipe._candidates = {(0, 2): {"error": first, "K": 3}, (0, 4): {"error": second, "K": 5}}
+    with pytest.raises(DivergenceError, match="first failed"):
+        pipe._select()
+    pipe._candidates[(0, 4)] = {"score": {"diverged_share": 0.5, "mean_cost": 9.0}, "K": 5, "result": "law",
+                                "value_saved": True, "identify": {}}
+    pipe._select()
+    assert pipe.result == "law" and pipe.metrics["basis_selection"]["chosen_degree"] == [0, 4]
+    assert pipe.metrics["basis_selection"]["candidates"][0]["error"] == "first failed"
+    with pytest.raises(ValidationError, match="names its basis"):
+        KPIControl(basis=MonomialBasis((1, 4)), selection=BasisSelection(degrees=((0, 2),)))
+    with pytest.raises(ValidationError, match="lo <= hi"):
+        BasisSelection(degrees=((3, 2),))

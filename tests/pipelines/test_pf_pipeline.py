@@ -1,5 +1,6 @@
 """PFControl's data stages against the core function: the excitation design and the data margin reach the
-streamed accumulators exactly as :func:`estimate_generators` applies them to a widened box."""
+streamed accumulators exactly as :func:`estimate_generators` applies them to a widened box. The box selection runs
+every candidate and keeps the one whose closed loop scores best."""
 
 from __future__ import annotations
 
@@ -8,8 +9,10 @@ import pytest
 import torch
 
 from sdeoc_torch.basis_factories import RBFGrid
+from sdeoc_torch.control.closed_loop import best_closed_loop, check_seed, closed_loop_score
+from sdeoc_torch.errors import ValidationError
 from sdeoc_torch.operators import estimate_generators
-from sdeoc_torch.options import DataDesign, EstimationOptions
+from sdeoc_torch.options import BasisSelection, DataDesign, EstimationOptions, MonteCarloCheck
 from sdeoc_torch.pipelines import PFControl, Reporter
 from sdeoc_torch.pipelines.base import _run_stage
 from sdeoc_torch.systems import ScalarPF
@@ -40,3 +43,47 @@ def test_pipeline_generators_equal_estimate_generators(estimator, common):
     for got, want in ((M0, ref.M0), (Mg, ref.Mg)):
         np.testing.assert_allclose(got.numpy(), want.numpy(), rtol=1e-8, atol=1e-8 * float(want.abs().max()))
     assert pipe.hparams()["design.excitation"] == "symmetric" and pipe.hparams()["design.margin"] == 2.0
+
+
+def _run_method(pipe: PFControl, system) -> list[str]:
+    reporter = Reporter()
+    pipe.reporter = reporter
+    names = []
+    for stage in pipe.method_stages(system, reporter):
+        _run_stage(stage, reporter)
+        names.append(stage.name)
+    return names
+
+
+def test_box_selection_keeps_the_candidate_with_the_best_closed_loop():
+    system = ScalarPF()
+    check = MonteCarloCheck(paths=64, T=5.0)
+    pipe = PFControl(basis=RBFGrid(15), estimation=EstimationOptions(generators="model"),
+                     selection=BasisSelection(scales=(1.8, 1.0), check=check))
+    names = _run_method(pipe, system)
+    assert names == ["generators", "local_lqr", "program", "closed_loop", "box1_generators", "box1_local_lqr",
+                     "box1_program", "box1_closed_loop", "selection"]
+    record = pipe.metrics["basis_selection"]
+    scores = {c["scale"]: c for c in record["candidates"]}
+    assert sorted(scores) == [1.0, 1.8] and record["chosen_scale"] == best_closed_loop(scores)
+    chosen = record["chosen_scale"]
+    # what was restored is the chosen candidate: its law scores the same on the same draws, its centres span its box
+    again = closed_loop_score(system, pipe.controller, 64, 5.0, float(pipe.design.dt), check_seed(pipe.design.seed))
+    assert again == {k: scores[chosen][k] for k in again}
+    assert float(pipe.basis.centers.max()) == pytest.approx(10.0 * chosen)
+    assert pipe.metrics["program"]["K_kept"] == scores[chosen]["K"]
+
+
+def test_box_selection_off_by_default_for_a_given_basis_and_refused_for_a_basis_without_a_box():
+    system = ScalarPF()
+    pipe = PFControl(basis=RBFGrid(15), estimation=EstimationOptions(generators="model"))
+    assert "selection" not in _run_method(pipe, system) and "basis_selection" not in pipe.metrics
+    assert BasisSelection().scales_for(2, default_basis=True, simulator=True) == (1.8, 1.0)
+    assert BasisSelection().scales_for(3, default_basis=True, simulator=True) == ()
+    assert BasisSelection().scales_for(1, default_basis=True, simulator=False) == ()
+    with pytest.raises(ValidationError, match=r"selection\.scales"):
+        PFControl(basis=RBFGrid(15).build(system), selection=BasisSelection(scales=(1.8, 1.0)))
+    with pytest.raises(ValidationError, match=r"selection\.scales"):
+        BasisSelection(scales=(1.8, -1.0))
+    with pytest.raises(ValidationError, match=r"selection\.check\.paths"):
+        BasisSelection(check=MonteCarloCheck(paths=0))
