@@ -20,6 +20,7 @@ from sdeoc_torch.control import BlendedController, DensityController, LocalDensi
 from sdeoc_torch.control.lqr import LinearFeedback
 from sdeoc_torch.errors import ArtifactError, ValidationError
 from sdeoc_torch.export import INFO_FILE, export_controller, state_dim
+from sdeoc_torch.kpi_basis import KPIDictionary
 from sdeoc_torch.systems import DuffingPF, ScalarPF
 
 F64 = torch.float64
@@ -55,6 +56,9 @@ def _controllers() -> dict[str, tuple[torch.nn.Module, object]]:
     blend = BlendedController(dc, lqr, LocalDensity.from_radius(lqr.P, 0.5))
     mono = sc.Monomials(2, degree=(1, 4))
     poly = PolynomialPolicy(mono, torch.randn(mono.K, 1, generator=torch.Generator().manual_seed(1), dtype=F64))
+    stacked = KPIDictionary().build(duff)  # KPI's default law: monomials stacked with RBFs
+    dictionary_law = PolynomialPolicy(stacked, 0.1 * torch.randn(stacked.K, 1, dtype=F64,
+                                                                 generator=torch.Generator().manual_seed(3)))
     return {
         "DensityController": (dc, duff),
         "BlendedController": (blend, duff),
@@ -63,6 +67,7 @@ def _controllers() -> dict[str, tuple[torch.nn.Module, object]]:
                                      scalar),
         "DensityController_random_centres": (_scattered_law(duff), duff),  # the (B, K) path, not the grid one
         "PolynomialPolicy": (poly, duff),
+        "PolynomialPolicy_dictionary": (dictionary_law, duff),
         "LinearFeedback": (lqr, duff),
     }
 

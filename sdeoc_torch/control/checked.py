@@ -6,6 +6,7 @@ import torch
 from torch import Tensor, nn
 
 from ..bases import Basis, Monomials
+from ..bases.stacked import StackedBasis
 
 __all__ = ["basis_features"]
 
@@ -17,6 +18,8 @@ def basis_features(basis: nn.Module, x: Tensor, check: bool) -> Tensor:
         return basis(x)
     if isinstance(basis, Monomials):
         return _monomial_features(basis, x)
+    if isinstance(basis, StackedBasis):  # its parts' forwards would check x again
+        return torch.cat([basis_features(p, x, False) for p in basis._bases()], dim=1)
     return basis._features(x)
 
 
