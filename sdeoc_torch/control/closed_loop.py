@@ -10,7 +10,8 @@ difference has far less variance than either cost).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Hashable, Mapping
+from typing import TypeVar
 
 import torch
 from torch import Tensor
@@ -18,6 +19,8 @@ from torch import Tensor
 from ..data import simulate
 
 __all__ = ["closed_loop_score", "best_closed_loop", "check_seed"]
+
+_Key = TypeVar("_Key", bound=Hashable)
 
 
 def closed_loop_score(system: object, policy: Callable[[Tensor], Tensor], paths: int, T: float, dt: float, seed: int,
@@ -49,7 +52,7 @@ def check_seed(design_seed: int) -> int:
     return int(design_seed) + 7919
 
 
-def best_closed_loop(scores: Mapping[str, Mapping[str, float]]) -> str:
+def best_closed_loop(scores: Mapping[_Key, Mapping[str, float]]) -> _Key:
     """The key of the best score (:func:`closed_loop_score` on the same draws): the fewest diverged paths (a
     diverged path costs infinitely much), then the lowest mean cost."""
     return min(scores, key=lambda k: (scores[k]["diverged_share"], scores[k]["mean_cost"]))

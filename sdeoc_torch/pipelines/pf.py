@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import copy
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict
 from typing import Any, cast
 
@@ -132,7 +132,7 @@ class PFControl(Pipeline):
         for i, scale in enumerate(scales):
             prefix = "" if i == 0 else f"box{scale:g}_"
             yield from self._designed_stages(system, _scaled(spec, (scale,)), reporter, prefix, figures=False)
-            yield StepStage(f"{prefix}closed_loop", 1, lambda _, s=scale: self._score_candidate(system, s))
+            yield StepStage(f"{prefix}closed_loop", 1, self._scorer(system, scale))
         yield StepStage("selection", 1, lambda _: self._select(), finish=lambda: self._figures(system, reporter))
 
     def _designed_stages(self, system: Any, spec: Any, reporter: Reporter, prefix: str, figures: bool
@@ -156,8 +156,12 @@ class PFControl(Pipeline):
     _CANDIDATE_STATE = ("_spec", "basis", "design", "program", "generators", "local", "result", "controller")
     _CANDIDATE_METRICS = ("recipe", "generators", "program")
 
+    def _scorer(self, system: Any, scale: float) -> Callable[[int], dict[str, float]]:
+        return lambda _: self._score_candidate(system, scale)
+
     def _score_candidate(self, system: Any, scale: float) -> dict[str, float]:
         check = self.selection.check
+        assert self.controller is not None  # the candidate's program stage ran
         score = closed_loop_score(system, self.controller, check.paths, check.T, check.dt or float(self.design.dt),
                                   check_seed(self.design.seed))
         self._candidates[scale] = {"score": score, "state": {k: getattr(self, k) for k in self._CANDIDATE_STATE},
