@@ -21,6 +21,7 @@ from torch import Tensor, nn
 
 from .bases import Basis, Monomials, centre_spacing
 from .control.blending import BlendedController, LocalDensity
+from .control.coverage import CoverageWeight, CoveredController
 from .control.density_ocp import DensityOCP, DensityOCPSolution
 from .control.kpi import KoopmanPolicyIteration, KPIResult
 from .control.lqr import (
@@ -45,9 +46,10 @@ from .options import (
     ProgramOptions,
     SolverOptions,
 )
-from .systems import discount_of
+from .systems import discount_of, noise_vanishes_at_origin
 
-__all__ = ["PFResult", "INITIAL_POLICIES", "LINEAR_TOLERANCE", "REGION_LADDER", "linear_region", "resolve_program",
+__all__ = ["PFResult", "INITIAL_POLICIES", "LINEAR_TOLERANCE", "REGION_LADDER", "linear_region", "origin_is_the_target",
+           "resolve_program",
            "local_lqr_from_data",
            "local_lqr_from_transitions", "pf_controller", "pf_control", "pf_generators",
            "initial_policy", "kpi_controller"]
@@ -58,9 +60,10 @@ INITIAL_POLICIES = ("zero", "lqr", "local_lqr", "analytic")
 
 @dataclass
 class PFResult:
-    """What :func:`pf_controller` returns: the blended law, the program's solution, the program, the local LQR."""
+    """What :func:`pf_controller` returns: the blended law (where :func:`origin_is_the_target` is false the
+    program's own, covered), the program's solution, the program, the local LQR."""
 
-    controller: BlendedController
+    controller: BlendedController | nn.Module
     solution: DensityOCPSolution
     ocp: DensityOCP
     local: LocalLQR
@@ -126,13 +129,24 @@ def linear_region(system: Any, design: DataDesign, spacing: float, *, n_states: 
     return best
 
 
+def origin_is_the_target(system: Any) -> bool:
+    """Whether the P-F recipe's structure at the origin applies: ``B_delta`` (where the paths end, the density's
+    singularity) and the local LQR blended in there. Not for a discounted cost with noise that does not vanish at the
+    origin: the discounted occupation density is finite there (``gamma rho`` is the program's sink) and the optimum
+    need not hold the state at 0 (the discounted double well lets it sit near the wells; benchmarks/RECIPES.md)."""
+    return discount_of(system) <= 0 or noise_vanishes_at_origin(system)
+
+
 def resolve_program(program: ProgramOptions | None, basis: Any, system: Any = None,
                     design: DataDesign | None = None) -> ProgramOptions:
-    """``program`` with ``delta`` fixed: as given; else, for a basis with centres, :func:`linear_region` from the
-    simulator ``system``'s data, or the spacing rule ``DELTA_PER_SPACING * spacing`` (its smallest value) when there
-    is no simulator (``system`` None, e.g. logged data)."""
+    """``program`` with ``delta`` fixed: as given; 0 where :func:`origin_is_the_target` is false; else, for a basis
+    with centres, :func:`linear_region` from the simulator ``system``'s data, or the spacing rule
+    ``DELTA_PER_SPACING * spacing`` (its smallest value) when there is no simulator (``system`` None, e.g. logged
+    data)."""
     program = ProgramOptions() if program is None else program
     spacing = centre_spacing(basis)
+    if program.delta is None and system is not None and not origin_is_the_target(system):
+        return replace(program, delta=0.0)
     if program.delta is not None or spacing is None or system is None:
         return program.with_basis_spacing(spacing)
     return replace(program, delta=linear_region(system, DataDesign() if design is None else design, spacing))
@@ -144,18 +158,36 @@ def pf_controller(generators: Any, basis: nn.Module, system: Any, local: LocalLQ
                   forbidden_tol: float = 0.0) -> PFResult:
     """Solve the P-F program (:class:`DensityOCP`) on ``generators`` and blend its law with ``local``'s on the
     region ``{x'Px < c^2}`` (``P``: the local value matrix, ``c = blend.blend_level(P, delta, fit radius)``: by
-    default the smallest such region that contains ``|x| <= 2 delta``) with scale ``blend.blend_scale``.
+    default the smallest such region that contains ``|x| <= 2 delta``) with scale ``blend.blend_scale``; where
+    :func:`origin_is_the_target` is false and ``blend.blend_radius`` is left out, the program's law alone inside
+    its basis, handed over to the local law past the outermost bumps (:class:`CoveredController`).
     ``h0``, ``forbidden``, ``forbidden_tol``: the program's source and state constraint (:class:`DensityOCP`).
     Raises what :meth:`DensityOCP.solve` raises (infeasible, solver failure)."""
     blend = LocalLQROptions() if blend is None else blend
     ocp = DensityOCP(generators, basis, system, program, solver, h0=h0, forbidden=forbidden,
                      forbidden_tol=forbidden_tol)
     sol = ocp.solve()
+    if blend.blend_radius is None and system is not None and not origin_is_the_target(system):
+        # no hand-over at 0; past the outermost bumps (the additive noise takes paths there) the law is a ratio of
+        # Gaussian tails, so it hands over to the local LQR there
+        weight = CoverageWeight.from_states(ocp.basis_kept, [_centres_box_sample(ocp.basis_kept)])
+        return PFResult(controller=CoveredController(sol.controller, local.controller, weight), solution=sol,
+                        ocp=ocp, local=local)
     delta = float(ocp.program.delta or 0.0)  # the program's delta as the program applied it
     level = blend.blend_level(local.P, delta, blend.fit_radius(system, delta))
     density = LocalDensity.from_radius(local.P, level, scale=blend.blend_scale)
     return PFResult(controller=BlendedController(sol.controller, local.controller, density), solution=sol, ocp=ocp,
                     local=local)
+
+
+def _centres_box_sample(basis: nn.Module, count: int = 2**16) -> Tensor:
+    """``count`` seeded states uniform on the box of the basis's centres."""
+    centers = basis.centers  # a GaussianRBF-like basis (DensityOCP checked it)
+    assert isinstance(centers, Tensor)
+    c = centers.detach().to(torch.float64)
+    lo, hi = c.amin(0), c.amax(0)
+    u = torch.rand(count, c.shape[1], generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    return lo + u * (hi - lo)
 
 
 def pf_generators(system: Any, basis: nn.Module, design: DataDesign, estimation: EstimationOptions,
