@@ -13,8 +13,7 @@ from sdeoc_torch.control.closed_loop import best_closed_loop, check_seed, closed
 from sdeoc_torch.errors import DivergenceError, ValidationError
 from sdeoc_torch.kpi_basis import KPIDictionary, with_cost_feature
 from sdeoc_torch.options import BasisSelection, DataDesign, MonteCarloCheck, PolicyIterationOptions
-from sdeoc_torch.pipelines import KPIControl, Reporter
-from sdeoc_torch.pipelines.base import _run_stage
+from sdeoc_torch.pipelines import KPIControl
 from sdeoc_torch.systems import ScalarKPI, get_system
 
 
@@ -55,17 +54,12 @@ def test_q_joins_the_value_basis_only_where_the_basis_does_not_hold_it() -> None
     assert with_cost_feature(basis, duffing) == (basis, None)
 
 
-def test_dictionary_selection_keeps_the_degrees_whose_closed_loop_scores_best() -> None:
+def test_dictionary_selection_keeps_the_degrees_whose_closed_loop_scores_best(run_method) -> None:
     system = ScalarKPI()
     check = MonteCarloCheck(paths=32, T=5.0)
     pipe = KPIControl(design=DataDesign(states="uniform", n_states=400, n_realizations=40),
                       selection=BasisSelection(degrees=((0, 2), (0, 4)), check=check))
-    reporter = Reporter()
-    pipe.reporter = reporter
-    names = []
-    for stage in pipe.method_stages(system, reporter):
-        _run_stage(stage, reporter)
-        names.append(stage.name)
+    names = run_method(pipe, system)
     assert names == ["identify", "policy_iteration", "degree0-4_identify", "degree0-4_policy_iteration", "selection"]
     record = pipe.metrics["basis_selection"]
     scores = {tuple(c["degree"]): c for c in record["candidates"]}

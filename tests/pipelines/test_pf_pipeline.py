@@ -45,22 +45,12 @@ def test_pipeline_generators_equal_estimate_generators(estimator, common):
     assert pipe.hparams()["design.excitation"] == "symmetric" and pipe.hparams()["design.margin"] == 2.0
 
 
-def _run_method(pipe: PFControl, system) -> list[str]:
-    reporter = Reporter()
-    pipe.reporter = reporter
-    names = []
-    for stage in pipe.method_stages(system, reporter):
-        _run_stage(stage, reporter)
-        names.append(stage.name)
-    return names
-
-
-def test_box_selection_keeps_the_candidate_with_the_best_closed_loop():
+def test_box_selection_keeps_the_candidate_with_the_best_closed_loop(run_method):
     system = ScalarPF()
     check = MonteCarloCheck(paths=64, T=5.0)
     pipe = PFControl(basis=RBFGrid(15), estimation=EstimationOptions(generators="model"),
                      selection=BasisSelection(scales=(1.8, 1.0), check=check))
-    names = _run_method(pipe, system)
+    names = run_method(pipe, system)
     assert names == ["generators", "local_lqr", "program", "closed_loop", "box1_generators", "box1_local_lqr",
                      "box1_program", "box1_closed_loop", "selection"]
     record = pipe.metrics["basis_selection"]
@@ -74,10 +64,10 @@ def test_box_selection_keeps_the_candidate_with_the_best_closed_loop():
     assert pipe.metrics["program"]["K_kept"] == scores[chosen]["K"]
 
 
-def test_box_selection_off_by_default_for_a_given_basis_and_refused_for_a_basis_without_a_box():
+def test_box_selection_off_by_default_for_a_given_basis_and_refused_for_a_basis_without_a_box(run_method):
     system = ScalarPF()
     pipe = PFControl(basis=RBFGrid(15), estimation=EstimationOptions(generators="model"))
-    assert "selection" not in _run_method(pipe, system) and "basis_selection" not in pipe.metrics
+    assert "selection" not in run_method(pipe, system) and "basis_selection" not in pipe.metrics
     assert BasisSelection().scales_for(2, default_basis=True, simulator=True) == (1.8, 1.0)
     assert BasisSelection().scales_for(3, default_basis=True, simulator=True) == ()
     assert BasisSelection().scales_for(1, default_basis=True, simulator=False) == ()
