@@ -19,7 +19,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .bases import Basis, Monomials, centre_spacing
+from .bases import Basis, Monomials, centre_spacing, centres_box
+from .bases.placement import sample_in_box
 from .control.blending import BlendedController, LocalDensity
 from .control.coverage import CoverageWeight, CoveredController
 from .control.density_ocp import DensityOCP, DensityOCPSolution
@@ -170,7 +171,9 @@ def pf_controller(generators: Any, basis: nn.Module, system: Any, local: LocalLQ
     if blend.blend_radius is None and system is not None and not origin_is_the_target(system):
         # no hand-over at 0; past the outermost bumps (the additive noise takes paths there) the law is a ratio of
         # Gaussian tails, so it hands over to the local LQR there
-        weight = CoverageWeight.from_states(ocp.basis_kept, [_centres_box_sample(ocp.basis_kept)])
+        box = centres_box(ocp.basis_kept)
+        assert box is not None  # DensityOCP takes a GaussianRBF-like basis
+        weight = CoverageWeight.from_states(ocp.basis_kept, [sample_in_box(box, 2**16, seed=0)])
         return PFResult(controller=CoveredController(sol.controller, local.controller, weight), solution=sol,
                         ocp=ocp, local=local)
     delta = float(ocp.program.delta or 0.0)  # the program's delta as the program applied it
@@ -178,16 +181,6 @@ def pf_controller(generators: Any, basis: nn.Module, system: Any, local: LocalLQ
     density = LocalDensity.from_radius(local.P, level, scale=blend.blend_scale)
     return PFResult(controller=BlendedController(sol.controller, local.controller, density), solution=sol, ocp=ocp,
                     local=local)
-
-
-def _centres_box_sample(basis: nn.Module, count: int = 2**16) -> Tensor:
-    """``count`` seeded states uniform on the box of the basis's centres."""
-    centers = basis.centers  # a GaussianRBF-like basis (DensityOCP checked it)
-    assert isinstance(centers, Tensor)
-    c = centers.detach().to(torch.float64)
-    lo, hi = c.amin(0), c.amax(0)
-    u = torch.rand(count, c.shape[1], generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-    return lo + u * (hi - lo)
 
 
 def pf_generators(system: Any, basis: nn.Module, design: DataDesign, estimation: EstimationOptions,

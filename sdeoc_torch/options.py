@@ -10,7 +10,7 @@ its dotted name):
 * :class:`ProgramOptions`, :class:`SolverOptions` -- the P-F density program and how it is solved.
 * :class:`LocalLQROptions` -- the local LQR near the origin and the region where it is blended in.
 * :class:`PolicyIterationOptions`, :class:`DiscountOptions`, :class:`MonteCarloCheck` -- Koopman policy iteration.
-* :class:`BasisSelection` -- the P-F default basis's box chosen among candidates by a closed-loop Monte Carlo.
+* :class:`BasisSelection` -- the default basis chosen among candidates by a closed-loop Monte Carlo (both methods).
 
 In YAML each is a nested mapping under its pipeline argument, e.g. ``method.init_args.design.n_states``.
 """
@@ -322,9 +322,8 @@ class ProgramOptions:
         input_bound_mode: "coefficients" (``|w_jk| <= M_j v_k``: holds everywhere) or "collocation".
         collocation: points per dimension of the collocation grid (an int or one per dimension); default
             ``c K^(1/n)`` per dimension, c = 3 in 1-D and 2 otherwise (capped; ``COLLOCATION_PER_SPACING``), on
-            ``collocation_box``. In Python
-            also an explicit ``(C, n)`` Tensor of points (equal weights on their hull; kept as given, checked by
-            the program).
+            ``collocation_box``. In Python also an explicit ``(C, n)`` Tensor of points (equal weights on their
+            hull; kept as given, checked by the program).
         collocation_box: ``(n, 2)`` box of the collocation grid (default the centres' hull widened by one width).
         effort: weight of ``|W|_1`` when ``control_cost="none"``.
         h0_scale: the source is ``h0 = h0_scale * Psi'1`` on the kept centres (an explicit ``h0`` replaces it;
@@ -573,7 +572,8 @@ class MonteCarloCheck:
 
 #: box scales (about D) of the P-F default grid tried by :class:`BasisSelection` in 1-D and 2-D: the library's
 #: 1.8 (room for the paths that leave D and for the edge of a reflecting basis box) and D itself (all functions
-#: where the judged paths start). Neither wins everywhere (benchmarks/RECIPES.md, "Box selection").
+#: where the judged paths start). Neither wins everywhere (benchmarks/RECIPES.md, "Basis selection by the closed
+#: loop").
 BOX_SCALE_CANDIDATES = (1.8, 1.0)
 #: monomial degrees of KPI's default dictionary tried by :class:`BasisSelection` in 1-D and 2-D: 0..2 (a quadratic
 #: cost, the linear laws) and 0..4 (more of a law far from linear; on some systems its moments break the iteration)

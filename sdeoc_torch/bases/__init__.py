@@ -19,7 +19,7 @@ The authors' code uses ``exp(-|x - c|^2 / sigma^2)``, i.e. ``sigma_authors = sqr
 from .base import Basis, basis_from_spec, inverse_softplus, width_from_authors_sigma
 from .monomials import Monomials
 from .rbf import GaussianRBF
-from .spacing import centre_spacing
+from .spacing import centre_spacing, centres_box
 
 __all__ = [
     "Basis",
@@ -27,6 +27,7 @@ __all__ = [
     "Monomials",
     "basis_from_spec",
     "centre_spacing",
+    "centres_box",
     "width_from_authors_sigma",
     "inverse_softplus",
 ]

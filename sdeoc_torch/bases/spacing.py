@@ -1,4 +1,5 @@
-"""The centre spacing of a basis: the length that relative rules (``B_delta``, the input amplitude) are measured in."""
+"""The centre spacing of a basis: the length that relative rules (``B_delta``, the input amplitude) are measured in;
+and the box its centres span."""
 
 from __future__ import annotations
 
@@ -6,7 +7,16 @@ from typing import Any
 
 import torch
 
-__all__ = ["centre_spacing"]
+__all__ = ["centre_spacing", "centres_box"]
+
+
+def centres_box(basis: Any) -> torch.Tensor | None:
+    """``(n, 2)`` float64 bounding box of the basis's centres; None for a basis without ``(K, n)`` ``centers``."""
+    centers = getattr(basis, "centers", None)
+    if not isinstance(centers, torch.Tensor) or centers.dim() != 2:
+        return None
+    c = centers.detach().to(torch.float64)
+    return torch.stack([c.amin(0), c.amax(0)], 1)
 
 
 def centre_spacing(basis: Any, chunk: int = 1024) -> float | None:

@@ -17,8 +17,9 @@ import torch
 from torch import Tensor
 
 from ..data import simulate
+from ..options import MonteCarloCheck
 
-__all__ = ["closed_loop_score", "best_closed_loop", "check_seed"]
+__all__ = ["closed_loop_score", "checked_closed_loop", "best_closed_loop", "check_seed", "SELECTION_RULE"]
 
 _Key = TypeVar("_Key", bound=Hashable)
 
@@ -50,6 +51,19 @@ def closed_loop_score(system: object, policy: Callable[[Tensor], Tensor], paths:
 def check_seed(design_seed: int) -> int:
     """The seed of a method's closed-loop checks from its data design's seed (a stream apart from the data's)."""
     return int(design_seed) + 7919
+
+
+def checked_closed_loop(system: object, policy: Callable[[Tensor], Tensor], check: MonteCarloCheck, data_dt: float,
+                        design_seed: int, dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu"
+                        ) -> dict[str, float]:
+    """:func:`closed_loop_score` with ``check``'s paths and horizon, its step or else ``data_dt``, on the check seed
+    of the data design (:func:`check_seed`): how a method checks its law and how the selection scores one."""
+    return closed_loop_score(system, policy, check.paths, check.T, check.dt or float(data_dt), check_seed(design_seed),
+                             dtype=dtype, device=device)
+
+
+#: how :func:`best_closed_loop` ranks (written to a run's metrics with the candidates)
+SELECTION_RULE = "fewest diverged paths, then lowest mean cost, of each law's closed loop on the simulator"
 
 
 def best_closed_loop(scores: Mapping[_Key, Mapping[str, float]]) -> _Key:

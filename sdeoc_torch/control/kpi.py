@@ -93,7 +93,7 @@ from ..operators import GramAccumulator, edmd, koopman_generator, unit_step_mome
 from ..options import DataDesign, DiscountOptions, MonteCarloCheck, PolicyIterationOptions
 from ..sources import design_sampler, resolve_design
 from ..systems import discount_of, noise_vanishes_at_origin
-from .closed_loop import check_seed, closed_loop_score
+from .closed_loop import checked_closed_loop
 from .kpi_cost import check_q_residual
 from .kpi_discount import discount_for, next_schedule, stop_unconverged
 from .kpi_pointwise import PointwiseGenerators
@@ -635,9 +635,9 @@ class KoopmanPolicyIteration:
     def monte_carlo_check(self, policy: nn.Module) -> dict[str, float]:
         """Simulate the closed loop on the true SDE from ``x0 ~ U(box)`` (``check.paths`` paths, horizon
         ``check.T``, step ``check.dt`` or the data step): share of diverged paths, share ending within 5% of the
-        box size of the origin, mean cost (:func:`~sdeoc_torch.control.closed_loop.closed_loop_score`)."""
-        return closed_loop_score(self.system, policy, self.check.paths, self.check.T, self.check.dt or self.dt,
-                                 check_seed(self.design.seed), dtype=self.dtype, device=self.device)
+        box size of the origin, mean cost (:func:`~sdeoc_torch.control.closed_loop.checked_closed_loop`)."""
+        return checked_closed_loop(self.system, policy, self.check, self.dt, self.design.seed, dtype=self.dtype,
+                                   device=self.device)
 
 
 def _given_generators(generators: Any, states: Any, K: int, system: Any,

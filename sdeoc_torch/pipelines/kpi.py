@@ -12,7 +12,7 @@ from torch import nn
 
 from ..bases import Basis
 from ..basis_factories import BasisFactory, MonomialBasis, build_basis
-from ..control.closed_loop import best_closed_loop, check_seed, closed_loop_score
+from ..control.closed_loop import SELECTION_RULE, best_closed_loop, checked_closed_loop
 from ..control.kpi import KoopmanPolicyIteration
 from ..errors import DivergenceError, ValidationError
 from ..kpi_basis import KPIDictionary, with_cost_feature
@@ -221,9 +221,8 @@ class KPIControl(Pipeline):
                         finish=(lambda: self._finish(system, reporter)) if candidate is None else lambda: {})
 
     def _score_candidate(self, system: Any, degree: tuple[int, int], K: int, value_saved: bool) -> None:
-        check = self.selection.check
-        score = closed_loop_score(system, self.result.policy(), check.paths, check.T,
-                                  check.dt or float(self.design.dt), check_seed(self.design.seed))
+        score = checked_closed_loop(system, self.result.policy(), self.selection.check, float(self.design.dt),
+                                    self.design.seed)
         self._candidates[degree] = {"score": score, "K": K, "result": self.result, "value_saved": value_saved,
                                     "identify": self.metrics["identify"]}
 
@@ -238,8 +237,7 @@ class KPIControl(Pipeline):
         self.result, self._value_saved = chosen["result"], chosen["value_saved"]
         self.metrics["identify"] = chosen["identify"]
         self.metrics["basis_selection"] = {
-            "rule": "fewest diverged paths, then lowest mean cost, of each law's closed loop on the simulator; a "
-                    "candidate whose policy iteration raised is left out",
+            "rule": SELECTION_RULE + "; a candidate whose policy iteration raised is left out",
             "chosen_degree": list(best), "paths": self.selection.check.paths, "T": self.selection.check.T,
             "candidates": [{"degree": list(d), "K": c["K"], **(c["score"] if "score" in c else
                                                                {"error": str(c["error"])})}

@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from .._validation import check_int
+from ..bases import centres_box
 from ..basis_factories import GRID_SCALE
 from ..diagnostics import COVERAGE_MIN, relative_coverage
 from ..errors import ValidationError
@@ -229,10 +230,8 @@ class LogSource:
         train = self.splits()[0] if data is None else data
         weights = None
         if kind == "pf":
-            centres = getattr(basis, "centers", None)
-            box = (torch.stack([centres.detach().amin(0), centres.detach().amax(0)], 1)
-                   if isinstance(centres, Tensor) and centres.dim() == 2 else self.state_box())
-            weights = uniformising_weights(train.x, box.to(torch.float64))
+            box = centres_box(basis)
+            weights = uniformising_weights(train.x, (self.state_box() if box is None else box).to(torch.float64))
         return generators_from_transitions(_CountedChunks(train), basis, kind=kind, estimation=estimation,
                                            chunk_size=self.options.chunk_size, weights=weights)
 

@@ -10,8 +10,9 @@ from typing import Any, cast
 import torch
 from torch import nn
 
+from ..bases import centres_box
 from ..basis_factories import BasisFactory, RBFGrid, build_basis
-from ..control.closed_loop import best_closed_loop, check_seed, closed_loop_score
+from ..control.closed_loop import SELECTION_RULE, best_closed_loop, checked_closed_loop
 from ..control.coverage import CoverageWeight, CoveredController
 from ..control.model_based import galerkin_generators
 from ..errors import ValidationError
@@ -52,11 +53,6 @@ def _scaled(spec: Any, scales: tuple[float, ...]) -> Any:
     out = copy.copy(spec)
     out.scale = scales[0]
     return out
-
-
-def _centres_box(basis: nn.Module) -> list[list[float]] | None:
-    c = getattr(basis, "centers", None)
-    return None if c is None else torch.stack([c.detach().amin(0), c.detach().amax(0)], 1).tolist()
 
 
 class PFControl(Pipeline):
@@ -160,10 +156,9 @@ class PFControl(Pipeline):
         return lambda _: self._score_candidate(system, scale)
 
     def _score_candidate(self, system: Any, scale: float) -> dict[str, float]:
-        check = self.selection.check
         assert self.controller is not None  # the candidate's program stage ran
-        score = closed_loop_score(system, self.controller, check.paths, check.T, check.dt or float(self.design.dt),
-                                  check_seed(self.design.seed))
+        score = checked_closed_loop(system, self.controller, self.selection.check, float(self.design.dt),
+                                    self.design.seed)
         self._candidates[scale] = {"score": score, "state": {k: getattr(self, k) for k in self._CANDIDATE_STATE},
                                    "metrics": {k: self.metrics.get(k) for k in self._CANDIDATE_METRICS}}
         return {f"selection/box{scale:g}/{k}": v for k, v in score.items() if k != "paths"}
@@ -175,8 +170,8 @@ class PFControl(Pipeline):
             setattr(self, k, v)
         self.metrics.update(self._candidates[best]["metrics"])
         self.metrics["basis_selection"] = {
-            "rule": "fewest diverged paths, then lowest mean cost, of each law's closed loop on the simulator",
-            "chosen_scale": best, "paths": self.selection.check.paths, "T": self.selection.check.T,
+            "rule": SELECTION_RULE, "chosen_scale": best, "paths": self.selection.check.paths,
+            "T": self.selection.check.T,
             "candidates": [{"scale": s, "K": int(c["state"]["result"].ocp.K_kept),
                             "delta": c["state"]["program"].delta, **c["score"]} for s, c in self._candidates.items()]}
         return {"selection/chosen_scale": float(best)}
@@ -205,7 +200,7 @@ class PFControl(Pipeline):
         basis, removed = source.covered_basis(self._build_basis(task, spec, reporter))
         self.basis = basis
         self.metrics["recipe"] = {"estimation": jsonable(asdict(self.estimation)), "delta": self.program.delta,
-                                  "basis_box": _centres_box(basis), "removed_without_data": removed}
+                                  "basis_box": jsonable(centres_box(basis)), "removed_without_data": removed}
 
         def estimate(_: int) -> dict[str, float]:
             self.generators = source.generators(basis, "pf", self.estimation)
