@@ -20,15 +20,6 @@ from sdeoc_torch.reference import solve_hjb_grid
 from sdeoc_torch.systems import LinearSDE, get_system
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # the CI box has 2 shared cores: intra-op threads only add contention for these small matrices
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 def riccati_p(a: float, b: float, s: float, q: float, r: float) -> float:
     """Positive root of 2 a p + s^2 p + q - p^2 b^2 / r = 0 (scalar stochastic Riccati, multiplicative noise)."""
     c = 2 * a + s * s

@@ -14,15 +14,6 @@ from sdeoc_torch.control.kpi_discount import discount_for
 from sdeoc_torch.options import DataDesign, DiscountOptions, PolicyIterationOptions
 from sdeoc_torch.systems import LinearSDE
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 A, B, S, R = -0.5, 1.0, 0.3, 4.0
 
 

@@ -54,14 +54,6 @@ DELTA, NCOL, WIDTH = 0.5, 40, 1.0
 TIGHT_SCS = {"SCS": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200000}}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 @pytest.fixture(scope="module")
 def tiny():
     """Scalar cubic SDE, 9 Gaussian bumps (width 1) on [-4, 4], exact model-based (Galerkin) generators."""
