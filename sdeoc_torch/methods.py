@@ -7,6 +7,7 @@ copies:
 * :func:`local_lqr_from_transitions` -- the same local LQR fitted from logged transitions near the origin;
 * :func:`pf_controller` -- the P-F convex program on given generators, blended with a local LQR;
 * :func:`pf_control` -- the whole P-F method from a simulator: generators (data or model), local LQR, program;
+* :func:`stabilising_local_lqr` -- the local LQR with its state weight raised until its closed loop passes a check;
 * :func:`initial_policy`, :func:`kpi_controller` -- Koopman policy iteration from a named initial policy.
 """
 
@@ -22,6 +23,7 @@ from torch import Tensor, nn
 from .bases import Basis, Monomials, centre_spacing, centres_box
 from .bases.placement import sample_in_box
 from .control.blending import BlendedController, LocalDensity
+from .control.closed_loop import check_passed, checked_closed_loop
 from .control.coverage import CoverageWeight, CoveredController
 from .control.density_ocp import DensityOCP, DensityOCPSolution
 from .control.kpi import KoopmanPolicyIteration, KPIResult
@@ -52,11 +54,17 @@ from .systems import discount_of, noise_vanishes_at_origin
 __all__ = ["PFResult", "INITIAL_POLICIES", "LINEAR_TOLERANCE", "REGION_LADDER", "linear_region", "origin_is_the_target",
            "resolve_program",
            "local_lqr_from_data",
-           "local_lqr_from_transitions", "pf_controller", "pf_control", "pf_generators",
+           "local_lqr_from_transitions", "stabilising_local_lqr", "GAIN_LADDER", "K0_CHECK",
+           "pf_controller", "pf_control", "pf_generators",
            "initial_policy", "kpi_controller"]
 
 #: names of the initial policies of :func:`initial_policy`
-INITIAL_POLICIES = ("zero", "lqr", "local_lqr", "analytic")
+INITIAL_POLICIES = ("zero", "lqr", "local_lqr", "stabilising_lqr", "analytic")
+
+#: the closed-loop check of :func:`stabilising_local_lqr` when none is given (paths from U(box), horizon 20)
+K0_CHECK = MonteCarloCheck(paths=256, min_near_origin=0.99)
+#: factors of the state weight Q of :func:`stabilising_local_lqr`, tried in turn (1: the local LQR itself)
+GAIN_LADDER = (1.0, 10.0, 100.0, 1000.0)
 
 
 @dataclass
@@ -78,12 +86,45 @@ def local_lqr_from_data(system: Any, design: DataDesign, options: LocalLQROption
     ``design.seed + 1`` (independent of the generators' data). ``Q`` is
     :func:`~sdeoc_torch.control.lqr.state_cost_matrix` (``system.q_matrix``, else half the Hessian of q at 0)."""
     options = LocalLQROptions() if options is None else options
+    model = _local_model(system, design, options, delta)
+    return design_local_lqr(model, state_cost_matrix(system), system.r, method=options.method,
+                            discount=discount_of(system))
+
+
+def _local_model(system: Any, design: DataDesign, options: LocalLQROptions, delta: float) -> Any:
+    """The local linear model of :func:`local_lqr_from_data` (its data: the design's step and noise mode, seed
+    ``design.seed + 1``)."""
     design = design.filled()
-    model = fit_local_linear_model(system, design.dt, options.fit_radius(system, delta), n_states=options.n_states,
-                                   n_realizations=options.n_realizations, seed=design.seed + 1,
-                                   common_noise=bool(design.common_noise))
-    Q = state_cost_matrix(system)
-    return design_local_lqr(model, Q, system.r, method=options.method, discount=discount_of(system))
+    return fit_local_linear_model(system, design.dt, options.fit_radius(system, delta), n_states=options.n_states,
+                                  n_realizations=options.n_realizations, seed=design.seed + 1,
+                                  common_noise=bool(design.common_noise))
+
+
+def stabilising_local_lqr(system: Any, design: DataDesign, check: MonteCarloCheck,
+                          options: LocalLQROptions | None = None) -> tuple[LinearFeedback, dict[str, Any]]:
+    """The local LQR of :func:`local_lqr_from_data` with its state weight ``Q`` multiplied by each factor of
+    :data:`GAIN_LADDER` in turn until its closed loop on the simulator passes ``check`` (at most
+    ``check.max_diverged`` of the paths from ``x0 ~ U(box)`` diverged and, where the noise vanishes at 0, at least
+    ``check.min_near_origin`` near the origin): policy iteration needs a first policy that stabilises the whole
+    box, and the linearisation's law may hold only a neighbourhood of 0 (a gain that fades or a drift that grows
+    towards the box edge). One fitted model serves every factor. If none passes, the local LQR itself (a higher
+    gain that does not pass either is no better start). Returns ``(law, record)``: the factor kept and every
+    factor's score."""
+    options = LocalLQROptions() if options is None else options
+    model = _local_model(system, design, options, 0.0)
+    Q, origin_fixed = state_cost_matrix(system), noise_vanishes_at_origin(system)
+    scores: dict[float, dict[str, float]] = {}
+    laws: dict[float, LinearFeedback] = {}
+    for factor in GAIN_LADDER:
+        law = design_local_lqr(model, factor * Q, system.r, method=options.method,
+                               discount=discount_of(system)).controller
+        laws[factor], scores[factor] = law, checked_closed_loop(system, law, check, float(design.filled().dt),
+                                                                design.seed)
+        if check_passed(scores[factor], check, origin_fixed):
+            break
+    kept = next((f for f in scores if check_passed(scores[f], check, origin_fixed)), GAIN_LADDER[0])
+    return laws[kept], {"q_factor": kept, "passed": check_passed(scores[kept], check, origin_fixed),
+                        "tried": [{"q_factor": f, **s} for f, s in scores.items()]}
 
 
 #: the region left to the local LQR is linear to this relative accuracy (see :func:`linear_region`)
@@ -209,11 +250,12 @@ def pf_control(system: Any, basis: nn.Module, design: DataDesign | None = None,
 
 
 def initial_policy(system: Any, k0: str | Tensor | Callable[[Tensor], Tensor] | None,
-                   design: DataDesign | None = None) -> Any:
+                   design: DataDesign | None = None, check: MonteCarloCheck | None = None) -> Any:
     """``k0`` for :meth:`KoopmanPolicyIteration.fit`: "zero" (None), "lqr" (the stochastic LQR of the
     linearisation, :meth:`ControlAffineSDE.stochastic_lqr`), "local_lqr" (the local LQR fitted from one-step data
     near the origin, :func:`local_lqr_from_data` with ``design``'s step, noise mode and seed: no model needed),
-    "analytic" (the system's closed-form law), or a coefficient tensor / callable passed through."""
+    "stabilising_lqr" (:func:`stabilising_local_lqr` with ``check``, default :data:`K0_CHECK`), "analytic" (the
+    system's closed-form law), or a coefficient tensor / callable passed through."""
     if not isinstance(k0, str):
         return k0
     if k0 not in INITIAL_POLICIES:
@@ -224,6 +266,9 @@ def initial_policy(system: Any, k0: str | Tensor | Callable[[Tensor], Tensor] | 
         return LinearFeedback(system.stochastic_lqr()[0])
     if k0 == "local_lqr":
         return local_lqr_from_data(system, DataDesign() if design is None else design).controller
+    if k0 == "stabilising_lqr":
+        return stabilising_local_lqr(system, DataDesign() if design is None else design,
+                                     K0_CHECK if check is None or check.paths == 0 else check)[0]
     return system.analytic_policy
 
 

@@ -1,5 +1,6 @@
 """The data-driven region left to the local LQR (methods.linear_region) against drifts whose nonlinearity is known,
-and where the origin is no target (a discounted cost with additive noise)."""
+where the origin is no target (a discounted cost with additive noise), and KPI's first policy: the local LQR with
+the least raised gain that holds the box (methods.stabilising_local_lqr) against a closed-form stability region."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from sdeoc_torch.control import BlendedController, DensityController, galerkin_g
 from sdeoc_torch.control.coverage import CoveredController
 from sdeoc_torch.data import OneStepSampler
 from sdeoc_torch.methods import (
+    GAIN_LADDER,
     REGION_LADDER,
     _nonlinearity,
     linear_region,
@@ -18,8 +20,9 @@ from sdeoc_torch.methods import (
     origin_is_the_target,
     pf_controller,
     resolve_program,
+    stabilising_local_lqr,
 )
-from sdeoc_torch.options import DataDesign, LocalLQROptions, ProgramOptions
+from sdeoc_torch.options import DataDesign, LocalLQROptions, MonteCarloCheck, ProgramOptions
 from sdeoc_torch.systems import DuffingPF, LinearSDE, ScalarCubic
 
 DESIGN = DataDesign(dt=0.01).filled()
@@ -77,3 +80,32 @@ def test_a_discounted_cost_with_additive_noise_gets_no_b_delta_and_no_hand_over(
     given = pf_controller(galerkin_generators(additive, basis), basis, additive, local,
                           resolve_program(None, basis, additive, DESIGN), blend=LocalLQROptions(blend_radius=0.5))
     assert isinstance(given.controller, BlendedController)
+
+
+def test_the_first_policy_is_the_local_lqr_with_the_least_raised_gain_that_holds_the_box() -> None:
+    # dx = (x^3 + u) dt + 0.1 x dW on [-2, 2]: u = -k x holds x0 (noise aside) iff x0^2 < k, the whole box iff
+    # k > 4. The local LQR's gain solves p^2 - 0.01 p - f = 0 (A = 0, B = 1, q = f, r = 1, noise 0.1 x): about
+    # 1.0, 3.17, 10.0 for the factors 1, 10, 100, so the ladder must stop at 100, and the two before fail on the
+    # paths from |x0| > sqrt(k) (half of them, then a tenth)
+    system = ScalarCubic(a=1.0, sigma=0.1, box=(-2.0, 2.0))
+    check = MonteCarloCheck(paths=256, T=5.0, min_near_origin=0.99)
+    law, record = stabilising_local_lqr(system, DESIGN, check)
+    assert GAIN_LADDER[:3] == (1.0, 10.0, 100.0)
+    assert record["q_factor"] == 100.0 and record["passed"]
+    tried = record["tried"]
+    assert [t["q_factor"] for t in tried] == [1.0, 10.0, 100.0]
+    assert tried[0]["diverged_share"] > 0.35 and 0.04 < tried[1]["diverged_share"] < 0.2
+    assert tried[2]["diverged_share"] == 0.0
+    gain = float(law.K.reshape(-1)[0])
+    assert abs(gain - (0.005 + (0.005**2 + 100.0) ** 0.5)) < 0.05 * gain  # the Riccati gain of factor 100
+
+
+def test_a_local_lqr_that_holds_the_box_is_kept_and_one_that_no_factor_fixes_too() -> None:
+    system = ScalarCubic(a=1.0, sigma=0.1, box=(-0.5, 0.5))  # k = 1 > 0.25: the local LQR holds this box
+    law, record = stabilising_local_lqr(system, DESIGN, MonteCarloCheck(paths=64, T=5.0, min_near_origin=0.99))
+    plain = local_lqr_from_data(system, DESIGN).controller
+    assert record["q_factor"] == 1.0 and len(record["tried"]) == 1 and torch.equal(law.K, plain.K)
+    # no path ends near the origin within 0.01 s: no factor passes, and the local LQR itself is kept
+    law, record = stabilising_local_lqr(system, DESIGN, MonteCarloCheck(paths=16, T=0.01, min_near_origin=1.0))
+    assert (record["q_factor"], record["passed"], len(record["tried"])) == (1.0, False, len(GAIN_LADDER))
+    assert torch.equal(law.K, plain.K)

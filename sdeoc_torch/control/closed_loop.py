@@ -19,7 +19,8 @@ from torch import Tensor
 from ..data import simulate
 from ..options import MonteCarloCheck
 
-__all__ = ["closed_loop_score", "checked_closed_loop", "best_closed_loop", "check_seed", "SELECTION_RULE"]
+__all__ = ["closed_loop_score", "checked_closed_loop", "check_passed", "best_closed_loop", "check_seed",
+           "SELECTION_RULE"]
 
 _Key = TypeVar("_Key", bound=Hashable)
 
@@ -60,6 +61,13 @@ def checked_closed_loop(system: object, policy: Callable[[Tensor], Tensor], chec
     of the data design (:func:`check_seed`): how a method checks its law and how the selection scores one."""
     return closed_loop_score(system, policy, check.paths, check.T, check.dt or float(data_dt), check_seed(design_seed),
                              dtype=dtype, device=device)
+
+
+def check_passed(score: Mapping[str, float], check: MonteCarloCheck, origin_fixed: bool) -> bool:
+    """Whether a :func:`closed_loop_score` passes ``check``: at most ``check.max_diverged`` of the paths diverged
+    and, when the origin is fixed (noise vanishing there), at least ``check.min_near_origin`` end near it."""
+    return score["diverged_share"] <= check.max_diverged and (
+        not origin_fixed or score["near_origin_share"] >= check.min_near_origin)
 
 
 #: how :func:`best_closed_loop` ranks (written to a run's metrics with the candidates)

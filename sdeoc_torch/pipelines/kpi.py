@@ -16,7 +16,7 @@ from ..control.closed_loop import SELECTION_RULE, best_closed_loop, checked_clos
 from ..control.kpi import KoopmanPolicyIteration
 from ..errors import DivergenceError, ValidationError
 from ..kpi_basis import KPIDictionary, with_cost_feature
-from ..methods import INITIAL_POLICIES, initial_policy, local_lqr_from_transitions
+from ..methods import INITIAL_POLICIES, K0_CHECK, initial_policy, local_lqr_from_transitions, stabilising_local_lqr
 from ..options import (
     BasisSelection,
     DataDesign,
@@ -77,13 +77,14 @@ class KPIControl(Pipeline):
             1..4 otherwise; with a log monomials of degree 0..4 in 1-D, 1..4 otherwise).
         policy_basis: basis of the policy (default: the value basis).
         k0: initial policy: "zero", "lqr" (the stochastic LQR of the linearisation), "local_lqr" (the local LQR
-            fitted from data) or "analytic".
+            fitted from data), "stabilising_lqr" (that LQR with its state weight raised until its closed loop
+            passes the check on the simulator: :func:`~sdeoc_torch.methods.stabilising_local_lqr`) or "analytic".
         design: the one-step data (default: uniform states, the size of
             :data:`~sdeoc_torch.control.kpi.KPI_DESIGN_SIZE`, the rest from the recipe).
         policy_iteration, discount, check: :class:`~sdeoc_torch.options.PolicyIterationOptions`,
             :class:`~sdeoc_torch.options.DiscountOptions`, :class:`~sdeoc_torch.options.MonteCarloCheck`.
 
-    Left out with the default basis (the dictionary recipe; designed data): ``k0 = "local_lqr"``, the pointwise
+    Left out with the default basis (the dictionary recipe; designed data): ``k0 = "stabilising_lqr"``, the pointwise
     closed loop (:mod:`sdeoc_torch.control.kpi_pointwise`) on the design's u = +-a data, the fixed discount
     schedule (``mode = "fixed"``: the projected spectrum of an RBF dictionary is no stability test) and a Monte
     Carlo check of the returned law on :data:`DICTIONARY_CHECK_PATHS` paths (at most 1% diverged and, with noise
@@ -133,6 +134,7 @@ class KPIControl(Pipeline):
         self._candidates: dict[tuple[int, int], dict[str, Any]] = {}
         self.resolved: _Resolved | None = None
         self._value_saved = True  # False when the default value basis carries q itself
+        self._k0: tuple[Any] | None = None  # the first policy, once made
         self.generators: Any = None
         self.basis: Basis | None = None
         self.result: Any = None
@@ -144,7 +146,7 @@ class KPIControl(Pipeline):
         return _Resolved(
             basis=self.basis_spec if self.basis_spec is not None else (
                 KPIDictionary() if dictionary and n <= 2 else _default_basis(n)),
-            k0=self.k0 if self.k0 is not None else ("local_lqr" if dictionary else "zero"),
+            k0=self.k0 if self.k0 is not None else ("stabilising_lqr" if dictionary else "zero"),
             options=self.options if self.options is not None else PolicyIterationOptions(
                 closed_loop="pointwise" if dictionary else "data"),
             discount=self.discount if self.discount is not None else DiscountOptions(
@@ -206,7 +208,7 @@ class KPIControl(Pipeline):
 
         def iterate(_: int) -> dict[str, float]:
             try:
-                self.result = kpi.fit(initial_policy(system, res.k0, kpi.design), callback=log_iteration)
+                self.result = kpi.fit(self._first_policy(system, res, kpi.design), callback=log_iteration)
             except DivergenceError as e:
                 if candidate is None:
                     raise
@@ -219,6 +221,18 @@ class KPIControl(Pipeline):
         yield StepStage(f"{prefix}identify", 1, identify)
         yield StepStage(f"{prefix}policy_iteration", 1, iterate,
                         finish=(lambda: self._finish(system, reporter)) if candidate is None else lambda: {})
+
+    def _first_policy(self, system: Any, res: _Resolved, design: DataDesign) -> Any:
+        """``k0`` of :func:`~sdeoc_torch.methods.initial_policy`, made once for all candidates; the gain ladder of
+        "stabilising_lqr" goes to ``metrics["initial_policy"]``."""
+        if self._k0 is None:
+            if res.k0 == "stabilising_lqr":
+                law, self.metrics["initial_policy"] = stabilising_local_lqr(
+                    system, design, res.check if res.check.paths else K0_CHECK)
+                self._k0 = (law,)
+            else:
+                self._k0 = (initial_policy(system, res.k0, design),)
+        return self._k0[0]
 
     def _score_candidate(self, system: Any, degree: tuple[int, int], K: int, value_saved: bool) -> None:
         score = checked_closed_loop(system, self.result.policy(), self.selection.check, float(self.design.dt),
@@ -260,9 +274,10 @@ class KPIControl(Pipeline):
         """``data`` (read and split the log), ``identify`` (Koopman L0, Lg, once, of the training transitions that
         start in the task's box: the value is fitted there, and monomial moments would be ruled by far excursions),
         ``policy_iteration`` (:meth:`KoopmanPolicyIteration.from_generators` on those states)."""
-        if res.k0 == "analytic":
-            raise ValidationError("k0 = 'analytic' needs the system's closed-form law, which a log does not give: "
-                                  "use k0: zero or k0: lqr (the local LQR fitted on the log)")
+        if res.k0 in ("analytic", "stabilising_lqr"):
+            raise ValidationError(f"k0 = {res.k0!r} needs the system (its closed-form law, or a simulator to check "
+                                  "the law on), which a log does not give: use k0: zero or k0: lqr (the local LQR "
+                                  "fitted on the log)")
         options = replace(res.options, closed_loop="projected")  # no simulator for fresh closed-loop data
         if options != res.options:
             self.metrics["notes"] = ["policy_iteration.closed_loop = 'data' needs a simulator: the log is used "

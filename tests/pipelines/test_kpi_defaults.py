@@ -31,13 +31,14 @@ def test_dictionary_holds_a_quadratic_cost_and_refuses_three_dimensions() -> Non
 
 def test_pipeline_fills_the_dictionary_recipe_only_for_what_is_left_out() -> None:
     r = KPIControl().resolve(2)
-    assert isinstance(r.basis, KPIDictionary) and r.k0 == "local_lqr"
+    assert isinstance(r.basis, KPIDictionary) and r.k0 == "stabilising_lqr"
     assert (r.options.closed_loop, r.discount.mode, r.check.paths > 0) == ("pointwise", "fixed", True)
     assert r.check.min_near_origin > 0.9
     named = KPIControl(basis=MonomialBasis((1, 4))).resolve(2)
     assert (named.k0, named.options.closed_loop, named.discount.mode, named.check.paths) == ("zero", "data", "auto", 0)
     high = KPIControl().resolve(4)  # monomials 1..4, the same recipe
-    assert isinstance(high.basis, MonomialBasis) and (high.k0, high.options.closed_loop) == ("local_lqr", "pointwise")
+    assert isinstance(high.basis, MonomialBasis)
+    assert (high.k0, high.options.closed_loop) == ("stabilising_lqr", "pointwise")
     mine = KPIControl(k0="zero", policy_iteration=PolicyIterationOptions(closed_loop="projected")).resolve(1)
     assert (mine.k0, mine.options.closed_loop, mine.discount.mode) == ("zero", "projected", "fixed")
 
