@@ -69,10 +69,11 @@ GAIN_LADDER = (1.0, 10.0, 100.0, 1000.0)
 
 @dataclass
 class PFResult:
-    """What :func:`pf_controller` returns: the blended law (where :func:`origin_is_the_target` is false the
-    program's own, covered), the program's solution, the program, the local LQR."""
+    """What :func:`pf_controller` returns: the law (the program's, blended with the local LQR where
+    :func:`origin_is_the_target`, handed over to it past the bumps), the program's solution, the program, the local
+    LQR."""
 
-    controller: BlendedController | nn.Module
+    controller: nn.Module
     solution: DensityOCPSolution
     ocp: DensityOCP
     local: LocalLQR
@@ -197,31 +198,32 @@ def resolve_program(program: ProgramOptions | None, basis: Any, system: Any = No
 def pf_controller(generators: Any, basis: nn.Module, system: Any, local: LocalLQR,
                   program: ProgramOptions | None = None, solver: SolverOptions | None = None,
                   blend: LocalLQROptions | None = None, *, h0: Any = None, forbidden: Any = None,
-                  forbidden_tol: float = 0.0) -> PFResult:
+                  forbidden_tol: float = 0.0, coverage: CoverageWeight | None = None) -> PFResult:
     """Solve the P-F program (:class:`DensityOCP`) on ``generators`` and blend its law with ``local``'s on the
     region ``{x'Px < c^2}`` (``P``: the local value matrix, ``c = blend.blend_level(P, delta, fit radius)``: by
     default the smallest such region that contains ``|x| <= 2 delta``) with scale ``blend.blend_scale``; where
-    :func:`origin_is_the_target` is false and ``blend.blend_radius`` is left out, the program's law alone inside
-    its basis, handed over to the local law past the outermost bumps (:class:`CoveredController`).
-    ``h0``, ``forbidden``, ``forbidden_tol``: the program's source and state constraint (:class:`DensityOCP`).
-    Raises what :meth:`DensityOCP.solve` raises (infeasible, solver failure)."""
+    :func:`origin_is_the_target` is false and ``blend.blend_radius`` is left out, the program's law alone.
+    Either law is handed over to the local one by ``coverage`` (:class:`CoveredController`; a log's weight), by
+    default past the outermost bumps only (:meth:`CoverageWeight.past_the_bumps` on a sample of the centres'
+    box): there the law is a ratio of Gaussian tails, and paths that leave the basis box (noise takes some there)
+    met laws of 1e6 and diverged. ``h0``, ``forbidden``, ``forbidden_tol``: the program's source and state
+    constraint (:class:`DensityOCP`). Raises what :meth:`DensityOCP.solve` raises (infeasible, solver failure)."""
     blend = LocalLQROptions() if blend is None else blend
     ocp = DensityOCP(generators, basis, system, program, solver, h0=h0, forbidden=forbidden,
                      forbidden_tol=forbidden_tol)
     sol = ocp.solve()
-    if blend.blend_radius is None and system is not None and not origin_is_the_target(system):
-        # no hand-over at 0; past the outermost bumps (the additive noise takes paths there) the law is a ratio of
-        # Gaussian tails, so it hands over to the local LQR there
-        box = centres_box(ocp.basis_kept)
-        assert box is not None  # DensityOCP takes a GaussianRBF-like basis
-        weight = CoverageWeight.from_states(ocp.basis_kept, [sample_in_box(box, 2**16, seed=0)])
-        return PFResult(controller=CoveredController(sol.controller, local.controller, weight), solution=sol,
-                        ocp=ocp, local=local)
-    delta = float(ocp.program.delta or 0.0)  # the program's delta as the program applied it
-    level = blend.blend_level(local.P, delta, blend.fit_radius(system, delta))
-    density = LocalDensity.from_radius(local.P, level, scale=blend.blend_scale)
-    return PFResult(controller=BlendedController(sol.controller, local.controller, density), solution=sol, ocp=ocp,
-                    local=local)
+    law: nn.Module = sol.controller
+    if blend.blend_radius is not None or system is None or origin_is_the_target(system):
+        delta = float(ocp.program.delta or 0.0)  # the program's delta as the program applied it
+        level = blend.blend_level(local.P, delta, blend.fit_radius(system, delta))
+        law = BlendedController(sol.controller, local.controller,
+                                LocalDensity.from_radius(local.P, level, scale=blend.blend_scale))
+    box = centres_box(basis)
+    if coverage is None and box is not None:
+        coverage = CoverageWeight.past_the_bumps(basis, sample_in_box(box, 2**16, seed=0))
+    if coverage is not None:
+        law = CoveredController(law, local.controller, coverage)
+    return PFResult(controller=law, solution=sol, ocp=ocp, local=local)
 
 
 def pf_generators(system: Any, basis: nn.Module, design: DataDesign, estimation: EstimationOptions,

@@ -79,7 +79,27 @@ def test_a_discounted_cost_with_additive_noise_gets_no_b_delta_and_no_hand_over(
     assert torch.allclose(u[:3], inner[:3]) and torch.allclose(u[3:], fallback[3:])
     given = pf_controller(galerkin_generators(additive, basis), basis, additive, local,
                           resolve_program(None, basis, additive, DESIGN), blend=LocalLQROptions(blend_radius=0.5))
-    assert isinstance(given.controller, BlendedController)
+    assert isinstance(given.controller, CoveredController) and isinstance(given.controller.inner, BlendedController)
+
+
+def test_every_law_is_handed_over_to_the_local_lqr_past_the_outermost_bumps_only() -> None:
+    # noise vanishing at 0: B_delta and the blend at the origin; inside the centres' box [-3, 3] the law is the
+    # blended one exactly (the weight's floor is the smallest partition sum over a sample of that box, reached at
+    # its ends), past it the local LQR takes over as the partition sum falls (Gaussian tails: 4 widths beyond the
+    # last centre it is about 3e-4 of the floor)
+    system = LinearSDE(A=0.5, B=1.0, sigma=0.3, box=[[-2.0, 2.0]])
+    basis = GaussianRBF.grid([[-3.0, 3.0]], 25, width=0.25)
+    local = local_lqr_from_data(system, DataDesign(dt=0.01, n_states=200, n_realizations=20).filled())
+    law = pf_controller(galerkin_generators(system, basis), basis, system, local,
+                        resolve_program(None, basis, system, DESIGN)).controller
+    assert isinstance(law, CoveredController) and isinstance(law.inner, BlendedController)
+    inside = torch.linspace(-2.95, 2.95, 591, dtype=torch.float64)[:, None]
+    far = torch.tensor([[-4.0], [4.0], [8.0]], dtype=torch.float64)
+    with torch.no_grad():
+        assert torch.equal(law(inside), law.inner(inside))
+        weight = law.weight(far)
+        assert float(weight.max()) < 1e-3
+        torch.testing.assert_close(law(far), local.controller(far), rtol=1e-2, atol=1e-2)
 
 
 def test_the_first_policy_is_the_local_lqr_with_the_least_raised_gain_that_holds_the_box() -> None:
@@ -104,8 +124,10 @@ def test_a_local_lqr_that_holds_the_box_is_kept_and_one_that_no_factor_fixes_too
     system = ScalarCubic(a=1.0, sigma=0.1, box=(-0.5, 0.5))  # k = 1 > 0.25: the local LQR holds this box
     law, record = stabilising_local_lqr(system, DESIGN, MonteCarloCheck(paths=64, T=5.0, min_near_origin=0.99))
     plain = local_lqr_from_data(system, DESIGN).controller
-    assert record["q_factor"] == 1.0 and len(record["tried"]) == 1 and torch.equal(law.K, plain.K)
+    # the same computation (to rounding: BLAS may round differently with the memory layout)
+    assert record["q_factor"] == 1.0 and len(record["tried"]) == 1
+    torch.testing.assert_close(law.K, plain.K, rtol=1e-12, atol=0.0)
     # no path ends near the origin within 0.01 s: no factor passes, and the local LQR itself is kept
     law, record = stabilising_local_lqr(system, DESIGN, MonteCarloCheck(paths=16, T=0.01, min_near_origin=1.0))
     assert (record["q_factor"], record["passed"], len(record["tried"])) == (1.0, False, len(GAIN_LADDER))
-    assert torch.equal(law.K, plain.K)
+    torch.testing.assert_close(law.K, plain.K, rtol=1e-12, atol=0.0)

@@ -72,10 +72,27 @@ class CoverageWeight(CheckedModule):
         floor = float(torch.cat(sums).median())
         return cls(basis, a.cpu(), floor)
 
+    @classmethod
+    def past_the_bumps(cls, basis: nn.Module, states: Tensor) -> CoverageWeight:
+        """The weight that trusts every function (``a_k = 1``) with the floor ``s0`` the smallest partition sum over
+        ``states`` (``(B, n)``, e.g. a sample of the basis's own box): ``c = 1`` wherever the bumps reach as far as
+        they do anywhere over those states, and ``c -> 0`` only past the outermost bumps (designed data cover the
+        basis box by construction; what is left to hand over is the region beyond it)."""
+        with torch.no_grad():
+            P = basis(states).to(torch.float64)
+        if bool((P < 0).any()):
+            raise ValidationError("a coverage weight needs a basis with values >= 0 (bumps)")
+        floor = float(P.sum(1).min())
+        if not floor > 0:
+            raise ValidationError("some state is reached by no basis function: the weight's floor is undefined")
+        return cls(basis, torch.ones(P.shape[1], dtype=torch.float64), floor)
+
     def forward(self, x: Tensor) -> Tensor:
         P = basis_features(self.basis, x, self.checks_inputs)
         a = self.coverage.to(dtype=P.dtype, device=P.device)
-        return ((P @ a) / P.sum(1).clamp_min(self.floor)).clamp(0.0, 1.0)
+        # the partition sum by the same product as the numerator: with every a_k = 1 the two round alike, so c is
+        # exactly 1 wherever the sum reaches the floor (and the inner law is used unmixed)
+        return ((P @ a) / (P @ torch.ones_like(a)).clamp_min(self.floor)).clamp(0.0, 1.0)
 
 
 class CoveredController(CheckedModule):

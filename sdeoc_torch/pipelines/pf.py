@@ -13,7 +13,7 @@ from torch import nn
 from ..bases import centres_box
 from ..basis_factories import BasisFactory, RBFGrid, build_basis
 from ..control.closed_loop import SELECTION_RULE, best_closed_loop, checked_closed_loop
-from ..control.coverage import CoverageWeight, CoveredController
+from ..control.coverage import CoverageWeight
 from ..control.model_based import galerkin_generators
 from ..errors import ValidationError
 from ..methods import local_lqr_from_data, local_lqr_from_transitions, pf_controller, resolve_program
@@ -224,12 +224,11 @@ class PFControl(Pipeline):
 
     def _covered_program(self, task: Any, basis: nn.Module, source: LogSource) -> dict[str, float]:
         """The program on a log's generators, its law handed over to the local LQR where the log's states do not
-        reach (:class:`CoveredController`; ``local.coverage_share``)."""
-        out = self._program(task, basis)
+        reach (:class:`CoveredController`; ``local.coverage_share``; 0: only past the outermost bumps)."""
         share = self.local_options.coverage_for(logged=True)
-        if share > 0:
-            weight = CoverageWeight.from_states(basis, source.state_sample(), share)
-            self.controller = CoveredController(self.result.controller, self.local.controller, weight)
+        weight = CoverageWeight.from_states(basis, source.state_sample(), share) if share > 0 else None
+        out = self._program(task, basis, weight)
+        if weight is not None:
             covered = weight(task.sample_box(4096, torch.Generator().manual_seed(0))).mean()  # a summary's sample
             self.metrics["program"]["coverage"] = {"share": share, "floor": weight.floor,
                                                    "mean_weight_on_box": float(covered)}
@@ -307,9 +306,9 @@ class PFControl(Pipeline):
             out[f"lqr/K{i}"] = float(k)
         return out
 
-    def _program(self, system: Any, basis: nn.Module) -> dict[str, float]:
+    def _program(self, system: Any, basis: nn.Module, coverage: CoverageWeight | None = None) -> dict[str, float]:
         res = pf_controller(self.generators, basis, system, self.local, self.program, self.solver,
-                            self.local_options)
+                            self.local_options, coverage=coverage)
         self.result, self.controller = res, res.controller
         sol = res.solution
         self.metrics["program"] = {"objective": sol.objective, "state_cost": sol.state_cost,

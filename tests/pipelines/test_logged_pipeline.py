@@ -215,7 +215,9 @@ def test_a_log_that_covers_part_of_the_box(tmp_path) -> None:
     assert float(ctrl.weight(log.x[:5000]).median()) > 0.95  # the P-F law where the log is
     off = PFControl(basis=RBFGrid(num_per_dim=8), local=LocalLQROptions(coverage_share=0.0)).use_log(LogSource(log))
     run_pipeline(off, system, evaluation=cfg)
-    assert isinstance(off.controller, BlendedController)
+    # share 0: no hand-over for thin data, only past the outermost bumps (every function trusted)
+    assert isinstance(off.controller, CoveredController) and isinstance(off.controller.inner, BlendedController)
+    assert bool((off.controller.weight.coverage == 1.0).all())
 
 
 def test_task_refuses_dynamics_and_reads_its_cost() -> None:
