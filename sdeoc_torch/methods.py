@@ -20,11 +20,10 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .bases import Basis, Monomials, centre_spacing, centres_box
-from .bases.placement import sample_in_box
+from .bases import Basis, Monomials, centre_spacing
 from .control.blending import BlendedController, LocalDensity
 from .control.closed_loop import check_passed, checked_closed_loop
-from .control.coverage import CoverageWeight, CoveredController
+from .control.coverage import BoxWeight, CoveredController
 from .control.density_ocp import DensityOCP, DensityOCPSolution
 from .control.kpi import KoopmanPolicyIteration, KPIResult
 from .control.lqr import (
@@ -198,15 +197,15 @@ def resolve_program(program: ProgramOptions | None, basis: Any, system: Any = No
 def pf_controller(generators: Any, basis: nn.Module, system: Any, local: LocalLQR,
                   program: ProgramOptions | None = None, solver: SolverOptions | None = None,
                   blend: LocalLQROptions | None = None, *, h0: Any = None, forbidden: Any = None,
-                  forbidden_tol: float = 0.0, coverage: CoverageWeight | None = None) -> PFResult:
+                  forbidden_tol: float = 0.0, coverage: nn.Module | None = None) -> PFResult:
     """Solve the P-F program (:class:`DensityOCP`) on ``generators`` and blend its law with ``local``'s on the
     region ``{x'Px < c^2}`` (``P``: the local value matrix, ``c = blend.blend_level(P, delta, fit radius)``: by
     default the smallest such region that contains ``|x| <= 2 delta``) with scale ``blend.blend_scale``; where
     :func:`origin_is_the_target` is false and ``blend.blend_radius`` is left out, the program's law alone.
     Either law is handed over to the local one by ``coverage`` (:class:`CoveredController`; a log's weight), by
-    default past the outermost bumps only (:meth:`CoverageWeight.past_the_bumps` on a sample of the centres'
-    box): there the law is a ratio of Gaussian tails, and paths that leave the basis box (noise takes some there)
-    met laws of 1e6 and diverged. ``h0``, ``forbidden``, ``forbidden_tol``: the program's source and state
+    default past the outermost bumps only (:meth:`BoxWeight.of_basis`: 1 on the centres' box): there the law is a
+    ratio of Gaussian tails, and paths that leave the basis box (noise takes some there) met laws of 1e6 and
+    diverged. ``h0``, ``forbidden``, ``forbidden_tol``: the program's source and state
     constraint (:class:`DensityOCP`). Raises what :meth:`DensityOCP.solve` raises (infeasible, solver failure)."""
     blend = LocalLQROptions() if blend is None else blend
     ocp = DensityOCP(generators, basis, system, program, solver, h0=h0, forbidden=forbidden,
@@ -218,11 +217,9 @@ def pf_controller(generators: Any, basis: nn.Module, system: Any, local: LocalLQ
         level = blend.blend_level(local.P, delta, blend.fit_radius(system, delta))
         law = BlendedController(sol.controller, local.controller,
                                 LocalDensity.from_radius(local.P, level, scale=blend.blend_scale))
-    box = centres_box(basis)
-    if coverage is None and box is not None:
-        coverage = CoverageWeight.past_the_bumps(basis, sample_in_box(box, 2**16, seed=0))
-    if coverage is not None:
-        law = CoveredController(law, local.controller, coverage)
+    weight = coverage if coverage is not None else BoxWeight.of_basis(basis)
+    if weight is not None:
+        law = CoveredController(law, local.controller, weight)
     return PFResult(controller=law, solution=sol, ocp=ocp, local=local)
 
 

@@ -423,7 +423,7 @@ class LocalLQROptions:
         coverage_share: where the estimation data do not reach, the law is handed over to the local LQR
             (:class:`~sdeoc_torch.control.coverage.CoveredController`): a basis function counts as covered when its
             data mass is at least this share of the median function's; 0: the hand-over only past the outermost
-            bumps (where a law is a ratio of Gaussian tails), as for designed data. None (default):
+            bumps (:class:`~sdeoc_torch.control.coverage.BoxWeight`), as for designed data. None (default):
             :data:`COVERAGE_SHARE` for a log, 0 for designed data (their states cover the basis box and a margin
             beyond it by construction).
     """

@@ -4,6 +4,8 @@ the least raised gain that holds the box (methods.stabilising_local_lqr) against
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -83,23 +85,22 @@ def test_a_discounted_cost_with_additive_noise_gets_no_b_delta_and_no_hand_over(
 
 
 def test_every_law_is_handed_over_to_the_local_lqr_past_the_outermost_bumps_only() -> None:
-    # noise vanishing at 0: B_delta and the blend at the origin; inside the centres' box [-3, 3] the law is the
-    # blended one exactly (the weight's floor is the smallest partition sum over a sample of that box, reached at
-    # its ends), past it the local LQR takes over as the partition sum falls (Gaussian tails: 4 widths beyond the
-    # last centre it is about 3e-4 of the floor)
+    # noise vanishing at 0: B_delta and the blend at the origin; on the centres' box [-3, 3] the law is the blended
+    # one exactly, past it the local LQR takes over with the bumps' Gaussian fall-off (width 0.25: c = exp(-8) one
+    # unit beyond the last centre, exp(-32) two units beyond)
     system = LinearSDE(A=0.5, B=1.0, sigma=0.3, box=[[-2.0, 2.0]])
     basis = GaussianRBF.grid([[-3.0, 3.0]], 25, width=0.25)
     local = local_lqr_from_data(system, DataDesign(dt=0.01, n_states=200, n_realizations=20).filled())
     law = pf_controller(galerkin_generators(system, basis), basis, system, local,
                         resolve_program(None, basis, system, DESIGN)).controller
     assert isinstance(law, CoveredController) and isinstance(law.inner, BlendedController)
-    inside = torch.linspace(-2.95, 2.95, 591, dtype=torch.float64)[:, None]
-    far = torch.tensor([[-4.0], [4.0], [8.0]], dtype=torch.float64)
+    inside = torch.linspace(-3.0, 3.0, 601, dtype=torch.float64)[:, None]
+    far = torch.tensor([[-5.0], [5.0], [8.0]], dtype=torch.float64)
     with torch.no_grad():
         assert torch.equal(law(inside), law.inner(inside))
-        weight = law.weight(far)
-        assert float(weight.max()) < 1e-3
-        torch.testing.assert_close(law(far), local.controller(far), rtol=1e-2, atol=1e-2)
+        torch.testing.assert_close(law.weight(torch.tensor([[4.0], [-4.0]], dtype=torch.float64)),
+                                   torch.full((2,), math.exp(-8.0), dtype=torch.float64))
+        torch.testing.assert_close(law(far), local.controller(far), rtol=1e-9, atol=1e-9)
 
 
 def test_the_first_policy_is_the_local_lqr_with_the_least_raised_gain_that_holds_the_box() -> None:

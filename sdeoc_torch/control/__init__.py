@@ -1,7 +1,7 @@
 """Controller synthesis: Koopman policy iteration, P-F convex programs, local LQR, blending."""
 
 from .blending import BlendedController, LocalDensity
-from .coverage import CoverageWeight, CoveredController
+from .coverage import BoxWeight, CoverageWeight, CoveredController
 from .density_ocp import (
     STABILIZATION_PROGRAM,
     DensityController,
@@ -25,6 +25,7 @@ from .lqr import (
 from .model_based import GalerkinGenerators, galerkin_generators, quadrature_rule
 
 __all__ = [
+    "BoxWeight",
     "CoverageWeight",
     "CoveredController",
     "KoopmanPolicyIteration",

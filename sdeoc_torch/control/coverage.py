@@ -29,7 +29,7 @@ from ..options import COVERAGE_SHARE
 from ..unchecked import CheckedModule
 from .checked import basis_features
 
-__all__ = ["COVERAGE_SHARE", "CoverageWeight", "CoveredController"]
+__all__ = ["COVERAGE_SHARE", "BoxWeight", "CoverageWeight", "CoveredController"]
 
 
 class CoverageWeight(CheckedModule):
@@ -72,27 +72,58 @@ class CoverageWeight(CheckedModule):
         floor = float(torch.cat(sums).median())
         return cls(basis, a.cpu(), floor)
 
-    @classmethod
-    def past_the_bumps(cls, basis: nn.Module, states: Tensor) -> CoverageWeight:
-        """The weight that trusts every function (``a_k = 1``) with the floor ``s0`` the smallest partition sum over
-        ``states`` (``(B, n)``, e.g. a sample of the basis's own box): ``c = 1`` wherever the bumps reach as far as
-        they do anywhere over those states, and ``c -> 0`` only past the outermost bumps (designed data cover the
-        basis box by construction; what is left to hand over is the region beyond it)."""
-        with torch.no_grad():
-            P = basis(states).to(torch.float64)
-        if bool((P < 0).any()):
-            raise ValidationError("a coverage weight needs a basis with values >= 0 (bumps)")
-        floor = float(P.sum(1).min())
-        if not floor > 0:
-            raise ValidationError("some state is reached by no basis function: the weight's floor is undefined")
-        return cls(basis, torch.ones(P.shape[1], dtype=torch.float64), floor)
-
     def forward(self, x: Tensor) -> Tensor:
         P = basis_features(self.basis, x, self.checks_inputs)
         a = self.coverage.to(dtype=P.dtype, device=P.device)
         # the partition sum by the same product as the numerator: with every a_k = 1 the two round alike, so c is
         # exactly 1 wherever the sum reaches the floor (and the inner law is used unmixed)
         return ((P @ a) / (P @ torch.ones_like(a)).clamp_min(self.floor)).clamp(0.0, 1.0)
+
+
+class BoxWeight(CheckedModule):
+    """``c(x) = exp(-1/2 sum_d (e_d(x) / s_d)^2)``, ``e_d`` how far ``x_d`` lies outside ``[lo_d, hi_d]``;
+    x ``(B, n)`` -> ``(B,)``: exactly 1 on the box, falling past it as a Gaussian of widths ``s``.
+
+    With the box of a basis's centres and its widths (:meth:`of_basis`) this is the hand-over past the outermost
+    bumps at the cost of a box test: there a grid's partition sum falls the same way, and the law, a ratio of
+    Gaussian tails, can take any value. Designed data cover the basis box, so inside it every bump is trusted.
+
+    Args:
+        box: ``(n, 2)`` lower and upper bounds. widths: ``(n,)`` the fall-off scale per dimension (> 0).
+    """
+
+    box: Tensor
+    widths: Tensor
+
+    def __init__(self, box: Tensor, widths: Tensor) -> None:
+        super().__init__()
+        b = torch.as_tensor(box, dtype=torch.float64).detach()
+        w = torch.as_tensor(widths, dtype=torch.float64).detach().reshape(-1)
+        if b.dim() != 2 or b.shape[1] != 2 or w.shape[0] != b.shape[0]:
+            raise ValidationError(f"box must be (n, 2) and widths (n,), got {tuple(b.shape)} and {tuple(w.shape)}")
+        if not bool(torch.isfinite(b).all() & (b[:, 0] <= b[:, 1]).all()) or not bool((w > 0).all()):
+            raise ValidationError("box must be finite with lower <= upper bounds, and widths > 0")
+        self.register_buffer("box", b.clone())
+        self.register_buffer("widths", w.clone())
+
+    @classmethod
+    def of_basis(cls, basis: nn.Module) -> BoxWeight | None:
+        """The weight on the bounding box of ``basis.centers`` with its largest width per dimension; None for a basis
+        without ``(K, n)`` centers and widths."""
+        centers, widths = getattr(basis, "centers", None), getattr(basis, "widths", None)
+        if not isinstance(centers, Tensor) or not isinstance(widths, Tensor) or centers.dim() != 2:
+            return None
+        c = centers.detach().to(torch.float64)
+        w = widths.detach().to(torch.float64).reshape(c.shape[0], -1).expand(c.shape[0], c.shape[1])
+        return cls(torch.stack([c.amin(0), c.amax(0)], 1), w.amax(0))
+
+    def forward(self, x: Tensor) -> Tensor:
+        if self.checks_inputs and (x.dim() != 2 or x.shape[1] != self.box.shape[0]):
+            raise ValidationError(f"x must have shape (B, {self.box.shape[0]}), got {tuple(x.shape)}")
+        box = self.box.to(dtype=x.dtype, device=x.device)
+        excess = torch.clamp(box[:, 0] - x, min=0.0) + torch.clamp(x - box[:, 1], min=0.0)
+        z = excess / self.widths.to(dtype=x.dtype, device=x.device)
+        return torch.exp(-0.5 * z.square().sum(1))
 
 
 class CoveredController(CheckedModule):

@@ -306,7 +306,7 @@ class PFControl(Pipeline):
             out[f"lqr/K{i}"] = float(k)
         return out
 
-    def _program(self, system: Any, basis: nn.Module, coverage: CoverageWeight | None = None) -> dict[str, float]:
+    def _program(self, system: Any, basis: nn.Module, coverage: nn.Module | None = None) -> dict[str, float]:
         res = pf_controller(self.generators, basis, system, self.local, self.program, self.solver,
                             self.local_options, coverage=coverage)
         self.result, self.controller = res, res.controller

@@ -1,6 +1,7 @@
 """The hand-over to a fallback law where the estimation data do not reach (control/coverage.py): the weight against
 its formula computed with numpy, its limits (inside well-covered data, far outside the basis, over functions the
-data miss) and the blended law's pieces; artifacts and the unchecked copy."""
+data miss) and the blended law's pieces; the box weight past the outermost bumps against its formula; artifacts,
+export and the unchecked copy."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from torch import nn
 
 from sdeoc_torch.artifacts import load_controller, save_controller
 from sdeoc_torch.bases import GaussianRBF
-from sdeoc_torch.control import CoverageWeight, CoveredController, LinearFeedback
+from sdeoc_torch.control import BoxWeight, CoverageWeight, CoveredController, LinearFeedback
 from sdeoc_torch.errors import ValidationError
 from sdeoc_torch.export import export_controller
 
@@ -103,3 +104,31 @@ def test_unused_law_cannot_leak_and_bad_input() -> None:
         CoverageWeight.from_states(basis, [torch.full((10, 2), 50.0, dtype=F64)])
     with pytest.raises(ValidationError, match=r"nn\.Module"):
         CoveredController(lambda x: x, fallback, w)  # type: ignore[arg-type]
+
+
+def test_box_weight_is_one_on_the_centres_box_and_gaussian_past_it(tmp_path) -> None:
+    basis = GaussianRBF(torch.tensor([[-2.0, -1.0], [0.0, 0.0], [2.0, 1.0]], dtype=F64),
+                        torch.tensor([[0.5, 0.25], [0.3, 0.2], [0.4, 0.1]], dtype=F64))
+    w = BoxWeight.of_basis(basis)
+    assert w is not None
+    torch.testing.assert_close(w.box, torch.tensor([[-2.0, 2.0], [-1.0, 1.0]], dtype=F64), rtol=0, atol=0)
+    torch.testing.assert_close(w.widths, torch.tensor([0.5, 0.25], dtype=F64), rtol=1e-15, atol=0)  # largest per dim
+    x = states(2000, -4.0, 4.0, 7)
+    xn = x.numpy()
+    excess = np.maximum(-2.0 - xn, 0) + np.maximum(xn - 2.0, 0), np.maximum(-1.0 - xn, 0) + np.maximum(xn - 1.0, 0)
+    truth = np.exp(-0.5 * ((excess[0][:, 0] / 0.5) ** 2 + (excess[1][:, 1] / 0.25) ** 2))
+    np.testing.assert_allclose(w(x).numpy(), truth, rtol=1e-12, atol=0)
+    inside = (xn[:, 0] >= -2) & (xn[:, 0] <= 2) & (np.abs(xn[:, 1]) <= 1)
+    assert inside.any() and bool((w(x)[torch.as_tensor(inside)] == 1.0).all())  # exactly 1: the inner law unmixed
+    inner = LinearFeedback(torch.tensor([[1.0, 2.0]], dtype=F64))
+    ctrl = CoveredController(inner, LinearFeedback(torch.tensor([[-3.0, 0.5]], dtype=F64)), w)
+    path = tmp_path / "box.safetensors"
+    save_controller(ctrl, path, example_input=x)
+    torch.testing.assert_close(load_controller(path)(x), ctrl(x), rtol=0, atol=0)
+    torch.testing.assert_close(ctrl.unchecked()(x), ctrl(x), rtol=0, atol=0)
+    export_controller(ctrl, tmp_path / "box.pt2", example_input=x)
+    assert BoxWeight.of_basis(nn.Linear(2, 2)) is None
+    with pytest.raises(ValidationError):
+        BoxWeight(torch.tensor([[1.0, -1.0]], dtype=F64), torch.ones(1, dtype=F64))
+    with pytest.raises(ValidationError):
+        w(torch.zeros(3, 3, dtype=F64))

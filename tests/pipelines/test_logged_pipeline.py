@@ -13,7 +13,7 @@ import pytest
 import torch
 
 import sdeoc_torch as st
-from sdeoc_torch.control import BlendedController, CoveredController
+from sdeoc_torch.control import BlendedController, BoxWeight, CoveredController
 from sdeoc_torch.evaluation import evaluate_controllers
 from sdeoc_torch.operators import generators_from_transitions
 from sdeoc_torch.options import EstimationOptions, LocalLQROptions
@@ -215,9 +215,9 @@ def test_a_log_that_covers_part_of_the_box(tmp_path) -> None:
     assert float(ctrl.weight(log.x[:5000]).median()) > 0.95  # the P-F law where the log is
     off = PFControl(basis=RBFGrid(num_per_dim=8), local=LocalLQROptions(coverage_share=0.0)).use_log(LogSource(log))
     run_pipeline(off, system, evaluation=cfg)
-    # share 0: no hand-over for thin data, only past the outermost bumps (every function trusted)
+    # share 0: no hand-over for thin data, only past the outermost bumps (1 on the centres' box)
     assert isinstance(off.controller, CoveredController) and isinstance(off.controller.inner, BlendedController)
-    assert bool((off.controller.weight.coverage == 1.0).all())
+    assert isinstance(off.controller.weight, BoxWeight) and float(off.controller.weight(log.x[:5000]).median()) == 1.0
 
 
 def test_task_refuses_dynamics_and_reads_its_cost() -> None:
