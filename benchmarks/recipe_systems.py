@@ -109,3 +109,58 @@ class VanDerPol2D(ControlAffineSDE):
 
     def noise(self, x: Tensor) -> Tensor:
         return torch.stack((torch.zeros_like(x[:, 0]), x[:, 0]), dim=-1).unsqueeze(-1)
+
+
+class Asym1D(ControlAffineSDE):
+    """dx = (0.5 x + 0.2 x^2 + u) dt + 0.3 x dW, q = x^2, r = 1, D = [-1, 3]."""
+
+    def __init__(self) -> None:
+        super().__init__(n=1, m=1, p=1, sigma=0.3, r=1.0, box=((-1.0, 3.0),), name="asym_1d",
+                         q_matrix=torch.eye(1, dtype=torch.float64))
+
+    def f(self, x: Tensor) -> Tensor:
+        return 0.5 * x + 0.2 * x**2
+
+    def g(self, x: Tensor) -> Tensor:
+        return torch.ones(x.shape[0], 1, 1, dtype=x.dtype, device=x.device)
+
+    def noise(self, x: Tensor) -> Tensor:
+        return x.unsqueeze(-1)
+
+
+class AsymVdP(ControlAffineSDE):
+    """x1' = x2, x2' = -x1 + 0.5 (1 - x1^2) x2 + (1 + 0.1 x1) u; noise 0.2 (x1, x2) dW (one Wiener process per
+    coordinate); q = |x|^2, r = 1, D = [-1.5, 2.5] x [-2, 1.5]."""
+
+    def __init__(self) -> None:
+        super().__init__(n=2, m=1, p=2, sigma=0.2, r=1.0, box=((-1.5, 2.5), (-2.0, 1.5)), name="asym_vdp",
+                         q_matrix=torch.eye(2, dtype=torch.float64))
+
+    def f(self, x: Tensor) -> Tensor:
+        x1, x2 = x[:, 0], x[:, 1]
+        return torch.stack((x2, -x1 + 0.5 * (1 - x1**2) * x2), dim=-1)
+
+    def g(self, x: Tensor) -> Tensor:
+        gx = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype, device=x.device)
+        gx[:, 1, 0] = 1.0 + 0.1 * x[:, 0]
+        return gx
+
+    def noise(self, x: Tensor) -> Tensor:
+        return torch.diag_embed(x)
+
+
+class Discounted1D(ControlAffineSDE):
+    """dx = (x - x^3 + u) dt + 0.5 dW (additive), q = x^2, r = 1, discount 0.5, D = [-2, 2]."""
+
+    def __init__(self) -> None:
+        super().__init__(n=1, m=1, p=1, sigma=0.5, r=1.0, box=((-2.0, 2.0),), name="disc_1d",
+                         q_matrix=torch.eye(1, dtype=torch.float64), discount=0.5)
+
+    def f(self, x: Tensor) -> Tensor:
+        return x - x**3
+
+    def g(self, x: Tensor) -> Tensor:
+        return torch.ones(x.shape[0], 1, 1, dtype=x.dtype, device=x.device)
+
+    def noise(self, x: Tensor) -> Tensor:
+        return torch.ones(x.shape[0], 1, 1, dtype=x.dtype, device=x.device)
