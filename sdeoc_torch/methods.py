@@ -204,9 +204,9 @@ def pf_controller(generators: Any, basis: nn.Module, system: Any, local: LocalLQ
     :func:`origin_is_the_target` is false and ``blend.blend_radius`` is left out, the program's law alone.
     Either law is handed over to the local one by ``coverage`` (:class:`CoveredController`; a log's weight), by
     default past the outermost bumps only (:meth:`BoxWeight.of_basis`: 1 on the centres' box): there the law is a
-    ratio of Gaussian tails, and paths that leave the basis box (noise takes some there) met laws of 1e6 and
-    diverged. ``h0``, ``forbidden``, ``forbidden_tol``: the program's source and state
-    constraint (:class:`DensityOCP`). Raises what :meth:`DensityOCP.solve` raises (infeasible, solver failure)."""
+    ratio of Gaussian tails, which can take any value, and noise takes some paths there (benchmarks/RECIPES.md).
+    ``h0``, ``forbidden``, ``forbidden_tol``: the program's source and state constraint (:class:`DensityOCP`).
+    Raises what :meth:`DensityOCP.solve` raises (infeasible, solver failure)."""
     blend = LocalLQROptions() if blend is None else blend
     ocp = DensityOCP(generators, basis, system, program, solver, h0=h0, forbidden=forbidden,
                      forbidden_tol=forbidden_tol)
