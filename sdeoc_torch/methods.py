@@ -100,7 +100,7 @@ def _local_model(system: Any, design: DataDesign, options: LocalLQROptions, delt
                                   common_noise=bool(design.common_noise))
 
 
-def stabilising_local_lqr(system: Any, design: DataDesign, check: MonteCarloCheck,
+def stabilising_local_lqr(system: Any, design: DataDesign, check: MonteCarloCheck | None = None,
                           options: LocalLQROptions | None = None) -> tuple[LinearFeedback, dict[str, Any]]:
     """The local LQR of :func:`local_lqr_from_data` with its state weight ``Q`` multiplied by each factor of
     :data:`GAIN_LADDER` in turn until its closed loop on the simulator passes ``check`` (at most
@@ -108,22 +108,23 @@ def stabilising_local_lqr(system: Any, design: DataDesign, check: MonteCarloChec
     ``check.min_near_origin`` near the origin): policy iteration needs a first policy that stabilises the whole
     box, and the linearisation's law may hold only a neighbourhood of 0 (a gain that fades or a drift that grows
     towards the box edge). One fitted model serves every factor. If none passes, the local LQR itself (a higher
-    gain that does not pass either is no better start). Returns ``(law, record)``: the factor kept and every
-    factor's score."""
+    gain that does not pass either is no better start). ``check`` None or without paths: :data:`K0_CHECK`.
+    Returns ``(law, record)``: the factor kept and every factor's score."""
+    check = K0_CHECK if check is None or check.paths == 0 else check
     options = LocalLQROptions() if options is None else options
     model = _local_model(system, design, options, 0.0)
-    Q, origin_fixed = state_cost_matrix(system), noise_vanishes_at_origin(system)
+    Q, origin_fixed, dt = state_cost_matrix(system), noise_vanishes_at_origin(system), float(design.filled().dt)
     scores: dict[float, dict[str, float]] = {}
     laws: dict[float, LinearFeedback] = {}
+    kept, passed = GAIN_LADDER[0], False
     for factor in GAIN_LADDER:
         law = design_local_lqr(model, factor * Q, system.r, method=options.method,
                                discount=discount_of(system)).controller
-        laws[factor], scores[factor] = law, checked_closed_loop(system, law, check, float(design.filled().dt),
-                                                                design.seed)
+        laws[factor], scores[factor] = law, checked_closed_loop(system, law, check, dt, design.seed)
         if check_passed(scores[factor], check, origin_fixed):
+            kept, passed = factor, True
             break
-    kept = next((f for f in scores if check_passed(scores[f], check, origin_fixed)), GAIN_LADDER[0])
-    return laws[kept], {"q_factor": kept, "passed": check_passed(scores[kept], check, origin_fixed),
+    return laws[kept], {"q_factor": kept, "passed": passed,
                         "tried": [{"q_factor": f, **s} for f, s in scores.items()]}
 
 
@@ -253,7 +254,7 @@ def initial_policy(system: Any, k0: str | Tensor | Callable[[Tensor], Tensor] | 
     """``k0`` for :meth:`KoopmanPolicyIteration.fit`: "zero" (None), "lqr" (the stochastic LQR of the
     linearisation, :meth:`ControlAffineSDE.stochastic_lqr`), "local_lqr" (the local LQR fitted from one-step data
     near the origin, :func:`local_lqr_from_data` with ``design``'s step, noise mode and seed: no model needed),
-    "stabilising_lqr" (:func:`stabilising_local_lqr` with ``check``, default :data:`K0_CHECK`), "analytic" (the
+    "stabilising_lqr" (:func:`stabilising_local_lqr` with ``check``), "analytic" (the
     system's closed-form law), or a coefficient tensor / callable passed through."""
     if not isinstance(k0, str):
         return k0
@@ -266,8 +267,7 @@ def initial_policy(system: Any, k0: str | Tensor | Callable[[Tensor], Tensor] | 
     if k0 == "local_lqr":
         return local_lqr_from_data(system, DataDesign() if design is None else design).controller
     if k0 == "stabilising_lqr":
-        return stabilising_local_lqr(system, DataDesign() if design is None else design,
-                                     K0_CHECK if check is None or check.paths == 0 else check)[0]
+        return stabilising_local_lqr(system, DataDesign() if design is None else design, check)[0]
     return system.analytic_policy
 
 

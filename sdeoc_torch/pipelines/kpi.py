@@ -16,7 +16,7 @@ from ..control.closed_loop import SELECTION_RULE, best_closed_loop, checked_clos
 from ..control.kpi import KoopmanPolicyIteration
 from ..errors import DivergenceError, ValidationError
 from ..kpi_basis import KPIDictionary, with_cost_feature
-from ..methods import INITIAL_POLICIES, K0_CHECK, initial_policy, local_lqr_from_transitions, stabilising_local_lqr
+from ..methods import INITIAL_POLICIES, initial_policy, local_lqr_from_transitions, stabilising_local_lqr
 from ..options import (
     BasisSelection,
     DataDesign,
@@ -227,8 +227,7 @@ class KPIControl(Pipeline):
         "stabilising_lqr" goes to ``metrics["initial_policy"]``."""
         if self._k0 is None:
             if res.k0 == "stabilising_lqr":
-                law, self.metrics["initial_policy"] = stabilising_local_lqr(
-                    system, design, res.check if res.check.paths else K0_CHECK)
+                law, self.metrics["initial_policy"] = stabilising_local_lqr(system, design, res.check)
                 self._k0 = (law,)
             else:
                 self._k0 = (initial_policy(system, res.k0, design),)
