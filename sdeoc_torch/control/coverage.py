@@ -75,9 +75,7 @@ class CoverageWeight(CheckedModule):
     def forward(self, x: Tensor) -> Tensor:
         P = basis_features(self.basis, x, self.checks_inputs)
         a = self.coverage.to(dtype=P.dtype, device=P.device)
-        # the partition sum by the same product as the numerator: with every a_k = 1 the two round alike, so c is
-        # exactly 1 wherever the sum reaches the floor (and the inner law is used unmixed)
-        return ((P @ a) / (P @ torch.ones_like(a)).clamp_min(self.floor)).clamp(0.0, 1.0)
+        return ((P @ a) / P.sum(1).clamp_min(self.floor)).clamp(0.0, 1.0)
 
 
 class BoxWeight(CheckedModule):
