@@ -174,6 +174,9 @@ class KoopmanPolicyIteration:
             ``k`` ``(Kp, m)`` (the improved policy), ``change``, ``spectral_abscissa``, ``lambda``, ``stabilising``,
             ``residual``.
         device: of the data and the fit (default CPU).
+        generators: "data" (default: the design's one-step data) or "model" (with the pointwise closed loop: the
+            rows of the system's own fields ``f``, ``g``, ``s s'`` at the design's states, nothing sampled; for a
+            model that is known, e.g. an SDE fitted to a log, :class:`~sdeoc_torch.fitted_sde.FittedSDE`).
 
     Attributes set by :meth:`identify` (called by :meth:`fit`): ``L0`` ``(K, K)``, ``Lg`` ``(m, K, K)``, the sample
     states ``X`` ``(N, n)`` and their Gram ``G`` ``(K, K)``.
@@ -204,9 +207,16 @@ class KoopmanPolicyIteration:
         policy_basis: Basis | None = None,
         callbacks: Sequence[InfoCallback] = (),
         device: torch.device | str | None = None,
+        generators: str = "data",
     ) -> None:
         self._configure(system, basis, options, discount, check, policy_basis, callbacks, device)
         pointwise = self.options.closed_loop == "pointwise"
+        if generators not in ("data", "model"):
+            raise ValidationError(f"generators must be 'data' or 'model', got {generators!r}")
+        if generators == "model" and not pointwise:
+            raise ValidationError("generators = 'model' gives the pointwise rows of the model's fields: use "
+                                  "PolicyIterationOptions(closed_loop='pointwise')")
+        self._model_rows = generators == "model"
         self.design = resolve_design(_kpi_design(_option(design, DataDesign, "design", DataDesign(states="uniform")),
                                                  pointwise), system, basis)
         self.dt = self.design.dt
@@ -240,6 +250,7 @@ class KoopmanPolicyIteration:
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = torch.float64
         self._identified = False
+        self._model_rows = False  # the constructor's generators = "model"
         self._pointwise: PointwiseGenerators | None = None  # set by identify for closed_loop = "pointwise"
         # the problem's own discount: every evaluation solves (Lc - (gamma + lambda) I) W = -b, lambda -> 0
         self.gamma = discount_of(system)
@@ -335,7 +346,11 @@ class KoopmanPolicyIteration:
     def identify(self) -> None:
         """Estimate ``L0`` ``(K, K)``, ``Lg`` ``(m, K, K)`` and the sample moments. Called by :meth:`fit`."""
         pointwise = self._given is None and self.options.closed_loop == "pointwise"
-        if pointwise:
+        if pointwise and self._model_rows:  # the model's own fields at the design's states: nothing sampled
+            self._pointwise = PointwiseGenerators.from_model(self.basis, self.system, self.sampler.initial_states(),
+                                                             self.dtype)
+            self.X = self._pointwise.X
+        elif pointwise:
             self._pointwise = PointwiseGenerators(self.basis, self.sampler, self.design.modes(self.system.m),
                                                   self.system.m, bool(self.design.common_noise), self.dtype)
             self.X = self._pointwise.X

@@ -58,6 +58,24 @@ class PointwiseGenerators:
         coef = torch.linalg.pinv(U) @ torch.stack(means).reshape(len(inputs), -1)  # (1 + m, N n)
         drifts = coef.reshape(m + 1, *X.shape) / dt  # b0, bg_0, ..., bg_{m-1}
         sigma = torch.stack(covs).mean(0) / dt  # (N, n, n)
+        self._set_rows(basis, X, drifts, sigma, dtype)
+
+    @classmethod
+    def from_model(cls, basis: Any, system: Any, X: Tensor, dtype: torch.dtype = torch.float64
+                   ) -> PointwiseGenerators:
+        """The rows of a model whose fields are known (``system.f``, ``system.g``, ``system.diffusion``) at the
+        states ``X`` ``(N, n)``: ``b0 = f``, ``bg_j = g_j``, ``Sigma = s s'`` exactly, no sampling (e.g. an SDE
+        fitted to a log, :class:`~sdeoc_torch.fitted_sde.FittedSDE`)."""
+        self = cls.__new__(cls)
+        X = X.to(dtype)
+        with torch.no_grad():
+            f, g, s = system.f(X).to(dtype), system.g(X).to(dtype), system.diffusion(X).to(dtype)
+        drifts = torch.cat([f.unsqueeze(0), g.permute(2, 0, 1)])  # (1 + m, N, n)
+        self._set_rows(basis, X, drifts, s @ s.transpose(1, 2), dtype)
+        return self
+
+    def _set_rows(self, basis: Any, X: Tensor, drifts: Tensor, sigma: Tensor, dtype: torch.dtype) -> None:
+        """``X``, ``Phi`` and the rows ``A0``, ``Ag`` from the drifts ``(1 + m, N, n)`` and ``Sigma`` ``(N, n, n)``."""
         self.X = X
         self.Phi = torch.cat([basis(X[s:s + _BATCH]).to(dtype) for s in range(0, X.shape[0], _BATCH)])
         self.A0, self.Ag = _generator_rows(basis, X, drifts, sigma, dtype)

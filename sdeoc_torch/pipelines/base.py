@@ -137,6 +137,11 @@ class Pipeline:
     def method_stages(self, system: Any, reporter: Reporter) -> Iterator[Stage]:
         raise NotImplementedError
 
+    def use_model_generators(self) -> None:
+        """Take the generators from the system's own fields from now on (a method without that choice refuses)."""
+        raise ValidationError(f"{type(self).__name__} cannot take its generators from a model's fields, so it "
+                              "cannot run on an SDE fitted to a log: use data.model = 'generators'")
+
     def hparams(self) -> dict[str, Any]:
         """Flat hyper-parameters for the HPARAMS view (numbers and strings)."""
         return {}
@@ -151,7 +156,13 @@ class Pipeline:
         self.system = system
         self.reporter = reporter
         task = system if self.source is None else self.source.task_for(system)
-        yield from self.method_stages(task, reporter)
+        if self.source is not None and self.source.fits_sde:  # the designed recipe on the SDE fitted to the log
+            yield StepStage("data", 1, lambda _: self.source.load())  # type: ignore[union-attr]
+            yield StepStage("sde_fit", 1, lambda _: self.source.fit_model())  # type: ignore[union-attr]
+            self.use_model_generators()  # the fitted fields are known: no one-step data are drawn from the model
+            yield from self.method_stages(self.source.model, reporter)
+        else:
+            yield from self.method_stages(task, reporter)
         if self.controller is None:
             raise ValidationError(f"{type(self).__name__} finished its stages without producing a controller")
         # warns; records for metrics.json (the closed loop needs dynamics: a task alone is noted as unchecked)
@@ -161,16 +172,25 @@ class Pipeline:
         if evaluation is not None and system is not None:
             yield from self._evaluation_stages(system, evaluation)
 
+    @property
+    def regressed_log(self) -> LogSource | None:
+        """The log whose generators the method regresses itself (``data.model = "generators"``); None without a
+        log, or when the method runs its designed recipe on the SDE fitted to the log (``data.model = "sde"``)."""
+        return self.source if self.source is not None and not self.source.fits_sde else None
+
     def held_out_generators(self) -> tuple[Any, Any] | None:
         """``(generators, basis)`` that the held-out validation judges (a method run on a log returns them; the
         default None skips the validation)."""
         return None
 
     def _validate(self) -> dict[str, float]:
-        fitted = self.held_out_generators()
-        if fitted is None or self.source is None:
-            return {}
-        res = self.source.validate(*fitted)
+        if self.source is not None and self.source.model is not None:
+            res = self.source.validate_model(self.source.model)
+        else:
+            fitted = self.held_out_generators()
+            if fitted is None or self.source is None:
+                return {}
+            res = self.source.validate(*fitted)
         self.metrics["validation"] = res
         return {"validation/relative_median": res["relative_median"], "validation/relative_max": res["relative_max"],
                 "validation/train_relative_median": res["train_relative_median"]}

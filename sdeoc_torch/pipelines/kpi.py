@@ -142,7 +142,7 @@ class KPIControl(Pipeline):
     def resolve(self, n: int) -> _Resolved:
         """The run's basis, ``k0`` and options for an ``n``-dimensional system (see the class docstring)."""
         # a log has no per-state realisations for the pointwise closed loop: it keeps the monomial defaults
-        dictionary = self.basis_spec is None and self.source is None
+        dictionary = self.basis_spec is None and self.regressed_log is None
         return _Resolved(
             basis=self.basis_spec if self.basis_spec is not None else (
                 KPIDictionary() if dictionary and n <= 2 else _default_basis(n)),
@@ -155,6 +155,9 @@ class KPIControl(Pipeline):
                 MonteCarloCheck(paths=DICTIONARY_CHECK_PATHS, min_near_origin=DICTIONARY_NEAR_ORIGIN)
                 if dictionary else MonteCarloCheck()))
 
+    def use_model_generators(self) -> None:
+        self.estimation = replace(self.estimation or EstimationOptions(), generators="model")
+
     def hparams(self) -> dict[str, Any]:
         r = self.resolved
         opts = (PolicyIterationOptions(), DiscountOptions(), MonteCarloCheck()) if r is None else (
@@ -164,9 +167,9 @@ class KPIControl(Pipeline):
 
     def method_stages(self, system: Any, reporter: Reporter) -> Iterator[Stage]:
         self.resolved = res = self.resolve(int(system.n))
-        if self.source is not None:  # a log: L0, Lg once from it, the projected closed loop, no simulator call
+        if self.regressed_log is not None:  # a log: L0, Lg once from it, the projected closed loop, no simulator
             basis, pbasis, _ = self._bases(system, res.basis)
-            yield from self._logged_stages(system, basis, pbasis, self.source, reporter, res)
+            yield from self._logged_stages(system, basis, pbasis, self.regressed_log, reporter, res)
             return
         degrees = self.selection.degrees_for(int(system.n), self.basis_spec is None, simulator=True)
         if len(degrees) < 2:
@@ -184,7 +187,7 @@ class KPIControl(Pipeline):
         basis = cast(Basis, build_basis(spec, system, design=self.design))
         pbasis = None if self.policy_basis_spec is None else cast(Basis, build_basis(
             self.policy_basis_spec, system, "policy_basis", self.design))
-        if self.basis_spec is not None or self.source is not None:
+        if self.basis_spec is not None or self.regressed_log is not None:
             return basis, pbasis, True
         basis, base = with_cost_feature(basis, system, self.design.seed)
         if base is None:
@@ -197,8 +200,9 @@ class KPIControl(Pipeline):
         the selection the law is scored instead of finished, and a DivergenceError is recorded, not raised."""
         basis, pbasis, value_saved = self._bases(system, spec)
         self._value_saved = value_saved
+        model = self.estimation is not None and self.estimation.generators == "model"
         kpi = KoopmanPolicyIteration(system, basis, self.design, res.options, res.discount, res.check,
-                                     policy_basis=pbasis)
+                                     policy_basis=pbasis, generators="model" if model else "data")
         log_iteration = self._iteration_logger(reporter)
 
         def identify(_: int) -> dict[str, float]:
@@ -308,7 +312,7 @@ class KPIControl(Pipeline):
         yield StepStage("policy_iteration", 1, iterate, finish=lambda: self._finish(task, reporter))
 
     def held_out_generators(self) -> tuple[Any, Any] | None:
-        return None if self.source is None or self.generators is None else (self.generators, self.basis)
+        return None if self.regressed_log is None or self.generators is None else (self.generators, self.basis)
 
     def _evaluation_figures(self, system: Any, reporter: Reporter, cfg: EvaluationConfig) -> dict[str, float]:
         out = super()._evaluation_figures(system, reporter, cfg)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -23,6 +23,7 @@ from ..bases import centres_box
 from ..basis_factories import GRID_SCALE
 from ..diagnostics import COVERAGE_MIN, relative_coverage
 from ..errors import ValidationError
+from ..fitted_sde import FittedSDE, SDEFitOptions, fit_rows, fit_sde
 from ..operators import TransferGenerators, generators_from_transitions
 from ..options import EstimationOptions
 from ..progress import advance, note
@@ -37,7 +38,11 @@ from ..transitions import (
     uniformising_weights,
 )
 
-__all__ = ["STATE_BOX_SHARE", "VALIDATION_ROWS", "LoggedData", "LogSource"]
+__all__ = ["LOG_MODELS", "STATE_BOX_SHARE", "VALIDATION_ROWS", "LoggedData", "LogSource"]
+
+#: how a method uses a log: "sde" fits a control-affine SDE to it (:func:`~sdeoc_torch.fitted_sde.fit_sde`) and runs
+#: the method's designed-data recipe on that model; "generators" regresses the method's generators on the log itself
+LOG_MODELS = ("sde", "generators")
 
 #: the share of the logged states (per coordinate) inside the box a basis on the data covers
 STATE_BOX_SHARE = 0.99
@@ -57,6 +62,9 @@ class LoggedData:
         split_seed: the seed of that split.
         nonfinite: "error" (refuse a row holding NaN or inf) or "drop" (drop such rows, with a warning).
         chunk_size: transitions per streamed chunk of the estimation (working memory).
+        model: a key of :data:`LOG_MODELS`: "sde" (default; measured on logs whose state density is far from
+            uniform, benchmarks/LOGGED.md) or "generators" (the regression of the generators on the log).
+        sde: the field regression of ``model = "sde"`` (:class:`~sdeoc_torch.fitted_sde.SDEFitOptions`).
     """
 
     path: str | None = None
@@ -64,6 +72,8 @@ class LoggedData:
     split_seed: int = 0
     nonfinite: str = "error"
     chunk_size: int = 65536
+    model: str = "sde"
+    sde: SDEFitOptions = field(default_factory=SDEFitOptions)
 
     def __post_init__(self) -> None:
         if self.path is not None and not isinstance(self.path, str):
@@ -75,6 +85,10 @@ class LoggedData:
         object.__setattr__(self, "held_out", float(self.held_out))
         object.__setattr__(self, "split_seed", check_int(self.split_seed, "data.split_seed", minimum=0))
         object.__setattr__(self, "chunk_size", check_int(self.chunk_size, "data.chunk_size"))
+        if self.model not in LOG_MODELS:
+            raise ValidationError(f"data.model must be one of {LOG_MODELS}, got {self.model!r}")
+        if not isinstance(self.sde, SDEFitOptions):
+            raise ValidationError(f"data.sde must be SDEFitOptions, got {type(self.sde).__name__}")
 
 
 class _CountedChunks:
@@ -122,6 +136,19 @@ class LogSource:
         self.task: Task | None = task
         self.train: TransitionData | None = None
         self.held: TransitionData | None = None
+        self.model: FittedSDE | None = None
+
+    @property
+    def fits_sde(self) -> bool:
+        """Whether the methods run their designed recipe on an SDE fitted to the log (``options.model``)."""
+        return self.options.model == "sde"
+
+    def fit_model(self) -> dict[str, float]:
+        """The ``sde_fit`` stage: :attr:`model`, the SDE fitted to the training split (after :meth:`load`)."""
+        train, _ = self.splits()
+        self.model = fit_sde(train, self._task(), self.options.sde)
+        return {"sde/N_fit": float(self.model.meta["N_fit"]),
+                "sde/residual_share": float(self.model.meta["residual_share"])}
 
     def task_for(self, system: Any) -> Task:
         """The task the method reads: the given one (checked against ``system`` when there is one), else the cost
@@ -256,6 +283,34 @@ class LogSource:
                 "relative_median": float(torch.tensor(rel_h).median()),
                 "relative_max": float(torch.tensor(rel_h).max()),
                 "train_relative_median": float(torch.tensor(rel_t).median())}
+
+    def validate_model(self, model: FittedSDE) -> dict[str, Any]:
+        """One-step prediction of the state by the fitted SDE on the held-out episodes, in the form of
+        :meth:`validate` with the state's coordinates as the observables: ``y ~ x + dt (f(x) + g(x) u)`` against
+        ``y ~ x``; also ``noise_calibration``, the held-out mean of ``|y - x - dt (f + g u)|^2`` over ``dt tr a(x)``
+        (1 when the fitted noise has the log's size). Only transitions in the model's fit box count (beyond it the
+        fields are an extrapolation)."""
+        scale = float(model.meta["scale"])
+        train, held = (fit_rows(part, self._task(), scale) for part in self.splits())
+        n_rows = min(held.N, train.N, VALIDATION_ROWS)
+        out = {}
+        for name, part in (("held", held), ("train", train)):
+            rows = part.subset(torch.arange(n_rows, device=part.x.device))
+            with torch.no_grad():
+                step = rows.dt * model.drift(rows.x, rows.u)
+                res, base = rows.y - rows.x - step, rows.y - rows.x
+                s = model.noise(rows.x)
+                spread = rows.dt * s.square().sum((1, 2))
+            rmse, rmse0 = res.square().mean(0).sqrt(), base.square().mean(0).sqrt()
+            out[name] = {"rmse": rmse.tolist(), "rmse_persistence": rmse0.tolist(),
+                         "relative": (rmse / rmse0.clamp_min(1e-300)).tolist(),
+                         "calibration": float(res.square().sum(1).mean() / spread.mean().clamp_min(1e-300))}
+        rel_h, rel_t = out["held"]["relative"], out["train"]["relative"]
+        return {"n_held": n_rows, "rmse": out["held"]["rmse"], "rmse_persistence": out["held"]["rmse_persistence"],
+                "relative": rel_h, "train_relative": rel_t, "relative_median": float(torch.tensor(rel_h).median()),
+                "relative_max": float(torch.tensor(rel_h).max()),
+                "train_relative_median": float(torch.tensor(rel_t).median()),
+                "noise_calibration": out["held"]["calibration"], "model": model.meta}
 
     def _task(self) -> Task:
         if self.task is None:

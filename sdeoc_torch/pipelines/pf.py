@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from typing import Any, cast
 
 import torch
@@ -112,13 +112,16 @@ class PFControl(Pipeline):
         self.result: Any = None
         self.local: Any = None
 
+    def use_model_generators(self) -> None:
+        self.estimation = replace(self.estimation, generators="model")
+
     def hparams(self) -> dict[str, Any]:
         return {"method": "pf", **flat_options(design=self.design, estimation=self.estimation, program=self.program,
                                                solver=self.solver, local=self.local_options)}
 
     def method_stages(self, system: Any, reporter: Reporter) -> Iterator[Stage]:
-        if self.source is not None:  # a log: the data, generators and local LQR from it, no simulator call
-            yield from self._logged_stages(system, self.source, reporter)
+        if self.regressed_log is not None:  # a log: the data, generators and local LQR from it, no simulator call
+            yield from self._logged_stages(system, self.regressed_log, reporter)
             return
         spec = self.basis_spec if self.basis_spec is not None else _default_basis()
         scales = self.selection.scales_for(int(system.n), self.basis_spec is None, simulator=True)
@@ -180,7 +183,7 @@ class PFControl(Pipeline):
         basis = build_basis(spec, system, design=self.design)
         self.basis = basis
         # the region left to the local LQR from the simulator's data; a log has none: the spacing rule
-        self.program = resolve_program(self.program, basis, system if self.source is None else None, self.design)
+        self.program = resolve_program(self.program, basis, system if self.regressed_log is None else None, self.design)
         reporter.scalar("pf/K", float(cast(int, basis.K)), 0)  # a GaussianRBF-like basis (DensityOCP checks K)
         return basis
 
@@ -236,7 +239,7 @@ class PFControl(Pipeline):
         return out
 
     def held_out_generators(self) -> tuple[Any, Any] | None:
-        return None if self.source is None else (self.generators, self.basis)
+        return None if self.regressed_log is None else (self.generators, self.basis)
 
     def _model_generators(self, system: Any, basis: nn.Module) -> dict[str, float]:
         self.generators = galerkin_generators(system, basis, mass_correction=bool(self.estimation.mass_correction))

@@ -26,6 +26,10 @@ from sdeoc_torch.transitions import TransitionData, save_transitions
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 
 
+#: the regression of the generators on the log itself (the default fits an SDE to it instead)
+_REGRESSION = LoggedData(model="generators")
+
+
 def _log(system, n: int, path: Path, seed: int = 0) -> Path:
     opts = st.ExplorationOptions(amplitude=5.0, hold=5, episode_length=100, n_transitions=n, seed=seed)
     save_transitions(path, st.collect(system, opts, dt=0.01))
@@ -58,6 +62,7 @@ method:
   class_path: sdeoc_torch.pipelines.PFControl
   init_args:
     basis: {class_path: sdeoc_torch.basis_factories.RBFGrid, init_args: {num_per_dim: 6}}
+data: {model: generators}
 evaluation: {n_paths: 40, T: 4.0, dt: 0.01, hjb_num: [31, 31], plot_paths: 0, baselines: [lqr_linearization]}
 """
 
@@ -68,7 +73,7 @@ method:
   init_args:
     basis: {class_path: sdeoc_torch.basis_factories.MonomialBasis, init_args: {degree: [1, 4]}}
     policy_iteration: {closed_loop: projected}
-data: {held_out: 0.25, split_seed: 3}
+data: {held_out: 0.25, split_seed: 3, model: generators}
 evaluation: {n_paths: 100, T: 6.0, dt: 0.01, hjb_num: [41, 41], plot_paths: 0, baselines: [analytic]}
 """
 
@@ -146,7 +151,7 @@ def test_task_and_system_must_agree(tmp_path, luo_log, train_module, capsys) -> 
 
 
 def test_a_task_needs_a_log(tmp_path, train_module, capsys) -> None:
-    text = _KPI.replace("data: {held_out: 0.25, split_seed: 3}\n", "").replace(
+    text = _KPI.replace("data: {held_out: 0.25, split_seed: 3, model: generators}\n", "").replace(
         "system: {class_path: sdeoc_torch.systems.Luo2dKPI}", "task: {n: 2, m: 1, box: [[-2, 2], [-2, 2]], r: 1.0, "
         "q_matrix: [[1, 0], [0, 1]]}")
     with pytest.raises(SystemExit):
@@ -182,17 +187,23 @@ class _WatchedDuffing(DuffingPF):
         return super().noise(x)
 
 
-def test_estimation_never_calls_the_system(duffing_log) -> None:
+@pytest.mark.parametrize("model", ["generators", "sde"])
+def test_estimation_never_calls_the_system(duffing_log, model) -> None:
     system = _WatchedDuffing()
-    pipe = PFControl(basis=RBFGrid(num_per_dim=6)).use_log(LogSource(LoggedData(path=str(duffing_log))))
+    pipe = PFControl(basis=RBFGrid(num_per_dim=6)).use_log(LogSource(LoggedData(path=str(duffing_log), model=model)))
     cfg = st.pipelines.EvaluationConfig(n_paths=40, T=4.0, dt=0.01, hjb_num=[31, 31], plot_paths=0, baselines=[])
     run_pipeline(pipe, system, evaluation=cfg)
     assert not [c for c in system.calls if c in system.method_stages]
+    # every call of the dynamics comes from the judge (or from the diagnostics of the finished law, no stage)
+    assert {c for c in system.calls} <= {None, "reference", "evaluate"}
+    assert ("sde_fit" in pipe.timings) == (model == "sde")
     assert "evaluate" in system.calls  # the judge simulated the system, after the estimation
     assert isinstance(pipe.system, _WatchedDuffing) and isinstance(pipe.source.task, Task)
     # the law judged afterwards by a normal system
     res = evaluate_controllers(DuffingPF(), {"method": pipe.controller}, n_paths=40, T=4.0, dt=0.01, seed=2)
-    assert math.isfinite(res.scores["method"].J) and res.scores["method"].stabilised >= 0.5
+    score = res.scores["method"]
+    # x0 ~ U(D) has mean norm ~1.5: in 4 s every path is pulled well in (a 6 x 6 basis from a small log)
+    assert math.isfinite(score.J) and score.n_diverged == 0 and score.mean_final_norm < 0.5
 
 
 def test_a_log_that_covers_part_of_the_box(tmp_path) -> None:
@@ -204,7 +215,7 @@ def test_a_log_that_covers_part_of_the_box(tmp_path) -> None:
                                  start_box=[[-2.0, 0.3], [-1.0, 1.0]])
     log = st.collect(system, opts, dt=0.01)
     assert float(log.x[:, 0].max()) < 1.0  # the log never reaches the right of D
-    pipe = PFControl(basis=RBFGrid(num_per_dim=8)).use_log(LogSource(log))
+    pipe = PFControl(basis=RBFGrid(num_per_dim=8)).use_log(LogSource(log, options=_REGRESSION))
     cfg = st.pipelines.EvaluationConfig(n_paths=20, T=2.0, dt=0.01, hjb_num=[31, 31], plot_paths=0, baselines=[])
     run_pipeline(pipe, system, evaluation=cfg)
     assert pipe.metrics["recipe"]["removed_without_data"] > 0
@@ -213,7 +224,8 @@ def test_a_log_that_covers_part_of_the_box(tmp_path) -> None:
     right = torch.tensor([[1.8, 0.0], [1.8, 1.5], [2.0, -1.0]], dtype=torch.float64)
     assert float(ctrl.weight(right).max()) < 0.5  # mostly the local LQR where the log never went
     assert float(ctrl.weight(log.x[:5000]).median()) > 0.95  # the P-F law where the log is
-    off = PFControl(basis=RBFGrid(num_per_dim=8), local=LocalLQROptions(coverage_share=0.0)).use_log(LogSource(log))
+    off = PFControl(basis=RBFGrid(num_per_dim=8), local=LocalLQROptions(coverage_share=0.0)).use_log(
+        LogSource(log, options=_REGRESSION))
     run_pipeline(off, system, evaluation=cfg)
     # share 0: no hand-over for thin data, only past the outermost bumps (1 on the centres' box)
     assert isinstance(off.controller, CoveredController) and isinstance(off.controller.inner, BlendedController)

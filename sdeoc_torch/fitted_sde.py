@@ -1,0 +1,184 @@
+"""A control-affine SDE fitted to a log: the drift, the input fields and the diffusion regressed on monomials.
+
+For ``dx = (f(x) + g(x) u) dt + s(x) dW`` a logged step ``(x, u) -> y`` of length ``dt`` has
+
+    E[y - x | x, u] = (f(x) + g(x) u) dt + O(dt^2),    Cov[y - x | x, u] = s(x) s(x)' dt + O(dt^2),
+
+so least squares of ``(y - x) / dt`` on ``[phi(x), u_1 phi(x), ..., u_m phi(x)]`` (``phi``: the monomials of degree
+``0..degree``) estimates ``f`` and the columns of ``g`` (the Kramers-Moyal regression of one successor per state),
+and least squares of the residuals' products ``r r' / dt`` on ``phi`` estimates ``a = s s'``. The fitted
+:class:`FittedSDE` is a :class:`~sdeoc_torch.systems.ControlAffineSDE` with the task's cost: every designed-data
+recipe (its one-step data, the local LQR, the closed-loop checks and the basis selection) then runs on it unchanged,
+and only the fitted fields stand for the plant. Where the log is thin the fields are the polynomials' extrapolation;
+they are fitted on the transitions that start in ``scale`` times the task's box, where the law is wanted.
+
+The origin: a task without a discount has a finite cost only if the origin is an equilibrium and the noise
+vanishes there (:meth:`~sdeoc_torch.task.Task.noise_vanishes_at_origin`); then ``f`` and ``a`` are regressed on
+the monomials without the constant, so that the fitted drift and noise vanish at 0 exactly (a fitted offset of
+``f(0)`` would move the equilibrium to where the noise and the cost are not zero, and the cost of every law would
+grow without bound). ``a(x)`` is projected on the positive semidefinite cone
+state by state and the noise factor is its symmetric square root (``p = n``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ._validation import check_int, check_positive
+from .bases import Monomials
+from .errors import ValidationError
+from .systems.base import ControlAffineSDE
+from .transitions import TransitionData
+
+__all__ = ["SDE_FIT_ROWS_PER_UNKNOWN", "SDEFitOptions", "FittedSDE", "fit_rows", "fit_sde"]
+
+#: transitions needed in the fit box per regression unknown (the drift regression has ``(1 + m) K`` per state
+#: coordinate): a fit from fewer is refused with the counts
+SDE_FIT_ROWS_PER_UNKNOWN = 20
+
+
+@dataclass(frozen=True)
+class SDEFitOptions:
+    """How :func:`fit_sde` regresses the fields of a log.
+
+    Attributes:
+        degree: the monomials' highest degree (the drift, each input field and the diffusion alike).
+        scale: the fit uses the transitions whose state lies in ``scale`` times the task's box (about its centre).
+        reg: ridge term of the normal equations, relative to their mean diagonal.
+        chunk_size: transitions per chunk of the normal equations (working memory).
+    """
+
+    degree: int = 3
+    scale: float = 1.0
+    reg: float = 1e-10
+    chunk_size: int = 262144
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "degree", check_int(self.degree, "sde.degree", minimum=1))
+        object.__setattr__(self, "scale", check_positive(self.scale, "sde.scale"))
+        object.__setattr__(self, "reg", check_positive(self.reg, "sde.reg", allow_zero=True))
+        object.__setattr__(self, "chunk_size", check_int(self.chunk_size, "sde.chunk_size"))
+
+
+def _psd_sqrt(a: Tensor) -> Tensor:
+    """The symmetric square root of each ``(n, n)`` matrix of ``a`` after its projection on the PSD cone."""
+    ev, vec = torch.linalg.eigh(0.5 * (a + a.transpose(-1, -2)))
+    return vec @ torch.diag_embed(ev.clamp_min(0.0).sqrt()) @ vec.transpose(-1, -2)
+
+
+class FittedSDE(ControlAffineSDE):
+    """``f(x) = Cf' phi(x)``, ``g_j(x) = Cg_j' phi(x)``, ``noise(x) = (Ca' phi_a(x))^(1/2)``, with the cost of
+    ``task`` (its ``q``, ``r``, ``discount``, box and name). Made by :func:`fit_sde`.
+
+    Args:
+        task: a :class:`~sdeoc_torch.task.Task` (or any object with ``n``, ``m``, ``box``, ``q``, ``r``).
+        degree: the monomials' degree of the fields.
+        drift_coef: ``(K_0, n)`` coefficients of ``f``; input_coef: ``(m, K, n)`` of the ``g_j``.
+        diffusion_coef: ``(K_0, n (n + 1) / 2)`` coefficients of the upper triangle of ``a``.
+        noise_free_origin: whether ``f`` and ``a`` are fitted without the constant (both vanish at 0; ``K_0 =
+            K - 1``).
+        meta: JSON-able record of the fit.
+    """
+
+    def __init__(self, task: Any, degree: int, drift_coef: Tensor, input_coef: Tensor, diffusion_coef: Tensor,
+                 noise_free_origin: bool, meta: dict[str, Any] | None = None) -> None:
+        q_matrix = getattr(task, "q_matrix", None)
+        super().__init__(n=int(task.n), m=int(task.m), p=int(task.n), sigma=1.0, r=float(task.r), box=task.box,
+                         name=f"{getattr(task, 'name', 'task')} (fitted SDE)", q_matrix=q_matrix,
+                         discount=float(getattr(task, "discount", 0.0)))
+        self._task = task
+        self.phi, self.phi0 = Monomials(self.n, (0, degree)), Monomials(self.n, (int(noise_free_origin), degree))
+        self.drift_coef, self.input_coef = drift_coef.to(torch.float64), input_coef.to(torch.float64)
+        self.diffusion_coef = diffusion_coef.to(torch.float64)
+        self.meta = dict(meta or {})
+        self._upper = torch.triu_indices(self.n, self.n)
+
+    def q(self, x: Tensor) -> Tensor:
+        return torch.as_tensor(self._task.q(x))
+
+    def f(self, x: Tensor) -> Tensor:
+        return (self.phi0(x.to(torch.float64)) @ self.drift_coef).to(x.dtype)
+
+    def g(self, x: Tensor) -> Tensor:
+        out = torch.einsum("bk,jkn->bnj", self.phi(x.to(torch.float64)), self.input_coef)
+        return out.to(x.dtype)
+
+    def noise(self, x: Tensor) -> Tensor:
+        vals = self.phi0(x.to(torch.float64)) @ self.diffusion_coef  # (B, n (n + 1) / 2)
+        a = vals.new_zeros(x.shape[0], self.n, self.n)
+        a[:, self._upper[0], self._upper[1]] = vals
+        a[:, self._upper[1], self._upper[0]] = vals
+        return _psd_sqrt(a).to(x.dtype)
+
+
+def fit_rows(data: TransitionData, task: Any, scale: float) -> TransitionData:
+    """The transitions whose state lies in ``scale`` times the task's box about its centre (the rows a fit uses,
+    and where its fields are more than an extrapolation)."""
+    box = torch.as_tensor(task.box, dtype=torch.float64).to(data.x.device)
+    mid, half = box.mean(dim=1), 0.5 * scale * (box[:, 1] - box[:, 0])
+    return data.subset(((data.x - mid).abs() <= half).all(dim=1))
+
+
+def _chunks(data: TransitionData, size: int) -> Iterator[tuple[Tensor, Tensor, Tensor]]:
+    for s in range(0, data.N, size):
+        yield data.x[s:s + size], data.u[s:s + size], data.y[s:s + size]
+
+
+def _solve(A: Tensor, B: Tensor, reg: float) -> Tensor:
+    ridge = reg * float(A.diagonal().mean().clamp_min(1e-300))
+    return torch.linalg.solve(A + ridge * torch.eye(A.shape[0], dtype=A.dtype), B)
+
+
+def _drift_rows(phi0: Monomials, phi: Monomials, x: Tensor, u: Tensor) -> Tensor:
+    """``[phi0(x), u_1 phi(x), ..., u_m phi(x)]``: the regressors of the drift ``f`` and the input fields."""
+    p = phi(x)
+    return torch.cat([phi0(x)] + [u[:, j:j + 1] * p for j in range(u.shape[1])], dim=1)
+
+
+def fit_sde(data: TransitionData, task: Any, options: SDEFitOptions | None = None) -> FittedSDE:
+    """The :class:`FittedSDE` of the transitions ``data`` (``x``, ``u``, ``y``, ``dt``) for ``task`` (module
+    docstring). Raises ValidationError when fewer than :data:`SDE_FIT_ROWS_PER_UNKNOWN` transitions per unknown
+    start in the fit box (the message gives both counts), or when ``u``'s columns differ from ``task.m``."""
+    opts = SDEFitOptions() if options is None else options
+    if not isinstance(data, TransitionData):
+        raise ValidationError(f"data must be a TransitionData, got {type(data).__name__}")
+    n, m = int(task.n), int(task.m)
+    if data.n != n or data.m != m:
+        raise ValidationError(f"the log has n = {data.n}, m = {data.m}; the task has n = {n}, m = {m}")
+    rows = fit_rows(data, task, opts.scale)
+    noise_free = bool(task.noise_vanishes_at_origin())
+    phi, phi0 = Monomials(n, (0, opts.degree)), Monomials(n, (int(noise_free), opts.degree))
+    unknowns = phi0.K + m * phi.K
+    need = SDE_FIT_ROWS_PER_UNKNOWN * unknowns
+    if rows.N < need:
+        raise ValidationError(f"fit_sde: {rows.N} transitions start in {opts.scale} x the task's box, {need} are "
+                              f"needed for monomials of degree {opts.degree} (n = {n}, m = {m}): log more of the "
+                              "box, or lower sde.degree")
+    dt = float(rows.dt)
+    A = torch.zeros(unknowns, unknowns, dtype=torch.float64)
+    B = torch.zeros(unknowns, n, dtype=torch.float64)
+    for x, u, y in _chunks(rows, opts.chunk_size):
+        Z = _drift_rows(phi0, phi, x, u)
+        A += Z.T @ Z
+        B += Z.T @ ((y - x) / dt)
+    coef = _solve(A, B, opts.reg)
+    upper = torch.triu_indices(n, n)
+    A2 = torch.zeros(phi0.K, phi0.K, dtype=torch.float64)
+    B2 = torch.zeros(phi0.K, upper.shape[1], dtype=torch.float64)
+    sq_res, sq_inc = 0.0, 0.0
+    for x, u, y in _chunks(rows, opts.chunk_size):
+        res = y - x - _drift_rows(phi0, phi, x, u) @ coef * dt
+        p = phi0(x)
+        A2 += p.T @ p
+        B2 += p.T @ (res[:, upper[0]] * res[:, upper[1]] / dt)
+        sq_res, sq_inc = sq_res + float(res.square().sum()), sq_inc + float((y - x).square().sum())
+    meta = {"degree": opts.degree, "scale": opts.scale, "N_fit": rows.N, "N": data.N, "dt": dt,
+            "noise_free_origin": noise_free, "drift_unknowns": unknowns * n,
+            "residual_share": sq_res / max(sq_inc, 1e-300)}
+    input_coef = coef[phi0.K:].reshape(m, phi.K, n)
+    return FittedSDE(task, opts.degree, coef[:phi0.K], input_coef, _solve(A2, B2, opts.reg), noise_free, meta)

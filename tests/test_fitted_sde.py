@@ -1,0 +1,147 @@
+"""fit_sde against the fields of a known SDE, its refusals, and KPI's pointwise rows of a known model."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from sdeoc_torch.bases import Monomials
+from sdeoc_torch.control import KoopmanPolicyIteration
+from sdeoc_torch.control.kpi_pointwise import PointwiseGenerators
+from sdeoc_torch.errors import ValidationError
+from sdeoc_torch.fitted_sde import FittedSDE, SDEFitOptions, fit_rows, fit_sde
+from sdeoc_torch.options import PolicyIterationOptions
+from sdeoc_torch.systems import ControlAffineSDE, DuffingPF
+from sdeoc_torch.task import Task
+from sdeoc_torch.transitions import TransitionData
+
+
+class _Cubic(ControlAffineSDE):
+    """x1' = x2, x2' = x1 - x1^3 - 0.5 x2 + (1 + 0.5 x1^2) u; noise (0.4 x1, 0.3 x2) on x2 (two Wiener
+    processes): every field a polynomial of degree <= 3 (a = s s' of degree 2), so degree 3 holds them exactly."""
+
+    def __init__(self, discount: float = 0.0, additive: float = 0.0) -> None:
+        super().__init__(n=2, m=1, p=2, sigma=1.0, r=1.0, box=((-2.0, 2.0), (-2.0, 2.0)), name="cubic",
+                         q_matrix=torch.eye(2, dtype=torch.float64), discount=discount)
+        self.additive = additive
+
+    def f(self, x):
+        return torch.stack((x[:, 1], x[:, 0] - x[:, 0] ** 3 - 0.5 * x[:, 1]), dim=-1)
+
+    def g(self, x):
+        gx = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype)
+        gx[:, 1, 0] = 1.0 + 0.5 * x[:, 0] ** 2
+        return gx
+
+    def noise(self, x):
+        s = torch.zeros(x.shape[0], 2, 2, dtype=x.dtype)
+        s[:, 1, 0], s[:, 1, 1] = 0.4 * x[:, 0], 0.3 * x[:, 1]
+        s[:, 0, 0] = self.additive
+        return s
+
+
+def _transitions(system: ControlAffineSDE, N: int, seed: int = 0, dt: float = 0.01) -> TransitionData:
+    """One Euler-Maruyama step from N uniform states of 1.2 x D with inputs uniform in [-3, 3]: the increment's
+    conditional mean and covariance are exactly (f + g u) dt and s s' dt."""
+    gen = torch.Generator().manual_seed(seed)
+    x = 4.8 * torch.rand(N, 2, generator=gen, dtype=torch.float64) - 2.4
+    u = 6.0 * torch.rand(N, 1, generator=gen, dtype=torch.float64) - 3.0
+    dw = dt**0.5 * torch.randn(N, system.p, generator=gen, dtype=torch.float64)
+    y = x + system.drift(x, u) * dt + torch.einsum("bnp,bp->bn", system.diffusion(x), dw)
+    return TransitionData(x, u, y, dt)
+
+
+def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a - b).norm() / b.norm())
+
+
+@pytest.fixture(scope="module")
+def cubic_fit() -> tuple[_Cubic, FittedSDE]:
+    system = _Cubic()
+    return system, fit_sde(_transitions(system, 400_000), Task.from_system(system))
+
+
+def test_fit_recovers_the_fields_of_a_polynomial_sde(cubic_fit) -> None:
+    system, model = cubic_fit
+    x = system.sample_box(5000, generator=torch.Generator().manual_seed(1))
+    # 3.2e5 increments in D, each with noise of RMS ~ 5 around (f + g u): the least squares' standard error is
+    # about 1% of each field; the bounds are a few times that
+    errors = (_rel(model.f(x), system.f(x)), _rel(model.g(x), system.g(x)))
+    assert max(errors) < 0.05
+    a, a_hat = (s @ s.transpose(1, 2) for s in (system.diffusion(x), model.diffusion(x)))
+    assert _rel(a_hat, a) < 0.05
+    # consistency: a quarter of the data, about twice the error (the fields are in the span: no bias floor)
+    small = fit_sde(_transitions(system, 100_000, seed=5), Task.from_system(system))
+    small_errors = (_rel(small.f(x), system.f(x)), _rel(small.g(x), system.g(x)))
+    assert all(e < 0.75 * e_small for e, e_small in zip(errors, small_errors, strict=True))
+    in_box = fit_rows(_transitions(system, 400_000), system, 1.0)  # the same seeded log
+    assert model.meta["N_fit"] == in_box.N < 400_000  # only the states in D count (1.2 x D was sampled)
+    assert 0.0 < model.meta["residual_share"] < 1.0
+
+
+def test_an_undiscounted_fit_keeps_the_origin_an_equilibrium(cubic_fit) -> None:
+    """Without a discount the cost is finite only if f(0) = 0 and the noise vanishes there: both hold exactly."""
+    _, model = cubic_fit
+    zero = torch.zeros(1, 2, dtype=torch.float64)
+    assert model.meta["noise_free_origin"] is True
+    assert torch.equal(model.f(zero), torch.zeros(1, 2, dtype=torch.float64))
+    assert torch.equal(model.noise(zero), torch.zeros(1, 2, 2, dtype=torch.float64))
+    assert model.noise_vanishes_at_origin()
+
+
+def test_a_discounted_fit_estimates_additive_noise() -> None:
+    system = _Cubic(discount=1.0, additive=0.5)
+    model = fit_sde(_transitions(system, 200_000, seed=2), Task.from_system(system))
+    assert model.meta["noise_free_origin"] is False and model.discount == 1.0
+    a0 = model.diffusion(torch.zeros(1, 2, dtype=torch.float64))
+    assert float((a0 @ a0.transpose(1, 2))[0, 0, 0]) == pytest.approx(0.25, rel=0.05)  # 0.5^2
+
+
+def test_the_cost_is_the_tasks() -> None:
+    system = _Cubic()
+    data = _transitions(system, 50_000)
+    x = torch.tensor([[1.0, 2.0]], dtype=torch.float64)
+    model = fit_sde(data, Task(2, 1, system.box, q_matrix=[[2.0, 0.0], [0.0, 1.0]], r=0.3, discount=0.2))
+    assert model.q(x).item() == pytest.approx(6.0) and model.r == 0.3 and model.discount == 0.2
+    by_function = fit_sde(data, Task(2, 1, system.box, q=lambda z: z.abs().sum(-1)))
+    assert by_function.q(x).item() == pytest.approx(3.0)
+
+
+def test_refusals() -> None:
+    system = _Cubic()
+    data = _transitions(system, 300)
+    # 9 drift and 10 input-field monomials per coordinate, 20 transitions each
+    with pytest.raises(ValidationError, match=r"transitions start in 1\.0 x the task.s box, 380 are needed"):
+        fit_sde(data, Task.from_system(system))
+    with pytest.raises(ValidationError, match="the task has n = 2, m = 2"):
+        fit_sde(data, Task(2, 2, system.box, q_matrix=torch.eye(2)))
+    with pytest.raises(ValidationError, match=r"sde\.degree"):
+        SDEFitOptions(degree=0)
+    with pytest.raises(ValidationError, match="TransitionData"):
+        fit_sde(data.x, Task.from_system(system))  # type: ignore[arg-type]
+
+
+def test_pointwise_rows_of_a_known_model_are_its_generator() -> None:
+    """A0 = J f + 1/2 H : s s' and Ag = J g of the basis at the states, against autograd of psi along the fields."""
+    system, basis = DuffingPF(), Monomials(2, (1, 3))
+    x = system.sample_box(7, generator=torch.Generator().manual_seed(3))
+    rows = PointwiseGenerators.from_model(basis, system, x)
+    s = system.diffusion(x)
+    a = s @ s.transpose(1, 2)
+    for i in range(x.shape[0]):
+        xi = x[i].clone()
+        J = torch.autograd.functional.jacobian(lambda z: basis(z[None])[0], xi)  # (K, n)
+        H = torch.autograd.functional.jacobian(
+            lambda z: torch.autograd.functional.jacobian(lambda w: basis(w[None])[0], z, create_graph=True), xi)
+        expected0 = J @ system.f(x[i:i + 1])[0] + 0.5 * torch.einsum("kij,ij->k", H, a[i])
+        torch.testing.assert_close(rows.A0[i], expected0, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(rows.Ag[0, i], J @ system.g(x[i:i + 1])[0, :, 0], rtol=1e-12, atol=1e-12)
+
+
+def test_model_rows_need_the_pointwise_closed_loop() -> None:
+    system = DuffingPF()
+    with pytest.raises(ValidationError, match="closed_loop='pointwise'"):
+        KoopmanPolicyIteration(system, Monomials(2, (1, 4)), options=PolicyIterationOptions(closed_loop="projected"),
+                               generators="model")
+    with pytest.raises(ValidationError, match="'data' or 'model'"):
+        KoopmanPolicyIteration(system, Monomials(2, (1, 4)), generators="exact")
