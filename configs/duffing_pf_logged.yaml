@@ -1,9 +1,10 @@
-# duffing_pf from a log of transitions (train.py --config configs/duffing_pf_logged.yaml --data FILE --out DIR): the
-# P-F program on generators regressed on the log's training episodes (gEDMD with control, mass correction), the local
-# LQR fitted on the logged transitions near the origin. Nothing here depends on how the log was taken: the dynamics,
-# the input range and the state range are the log's; the basis, B_delta and the local regions follow the library's
-# rules for the task's box. The system is named for its cost and for judging only: estimation never calls it.
-# Results against the number of transitions: benchmarks/LOGGED.md.
+# duffing_pf from a log of transitions (train.py --config configs/duffing_pf_logged.yaml --data FILE --out DIR): a
+# control-affine SDE fitted to the log's training episodes (drift, input field and diffusion regressed on monomials
+# of degree 3 over the transitions in the task's box, data.model: sde, the default), then the P-F designed-data
+# recipe on that model with its Galerkin generators (the basis selection, the local LQR and the program's rules of
+# designed data). `data: {model: generators}` regresses the P-F generators on the log itself instead. Nothing here
+# depends on how the log was taken. The system is named for its cost and for judging only: estimation never calls
+# it. Results against the number of transitions: benchmarks/LOGGED.md.
 system:
   class_path: sdeoc_torch.systems.DuffingPF
 method:

@@ -200,7 +200,9 @@ class KPIControl(Pipeline):
         the selection the law is scored instead of finished, and a DivergenceError is recorded, not raised."""
         basis, pbasis, value_saved = self._bases(system, spec)
         self._value_saved = value_saved
-        model = self.estimation is not None and self.estimation.generators == "model"
+        # a known model's fields give the pointwise rows exactly; other closed loops draw their data from it
+        model = (self.estimation is not None and self.estimation.generators == "model"
+                 and res.options.closed_loop == "pointwise")
         kpi = KoopmanPolicyIteration(system, basis, self.design, res.options, res.discount, res.check,
                                      policy_basis=pbasis, generators="model" if model else "data")
         log_iteration = self._iteration_logger(reporter)

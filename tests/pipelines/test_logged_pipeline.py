@@ -124,6 +124,27 @@ def test_kpi_from_a_log_through_train_py(tmp_path, luo_log, train_module) -> Non
     assert (tmp_path / "run" / "value.safetensors").is_file()
 
 
+def test_kpi_on_the_sde_fitted_to_a_log(tmp_path, luo_log, train_module) -> None:
+    """The default: a control-affine SDE fitted to the log, KPI's designed recipe on it with the model's own rows,
+    the model validated on the held-out episodes, the true system judging only."""
+    cfg = _config(tmp_path, """
+        system: {class_path: sdeoc_torch.systems.Luo2dKPI}
+        method: {class_path: sdeoc_torch.pipelines.KPIControl}
+        evaluation: {n_paths: 100, T: 6.0, dt: 0.01, hjb_num: [41, 41], plot_paths: 0, baselines: [analytic]}
+        """)
+    res = train_module.main(["--config", str(cfg), "--data", str(luo_log), "--out", str(tmp_path / "run"),
+                             "--runner", "plain"])
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert {"data", "sde_fit", "identify", "policy_iteration", "validation"} <= set(res["pipeline"].timings)
+    val = metrics["validation"]
+    assert len(val["relative"]) == 2 and val["model"]["noise_free_origin"] is True
+    # the held-out residual has the size of the fitted noise, and no less on held-out rows than on training rows
+    assert 0.8 < val["noise_calibration"] < 1.25
+    assert val["relative_max"] < 1.0 and val["relative_max"] >= 0.95 * max(val["train_relative"])
+    score = metrics["evaluation"]["scores"]["method"]
+    assert score["stabilised"] == 1.0 and score["ratio"] < 1.05
+
+
 def test_a_task_without_dynamics(tmp_path, luo_log, train_module) -> None:
     text = _KPI.replace("system: {class_path: sdeoc_torch.systems.Luo2dKPI}",
                         "task: {n: 2, m: 1, box: [[-2.0, 2.0], [-2.0, 2.0]], q_matrix: [[1.0, 0.0], [0.0, 1.0]], "
