@@ -11,6 +11,7 @@ Sub-packages and modules, one concept each:
 - :mod:`sdeoc_torch.data`: one-step Euler-Maruyama data in bounded chunks, closed-loop simulation.
 - :mod:`sdeoc_torch.transitions`: logged transitions ``(x, u) -> y`` (``TransitionData``, ``.npz`` files).
 - :mod:`sdeoc_torch.collect`: logging a system, a Gymnasium environment or a simulator by exploration.
+- :mod:`sdeoc_torch.fitted_sde`: a control-affine SDE fitted to a log (what the methods run on by default).
 - :mod:`sdeoc_torch.bases`: ``GaussianRBF`` and ``Monomials`` dictionaries (``nn.Module``).
 - :mod:`sdeoc_torch.operators`: Gram accumulation, ``edmd``, ``nsdmd``, transfer generators.
 - :mod:`sdeoc_torch.control`: ``DensityOCP`` (P-F convex method), ``KoopmanPolicyIteration``, local LQR, blending.
@@ -30,6 +31,7 @@ from . import errors
 from .artifacts import load_controller, load_value, save_controller, save_value
 from .bases import Basis, GaussianRBF, Monomials, basis_from_spec, width_from_authors_sigma
 from .collect import ExplorationOptions, collect
+from .fitted_sde import FittedSDE, SDEFitOptions, fit_sde
 from .control import (
     BlendedController,
     DensityController,
@@ -165,6 +167,9 @@ __all__ = [
     "check_box",
     "ExplorationOptions",
     "collect",
+    "FittedSDE",
+    "SDEFitOptions",
+    "fit_sde",
     # options
     "DataDesign",
     "EstimationOptions",
