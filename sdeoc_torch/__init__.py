@@ -31,7 +31,6 @@ from . import errors
 from .artifacts import load_controller, load_value, save_controller, save_value
 from .bases import Basis, GaussianRBF, Monomials, basis_from_spec, width_from_authors_sigma
 from .collect import ExplorationOptions, collect
-from .fitted_sde import FittedSDE, SDEFitOptions, fit_sde
 from .control import (
     BlendedController,
     DensityController,
@@ -62,6 +61,7 @@ from .errors import (
 )
 from .evaluation import EvaluationResult, baseline_controllers, evaluate_controllers, lqr_of_linearization
 from .export import export_controller
+from .fitted_sde import FittedSDE, SDEFitOptions, fit_sde
 from .learning import (
     VAMP2,
     BasisLearningOptions,
