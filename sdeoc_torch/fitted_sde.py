@@ -116,6 +116,32 @@ class FittedSDE(ControlAffineSDE):
         return _psd_sqrt(a).to(x.dtype)
 
 
+    def noise_linearization(self) -> Tensor:
+        """``C`` ``(k, n, n)`` with ``sum_k (C_k x)(C_k x)'`` the quadratic part of the fitted ``a(x)`` where the noise
+        vanishes at 0 (the factor ``a^(1/2)`` is not differentiable there); what the stochastic LQR reads of it,
+        ``sum_k C_k' P C_k``, depends on ``a`` alone. A discounted fit: the base class's linearisation."""
+        if self.phi0.degree[0] == 0:
+            return super().noise_linearization()
+        n = self.n
+        S = torch.zeros(n, n, n, n, dtype=torch.float64)  # a_ab(x) ~ sum_ij S[a, b, i, j] x_i x_j, symmetric in ij
+        for k, e in enumerate(self.phi0.exponents.tolist()):
+            if sum(e) != 2:
+                continue
+            i, j = [d for d in range(n) for _ in range(e[d])]
+            for c, (a, b) in enumerate(self._upper.T.tolist()):
+                v = float(self.diffusion_coef[k, c]) / (1.0 if i == j else 2.0)
+                for aa, bb in {(a, b), (b, a)}:
+                    S[aa, bb, i, j] += v
+                    if i != j:
+                        S[aa, bb, j, i] += v
+        M = S.permute(0, 2, 1, 3).reshape(n * n, n * n)  # rows (a, i), columns (b, j)
+        ev, vec = torch.linalg.eigh(0.5 * (M + M.T))
+        keep = ev > 1e-12 * max(1.0, float(ev.abs().max()))
+        if not bool(keep.any()):
+            return torch.zeros(1, n, n, dtype=torch.float64)
+        return (vec[:, keep] * ev[keep].sqrt()).T.reshape(-1, n, n)
+
+
 def fit_rows(data: TransitionData, task: Any, scale: float) -> TransitionData:
     """The transitions whose state lies in ``scale`` times the task's box about its centre (the rows a fit uses,
     and where its fields are more than an extrapolation)."""

@@ -145,3 +145,19 @@ def test_model_rows_need_the_pointwise_closed_loop() -> None:
                                generators="model")
     with pytest.raises(ValidationError, match="'data' or 'model'"):
         KoopmanPolicyIteration(system, Monomials(2, (1, 4)), generators="exact")
+
+
+def test_the_noise_linearisation_carries_the_quadratic_part_of_a(cubic_fit) -> None:
+    """The fitted factor a^(1/2) is |.|-like at 0 (not differentiable); the linearisation is taken from a's quadratic
+    part instead: the stochastic LQR's noise term sum_k C_k' P C_k matches the true system's, and so does its gain."""
+    system, model = cubic_fit
+    C, C_true = model.noise_linearization(), system.noise_linearization()
+    assert bool(torch.isfinite(C).all())
+    gen = torch.Generator().manual_seed(4)
+    for _ in range(3):
+        L = torch.randn(2, 2, generator=gen, dtype=torch.float64)
+        P = L @ L.T + 0.1 * torch.eye(2, dtype=torch.float64)
+        term = torch.einsum("kai,ab,kbj->ij", C, P, C)
+        term_true = torch.einsum("kai,ab,kbj->ij", C_true, P, C_true)
+        assert _rel(term, term_true) < 0.05
+    assert _rel(model.stochastic_lqr()[0], system.stochastic_lqr()[0]) < 0.05
