@@ -4,10 +4,11 @@
 # recipe on that model with its Galerkin generators (the basis selection, the local LQR and the program's rules of
 # designed data). `data: {model: generators}` regresses the P-F generators on the log itself instead. Nothing here
 # depends on how the log was taken. The system is named for its cost and for judging only: estimation never calls
-# it. Results against the number of transitions: benchmarks/LOGGED.md.
+# it. The reference grid is given per dimension (81 nodes each), so the config runs for a system of any n.
+# Results against the number of transitions: benchmarks/LOGGED.md.
 system:
   class_path: sdeoc_torch.systems.DuffingPF
 method:
   class_path: sdeoc_torch.pipelines.PFControl
 data: {held_out: 0.2, split_seed: 0, nonfinite: drop}
-evaluation: {n_paths: 500, T: 15.0, dt: 0.005, hjb_num: [81, 81], plot_paths: 10}
+evaluation: {n_paths: 500, T: 15.0, dt: 0.005, hjb_num: 81, plot_paths: 10}

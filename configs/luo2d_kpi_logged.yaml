@@ -9,4 +9,4 @@ system:
 method:
   class_path: sdeoc_torch.pipelines.KPIControl
 data: {held_out: 0.2, split_seed: 0, nonfinite: drop}
-evaluation: {n_paths: 500, T: 10.0, dt: 0.01, hjb_num: [61, 61]}
+evaluation: {n_paths: 500, T: 10.0, dt: 0.01, hjb_num: 61}
