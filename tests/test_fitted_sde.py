@@ -161,3 +161,14 @@ def test_the_noise_linearisation_carries_the_quadratic_part_of_a(cubic_fit) -> N
         term_true = torch.einsum("kai,ab,kbj->ij", C_true, P, C_true)
         assert _rel(term, term_true) < 0.05
     assert _rel(model.stochastic_lqr()[0], system.stochastic_lqr()[0]) < 0.05
+
+
+def test_the_data_block_names_the_model() -> None:
+    from sdeoc_torch.pipelines import LoggedData
+
+    assert LoggedData().model == "sde" and LoggedData().sde == SDEFitOptions()
+    assert LoggedData(model="generators", sde=SDEFitOptions(degree=2)).sde.degree == 2
+    with pytest.raises(ValidationError, match=r"data\.model must be one of"):
+        LoggedData(model="fields")
+    with pytest.raises(ValidationError, match=r"data\.sde must be SDEFitOptions"):
+        LoggedData(sde={"degree": 2})  # type: ignore[arg-type]
