@@ -163,6 +163,21 @@ def test_a_task_without_dynamics(tmp_path, luo_log, train_module) -> None:
     assert res.scores["method"].stabilised == 1.0 and res.scores["method"].ratio < 1.05
 
 
+def test_a_task_without_dynamics_on_the_fitted_sde(tmp_path, luo_log, train_module) -> None:
+    cfg = _config(tmp_path, """
+        task: {n: 2, m: 1, box: [[-2.0, 2.0], [-2.0, 2.0]], q_matrix: [[1.0, 0.0], [0.0, 1.0]], r: 1.0, name: t}
+        method: {class_path: sdeoc_torch.pipelines.KPIControl}
+        """)
+    train_module.main(["--config", str(cfg), "--data", str(luo_log), "--out", str(tmp_path / "run"),
+                       "--runner", "plain"])
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["system"] == "t" and "evaluation" not in metrics
+    assert len(metrics["validation"]["relative"]) == 2  # the model's one-step prediction of each coordinate
+    ctrl = st.load_controller(tmp_path / "run" / "controller.safetensors")
+    res = evaluate_controllers(Luo2dKPI(), {"method": ctrl}, n_paths=100, T=6.0, dt=0.01, seed=1, reference=True)
+    assert res.scores["method"].stabilised == 1.0 and res.scores["method"].ratio < 1.05
+
+
 def test_task_and_system_must_agree(tmp_path, luo_log, train_module, capsys) -> None:
     text = _KPI + "task: {n: 2, m: 1, box: [[-3.0, 3.0], [-2.0, 2.0]], q_matrix: [[1.0, 0.0], [0.0, 1.0]]}\n"
     cfg = _config(tmp_path, text)
