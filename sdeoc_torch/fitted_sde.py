@@ -115,7 +115,6 @@ class FittedSDE(ControlAffineSDE):
         a[:, self._upper[1], self._upper[0]] = vals
         return _psd_sqrt(a).to(x.dtype)
 
-
     def noise_linearization(self) -> Tensor:
         """``C`` ``(k, n, n)`` with ``sum_k (C_k x)(C_k x)'`` the quadratic part of the fitted ``a(x)`` where the noise
         vanishes at 0 (the factor ``a^(1/2)`` is not differentiable there); what the stochastic LQR reads of it,
