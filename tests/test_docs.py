@@ -20,7 +20,8 @@ import pytest
 import torch
 import yaml
 
-from sdeoc_torch.control.kpi import KPI_DESIGN_SIZE
+from sdeoc_torch.basis_factories import MonomialBasis
+from sdeoc_torch.control.kpi import KPI_DESIGN_SIZE, KPI_POINTWISE_SIZE
 from sdeoc_torch.options import DESIGN_SIZE
 from sdeoc_torch.pipelines import KPIControl
 from sdeoc_torch.pipelines.pf import _default_basis as pf_default_basis
@@ -166,6 +167,15 @@ def _design_value(init_args: dict[str, Any], key: str, default: Any) -> Any:
     return init_args.get(key, default)
 
 
+def _closed_loop(args: dict[str, Any], n: int) -> str:
+    """The KPI closed loop a config runs: its own, else the default of the basis it names (or leaves out)."""
+    given = (args.get("policy_iteration") or {}).get("closed_loop")
+    if given is not None:
+        return str(given)
+    named = MonomialBasis(degree=(1, 2)) if "basis" in args else None  # any named basis: its default differs
+    return KPIControl(basis=named).resolve(n).options.closed_loop
+
+
 def _config_facts(path: Path) -> dict[str, Any]:
     """Problem name, basis size K, N and R of a config, read from the YAML (system and basis built by class path)."""
     cfg = yaml.safe_load(path.read_text(encoding="utf-8"))
@@ -179,7 +189,8 @@ def _config_facts(path: Path) -> dict[str, Any]:
         factory = KPIControl().resolve(system.n).basis if kpi else pf_default_basis()
     basis = factory.build(system)
     K = int(basis(torch.zeros(1, system.n, dtype=torch.float64)).shape[-1])
-    N, R = KPI_DESIGN_SIZE if kpi else DESIGN_SIZE
+    pointwise = kpi and _closed_loop(args, system.n) == "pointwise"
+    N, R = (KPI_POINTWISE_SIZE if pointwise else KPI_DESIGN_SIZE) if kpi else DESIGN_SIZE
     return {"problem": system.name, "K": K, "N": int(_design_value(args, "n_states", N)),
             "R": int(_design_value(args, "n_realizations", R))}
 

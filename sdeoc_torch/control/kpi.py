@@ -102,6 +102,7 @@ from .kpi_result import KPIHistory, KPIResult, PolynomialPolicy, ValueFunction, 
 __all__ = [
     "KoopmanPolicyIteration",
     "KPI_DESIGN_SIZE",
+    "KPI_POINTWISE_SIZE",
     # re-exported: their home was this module before kpi_result.py
     "KPIResult",
     "PolynomialPolicy",
@@ -125,14 +126,18 @@ def _option(value: Any, cls: type[_Option], name: str, default: _Option | None =
 
 
 KPI_DESIGN_SIZE = (5000, 100)  #: KPI's default ``(N, R)`` (fresh data under every policy: fewer than P-F's)
+#: the pointwise closed loop's default ``(N, R)``: its data are drawn once, and each state's drift is the mean of R
+#: successors, whose noise the evaluation amplifies where the value is ill-determined (the edge of D;
+#: benchmarks/RECIPES.md, "KPI's law past the box and the pointwise data size")
+KPI_POINTWISE_SIZE = (5000, 1000)
 
 
 def _kpi_design(design: DataDesign, pointwise: bool = False) -> DataDesign:
     """KPI's design where the config leaves it open: :data:`KPI_DESIGN_SIZE`, u = 0 and the unit steps (EDMD's
     generators carry an ``O(a^2 dt)`` bias in ``L0`` under u = +-a; the unit step keeps ``O(a dt)`` in ``Lg``);
-    for the pointwise closed loop (no amplitude bias) the input design is the recipe's."""
+    for the pointwise closed loop (no amplitude bias) :data:`KPI_POINTWISE_SIZE` and the recipe's input design."""
     if pointwise:
-        return design.sized(*KPI_DESIGN_SIZE)
+        return design.sized(*KPI_POINTWISE_SIZE)
     return replace(design.sized(*KPI_DESIGN_SIZE),
                    excitation="step" if design.excitation is None else design.excitation,
                    amplitude=1.0 if design.amplitude is None else design.amplitude)

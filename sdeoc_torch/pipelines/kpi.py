@@ -13,6 +13,7 @@ from torch import nn
 from ..bases import Basis
 from ..basis_factories import BasisFactory, MonomialBasis, build_basis
 from ..control.closed_loop import SELECTION_RULE, best_closed_loop, checked_closed_loop
+from ..control.coverage import BoxWeight, CoveredController
 from ..control.kpi import KoopmanPolicyIteration
 from ..errors import DivergenceError, ValidationError
 from ..kpi_basis import KPIDictionary, with_cost_feature
@@ -42,6 +43,12 @@ KPI_MOVED_KEYS = {
     "zero_gradient": "policy_iteration.zero_gradient", "discount": "discount.mode", "lambda0": "discount.lambda0",
     "discount_decay": "discount.decay", "mc_paths": "check.paths",
 }
+
+
+#: past the box D the returned law is handed over to the local LQR (``control.coverage.BoxWeight`` on D, falling as a
+#: Gaussian of this share of each side): KPI's value basis is fitted on D only, and a polynomial law there can grow
+#: the wrong way outside it (benchmarks/RECIPES.md, "KPI's law past the box")
+HANDOVER_SHARE = 0.1
 
 
 def _default_basis(n: int) -> MonomialBasis:
@@ -135,6 +142,7 @@ class KPIControl(Pipeline):
         self.resolved: _Resolved | None = None
         self._value_saved = True  # False when the default value basis carries q itself
         self._k0: tuple[Any] | None = None  # the first policy, once made
+        self._fallback: nn.Module | None = None  # the local LQR the law is handed over to past D
         self.generators: Any = None
         self.basis: Basis | None = None
         self.result: Any = None
@@ -213,6 +221,7 @@ class KPIControl(Pipeline):
             return {"kpi/K": float(basis.K)}
 
         def iterate(_: int) -> dict[str, float]:
+            self._designed_fallback(system, res, kpi.design)
             try:
                 self.result = kpi.fit(self._first_policy(system, res, kpi.design), callback=log_iteration)
             except DivergenceError as e:
@@ -239,9 +248,24 @@ class KPIControl(Pipeline):
                 self._k0 = (initial_policy(system, res.k0, design),)
         return self._k0[0]
 
+    def _designed_fallback(self, system: Any, res: _Resolved, design: DataDesign) -> None:
+        """The local LQR past D: the first policy when it is the gain ladder's law, else the ladder run for it."""
+        if self._fallback is None:
+            if res.k0 == "stabilising_lqr":
+                self._fallback = self._first_policy(system, res, design)
+            else:
+                self._fallback = stabilising_local_lqr(system, design, res.check)[0]
+
+    def _handed_over(self, system: Any, law: nn.Module) -> nn.Module:
+        """``law`` on D, the local LQR past it (:data:`HANDOVER_SHARE`); ``law`` itself when there is none."""
+        if self._fallback is None:
+            return law
+        box = torch.as_tensor(system.box, dtype=torch.float64)
+        return CoveredController(law, self._fallback, BoxWeight(box, HANDOVER_SHARE * (box[:, 1] - box[:, 0])))
+
     def _score_candidate(self, system: Any, degree: tuple[int, int], K: int, value_saved: bool) -> None:
-        score = checked_closed_loop(system, self.result.policy(), self.selection.check, float(self.design.dt),
-                                    self.design.seed)
+        score = checked_closed_loop(system, self._handed_over(system, self.result.policy()), self.selection.check,
+                                    float(self.design.dt), self.design.seed)
         self._candidates[degree] = {"score": score, "K": K, "result": self.result, "value_saved": value_saved,
                                     "identify": self.metrics["identify"]}
 
@@ -303,9 +327,15 @@ class KPIControl(Pipeline):
                     "generators/cond": float(gens.metadata["diagnostics"]["cond"])}
 
         def iterate(_: int) -> dict[str, float]:
-            k0: Any = None
-            if res.k0 in ("lqr", "local_lqr"):  # the local LQR of the log's transitions near the origin
-                k0 = local_lqr_from_transitions(task, source.splits()[0], LocalLQROptions()).controller
+            # the local LQR of the log's transitions near the origin: k0 "lqr", and the law past D
+            try:
+                self._fallback = local_lqr_from_transitions(task, source.splits()[0], LocalLQROptions()).controller
+            except ValidationError:
+                if res.k0 in ("lqr", "local_lqr"):
+                    raise
+                self.metrics.setdefault("notes", []).append(
+                    "too few logged transitions near the origin for a local LQR: the law is not handed over past D")
+            k0 = self._fallback if res.k0 in ("lqr", "local_lqr") else None
             self.result = holder["kpi"].fit(k0, callback=self._iteration_logger(reporter))
             return {"kpi/iterations": float(self.result.iterations), "kpi/converged": float(self.result.converged)}
 
@@ -328,7 +358,7 @@ class KPIControl(Pipeline):
 
     def _finish(self, system: Any, reporter: Reporter) -> dict[str, float]:
         res = self.result
-        self.controller = res.policy()
+        self.controller = self._handed_over(system, res.policy())
         self.value = res.value_function() if self._value_saved else None
         if not self._value_saved:
             self.metrics.setdefault("notes", []).append(
