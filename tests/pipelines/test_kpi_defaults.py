@@ -4,16 +4,20 @@ loop."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
 from sdeoc_torch.bases import Monomials
 from sdeoc_torch.basis_factories import MonomialBasis
+from sdeoc_torch.control import BoxWeight, CoveredController, PolynomialPolicy
 from sdeoc_torch.control.closed_loop import best_closed_loop, check_seed, closed_loop_score
 from sdeoc_torch.errors import DivergenceError, ValidationError
 from sdeoc_torch.kpi_basis import KPIDictionary, with_cost_feature
 from sdeoc_torch.options import BasisSelection, DataDesign, MonteCarloCheck, PolicyIterationOptions
 from sdeoc_torch.pipelines import KPIControl
+from sdeoc_torch.pipelines.kpi import HANDOVER_SHARE
 from sdeoc_torch.systems import ScalarKPI, get_system
 
 
@@ -85,3 +89,25 @@ def test_a_candidate_that_raised_is_left_out_and_all_raising_raises_the_first() 
         KPIControl(basis=MonomialBasis((1, 4)), selection=BasisSelection(degrees=((0, 2),)))
     with pytest.raises(ValidationError, match="lo <= hi"):
         BasisSelection(degrees=((3, 2),))
+
+
+def test_the_law_is_handed_over_to_the_local_lqr_past_the_box(run_method) -> None:
+    """Inside D the returned law is KPI's own, bit for bit; far past D it is the local LQR the run fitted (the
+    first policy of the gain ladder), with the box weight's Gaussian of a tenth of each side in between."""
+    system = ScalarKPI()
+    check = MonteCarloCheck(paths=32, T=5.0)
+    pipe = KPIControl(design=DataDesign(states="uniform", n_states=400, n_realizations=40),
+                      selection=BasisSelection(degrees=((0, 2),), check=check))
+    run_method(pipe, system)
+    law = pipe.controller
+    assert isinstance(law, CoveredController) and isinstance(law.inner, PolynomialPolicy)
+    assert isinstance(law.weight, BoxWeight) and law.fallback is pipe._k0[0]  # the ladder's law, made once
+    lo, hi = (float(v) for v in system.box[0])
+    inside = torch.linspace(lo, hi, 201, dtype=torch.float64)[:, None]
+    assert torch.equal(law(inside), pipe.result.policy()(inside))
+    side = hi - lo
+    far = torch.tensor([[hi + 20 * HANDOVER_SHARE * side], [lo - 20 * HANDOVER_SHARE * side]], dtype=torch.float64)
+    torch.testing.assert_close(law(far), law.fallback(far), rtol=1e-12, atol=1e-12)  # weight exp(-200) there
+    one_s = torch.tensor([[hi + HANDOVER_SHARE * side]], dtype=torch.float64)
+    c = float(law.weight(one_s))
+    assert c == pytest.approx(math.exp(-0.5), rel=1e-12)  # one fall-off width past the box
