@@ -98,18 +98,22 @@ class KPIControl(Pipeline):
     that vanishes at 0, :data:`DICTIONARY_NEAR_ORIGIN` of them near the origin); where the default basis does not hold
     q, q itself is one more value function and the law is fitted in the default basis
     (:func:`~sdeoc_torch.kpi_basis.with_cost_feature`; the value is then not saved). A config naming its basis, or
-    a log: ``k0 = "zero"`` and the option classes' defaults.
+    a log regressed directly (``data.model = "generators"``): ``k0 = "zero"`` and the option classes' defaults.
+    Every returned law is handed over past the box D to the local LQR the run fits (:data:`HANDOVER_SHARE`).
         recipe: "plant" or "paper" (:data:`~sdeoc_torch.options.RECIPES`): fills every field of ``design`` the
             config leaves out (None: the design keeps its own ``recipe``, "plant" by default).
-        estimation: the estimator of the generators from a log (:meth:`use_log`; default EDMD, ``reg`` of
-            ``policy_iteration``, no mass correction); designed data always use EDMD.
+        estimation: the estimator of the generators from a log regressed directly (:meth:`use_log`; default EDMD,
+            ``reg`` of ``policy_iteration``, no mass correction); with designed data ``generators: model`` takes
+            the pointwise rows from the system's own fields, else the data's.
         selection: the default dictionary's monomial degrees chosen by the closed loop on the simulator
             (:class:`~sdeoc_torch.options.BasisSelection`; by default with designed data in 1-D and 2-D). Each
             candidate runs ``identify`` and ``policy_iteration``, the later ones prefixed ``degree<lo>-<hi>_``, then
             ``selection`` keeps the best.
 
-    With a log the stages are ``data``, ``identify``, ``policy_iteration``: L0, Lg are estimated once from the
-    training split and every policy's closed loop is their projection (``policy_iteration.closed_loop`` is
+    With a log (default ``data.model = "sde"``) the stages are ``data``, ``sde_fit`` and the designed ones above, run
+    on the SDE fitted to the log with the model's own pointwise rows (:mod:`sdeoc_torch.fitted_sde`). With
+    ``data.model = "generators"`` they are ``data``, ``identify``, ``policy_iteration``: L0, Lg are estimated once
+    from the training split and every policy's closed loop is their projection (``policy_iteration.closed_loop`` is
     "projected"); ``k0: lqr`` is the local LQR fitted on the log.
     """
 

@@ -78,6 +78,11 @@ class PFControl(Pipeline):
             designed data). Each candidate runs the stages above, the later ones prefixed ``box<scale>_``, then
             ``box<scale>_closed_loop`` scores it (the first candidate's: ``closed_loop``) and ``selection`` keeps
             the best.
+
+    With a log (:meth:`use_log`; default ``data.model = "sde"``) the stages are ``data``, ``sde_fit`` and the designed
+    ones above, run on the SDE fitted to the log with its Galerkin generators (:mod:`sdeoc_torch.fitted_sde`); with
+    ``data.model = "generators"`` they are ``data``, ``generators`` (the regression on the log), ``local_lqr``,
+    ``program`` (:meth:`_logged_stages`).
     """
 
     name = "pf"
