@@ -30,7 +30,7 @@ import torch
 from torch import Tensor
 
 from ._validation import check_int, check_positive
-from .bases import Monomials
+from .bases import GaussianRBF, Monomials
 from .errors import ValidationError
 from .systems.base import ControlAffineSDE
 from .transitions import TransitionData
@@ -51,18 +51,49 @@ class SDEFitOptions:
         scale: the fit uses the transitions whose state lies in ``scale`` times the task's box (about its centre).
         reg: ridge term of the normal equations, relative to their mean diagonal.
         chunk_size: transitions per chunk of the normal equations (working memory).
+        rbf_per_dim: 0 (default: monomials only) or the per-dimension size of a grid of Gaussian RBFs on the task's
+            box (widths = spacing) added to the monomials, for fields far from polynomial; where the drift and noise
+            must vanish at 0 the RBFs enter shifted, ``psi_k(x) - psi_k(0)``.
     """
 
     degree: int = 3
     scale: float = 1.0
     reg: float = 1e-10
     chunk_size: int = 262144
+    rbf_per_dim: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "degree", check_int(self.degree, "sde.degree", minimum=1))
+        object.__setattr__(self, "rbf_per_dim", check_int(self.rbf_per_dim, "sde.rbf_per_dim", minimum=0))
+        if self.rbf_per_dim == 1:
+            raise ValidationError("sde.rbf_per_dim must be 0 (monomials only) or at least 2")
         object.__setattr__(self, "scale", check_positive(self.scale, "sde.scale"))
         object.__setattr__(self, "reg", check_positive(self.reg, "sde.reg", allow_zero=True))
         object.__setattr__(self, "chunk_size", check_int(self.chunk_size, "sde.chunk_size"))
+
+
+class _Features:
+    """Monomials of degree ``lo..degree``, next to a Gaussian RBF grid on ``box`` (``rbf_per_dim`` per dimension,
+    none for 0); ``shift`` subtracts the RBFs' values at 0 so that every feature of ``lo = 1`` vanishes there."""
+
+    def __init__(self, n: int, lo: int, degree: int, box: Tensor, rbf_per_dim: int) -> None:
+        self.mono = Monomials(n, (lo, degree))
+        self.rbf: GaussianRBF | None = None
+        if rbf_per_dim:
+            axes = [torch.linspace(float(b[0]), float(b[1]), rbf_per_dim, dtype=torch.float64) for b in box]
+            centers = torch.cartesian_prod(*axes).reshape(-1, n)
+            spacing = torch.tensor([float(a[1] - a[0]) for a in axes], dtype=torch.float64)
+            self.rbf = GaussianRBF(centers, spacing.expand(centers.shape[0], n).clone())
+        self.shift = lo > 0
+        self.K = self.mono.K + (0 if self.rbf is None else self.rbf.K)
+
+    def __call__(self, x: Tensor) -> Tensor:
+        if self.rbf is None:
+            return self.mono(x)
+        r = self.rbf(x)
+        if self.shift:
+            r = r - self.rbf(torch.zeros(1, x.shape[1], dtype=x.dtype, device=x.device))
+        return torch.cat([self.mono(x), r], dim=1)
 
 
 def _psd_sqrt(a: Tensor) -> Tensor:
@@ -82,17 +113,20 @@ class FittedSDE(ControlAffineSDE):
         diffusion_coef: ``(K_0, n (n + 1) / 2)`` coefficients of the upper triangle of ``a``.
         noise_free_origin: whether ``f`` and ``a`` are fitted without the constant (both vanish at 0; ``K_0 =
             K - 1``).
-        meta: JSON-able record of the fit.
+        meta: JSON-able record of the fit. rbf_per_dim: as :class:`SDEFitOptions`.
     """
 
     def __init__(self, task: Any, degree: int, drift_coef: Tensor, input_coef: Tensor, diffusion_coef: Tensor,
-                 noise_free_origin: bool, meta: dict[str, Any] | None = None) -> None:
+                 noise_free_origin: bool, meta: dict[str, Any] | None = None, rbf_per_dim: int = 0) -> None:
         q_matrix = getattr(task, "q_matrix", None)
         super().__init__(n=int(task.n), m=int(task.m), p=int(task.n), sigma=1.0, r=float(task.r), box=task.box,
                          name=f"{getattr(task, 'name', 'task')} (fitted SDE)", q_matrix=q_matrix,
                          discount=float(getattr(task, "discount", 0.0)))
         self._task = task
-        self.phi, self.phi0 = Monomials(self.n, (0, degree)), Monomials(self.n, (int(noise_free_origin), degree))
+        box = torch.as_tensor(task.box, dtype=torch.float64)
+        self.phi = _Features(self.n, 0, degree, box, rbf_per_dim)
+        self.phi0 = _Features(self.n, int(noise_free_origin), degree, box, rbf_per_dim)
+        self.noise_free_origin = bool(noise_free_origin)
         self.drift_coef, self.input_coef = drift_coef.to(torch.float64), input_coef.to(torch.float64)
         self.diffusion_coef = diffusion_coef.to(torch.float64)
         self.meta = dict(meta or {})
@@ -109,30 +143,28 @@ class FittedSDE(ControlAffineSDE):
         return out.to(x.dtype)
 
     def noise(self, x: Tensor) -> Tensor:
-        vals = self.phi0(x.to(torch.float64)) @ self.diffusion_coef  # (B, n (n + 1) / 2)
+        return _psd_sqrt(self._a(x)).to(x.dtype)
+
+    def _a(self, x: Tensor) -> Tensor:
+        """The fitted ``a(x)`` ``(B, n, n)`` before its projection on the PSD cone (smooth in x)."""
+        vals = self.phi0(x.to(torch.float64)) @ self.diffusion_coef
         a = vals.new_zeros(x.shape[0], self.n, self.n)
         a[:, self._upper[0], self._upper[1]] = vals
         a[:, self._upper[1], self._upper[0]] = vals
-        return _psd_sqrt(a).to(x.dtype)
+        return a
 
     def noise_linearization(self) -> Tensor:
-        """``C`` ``(k, n, n)`` with ``sum_k (C_k x)(C_k x)'`` the quadratic part of the fitted ``a(x)`` where the noise
-        vanishes at 0 (the factor ``a^(1/2)`` is not differentiable there); what the stochastic LQR reads of it,
-        ``sum_k C_k' P C_k``, depends on ``a`` alone. A discounted fit: the base class's linearisation."""
-        if self.phi0.degree[0] == 0:
+        """``C`` ``(k, n, n)`` with ``sum_k (C_k x)(C_k x)'`` the quadratic part of the fitted ``a(x)`` at 0 where the
+        noise vanishes there (the factor ``a^(1/2)`` is not differentiable at 0); what the stochastic LQR reads of
+        it, ``sum_k C_k' P C_k``, depends on ``a`` alone. A discounted fit: the base class's linearisation."""
+        if not self.noise_free_origin:
             return super().noise_linearization()
         n = self.n
-        S = torch.zeros(n, n, n, n, dtype=torch.float64)  # a_ab(x) ~ sum_ij S[a, b, i, j] x_i x_j, symmetric in ij
-        for k, e in enumerate(self.phi0.exponents.tolist()):
-            if sum(e) != 2:
-                continue
-            i, j = [d for d in range(n) for _ in range(e[d])]
-            for c, (a, b) in enumerate(self._upper.T.tolist()):
-                v = float(self.diffusion_coef[k, c]) / (1.0 if i == j else 2.0)
-                for aa, bb in {(a, b), (b, a)}:
-                    S[aa, bb, i, j] += v
-                    if i != j:
-                        S[aa, bb, j, i] += v
+        x0 = torch.zeros(n, dtype=torch.float64)
+        # a_ab(x) ~ sum_ij S[a, b, i, j] x_i x_j near 0: S = half the Hessian of each entry
+        H = torch.autograd.functional.jacobian(
+            lambda z: torch.autograd.functional.jacobian(lambda w: self._a(w[None])[0], z, create_graph=True), x0)
+        S = 0.5 * H.detach()
         M = S.permute(0, 2, 1, 3).reshape(n * n, n * n)  # rows (a, i), columns (b, j)
         ev, vec = torch.linalg.eigh(0.5 * (M + M.T))
         keep = ev > 1e-12 * max(1.0, float(ev.abs().max()))
@@ -159,7 +191,7 @@ def _solve(A: Tensor, B: Tensor, reg: float) -> Tensor:
     return torch.linalg.solve(A + ridge * torch.eye(A.shape[0], dtype=A.dtype), B)
 
 
-def _drift_rows(phi0: Monomials, phi: Monomials, x: Tensor, u: Tensor) -> Tensor:
+def _drift_rows(phi0: _Features, phi: _Features, x: Tensor, u: Tensor) -> Tensor:
     """``[phi0(x), u_1 phi(x), ..., u_m phi(x)]``: the regressors of the drift ``f`` and the input fields."""
     p = phi(x)
     return torch.cat([phi0(x)] + [u[:, j:j + 1] * p for j in range(u.shape[1])], dim=1)
@@ -177,7 +209,9 @@ def fit_sde(data: TransitionData, task: Any, options: SDEFitOptions | None = Non
         raise ValidationError(f"the log has n = {data.n}, m = {data.m}; the task has n = {n}, m = {m}")
     rows = fit_rows(data, task, opts.scale)
     noise_free = bool(task.noise_vanishes_at_origin())
-    phi, phi0 = Monomials(n, (0, opts.degree)), Monomials(n, (int(noise_free), opts.degree))
+    box = torch.as_tensor(task.box, dtype=torch.float64)
+    phi = _Features(n, 0, opts.degree, box, opts.rbf_per_dim)
+    phi0 = _Features(n, int(noise_free), opts.degree, box, opts.rbf_per_dim)
     unknowns = phi0.K + m * phi.K
     need = SDE_FIT_ROWS_PER_UNKNOWN * unknowns
     if rows.N < need:
@@ -202,8 +236,10 @@ def fit_sde(data: TransitionData, task: Any, options: SDEFitOptions | None = Non
         A2 += p.T @ p
         B2 += p.T @ (res[:, upper[0]] * res[:, upper[1]] / dt)
         sq_res, sq_inc = sq_res + float(res.square().sum()), sq_inc + float((y - x).square().sum())
-    meta = {"degree": opts.degree, "scale": opts.scale, "N_fit": rows.N, "N": data.N, "dt": dt,
+    meta = {"degree": opts.degree, "rbf_per_dim": opts.rbf_per_dim, "scale": opts.scale, "N_fit": rows.N,
+            "N": data.N, "dt": dt,
             "noise_free_origin": noise_free, "drift_unknowns": unknowns * n,
             "residual_share": sq_res / max(sq_inc, 1e-300)}
     input_coef = coef[phi0.K:].reshape(m, phi.K, n)
-    return FittedSDE(task, opts.degree, coef[:phi0.K], input_coef, _solve(A2, B2, opts.reg), noise_free, meta)
+    return FittedSDE(task, opts.degree, coef[:phi0.K], input_coef, _solve(A2, B2, opts.reg), noise_free, meta,
+                     opts.rbf_per_dim)

@@ -172,3 +172,38 @@ def test_the_data_block_names_the_model() -> None:
         LoggedData(model="fields")
     with pytest.raises(ValidationError, match=r"data\.sde must be SDEFitOptions"):
         LoggedData(sde={"degree": 2})  # type: ignore[arg-type]
+
+
+def test_rbf_features_fit_a_field_that_is_not_polynomial() -> None:
+    """dx = (-tanh(2 x) + u / (1 + x^2)) dt + 0.3 x dW on [-2, 2]: cubic monomials miss tanh's slope at 0, the same
+    with a 9-point RBF grid hold the drift far better; the drift and the noise still vanish at 0 exactly."""
+
+    class _Tanh(ControlAffineSDE):
+        def __init__(self) -> None:
+            super().__init__(n=1, m=1, p=1, sigma=0.3, r=1.0, box=((-2.0, 2.0),), q_matrix=[[1.0]])
+
+        def f(self, x):
+            return -torch.tanh(2.0 * x)
+
+        def g(self, x):
+            return (1.0 / (1.0 + x**2)).unsqueeze(-1)
+
+        def noise(self, x):
+            return x.unsqueeze(-1)
+
+    system = _Tanh()
+    gen = torch.Generator().manual_seed(7)
+    N, dt = 200_000, 0.01
+    x = 4.0 * torch.rand(N, 1, generator=gen, dtype=torch.float64) - 2.0
+    u = 6.0 * torch.rand(N, 1, generator=gen, dtype=torch.float64) - 3.0
+    y = x + system.drift(x, u) * dt + 0.3 * x * dt**0.5 * torch.randn(N, 1, generator=gen, dtype=torch.float64)
+    data, task = TransitionData(x, u, y, dt), Task.from_system(system)
+    grid = torch.linspace(-2.0, 2.0, 401, dtype=torch.float64)[:, None]
+    plain = fit_sde(data, task)
+    rich = fit_sde(data, task, SDEFitOptions(rbf_per_dim=9))
+    err_plain, err_rich = (_rel(m.f(grid), system.f(grid)) for m in (plain, rich))
+    assert err_rich < 0.5 * err_plain, (err_plain, err_rich)
+    zero = torch.zeros(1, 1, dtype=torch.float64)
+    assert float(rich.f(zero).abs().max()) < 1e-12 and float(rich.noise(zero).abs().max()) < 1e-12
+    with pytest.raises(ValidationError, match=r"sde\.rbf_per_dim"):
+        SDEFitOptions(rbf_per_dim=1)
