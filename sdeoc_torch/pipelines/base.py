@@ -28,7 +28,7 @@ from .. import interrupt
 from .._validation import check_int, check_positive
 from ..data import simulate
 from ..diagnostics import pipeline_diagnostics
-from ..errors import ValidationError
+from ..errors import DivergenceError, ValidationError
 from ..evaluation import BASELINES, baseline_controllers, evaluate_controllers
 from ..exact import exact_law_errors
 from ..plotting import plot_history, plot_policy, plot_trajectories, plot_value
@@ -177,6 +177,16 @@ class Pipeline:
         """The log whose generators the method regresses itself (``data.model = "generators"``); None without a
         log, or when the method runs its designed recipe on the SDE fitted to the log (``data.model = "sde"``)."""
         return self.source if self.source is not None and not self.source.fits_sde else None
+
+    def on_fitted_model(self, error: DivergenceError) -> DivergenceError:
+        """``error`` with what to change when the method ran on the SDE fitted to a log (else ``error`` itself): its
+        checks simulate the fitted model, which may be wrong where the fields are far from cubic."""
+        if self.source is None or self.source.model is None:
+            return error
+        return DivergenceError(f"{error} (on the SDE fitted to the log: if the plant's fields are far from cubic "
+                               "polynomials on the box, raise data.sde.degree, add data.sde.rbf_per_dim, or regress "
+                               "the generators on the log itself with data.model: generators)",
+                               diagnosis={**error.diagnosis, "on_fitted_model": True})
 
     def held_out_generators(self) -> tuple[Any, Any] | None:
         """``(generators, basis)`` that the held-out validation judges (a method run on a log returns them; the

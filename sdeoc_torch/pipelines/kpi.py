@@ -230,7 +230,7 @@ class KPIControl(Pipeline):
                 self.result = kpi.fit(self._first_policy(system, res, kpi.design), callback=log_iteration)
             except DivergenceError as e:
                 if candidate is None:
-                    raise
+                    raise self.on_fitted_model(e) from e
                 self._candidates[candidate] = {"error": e, "K": int(basis.K)}
                 return {}
             if candidate is not None:
@@ -278,7 +278,8 @@ class KPIControl(Pipeline):
         out; if all raised, the first one's error); report every one."""
         scored = {d: c["score"] for d, c in self._candidates.items() if "score" in c}
         if not scored:
-            raise next(iter(self._candidates.values()))["error"]
+            first = next(iter(self._candidates.values()))["error"]
+            raise self.on_fitted_model(first) from first
         best = best_closed_loop(scored)
         chosen = self._candidates[best]
         self.result, self._value_saved = chosen["result"], chosen["value_saved"]

@@ -316,3 +316,24 @@ def test_held_out_prediction_error_of_a_linear_sde() -> None:
     assert val["rmse"][1] == pytest.approx(s * dt**0.5, rel=0.02)
     assert val["rmse_persistence"][1] == pytest.approx(expected0, rel=0.02)
     assert val["relative"][1] == pytest.approx(val["rmse"][1] / val["rmse_persistence"][1])
+
+
+def test_a_divergence_on_the_fitted_model_says_what_to_change() -> None:
+    from sdeoc_torch.errors import DivergenceError
+    from sdeoc_torch.pipelines import KPIControl
+
+    err = DivergenceError("KPI: Monte Carlo check failed", diagnosis={"stage": "check"})
+    pipe = KPIControl()
+    assert pipe.on_fitted_model(err) is err  # designed data: the simulator itself was checked
+    log = st.collect(DuffingPF(), st.ExplorationOptions(amplitude=5.0, hold=5, episode_length=100,
+                                                        n_transitions=20000, seed=1), dt=0.01)
+    source = LogSource(log)
+    source.task_for(DuffingPF())
+    source.load()
+    source.fit_model()
+    assert isinstance(source.model, st.FittedSDE)
+    pipe.use_log(source)
+    told = pipe.on_fitted_model(err)
+    assert isinstance(told, DivergenceError) and str(told).startswith(str(err))
+    assert "data.model: generators" in str(told) and "data.sde.degree" in str(told)
+    assert told.diagnosis == {"stage": "check", "on_fitted_model": True}
