@@ -37,8 +37,8 @@ from .transitions import TransitionData
 
 __all__ = ["SDE_FIT_ROWS_PER_UNKNOWN", "SDEFitOptions", "FittedSDE", "fit_rows", "fit_sde"]
 
-#: transitions needed in the fit box per regression unknown (the drift regression has ``(1 + m) K`` per state
-#: coordinate): a fit from fewer is refused with the counts
+#: transitions needed in the fit box per regression unknown (the drift regression's features of ``f`` and of the m
+#: input fields, per state coordinate): a fit from fewer is refused with the counts
 SDE_FIT_ROWS_PER_UNKNOWN = 20
 
 

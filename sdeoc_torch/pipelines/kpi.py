@@ -153,7 +153,7 @@ class KPIControl(Pipeline):
 
     def resolve(self, n: int) -> _Resolved:
         """The run's basis, ``k0`` and options for an ``n``-dimensional system (see the class docstring)."""
-        # a log has no per-state realisations for the pointwise closed loop: it keeps the monomial defaults
+        # a log regressed directly has no per-state realisations for the pointwise closed loop: monomial defaults
         dictionary = self.basis_spec is None and self.regressed_log is None
         return _Resolved(
             basis=self.basis_spec if self.basis_spec is not None else (

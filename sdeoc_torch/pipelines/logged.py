@@ -277,12 +277,7 @@ class LogSource:
         out = {"held": _prediction_errors(held, basis, L0, Lg, self.options.chunk_size)}
         rows = torch.arange(n_rows, device=train.x.device)
         out["train"] = _prediction_errors(train.subset(rows), basis, L0, Lg, self.options.chunk_size)
-        rel_h, rel_t = out["held"]["relative"], out["train"]["relative"]
-        return {"n_held": held.N, "rmse": out["held"]["rmse"], "rmse_persistence": out["held"]["rmse_persistence"],
-                "relative": rel_h, "train_relative": rel_t,
-                "relative_median": float(torch.tensor(rel_h).median()),
-                "relative_max": float(torch.tensor(rel_h).max()),
-                "train_relative_median": float(torch.tensor(rel_t).median())}
+        return _summary(out["held"], out["train"], held.N)
 
     def validate_model(self, model: FittedSDE) -> dict[str, Any]:
         """One-step prediction of the state by the fitted SDE on the held-out episodes, in the form of
@@ -305,12 +300,8 @@ class LogSource:
             out[name] = {"rmse": rmse.tolist(), "rmse_persistence": rmse0.tolist(),
                          "relative": (rmse / rmse0.clamp_min(1e-300)).tolist(),
                          "calibration": float(res.square().sum(1).mean() / spread.mean().clamp_min(1e-300))}
-        rel_h, rel_t = out["held"]["relative"], out["train"]["relative"]
-        return {"n_held": n_rows, "rmse": out["held"]["rmse"], "rmse_persistence": out["held"]["rmse_persistence"],
-                "relative": rel_h, "train_relative": rel_t, "relative_median": float(torch.tensor(rel_h).median()),
-                "relative_max": float(torch.tensor(rel_h).max()),
-                "train_relative_median": float(torch.tensor(rel_t).median()),
-                "noise_calibration": out["held"]["calibration"], "model": model.meta}
+        return {**_summary(out["held"], out["train"], n_rows), "noise_calibration": out["held"]["calibration"],
+                "model": model.meta}
 
     def _task(self) -> Task:
         if self.task is None:
@@ -322,6 +313,15 @@ class LogSource:
         if self.train is None or self.held is None:
             raise ValidationError("the log is not read yet: run the data stage (LogSource.load) first")
         return self.train, self.held
+
+
+def _summary(held: dict[str, Any], train: dict[str, Any], n_held: int) -> dict[str, Any]:
+    """The validation record of :meth:`LogSource.validate` from the held-out and training rows' errors."""
+    rel_h, rel_t = held["relative"], train["relative"]
+    return {"n_held": n_held, "rmse": held["rmse"], "rmse_persistence": held["rmse_persistence"],
+            "relative": rel_h, "train_relative": rel_t, "relative_median": float(torch.tensor(rel_h).median()),
+            "relative_max": float(torch.tensor(rel_h).max()),
+            "train_relative_median": float(torch.tensor(rel_t).median())}
 
 
 def _koopman_forms(generators: TransferGenerators, basis: Any) -> tuple[Tensor, Tensor]:
