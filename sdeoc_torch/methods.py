@@ -6,7 +6,9 @@ copies:
 * :func:`local_lqr_from_data` -- the local (stochastic) LQR fitted from one-step data near the origin;
 * :func:`local_lqr_from_transitions` -- the same local LQR fitted from logged transitions near the origin;
 * :func:`pf_controller` -- the P-F convex program on given generators, blended with a local LQR;
-* :func:`pf_control` -- the whole P-F method from a simulator: generators (data or model), local LQR, program;
+* :func:`pf_control` -- the whole P-F method from a simulator: generators (data, model or a fitted SDE), local LQR,
+  program;
+* :func:`fitted_model` -- a control-affine SDE fitted to transitions drawn from a simulator;
 * :func:`stabilising_local_lqr` -- the local LQR with its state weight raised until its closed loop passes a check;
 * :func:`initial_policy`, :func:`kpi_controller` -- Koopman policy iteration from a named initial policy.
 """
@@ -37,6 +39,7 @@ from .control.lqr import (
 from .control.model_based import galerkin_generators
 from .data import OneStepSampler
 from .errors import ValidationError
+from .fitted_sde import FittedSDE, SDEFitOptions, fit_sde
 from .operators import estimate_generators
 from .options import (
     DataDesign,
@@ -48,13 +51,15 @@ from .options import (
     ProgramOptions,
     SolverOptions,
 )
+from .sources import design_transitions
 from .systems import discount_of, noise_vanishes_at_origin
+from .task import Task
 
 __all__ = ["PFResult", "INITIAL_POLICIES", "LINEAR_TOLERANCE", "REGION_LADDER", "linear_region", "origin_is_the_target",
            "resolve_program",
            "local_lqr_from_data",
            "local_lqr_from_transitions", "stabilising_local_lqr", "GAIN_LADDER", "K0_CHECK",
-           "pf_controller", "pf_control", "pf_generators",
+           "pf_controller", "pf_control", "pf_generators", "fitted_model",
            "initial_policy", "kpi_controller"]
 
 #: names of the initial policies of :func:`initial_policy`
@@ -229,9 +234,25 @@ def pf_generators(system: Any, basis: nn.Module, design: DataDesign, estimation:
     """The generators of the P-F method: Galerkin generators of the model (``estimation.generators="model"``) or
     :func:`estimate_generators` on the design's data (``box``: the sampling box before the margin)."""
     estimation = estimation.filled()
-    if estimation.generators == "model":
-        return galerkin_generators(system, basis, mass_correction=bool(estimation.mass_correction))
-    return estimate_generators(system, basis, design, estimation, kind="pf", box=box)
+    if estimation.generators == "data":
+        return estimate_generators(system, basis, design, estimation, kind="pf", box=box)
+    model = fitted_model(system, design, basis, box) if estimation.generators == "fitted" else system
+    return galerkin_generators(model, basis, mass_correction=bool(estimation.mass_correction))
+
+
+def fitted_model(system: Any, design: DataDesign, basis: Any = None, box: Any = None,
+                 options: SDEFitOptions | None = None) -> FittedSDE:
+    """The control-affine SDE fitted (:func:`~sdeoc_torch.fitted_sde.fit_sde`) to transitions of the simulator
+    ``system`` drawn on the design's box (:func:`~sdeoc_torch.sources.design_transitions`), with the system's cost;
+    every drawn row enters the fit. Why: the fitted fields have a few dozen coefficients regressed on all the
+    transitions, so their noise averages out where one-step generators of each basis function stay noisy (additive
+    noise; benchmarks/DISCOUNT.md), but they assume fields close to cubic on the box."""
+    data = design_transitions(system, design, basis, box)
+    task = Task.from_system(system)
+    mid, half = task.box.mean(dim=1), 0.5 * (task.box[:, 1] - task.box[:, 0])
+    reach = float(((data.x - mid).abs() / half).max()) * (1.0 + 1e-9)
+    opts = SDEFitOptions() if options is None else options
+    return fit_sde(data, task, replace(opts, scale=max(reach, opts.scale)))
 
 
 def pf_control(system: Any, basis: nn.Module, design: DataDesign | None = None,

@@ -44,6 +44,8 @@ __all__ = [
     "DiscountOptions",
     "MonteCarloCheck",
     "BOX_SCALE_CANDIDATES",
+    "GENERATOR_SOURCES",
+    "FITTED_CANDIDATES",
     "DEGREE_CANDIDATES",
     "BasisSelection",
     "excitation_modes",
@@ -57,6 +59,10 @@ EXCITATIONS = {
     "symmetric": "u = +a e_j and u = -a e_j per input (no u = 0 mode)",
 }
 
+
+#: where :class:`EstimationOptions` takes its generators from: one-step data of the design, the model's own fields, or
+#: the fields of an SDE fitted to the simulator's transitions
+GENERATOR_SOURCES = ("data", "model", "fitted")
 
 #: the named recipes: option class -> field -> value. A field left None takes its recipe's value ("plant" unless
 #: ``recipe`` says otherwise); a value given explicitly always wins. "plant": what works on plant-like data (fresh
@@ -263,8 +269,10 @@ class EstimationOptions:
     """How generators are obtained.
 
     Attributes:
-        generators: "data" (estimated from one-step data) or "model" (Galerkin generators of the known model:
-            separates estimation error from formulation error).
+        generators: "data" (estimated from one-step data), "model" (Galerkin generators of the known model:
+            separates estimation error from formulation error) or "fitted" (P-F: Galerkin generators of a
+            control-affine SDE fitted to transitions drawn from the simulator, :func:`~sdeoc_torch.methods.
+            fitted_model`).
         estimator: a key of :data:`sdeoc_torch.operators.ESTIMATORS`.
         reg: Tikhonov term added to the Gram matrix.
         mass_correction: make P-F generators mass conserving (a reflecting basis box): without it, leaving the
@@ -293,7 +301,7 @@ class EstimationOptions:
         return _filled(self)
 
     def __post_init__(self) -> None:
-        _set(self, generators=_choice(self.generators, ("data", "model"), "estimation.generators"),
+        _set(self, generators=_choice(self.generators, GENERATOR_SOURCES, "estimation.generators"),
              reg=check_positive(self.reg, "estimation.reg", allow_zero=True),
              mass_correction=None if self.mass_correction is None else bool(self.mass_correction),
              recipe=_choice(self.recipe, tuple(RECIPES), "estimation.recipe"))
@@ -576,6 +584,10 @@ class MonteCarloCheck:
 #: where the judged paths start). Neither wins everywhere (benchmarks/RECIPES.md, "Basis selection by the closed
 #: loop").
 BOX_SCALE_CANDIDATES = (1.8, 1.0)
+#: generator sources tried by :class:`BasisSelection` next to the designed data's gEDMD in 1-D and 2-D: the Galerkin
+#: generators of an SDE fitted to the simulator's transitions. Neither wins everywhere: the fitted fields average
+#: the noise out (additive noise) but assume fields close to cubic (benchmarks/RECIPES.md)
+FITTED_CANDIDATES = ("fitted",)
 #: monomial degrees of KPI's default dictionary tried by :class:`BasisSelection` in 1-D and 2-D: 0..2 (a quadratic
 #: cost, the linear laws) and 0..4 (more of a law far from linear; on some systems its moments break the iteration)
 DEGREE_CANDIDATES = ((0, 2), (0, 4))
@@ -599,11 +611,16 @@ class BasisSelection:
         degrees: KPI: ``(lo, hi)`` monomial degrees of :class:`~sdeoc_torch.kpi_basis.KPIDictionary` tried. None
             (default): :data:`DEGREE_CANDIDATES` under the same conditions.
         check: the closed-loop Monte Carlo (its ``max_diverged`` and ``min_near_origin`` are not used here).
+        generators: P-F: the generator sources (:data:`GENERATOR_SOURCES`) tried after the box candidates, each one
+            more candidate on the box kept among them (the estimation's own source is never repeated). None
+            (default): :data:`FITTED_CANDIDATES` under the conditions of ``scales`` when the estimation's source is
+            "data".
     """
 
     scales: tuple[float, ...] | None = None
     degrees: tuple[tuple[int, int], ...] | None = None
     check: MonteCarloCheck = MonteCarloCheck(paths=256)
+    generators: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.scales is not None:
@@ -614,6 +631,9 @@ class BasisSelection:
             if any(lo > hi for lo, hi in degrees):
                 raise ValidationError(f"selection.degrees are (lo, hi) pairs with lo <= hi, got {self.degrees!r}")
             _set(self, degrees=degrees)
+        if self.generators is not None:
+            _set(self, generators=tuple(_choice(g, GENERATOR_SOURCES, "selection.generators")
+                                        for g in self.generators))
         if not isinstance(self.check, MonteCarloCheck):
             raise ValidationError(f"selection.check must be a MonteCarloCheck, got {type(self.check).__name__}")
         if self.check.paths < 1:
@@ -625,6 +645,12 @@ class BasisSelection:
         if self.scales is not None:
             return self.scales
         return BOX_SCALE_CANDIDATES if default_basis and simulator and n <= 2 else ()
+
+    def generators_for(self, n: int, default_basis: bool, simulator: bool, estimation: str) -> tuple[str, ...]:
+        """P-F: the generator sources to try besides ``estimation`` (the estimation options' own)."""
+        if self.generators is not None:
+            return tuple(g for g in self.generators if g != estimation)
+        return FITTED_CANDIDATES if default_basis and simulator and n <= 2 and estimation == "data" else ()
 
     def degrees_for(self, n: int, default_basis: bool, simulator: bool) -> tuple[tuple[int, int], ...]:
         """KPI: the dictionary degrees to try (empty or one: no selection)."""

@@ -20,18 +20,23 @@ from torch import Tensor
 
 from ._validation import as_box
 from .bases import centre_spacing
-from .collect import COLLECTORS, ExplorationOptions, collect, register_collector
-from .data import OneStepSampler
+from .collect import COLLECTORS, ExplorationOptions, collect, register_collector, system_step
+from .data import OneStepSampler, stream_generator
 from .errors import ValidationError
 from .options import DataDesign
 from .transitions import TransitionData, load_transitions
 
-__all__ = ["AMPLITUDE_STEP_SHARE", "resolve_design", "sampling_box", "design_sampler", "load_transitions", "collect",
-           "COLLECTORS", "register_collector", "ExplorationOptions", "TransitionData"]
+__all__ = ["AMPLITUDE_STEP_SHARE", "FIT_TRANSITIONS", "resolve_design", "sampling_box", "design_sampler",
+           "design_transitions", "load_transitions", "collect", "COLLECTORS", "register_collector",
+           "ExplorationOptions", "TransitionData"]
 
 #: the "plant" recipe's input amplitude: one step of the largest input moves the state (RMS over the box) by this
 #: share of the basis's centre spacing
 AMPLITUDE_STEP_SHARE = 0.25
+
+#: transitions :func:`design_transitions` draws by default: the data of an SDE fitted to a simulator (one successor
+#: per state, so its cost is that of about a thousand designed states x R = 1000)
+FIT_TRANSITIONS = 1_000_000
 
 
 def _margin(design: DataDesign, basis: Any) -> float:
@@ -103,3 +108,26 @@ def design_sampler(system: Any, design: DataDesign, basis: Any = None, box: Any 
                           states=design.states if states is None else states,
                           seed=design.seed, max_chunk_elements=design.max_chunk_elements, dtype=dtype,
                           device=device, box=sampling_box(system, design, basis, box))
+
+
+def design_transitions(system: Any, design: DataDesign, basis: Any = None, box: Any = None,
+                       n_transitions: int = FIT_TRANSITIONS, chunk: int = 262144) -> TransitionData:
+    """``n_transitions`` one-step transitions of the simulator ``system`` for a fitted SDE: states i.i.d. uniform on
+    the design's :func:`sampling_box` (the box of its designed states), inputs i.i.d. uniform in ``[-a, a]^m`` (``a``
+    the design's amplitude, :func:`resolve_design`), one Euler-Maruyama step of ``design.dt`` each, fresh noise; all
+    drawn from streams of ``design.seed``. A regression on these is unbiased for any input law, and uniform inputs
+    make the input fields' regressors well conditioned."""
+    design = resolve_design(design, system, basis)
+    sbox = sampling_box(system, design, basis, box)
+    lo_hi = as_box(system.box if sbox is None else sbox, system.n, "box").to(torch.float64)
+    gen = stream_generator(design.seed, "design_transitions")
+    step, a = system_step(system, float(design.dt)), float(design.amplitude or 1.0)
+    xs, us, ys = [], [], []
+    with torch.no_grad():
+        for start in range(0, n_transitions, chunk):
+            B = min(chunk, n_transitions - start)
+            x = lo_hi[:, 0] + (lo_hi[:, 1] - lo_hi[:, 0]) * torch.rand(B, system.n, generator=gen,
+                                                                      dtype=torch.float64)
+            u = a * (2.0 * torch.rand(B, system.m, generator=gen, dtype=torch.float64) - 1.0)
+            xs.append(x), us.append(u), ys.append(step(x, u, gen))
+    return TransitionData(torch.cat(xs), torch.cat(us), torch.cat(ys), float(design.dt))

@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
 
 from sdeoc_torch.bases import Monomials
+from sdeoc_torch.basis_factories import RBFGrid, build_basis
 from sdeoc_torch.control import KoopmanPolicyIteration
 from sdeoc_torch.control.kpi_pointwise import PointwiseGenerators
 from sdeoc_torch.errors import ValidationError
 from sdeoc_torch.fitted_sde import FittedSDE, SDEFitOptions, fit_rows, fit_sde
-from sdeoc_torch.options import PolicyIterationOptions
+from sdeoc_torch.methods import fitted_model, pf_generators
+from sdeoc_torch.options import DataDesign, EstimationOptions, PolicyIterationOptions
+from sdeoc_torch.sources import FIT_TRANSITIONS, design_transitions, resolve_design, sampling_box
 from sdeoc_torch.systems import ControlAffineSDE, DuffingPF
 from sdeoc_torch.task import Task
 from sdeoc_torch.transitions import TransitionData
@@ -207,3 +212,34 @@ def test_rbf_features_fit_a_field_that_is_not_polynomial() -> None:
     assert float(rich.f(zero).abs().max()) < 1e-12 and float(rich.noise(zero).abs().max()) < 1e-12
     with pytest.raises(ValidationError, match=r"sde\.rbf_per_dim"):
         SDEFitOptions(rbf_per_dim=1)
+
+
+def test_design_transitions_are_one_euler_step_on_the_designs_box() -> None:
+    system = _Cubic()
+    system.sigma = 0.0  # noiseless: the step is exactly x + (f + g u) dt
+    basis = build_basis(RBFGrid(7), system)
+    design = resolve_design(DataDesign(), system, basis)
+    data = design_transitions(system, design, basis, n_transitions=5000)
+    assert data.N == 5000 and data.dt == design.dt
+    torch.testing.assert_close(data.y, data.x + system.drift(data.x, data.u) * design.dt, rtol=0, atol=1e-14)
+    box = sampling_box(system, design, basis)
+    assert bool(((data.x >= box[:, 0]) & (data.x <= box[:, 1])).all())
+    assert float(data.u.abs().max()) <= design.amplitude and float(data.u.abs().max()) > 0.9 * design.amplitude
+    again = design_transitions(system, design, basis, n_transitions=5000)
+    other = design_transitions(system, replace(design, seed=design.seed + 1), basis, n_transitions=5000)
+    assert torch.equal(again.x, data.x) and not torch.equal(other.x, data.x)
+
+
+def test_fitted_model_of_a_simulator_has_the_models_galerkin_generators() -> None:
+    """The P-F generators of the SDE fitted to 1e6 transitions of a simulator whose fields are cubic polynomials
+    against the Galerkin generators of the simulator itself, on the same basis."""
+    system = _Cubic()
+    basis = build_basis(RBFGrid(9), system)
+    design = DataDesign()
+    model = fitted_model(system, design, basis)
+    assert model.meta["N_fit"] == model.meta["N"] == FIT_TRANSITIONS  # every drawn row enters the fit
+    fitted = pf_generators(system, basis, design, EstimationOptions(generators="fitted"))
+    exact = pf_generators(system, basis, design, EstimationOptions(generators="model"))
+    # the fields are in the fit's span, so only the least squares' noise is left: 0.07% (M0) and 0.13% (Mg) over
+    # two design seeds; the bound is several times that
+    assert _rel(fitted.M0, exact.M0) < 0.01 and _rel(fitted.Mg, exact.Mg) < 0.01

@@ -139,6 +139,9 @@ class KPIControl(Pipeline):
         design = design.with_recipe(recipe)
         self.design, self.options, self.discount, self.check = design, policy_iteration, discount, check
         self.estimation, self.selection = estimation, selection
+        if estimation is not None and estimation.generators == "fitted":
+            raise ValidationError("KPIControl takes estimation.generators 'data' or 'model'; for KPI on an SDE fitted "
+                                  "to a simulator, log it (sdeoc_torch.collect) and pass the log with --data")
         if selection.degrees and basis is not None:
             raise ValidationError("selection.degrees choose the degrees of the default dictionary, and the config "
                                   "names its basis: remove selection.degrees or the basis")

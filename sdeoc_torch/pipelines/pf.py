@@ -16,7 +16,7 @@ from ..control.closed_loop import SELECTION_RULE, best_closed_loop, checked_clos
 from ..control.coverage import CoverageWeight
 from ..control.model_based import galerkin_generators
 from ..errors import ValidationError
-from ..methods import local_lqr_from_data, local_lqr_from_transitions, pf_controller, resolve_program
+from ..methods import fitted_model, local_lqr_from_data, local_lqr_from_transitions, pf_controller, resolve_program
 from ..operators import check_contract, design_moments, edmd, generators_from_accumulators, make_accumulators
 from ..options import BasisSelection, DataDesign, EstimationOptions, LocalLQROptions, ProgramOptions, SolverOptions
 from ..plotting import plot_density
@@ -111,11 +111,12 @@ class PFControl(Pipeline):
         # each candidate of the selection resolves the design and program afresh from what was given
         self._given = (design, program)
         self._spec: Any = basis
-        self._candidates: dict[float, dict[str, Any]] = {}
+        self._candidates: dict[tuple[float, str], dict[str, Any]] = {}
         self.basis: nn.Module | None = None
         self.generators: Any = None
         self.result: Any = None
         self.local: Any = None
+        self._fitted: Any = None  # the SDE fitted to the simulator's transitions (estimation.generators "fitted")
 
     def use_model_generators(self) -> None:
         self.estimation = replace(self.estimation, generators="model")
@@ -129,15 +130,28 @@ class PFControl(Pipeline):
             yield from self._logged_stages(system, self.regressed_log, reporter)
             return
         spec = self.basis_spec if self.basis_spec is not None else _default_basis()
-        scales = self.selection.scales_for(int(system.n), self.basis_spec is None, simulator=True)
-        if len(scales) < 2:
+        default = self.basis_spec is None
+        scales = self.selection.scales_for(int(system.n), default, simulator=True)
+        sources = self.selection.generators_for(int(system.n), default, True, self.estimation.generators)
+        if len(scales) < 2 and not sources:
             yield from self._designed_stages(system, _scaled(spec, scales), reporter, "", figures=True)
             return
-        for i, scale in enumerate(scales):
-            prefix = "" if i == 0 else f"box{scale:g}_"
-            yield from self._designed_stages(system, _scaled(spec, (scale,)), reporter, prefix, figures=False)
-            yield StepStage(f"{prefix}closed_loop", 1, self._scorer(system, scale))
+        boxes = {s: _scaled(spec, (s,)) for s in scales} or {float(getattr(spec, "scale", 1.0)): spec}
+        for i, (scale, box_spec) in enumerate(boxes.items()):
+            yield from self._candidate(system, box_spec, reporter, "" if i == 0 else f"box{scale:g}_", scale)
+        # the other generator sources on the box kept so far (the two choices are nearly independent: one more
+        # candidate per source instead of one per source and box)
+        given = self.estimation
+        for source in sources:
+            scale = best_closed_loop({k: c["score"] for k, c in self._candidates.items()})[0]
+            self.estimation = replace(given, generators=source)
+            yield from self._candidate(system, boxes[scale], reporter, f"{source}_", scale)
         yield StepStage("selection", 1, lambda _: self._select(), finish=lambda: self._figures(system, reporter))
+
+    def _candidate(self, system: Any, spec: Any, reporter: Reporter, prefix: str, scale: float) -> Iterator[Stage]:
+        """One candidate of the selection: the designed stages (names prefixed), then its closed-loop score."""
+        yield from self._designed_stages(system, spec, reporter, prefix, figures=False)
+        yield StepStage(f"{prefix}closed_loop", 1, self._scorer(system, (scale, str(self.estimation.generators))))
 
     def _designed_stages(self, system: Any, spec: Any, reporter: Reporter, prefix: str, figures: bool
                          ) -> Iterator[Stage]:
@@ -150,6 +164,9 @@ class PFControl(Pipeline):
         self.metrics["recipe"] = {"design": jsonable(asdict(self.design)), "delta": self.program.delta}
         if self.estimation.generators == "model":
             yield StepStage(f"{prefix}generators", 1, lambda _: self._model_generators(system, basis))
+        elif self.estimation.generators == "fitted":
+            yield StepStage(f"{prefix}sde_fit", 1, lambda _: self._fit_model(system, basis))
+            yield StepStage(f"{prefix}generators", 1, lambda _: self._model_generators(self._fitted, basis))
         else:
             yield from self._data_stages(system, basis, prefix)
         yield StepStage(f"{prefix}local_lqr", 1, lambda _: self._local_lqr(system))
@@ -157,32 +174,39 @@ class PFControl(Pipeline):
                         finish=(lambda: self._figures(system, reporter)) if figures else lambda: {})
 
     #: what one candidate of the selection leaves behind (restored for the one kept)
-    _CANDIDATE_STATE = ("_spec", "basis", "design", "program", "generators", "local", "result", "controller")
-    _CANDIDATE_METRICS = ("recipe", "generators", "program")
+    _CANDIDATE_STATE = ("_spec", "basis", "design", "estimation", "program", "generators", "local", "result",
+                        "controller", "_fitted")
+    _CANDIDATE_METRICS = ("recipe", "generators", "program", "sde_fit")
 
-    def _scorer(self, system: Any, scale: float) -> Callable[[int], dict[str, float]]:
-        return lambda _: self._score_candidate(system, scale)
+    def _scorer(self, system: Any, key: tuple[float, str]) -> Callable[[int], dict[str, float]]:
+        return lambda _: self._score_candidate(system, key)
 
-    def _score_candidate(self, system: Any, scale: float) -> dict[str, float]:
+    def _score_candidate(self, system: Any, key: tuple[float, str]) -> dict[str, float]:
         assert self.controller is not None  # the candidate's program stage ran
         score = checked_closed_loop(system, self.controller, self.selection.check, float(self.design.dt),
                                     self.design.seed)
-        self._candidates[scale] = {"score": score, "state": {k: getattr(self, k) for k in self._CANDIDATE_STATE},
-                                   "metrics": {k: self.metrics.get(k) for k in self._CANDIDATE_METRICS}}
-        return {f"selection/box{scale:g}/{k}": v for k, v in score.items() if k != "paths"}
+        self._candidates[key] = {"score": score, "state": {k: getattr(self, k) for k in self._CANDIDATE_STATE},
+                                 "metrics": {k: self.metrics.get(k) for k in self._CANDIDATE_METRICS}}
+        label = f"box{key[0]:g}" + ("" if key[1] == "data" else f"_{key[1]}")
+        return {f"selection/{label}/{k}": v for k, v in score.items() if k != "paths"}
 
     def _select(self) -> dict[str, float]:
         """Keep the candidate with the fewest diverged paths, then the lowest mean cost; report every one."""
-        best = best_closed_loop({s: c["score"] for s, c in self._candidates.items()})
+        best = best_closed_loop({k: c["score"] for k, c in self._candidates.items()})
         for k, v in self._candidates[best]["state"].items():
             setattr(self, k, v)
-        self.metrics.update(self._candidates[best]["metrics"])
+        for k, v in self._candidates[best]["metrics"].items():
+            if v is None:
+                self.metrics.pop(k, None)
+            else:
+                self.metrics[k] = v
         self.metrics["basis_selection"] = {
-            "rule": SELECTION_RULE, "chosen_scale": best, "paths": self.selection.check.paths,
-            "T": self.selection.check.T,
-            "candidates": [{"scale": s, "K": int(c["state"]["result"].ocp.K_kept),
-                            "delta": c["state"]["program"].delta, **c["score"]} for s, c in self._candidates.items()]}
-        return {"selection/chosen_scale": float(best)}
+            "rule": SELECTION_RULE, "chosen_scale": best[0], "chosen_generators": best[1],
+            "paths": self.selection.check.paths, "T": self.selection.check.T,
+            "candidates": [{"scale": s, "generators": g, "K": int(c["state"]["result"].ocp.K_kept),
+                            "delta": c["state"]["program"].delta, **c["score"]}
+                           for (s, g), c in self._candidates.items()]}
+        return {"selection/chosen_scale": float(best[0]), "selection/fitted": float(best[1] == "fitted")}
 
     def _build_basis(self, system: Any, spec: Any, reporter: Reporter) -> nn.Module:
         basis = build_basis(spec, system, design=self.design)
@@ -245,6 +269,12 @@ class PFControl(Pipeline):
 
     def held_out_generators(self) -> tuple[Any, Any] | None:
         return None if self.regressed_log is None else (self.generators, self.basis)
+
+    def _fit_model(self, system: Any, basis: nn.Module) -> dict[str, float]:
+        box = self._spec.basis_box(system) if isinstance(self._spec, RBFGrid) else None
+        self._fitted = fitted_model(system, self.design, self._data_basis(system, basis), box)
+        self.metrics["sde_fit"] = jsonable(self._fitted.meta)
+        return {"sde_fit/residual_share": float(self._fitted.meta["residual_share"])}
 
     def _model_generators(self, system: Any, basis: nn.Module) -> dict[str, float]:
         self.generators = galerkin_generators(system, basis, mass_correction=bool(self.estimation.mass_correction))

@@ -15,7 +15,7 @@ from sdeoc_torch.control import BoxWeight, CoveredController, PolynomialPolicy
 from sdeoc_torch.control.closed_loop import best_closed_loop, check_seed, closed_loop_score
 from sdeoc_torch.errors import DivergenceError, ValidationError
 from sdeoc_torch.kpi_basis import KPIDictionary, with_cost_feature
-from sdeoc_torch.options import BasisSelection, DataDesign, MonteCarloCheck, PolicyIterationOptions
+from sdeoc_torch.options import BasisSelection, DataDesign, EstimationOptions, MonteCarloCheck, PolicyIterationOptions
 from sdeoc_torch.pipelines import KPIControl
 from sdeoc_torch.pipelines.kpi import HANDOVER_SHARE
 from sdeoc_torch.systems import ScalarKPI, get_system
@@ -111,3 +111,8 @@ def test_the_law_is_handed_over_to_the_local_lqr_past_the_box(run_method) -> Non
     one_s = torch.tensor([[hi + HANDOVER_SHARE * side]], dtype=torch.float64)
     c = float(law.weight(one_s))
     assert c == pytest.approx(math.exp(-0.5), rel=1e-12)  # one fall-off width past the box
+
+
+def test_kpi_refuses_generators_fitted_with_what_to_do() -> None:
+    with pytest.raises(ValidationError, match="--data"):
+        KPIControl(estimation=EstimationOptions(generators="fitted"))

@@ -77,3 +77,37 @@ def test_box_selection_off_by_default_for_a_given_basis_and_refused_for_a_basis_
         BasisSelection(scales=(1.8, -1.0))
     with pytest.raises(ValidationError, match=r"selection\.check\.paths"):
         BasisSelection(check=MonteCarloCheck(paths=0))
+
+
+def test_fitted_generators_are_one_more_candidate_on_the_kept_box(run_method):
+    """``selection.generators``: after the box candidates, the generators of an SDE fitted to the simulator's
+    transitions on the box kept so far; the candidate kept is restored whole (its law scores again as recorded)."""
+    system = ScalarPF()
+    check = MonteCarloCheck(paths=64, T=5.0)
+    pipe = PFControl(basis=RBFGrid(15), design=DataDesign(n_states=400, n_realizations=100),
+                     selection=BasisSelection(scales=(1.8, 1.0), check=check, generators=("fitted",)))
+    names = run_method(pipe, system)
+    assert names == ["data", "generators", "local_lqr", "program", "closed_loop", "box1_data", "box1_generators",
+                     "box1_local_lqr", "box1_program", "box1_closed_loop", "fitted_sde_fit", "fitted_generators",
+                     "fitted_local_lqr", "fitted_program", "fitted_closed_loop", "selection"]
+    record = pipe.metrics["basis_selection"]
+    keys = [(c["scale"], c["generators"]) for c in record["candidates"]]
+    boxes = {k: c for k, c in zip(keys, record["candidates"], strict=True) if k[1] == "data"}
+    assert keys[:2] == [(1.8, "data"), (1.0, "data")] and keys[2] == (best_closed_loop(boxes)[0], "fitted")
+    scores = dict(zip(keys, record["candidates"], strict=True))
+    best = best_closed_loop(scores)
+    assert (record["chosen_scale"], record["chosen_generators"]) == best
+    assert pipe.estimation.generators == best[1] and ("sde_fit" in pipe.metrics) == (best[1] == "fitted")
+    again = closed_loop_score(system, pipe.controller, 64, 5.0, float(pipe.design.dt), check_seed(pipe.design.seed))
+    assert again == {k: scores[best][k] for k in again}
+
+
+def test_fitted_generators_by_default_only_next_to_designed_data(run_method):
+    sel = BasisSelection()
+    assert sel.generators_for(2, default_basis=True, simulator=True, estimation="data") == ("fitted",)
+    assert sel.generators_for(2, default_basis=True, simulator=True, estimation="model") == ()
+    assert sel.generators_for(3, default_basis=True, simulator=True, estimation="data") == ()
+    assert sel.generators_for(1, default_basis=False, simulator=True, estimation="data") == ()
+    assert BasisSelection(generators=("fitted", "model")).generators_for(2, False, True, "model") == ("fitted",)
+    with pytest.raises(ValidationError, match=r"selection\.generators"):
+        BasisSelection(generators=("gedmd",))
