@@ -164,3 +164,27 @@ class Discounted1D(ControlAffineSDE):
 
     def noise(self, x: Tensor) -> Tensor:
         return torch.ones(x.shape[0], 1, 1, dtype=x.dtype, device=x.device)
+
+
+class DiscountedPendulum2D(ControlAffineSDE):
+    """x1' = x2, x2' = 2 sin(x1) - 0.3 x2 + u / (1 + 0.25 x1^2); additive noise 0.3 dW1 on x1 and (0.4 + 0.2 x2) dW2
+    on x2; q = |x|^2, r = 1, discount 0.5, D = [-2, 2]^2 (written in session 9, after the fitted-SDE candidate, to
+    probe it on fields that are not polynomials and noise that does not vanish at 0)."""
+
+    def __init__(self) -> None:
+        super().__init__(n=2, m=1, p=2, sigma=1.0, r=1.0, box=((-2.0, 2.0), (-2.0, 2.0)), name="disc_pendulum_2d",
+                         q_matrix=torch.eye(2, dtype=torch.float64), discount=0.5)
+
+    def f(self, x: Tensor) -> Tensor:
+        return torch.stack((x[:, 1], 2.0 * torch.sin(x[:, 0]) - 0.3 * x[:, 1]), dim=-1)
+
+    def g(self, x: Tensor) -> Tensor:
+        gx = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype, device=x.device)
+        gx[:, 1, 0] = 1.0 / (1.0 + 0.25 * x[:, 0] ** 2)
+        return gx
+
+    def noise(self, x: Tensor) -> Tensor:
+        s = torch.zeros(x.shape[0], 2, 2, dtype=x.dtype, device=x.device)
+        s[:, 0, 0] = 0.3
+        s[:, 1, 1] = 0.4 + 0.2 * x[:, 1]
+        return s

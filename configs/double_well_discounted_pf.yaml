@@ -4,7 +4,9 @@
 # too strong for Kushner's grid scheme, so J* comes from the wide-stencil grid reference (benchmarks/DISCOUNT.md).
 # System and method only: the library's defaults (RECIPES.md). With a discount and noise that does not vanish at
 # the origin the recipe uses neither B_delta nor the local LQR (methods.origin_is_the_target: the optimum need not
-# hold the state at 0); the grid's box is chosen by the closed loop (here D). Results: benchmarks/DISCOUNT.md.
+# hold the state at 0); the grid's box is chosen by the closed loop (here D), then gEDMD's generators against those of
+# an SDE fitted to the simulator's transitions (here the fitted SDE: under additive noise gEDMD's per-function drift
+# estimates stay noisy). Results: benchmarks/DISCOUNT.md.
 system:
   class_path: sdeoc_torch.systems.DoubleWellDiscounted
 method:
