@@ -129,5 +129,7 @@ def design_transitions(system: Any, design: DataDesign, basis: Any = None, box: 
             x = lo_hi[:, 0] + (lo_hi[:, 1] - lo_hi[:, 0]) * torch.rand(B, system.n, generator=gen,
                                                                       dtype=torch.float64)
             u = a * (2.0 * torch.rand(B, system.m, generator=gen, dtype=torch.float64) - 1.0)
-            xs.append(x), us.append(u), ys.append(step(x, u, gen))
+            xs.append(x)
+            us.append(u)
+            ys.append(step(x, u, gen))
     return TransitionData(torch.cat(xs), torch.cat(us), torch.cat(ys), float(design.dt))
