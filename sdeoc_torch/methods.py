@@ -231,8 +231,9 @@ def pf_controller(generators: Any, basis: nn.Module, system: Any, local: LocalLQ
 
 def pf_generators(system: Any, basis: nn.Module, design: DataDesign, estimation: EstimationOptions,
                   box: Any = None) -> Any:
-    """The generators of the P-F method: Galerkin generators of the model (``estimation.generators="model"``) or
-    :func:`estimate_generators` on the design's data (``box``: the sampling box before the margin)."""
+    """The generators of the P-F method: Galerkin generators of the model (``estimation.generators="model"``) or of
+    the SDE fitted to the simulator (``"fitted"``, :func:`fitted_model`), or :func:`estimate_generators` on the
+    design's data (``"data"``; ``box``: the sampling box before the margin)."""
     estimation = estimation.filled()
     if estimation.generators == "data":
         return estimate_generators(system, basis, design, estimation, kind="pf", box=box)

@@ -76,8 +76,9 @@ class PFControl(Pipeline):
         selection: the grid's box chosen among scales by the closed loop on the simulator
             (:class:`~sdeoc_torch.options.BasisSelection`; by default for the default grid in 1-D and 2-D with
             designed data). Each candidate runs the stages above, the later ones prefixed ``box<scale>_``, then
-            ``box<scale>_closed_loop`` scores it (the first candidate's: ``closed_loop``) and ``selection`` keeps
-            the best.
+            ``box<scale>_closed_loop`` scores it (the first candidate's: ``closed_loop``); then, on the box kept so
+            far, each of ``selection.generators`` (by default the SDE fitted to the simulator, ``estimation.generators
+            = "fitted"``: stages ``fitted_sde_fit``, ``fitted_generators``, ...), and ``selection`` keeps the best.
 
     With a log (:meth:`use_log`; default ``data.model = "sde"``) the stages are ``data``, ``sde_fit`` and the designed
     ones above, run on the SDE fitted to the log with its Galerkin generators (:mod:`sdeoc_torch.fitted_sde`); with
@@ -222,8 +223,9 @@ class PFControl(Pipeline):
         its own box is laid on the box of the logged states (:meth:`LogSource.state_box`, scale 1), so that every
         bump sees data."""
         if self.estimation.generators != "data":
-            raise ValidationError("estimation.generators = 'model' needs the model, and a log has none: use "
-                                  "estimation.generators = 'data'")
+            raise ValidationError(f"estimation.generators = {self.estimation.generators!r} needs the model or a "
+                                  "simulator, and a log regressed directly has neither: use estimation.generators = "
+                                  "'data'")
         yield StepStage("data", 1, lambda _: source.load())
         spec = self.basis_spec if self.basis_spec is not None else _default_basis()
         if isinstance(spec, RBFGrid) and spec.box is None:
