@@ -22,6 +22,7 @@ state by state and the noise factor is its symmetric square root (``p = n``).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -35,11 +36,19 @@ from .errors import ValidationError
 from .systems.base import ControlAffineSDE
 from .transitions import TransitionData
 
-__all__ = ["SDE_FIT_ROWS_PER_UNKNOWN", "SDEFitOptions", "FittedSDE", "fit_rows", "fit_sde"]
+__all__ = ["SDE_FIT_ROWS_PER_UNKNOWN", "LACK_OF_FIT_SHARE", "LACK_OF_FIT_Z", "SDEFitOptions", "FittedSDE", "fit_rows",
+           "fit_sde", "lack_of_fit"]
 
 #: transitions needed in the fit box per regression unknown (the drift regression's features of ``f`` and of the m
 #: input fields, per state coordinate): a fit from fewer is refused with the counts
 SDE_FIT_ROWS_PER_UNKNOWN = 20
+
+#: :func:`lack_of_fit`'s share of a field above which, when its significance ``z`` is also above
+#: :data:`LACK_OF_FIT_Z`, the fitted fields are said to miss the log (a warning)
+LACK_OF_FIT_SHARE = 0.05
+LACK_OF_FIT_Z = 3.0
+#: transitions per cell of :func:`lack_of_fit`'s grid, on average (its cells per dimension follow, at most 40)
+_ROWS_PER_CELL = 400
 
 
 @dataclass(frozen=True)
@@ -243,3 +252,70 @@ def fit_sde(data: TransitionData, task: Any, options: SDEFitOptions | None = Non
     input_coef = coef[phi0.K:].reshape(m, phi.K, n)
     return FittedSDE(task, opts.degree, coef[:phi0.K], input_coef, _solve(A2, B2, opts.reg), noise_free, meta,
                      opts.rbf_per_dim)
+
+
+def _rms(v: Tensor) -> float:
+    """The root mean square of the rows' Euclidean norms (a floor keeps it positive)."""
+    return float(v.square().sum(1).mean().sqrt().clamp_min(1e-300))
+
+
+def _cells(x: Tensor, box: Tensor, per_dim: int) -> Tensor:
+    """The index of each row's cell in a ``per_dim``-per-dimension grid of ``box`` (rows outside: the edge cells)."""
+    idx = ((x - box[:, 0]) / (box[:, 1] - box[:, 0]) * per_dim).long().clamp(0, per_dim - 1)
+    cell = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
+    for d in range(x.shape[1]):
+        cell = cell * per_dim + idx[:, d]
+    return cell
+
+
+def lack_of_fit(model: FittedSDE, data: TransitionData) -> dict[str, Any]:
+    """How far the fitted drift misses the local one-step means of ``data`` (e.g. held-out transitions).
+
+    The rows in the model's fit box are binned on a grid of it (about 400 rows per cell, at most 40 cells per
+    dimension); per cell the mean of the residual ``r = (y - x) / dt - (f(x) + g(x) u)``, and of ``r u_j / rms(u_j)``
+    (the input fields' misfit, which cancels out of the plain mean under inputs of either sign), and its standard
+    error. With ``MS`` the row-weighted mean square over the cells, ``share = sqrt(max(0, MS(means) - MS(errors))) /
+    rms(f + g u)``: the fields' bias as a share of the drift, about 0 up to noise when they hold the data (the
+    expected mean square of a cell's mean is its bias squared plus its error squared), each weighting against the size
+    of the field it tests (``f``; ``g_j u_j``). The excess's own noise is not small (about ``noise^2 sqrt(2 / cells)``),
+    so ``z`` is the excess over its standard error: a bias is told from noise only where ``z`` is large. Returns
+    ``share`` and ``z`` (of the weighting with the largest share), ``by``, ``z_by`` (each weighting's), ``noise``
+    (``sqrt MS(errors)`` on the same scale), ``cells`` and ``rows``; ``share`` None when too few rows lie in the fit
+    box."""
+    rows = fit_rows(data, model._task, float(model.meta.get("scale", 1.0)))
+    n = model.n
+    per_dim = min(40, int((rows.N / _ROWS_PER_CELL) ** (1.0 / n)))
+    if per_dim < 2:
+        return {"share": None, "rows": rows.N, "cells": 0}
+    half = 0.5 * float(model.meta.get("scale", 1.0)) * (model.box[:, 1] - model.box[:, 0]).to(torch.float64)
+    mid = model.box.to(torch.float64).mean(dim=1)
+    cell = _cells(rows.x, torch.stack([mid - half, mid + half], dim=1), per_dim)
+    C = per_dim ** n
+    with torch.no_grad():
+        drift = model.drift(rows.x, rows.u)
+        r = (rows.y - rows.x) / rows.dt - drift
+    count = torch.bincount(cell, minlength=C).to(torch.float64)
+    used = count >= 10
+    with torch.no_grad():
+        f, g = model.f(rows.x), model.g(rows.x)
+    # each weighting against the size of the field it tests: f for the plain mean, g_j u_j for the j-th input's
+    weights = {"plain": (torch.ones_like(rows.u[:, :1]), _rms(f))}
+    for j in range(model.m):
+        uj = rows.u[:, j:j + 1]
+        u_rms = float(uj.square().mean().sqrt().clamp_min(1e-300))
+        weights[f"input{j}"] = (uj / u_rms, _rms(g[:, :, j]) * u_rms)
+    by, z_by, noise = {}, {}, 0.0
+    c = count[used, None]
+    share_of = c / c.sum()
+    for name, (w, scale) in weights.items():
+        s1 = torch.zeros(C, n, dtype=torch.float64).index_add_(0, cell, r * w)[used]
+        s2 = torch.zeros(C, n, dtype=torch.float64).index_add_(0, cell, (r * w) ** 2)[used]
+        mean, err2 = s1 / c, (s2 / c - (s1 / c) ** 2) / (c - 1.0)
+        excess = float((share_of * (mean**2 - err2)).sum())
+        # without bias each squared mean has the variance 2 err^4: the excess's standard error
+        z_by[name] = excess / max(float((2.0 * (share_of**2 * err2**2).sum()).sqrt()), 1e-300)
+        by[name] = math.sqrt(max(0.0, excess)) / scale
+        noise = max(noise, math.sqrt(float((share_of * err2).sum())) / scale)
+    worst = max(by, key=lambda k: by[k])
+    return {"share": by[worst], "z": z_by[worst], "by": by, "z_by": z_by, "noise": noise,
+            "cells": int(used.sum()), "rows": rows.N}

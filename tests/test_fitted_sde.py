@@ -12,7 +12,15 @@ from sdeoc_torch.basis_factories import RBFGrid, build_basis
 from sdeoc_torch.control import KoopmanPolicyIteration
 from sdeoc_torch.control.kpi_pointwise import PointwiseGenerators
 from sdeoc_torch.errors import ValidationError
-from sdeoc_torch.fitted_sde import FittedSDE, SDEFitOptions, fit_rows, fit_sde
+from sdeoc_torch.fitted_sde import (
+    LACK_OF_FIT_SHARE,
+    LACK_OF_FIT_Z,
+    FittedSDE,
+    SDEFitOptions,
+    fit_rows,
+    fit_sde,
+    lack_of_fit,
+)
 from sdeoc_torch.methods import fitted_model, pf_generators
 from sdeoc_torch.options import DataDesign, EstimationOptions, PolicyIterationOptions
 from sdeoc_torch.sources import FIT_TRANSITIONS, design_transitions, resolve_design, sampling_box
@@ -179,30 +187,36 @@ def test_the_data_block_names_the_model() -> None:
         LoggedData(sde={"degree": 2})  # type: ignore[arg-type]
 
 
-def test_rbf_features_fit_a_field_that_is_not_polynomial() -> None:
-    """dx = (-tanh(2 x) + u / (1 + x^2)) dt + 0.3 x dW on [-2, 2]: cubic monomials miss tanh's slope at 0, the same
-    with a 9-point RBF grid hold the drift far better; the drift and the noise still vanish at 0 exactly."""
+class _Tanh(ControlAffineSDE):
+    """dx = (-tanh(2 x) + u / (1 + x^2)) dt + 0.3 x dW on [-2, 2]: fields far from cubic."""
 
-    class _Tanh(ControlAffineSDE):
-        def __init__(self) -> None:
-            super().__init__(n=1, m=1, p=1, sigma=0.3, r=1.0, box=((-2.0, 2.0),), q_matrix=[[1.0]])
+    def __init__(self) -> None:
+        super().__init__(n=1, m=1, p=1, sigma=0.3, r=1.0, box=((-2.0, 2.0),), q_matrix=[[1.0]])
 
-        def f(self, x):
-            return -torch.tanh(2.0 * x)
+    def f(self, x):
+        return -torch.tanh(2.0 * x)
 
-        def g(self, x):
-            return (1.0 / (1.0 + x**2)).unsqueeze(-1)
+    def g(self, x):
+        return (1.0 / (1.0 + x**2)).unsqueeze(-1)
 
-        def noise(self, x):
-            return x.unsqueeze(-1)
+    def noise(self, x):
+        return x.unsqueeze(-1)
 
-    system = _Tanh()
-    gen = torch.Generator().manual_seed(7)
-    N, dt = 200_000, 0.01
+
+def _tanh_transitions(system: _Tanh, N: int, seed: int) -> TransitionData:
+    gen = torch.Generator().manual_seed(seed)
+    dt = 0.01
     x = 4.0 * torch.rand(N, 1, generator=gen, dtype=torch.float64) - 2.0
     u = 6.0 * torch.rand(N, 1, generator=gen, dtype=torch.float64) - 3.0
     y = x + system.drift(x, u) * dt + 0.3 * x * dt**0.5 * torch.randn(N, 1, generator=gen, dtype=torch.float64)
-    data, task = TransitionData(x, u, y, dt), Task.from_system(system)
+    return TransitionData(x, u, y, dt)
+
+
+def test_rbf_features_fit_a_field_that_is_not_polynomial() -> None:
+    """On _Tanh cubic monomials miss tanh's slope at 0, the same with a 9-point RBF grid hold the drift far better;
+    the drift and the noise still vanish at 0 exactly."""
+    system = _Tanh()
+    data, task = _tanh_transitions(system, 200_000, 7), Task.from_system(system)
     grid = torch.linspace(-2.0, 2.0, 401, dtype=torch.float64)[:, None]
     plain = fit_sde(data, task)
     rich = fit_sde(data, task, SDEFitOptions(rbf_per_dim=9))
@@ -243,3 +257,22 @@ def test_fitted_model_of_a_simulator_has_the_models_galerkin_generators() -> Non
     # the fields are in the fit's span, so only the least squares' noise is left: 0.07% (M0) and 0.13% (Mg) over
     # two design seeds; the bound is several times that
     assert _rel(fitted.M0, exact.M0) < 0.01 and _rel(fitted.Mg, exact.Mg) < 0.01
+
+
+def test_lack_of_fit_tells_fields_far_from_cubic_from_noise() -> None:
+    """lack_of_fit on held-out transitions (independent draws): the cubic fit of _Tanh misses its input field by
+    much more than the noise of the cells' means; the fit of a polynomial SDE (_Cubic, every field in the span)
+    shows no significant excess, and neither do _Tanh's true fields themselves."""
+    system = _Tanh()
+    task = Task.from_system(system)
+    model, held = fit_sde(_tanh_transitions(system, 200_000, 7), task), _tanh_transitions(system, 200_000, 8)
+    bad = lack_of_fit(model, held)
+    assert bad["cells"] == 40 and bad["rows"] == 200_000
+    assert bad["share"] > 2 * LACK_OF_FIT_SHARE and bad["z"] > 3 * LACK_OF_FIT_Z, bad
+    exact = fit_sde(_tanh_transitions(system, 200_000, 7), task)
+    exact.f, exact.g = system.f, system.g  # the true drift and input field in the same record
+    assert lack_of_fit(exact, held)["z"] < LACK_OF_FIT_Z
+    cubic = _Cubic()
+    good = lack_of_fit(fit_sde(_transitions(cubic, 400_000), Task.from_system(cubic)),
+                       _transitions(cubic, 200_000, seed=3))
+    assert good["z"] < LACK_OF_FIT_Z and good["share"] < LACK_OF_FIT_SHARE, good

@@ -11,6 +11,7 @@ generators by their one-step prediction error (:meth:`LogSource.validate`).
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -23,7 +24,7 @@ from ..bases import centres_box
 from ..basis_factories import GRID_SCALE
 from ..diagnostics import COVERAGE_MIN, relative_coverage
 from ..errors import ValidationError
-from ..fitted_sde import FittedSDE, SDEFitOptions, fit_rows, fit_sde
+from ..fitted_sde import LACK_OF_FIT_SHARE, LACK_OF_FIT_Z, FittedSDE, SDEFitOptions, fit_rows, fit_sde, lack_of_fit
 from ..operators import TransferGenerators, generators_from_transitions
 from ..options import EstimationOptions
 from ..progress import advance, note
@@ -31,6 +32,7 @@ from ..progress import current as current_progress
 from ..task import Task, check_task_agrees
 from ..transitions import (
     NONFINITE_MODES,
+    LoggedDataWarning,
     TransitionData,
     check_box,
     check_enough,
@@ -144,11 +146,28 @@ class LogSource:
         return self.options.model == "sde"
 
     def fit_model(self) -> dict[str, float]:
-        """The ``sde_fit`` stage: :attr:`model`, the SDE fitted to the training split (after :meth:`load`)."""
-        train, _ = self.splits()
+        """The ``sde_fit`` stage: :attr:`model`, the SDE fitted to the training split (after :meth:`load`), and its
+        lack of fit on the held-out split (:func:`~sdeoc_torch.fitted_sde.lack_of_fit`, in
+        ``model.meta["lack_of_fit"]``): a LoggedDataWarning says what to change when the fields miss the log by more
+        than :data:`~sdeoc_torch.fitted_sde.LACK_OF_FIT_SHARE` of a field, beyond noise (``z`` above
+        :data:`~sdeoc_torch.fitted_sde.LACK_OF_FIT_Z`)."""
+        train, held = self.splits()
         self.model = fit_sde(train, self._task(), self.options.sde)
-        return {"sde/N_fit": float(self.model.meta["N_fit"]),
-                "sde/residual_share": float(self.model.meta["residual_share"])}
+        lof = lack_of_fit(self.model, held)
+        self.model.meta["lack_of_fit"] = lof
+        out = {"sde/N_fit": float(self.model.meta["N_fit"]),
+               "sde/residual_share": float(self.model.meta["residual_share"])}
+        if lof["share"] is not None:
+            out["sde/lack_of_fit"] = float(lof["share"])
+            if lof["share"] > LACK_OF_FIT_SHARE and lof["z"] > LACK_OF_FIT_Z:
+                warnings.warn(f"the SDE fitted to the log misses the held-out transitions' local one-step means by "
+                              f"{100 * lof['share']:.1f}% of a field (z = {lof['z']:.1f} over {lof['cells']} cells; "
+                              f"noise {100 * lof['noise']:.1f}%): the plant's fields are far from degree-"
+                              f"{self.options.sde.degree} polynomials on the box, and a law designed on this model may "
+                              "fail on the plant. Raise data.sde.degree, add data.sde.rbf_per_dim, or regress the "
+                              "generators on the log itself with data.model: generators", LoggedDataWarning,
+                              stacklevel=2)
+        return out
 
     def task_for(self, system: Any) -> Task:
         """The task the method reads: the given one (checked against ``system`` when there is one), else the cost

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import textwrap
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -337,3 +338,36 @@ def test_a_divergence_on_the_fitted_model_says_what_to_change() -> None:
     assert isinstance(told, DivergenceError) and str(told).startswith(str(err))
     assert "data.model: generators" in str(told) and "data.sde.degree" in str(told)
     assert told.diagnosis == {"stage": "check", "on_fitted_model": True}
+
+
+def _gain_log(gain, N: int = 200_000, seed: int = 0) -> TransitionData:
+    """dx = (-x + gain(x) u) dt + 0.3 x dW on [-2, 2], independent transitions with inputs uniform in [-3, 3]."""
+    gen = torch.Generator().manual_seed(seed)
+    dt = 0.01
+    x = 4 * torch.rand(N, 1, generator=gen, dtype=torch.float64) - 2
+    u = 6 * torch.rand(N, 1, generator=gen, dtype=torch.float64) - 3
+    y = x + (-x + gain(x) * u) * dt + 0.3 * x * dt**0.5 * torch.randn(N, 1, generator=gen, dtype=torch.float64)
+    return TransitionData(x, u, y, dt, episode=torch.arange(N) // 1000)
+
+
+def test_a_fit_far_from_the_log_warns_what_to_change() -> None:
+    """The sde_fit stage measures the fit's lack of fit on the held-out episodes: an input gain 1 / (1 + 4 x^2) is
+    far from a cubic on [-2, 2] (a warning naming what to change, the record in the model's meta), a gain
+    1 + 0.5 x^2 is in the span (no warning)."""
+    task = Task(1, 1, [-2, 2], q_matrix=[[1.0]])
+    results = {}
+    for name, gain in (("far", lambda x: 1 / (1 + 4 * x**2)), ("cubic", lambda x: 1 + 0.5 * x**2)):
+        source = LogSource(_gain_log(gain), task, LoggedData(held_out=0.3, split_seed=1))
+        source.task_for(None)
+        source.load()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            out = source.fit_model()
+        messages = [str(w.message) for w in caught if issubclass(w.category, st.transitions.LoggedDataWarning)]
+        results[name] = (out, source.model.meta["lack_of_fit"], messages)
+    out, lof, messages = results["far"]
+    assert lof["share"] > 0.05 and lof["z"] > 3 and out["sde/lack_of_fit"] == lof["share"]
+    assert len(messages) == 1 and all(k in messages[0] for k in ("data.sde.degree", "data.sde.rbf_per_dim",
+                                                                  "data.model: generators"))
+    _, lof, messages = results["cubic"]
+    assert lof["z"] < 3 and messages == []
