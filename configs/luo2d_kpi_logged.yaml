@@ -1,6 +1,6 @@
 # luo2d_kpi from a log of transitions (train.py --config configs/luo2d_kpi_logged.yaml --data FILE --out DIR): a
 # control-affine SDE fitted to the log's training episodes (drift, input field and diffusion regressed on monomials
-# of degree 3 over the transitions in the task's box, data.model: sde, the default), then KPI's designed-data recipe
+# of degree 3 over the transitions in the task's box; data.model: auto, the default), then KPI's designed-data recipe
 # on that model with its own fields (the default dictionary, the first policy checked on the model, the pointwise
 # closed loop). Nothing here depends on how the log was taken. The system is named for its cost and for judging
 # only: estimation never calls it. Results against the number of transitions: benchmarks/LOGGED.md.

@@ -179,7 +179,8 @@ def test_the_noise_linearisation_carries_the_quadratic_part_of_a(cubic_fit) -> N
 def test_the_data_block_names_the_model() -> None:
     from sdeoc_torch.pipelines import LoggedData
 
-    assert LoggedData().model == "sde" and LoggedData().sde == SDEFitOptions()
+    assert LoggedData().model == "auto" and LoggedData().sde == SDEFitOptions()
+    assert LoggedData(model="sde").model == "sde"
     assert LoggedData(model="generators", sde=SDEFitOptions(degree=2)).sde.degree == 2
     with pytest.raises(ValidationError, match=r"data\.model must be one of"):
         LoggedData(model="fields")

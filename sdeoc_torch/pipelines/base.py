@@ -156,11 +156,14 @@ class Pipeline:
         self.system = system
         self.reporter = reporter
         task = system if self.source is None else self.source.task_for(system)
-        if self.source is not None and self.source.fits_sde:  # the designed recipe on the SDE fitted to the log
-            yield StepStage("data", 1, lambda _: self.source.load())  # type: ignore[union-attr]
-            yield StepStage("sde_fit", 1, lambda _: self.source.fit_model())  # type: ignore[union-attr]
+        source = self.source
+        if source is not None and source.fits_sde:  # an SDE fitted to the log
+            yield StepStage("data", 1, lambda _: source.load())
+            yield StepStage("sde_fit", 1, lambda _: source.fit_model())
+            self.metrics["log_model"] = source.model_record()
+        if source is not None and source.fits_sde:  # the designed recipe on it ("auto": unless it misses the log)
             self.use_model_generators()  # the fitted fields are known: no one-step data are drawn from the model
-            yield from self.method_stages(self.source.model, reporter)
+            yield from self.method_stages(source.model, reporter)
         else:
             yield from self.method_stages(task, reporter)
         if self.controller is None:
@@ -174,14 +177,15 @@ class Pipeline:
 
     @property
     def regressed_log(self) -> LogSource | None:
-        """The log whose generators the method regresses itself (``data.model = "generators"``); None without a
-        log, or when the method runs its designed recipe on the SDE fitted to the log (``data.model = "sde"``)."""
+        """The log whose generators the method regresses itself (``data.model = "generators"``, or "auto" after a
+        fit that misses the log); None without a log, or when the method runs its designed recipe on the SDE fitted
+        to the log (:attr:`LogSource.fits_sde`)."""
         return self.source if self.source is not None and not self.source.fits_sde else None
 
     def on_fitted_model(self, error: DivergenceError) -> DivergenceError:
         """``error`` with what to change when the method ran on the SDE fitted to a log (else ``error`` itself): its
         checks simulate the fitted model, which may be wrong where the fields are far from cubic."""
-        if self.source is None or self.source.model is None:
+        if self.source is None or not self.source.fits_sde or self.source.model is None:
             return error
         return DivergenceError(f"{error} (on the SDE fitted to the log: if the plant's fields are far from cubic "
                                "polynomials on the box, raise data.sde.degree, add data.sde.rbf_per_dim, or regress "
@@ -194,7 +198,7 @@ class Pipeline:
         return None
 
     def _validate(self) -> dict[str, float]:
-        if self.source is not None and self.source.model is not None:
+        if self.source is not None and self.source.fits_sde and self.source.model is not None:
             res = self.source.validate_model(self.source.model)
         else:
             fitted = self.held_out_generators()

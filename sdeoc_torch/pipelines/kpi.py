@@ -110,11 +110,12 @@ class KPIControl(Pipeline):
             candidate runs ``identify`` and ``policy_iteration``, the later ones prefixed ``degree<lo>-<hi>_``, then
             ``selection`` keeps the best.
 
-    With a log (default ``data.model = "sde"``) the stages are ``data``, ``sde_fit`` and the designed ones above, run
-    on the SDE fitted to the log with the model's own pointwise rows (:mod:`sdeoc_torch.fitted_sde`). With
-    ``data.model = "generators"`` they are ``data``, ``identify``, ``policy_iteration``: L0, Lg are estimated once
-    from the training split and every policy's closed loop is their projection (``policy_iteration.closed_loop`` is
-    "projected"); ``k0: lqr`` is the local LQR fitted on the log.
+    With a log (``data.model = "sde"``, or the default "auto" when the fit does not miss the log) the stages are
+    ``data``, ``sde_fit`` and the designed ones above, run on the SDE fitted to the log with the model's own
+    pointwise rows (:mod:`sdeoc_torch.fitted_sde`). With ``data.model = "generators"`` (or "auto" after a fit that
+    misses the log, after ``data`` and ``sde_fit``) they are ``data``, ``identify``, ``policy_iteration``: L0, Lg
+    are estimated once from the training split and every policy's closed loop is their projection
+    (``policy_iteration.closed_loop`` is "projected"); ``k0: lqr`` is the local LQR fitted on the log.
     """
 
     name = "kpi"
@@ -347,7 +348,7 @@ class KPIControl(Pipeline):
             self.result = holder["kpi"].fit(k0, callback=self._iteration_logger(reporter))
             return {"kpi/iterations": float(self.result.iterations), "kpi/converged": float(self.result.converged)}
 
-        yield StepStage("data", 1, lambda _: source.load(int(basis.K)))
+        yield from source.data_stages(int(basis.K))
         yield StepStage("identify", 1, identify)
         yield StepStage("policy_iteration", 1, iterate, finish=lambda: self._finish(task, reporter))
 

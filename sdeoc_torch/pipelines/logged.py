@@ -39,12 +39,15 @@ from ..transitions import (
     load_transitions,
     uniformising_weights,
 )
+from .stages import Stage, StepStage
 
 __all__ = ["LOG_MODELS", "STATE_BOX_SHARE", "VALIDATION_ROWS", "LoggedData", "LogSource"]
 
 #: how a method uses a log: "sde" fits a control-affine SDE to it (:func:`~sdeoc_torch.fitted_sde.fit_sde`) and runs
-#: the method's designed-data recipe on that model; "generators" regresses the method's generators on the log itself
-LOG_MODELS = ("sde", "generators")
+#: the method's designed-data recipe on that model; "generators" regresses the method's generators on the log itself;
+#: "auto" fits the SDE and keeps it unless its lack of fit on the held-out episodes says the fields miss the log
+#: (:func:`~sdeoc_torch.fitted_sde.lack_of_fit`), and then regresses the generators instead
+LOG_MODELS = ("auto", "sde", "generators")
 
 #: the share of the logged states (per coordinate) inside the box a basis on the data covers
 STATE_BOX_SHARE = 0.99
@@ -64,9 +67,11 @@ class LoggedData:
         split_seed: the seed of that split.
         nonfinite: "error" (refuse a row holding NaN or inf) or "drop" (drop such rows, with a warning).
         chunk_size: transitions per streamed chunk of the estimation (working memory).
-        model: a key of :data:`LOG_MODELS`: "sde" (default; measured on logs whose state density is far from
-            uniform, benchmarks/LOGGED.md) or "generators" (the regression of the generators on the log).
-        sde: the field regression of ``model = "sde"`` (:class:`~sdeoc_torch.fitted_sde.SDEFitOptions`).
+        model: a key of :data:`LOG_MODELS`: "auto" (default: the fitted SDE, measured on logs whose state density is
+            far from uniform, benchmarks/LOGGED.md, unless its lack of fit is flagged; then the regression), "sde"
+            (the fitted SDE always, a flagged lack of fit only warns) or "generators" (the regression of the
+            generators on the log).
+        sde: the field regression of ``model`` "auto" and "sde" (:class:`~sdeoc_torch.fitted_sde.SDEFitOptions`).
     """
 
     path: str | None = None
@@ -74,7 +79,7 @@ class LoggedData:
     split_seed: int = 0
     nonfinite: str = "error"
     chunk_size: int = 65536
-    model: str = "sde"
+    model: str = "auto"
     sde: SDEFitOptions = field(default_factory=SDEFitOptions)
 
     def __post_init__(self) -> None:
@@ -139,34 +144,55 @@ class LogSource:
         self.train: TransitionData | None = None
         self.held: TransitionData | None = None
         self.model: FittedSDE | None = None
+        self.route = self.options.model  # "auto" turns into "sde" or "generators" when the SDE is fitted
 
     @property
     def fits_sde(self) -> bool:
-        """Whether the methods run their designed recipe on an SDE fitted to the log (``options.model``)."""
-        return self.options.model == "sde"
+        """Whether the methods run their designed recipe on an SDE fitted to the log (``options.model``; for "auto"
+        True until the fit's lack of fit turns the route to the regression)."""
+        return self.route in ("auto", "sde")
+
+    def model_record(self) -> dict[str, Any]:
+        """What the run did with the log: the model asked for, the one used, and the fit's lack of fit."""
+        lof = None if self.model is None else self.model.meta.get("lack_of_fit")
+        return {"requested": self.options.model, "used": self.route, "lack_of_fit": lof}
+
+    def data_stages(self, K: int | None = None) -> Iterator[Stage]:
+        """The ``data`` stage of a regression route (:meth:`load`, checking K basis functions), or, when the log was
+        read already (the "auto" route turned to the regression after the fit), only the check of K."""
+        if self.train is None:
+            yield StepStage("data", 1, lambda _: self.load(K))
+        elif K is not None:
+            check_enough(self.train, K)
 
     def fit_model(self) -> dict[str, float]:
         """The ``sde_fit`` stage: :attr:`model`, the SDE fitted to the training split (after :meth:`load`), and its
         lack of fit on the held-out split (:func:`~sdeoc_torch.fitted_sde.lack_of_fit`, in
-        ``model.meta["lack_of_fit"]``): a LoggedDataWarning says what to change when the fields miss the log by more
-        than :data:`~sdeoc_torch.fitted_sde.LACK_OF_FIT_SHARE` of a field, beyond noise (``z`` above
-        :data:`~sdeoc_torch.fitted_sde.LACK_OF_FIT_Z`)."""
+        ``model.meta["lack_of_fit"]``). When the fields miss the log by more than
+        :data:`~sdeoc_torch.fitted_sde.LACK_OF_FIT_SHARE` of a field, beyond noise (``z`` above
+        :data:`~sdeoc_torch.fitted_sde.LACK_OF_FIT_Z`), a LoggedDataWarning says so, and the "auto" route turns to the
+        regression of the generators (:attr:`route`); "sde" keeps the model and names what to change."""
         train, held = self.splits()
         self.model = fit_sde(train, self._task(), self.options.sde)
         lof = lack_of_fit(self.model, held)
         self.model.meta["lack_of_fit"] = lof
         out = {"sde/N_fit": float(self.model.meta["N_fit"]),
                "sde/residual_share": float(self.model.meta["residual_share"])}
+        flagged = lof["share"] is not None and lof["share"] > LACK_OF_FIT_SHARE and lof["z"] > LACK_OF_FIT_Z
         if lof["share"] is not None:
             out["sde/lack_of_fit"] = float(lof["share"])
-            if lof["share"] > LACK_OF_FIT_SHARE and lof["z"] > LACK_OF_FIT_Z:
-                warnings.warn(f"the SDE fitted to the log misses the held-out transitions' local one-step means by "
-                              f"{100 * lof['share']:.1f}% of a field (z = {lof['z']:.1f} over {lof['cells']} cells; "
-                              f"noise {100 * lof['noise']:.1f}%): the plant's fields are far from degree-"
-                              f"{self.options.sde.degree} polynomials on the box, and a law designed on this model may "
-                              "fail on the plant. Raise data.sde.degree, add data.sde.rbf_per_dim, or regress the "
-                              "generators on the log itself with data.model: generators", LoggedDataWarning,
-                              stacklevel=2)
+        if self.route == "auto":
+            self.route = "generators" if flagged else "sde"
+        if flagged:
+            then = ("the methods regress the generators on the log instead (data.model: auto; data.model: sde keeps "
+                    "the fitted SDE)" if self.route == "generators" else "a law designed on this model may fail on "
+                    "the plant: raise data.sde.degree, add data.sde.rbf_per_dim, or regress the generators on the "
+                    "log itself with data.model: generators")
+            warnings.warn(f"the SDE fitted to the log misses the held-out transitions' local one-step means by "
+                          f"{100 * lof['share']:.1f}% of a field (z = {lof['z']:.1f} over {lof['cells']} cells; "
+                          f"noise {100 * lof['noise']:.1f}%): the plant's fields are far from degree-"
+                          f"{self.options.sde.degree} polynomials on the box; {then}", LoggedDataWarning,
+                          stacklevel=2)
         return out
 
     def task_for(self, system: Any) -> Task:

@@ -80,10 +80,11 @@ class PFControl(Pipeline):
             far, each of ``selection.generators`` (by default the SDE fitted to the simulator, ``estimation.generators
             = "fitted"``: stages ``fitted_sde_fit``, ``fitted_generators``, ...), and ``selection`` keeps the best.
 
-    With a log (:meth:`use_log`; default ``data.model = "sde"``) the stages are ``data``, ``sde_fit`` and the designed
-    ones above, run on the SDE fitted to the log with its Galerkin generators (:mod:`sdeoc_torch.fitted_sde`); with
-    ``data.model = "generators"`` they are ``data``, ``generators`` (the regression on the log), ``local_lqr``,
-    ``program`` (:meth:`_logged_stages`).
+    With a log (:meth:`use_log`; ``data.model = "sde"``, or the default "auto" when the fit does not miss the log)
+    the stages are ``data``, ``sde_fit`` and the designed ones above, run on the SDE fitted to the log with its
+    Galerkin generators (:mod:`sdeoc_torch.fitted_sde`); with ``data.model = "generators"`` they are ``data``,
+    ``generators`` (the regression on the log), ``local_lqr``, ``program`` (:meth:`_logged_stages`), and with "auto"
+    after a fit that misses the log ``data``, ``sde_fit`` and those.
     """
 
     name = "pf"
@@ -226,7 +227,7 @@ class PFControl(Pipeline):
             raise ValidationError(f"estimation.generators = {self.estimation.generators!r} needs the model or a "
                                   "simulator, and a log regressed directly has neither: use estimation.generators = "
                                   "'data'")
-        yield StepStage("data", 1, lambda _: source.load())
+        yield from source.data_stages()
         spec = self.basis_spec if self.basis_spec is not None else _default_basis()
         if isinstance(spec, RBFGrid) and spec.box is None:
             spec = copy.copy(spec)

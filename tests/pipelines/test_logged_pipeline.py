@@ -350,24 +350,52 @@ def _gain_log(gain, N: int = 200_000, seed: int = 0) -> TransitionData:
     return TransitionData(x, u, y, dt, episode=torch.arange(N) // 1000)
 
 
+def _fit_with_warnings(data: TransitionData, options: LoggedData) -> tuple[LogSource, dict, list[str]]:
+    source = LogSource(data, Task(1, 1, [-2, 2], q_matrix=[[1.0]]), options)
+    source.task_for(None)
+    source.load()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        out = source.fit_model()
+    return source, out, [str(w.message) for w in caught if issubclass(w.category, st.transitions.LoggedDataWarning)]
+
+
 def test_a_fit_far_from_the_log_warns_what_to_change() -> None:
-    """The sde_fit stage measures the fit's lack of fit on the held-out episodes: an input gain 1 / (1 + 4 x^2) is
-    far from a cubic on [-2, 2] (a warning naming what to change, the record in the model's meta), a gain
-    1 + 0.5 x^2 is in the span (no warning)."""
-    task = Task(1, 1, [-2, 2], q_matrix=[[1.0]])
-    results = {}
-    for name, gain in (("far", lambda x: 1 / (1 + 4 * x**2)), ("cubic", lambda x: 1 + 0.5 * x**2)):
-        source = LogSource(_gain_log(gain), task, LoggedData(held_out=0.3, split_seed=1))
-        source.task_for(None)
-        source.load()
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            out = source.fit_model()
-        messages = [str(w.message) for w in caught if issubclass(w.category, st.transitions.LoggedDataWarning)]
-        results[name] = (out, source.model.meta["lack_of_fit"], messages)
-    out, lof, messages = results["far"]
+    """The sde_fit stage measures the fit's lack of fit on the held-out episodes. An input gain 1 / (1 + 4 x^2) is
+    far from a cubic on [-2, 2]: "sde" keeps the model and the warning names what to change, "auto" (the default)
+    turns to the regression of the generators and says so. A gain 1 + 0.5 x^2 is in the span: no warning, and
+    "auto" keeps the fitted SDE."""
+    far = _gain_log(lambda x: 1 / (1 + 4 * x**2))
+    source, out, messages = _fit_with_warnings(far, LoggedData(held_out=0.3, split_seed=1, model="sde"))
+    lof = source.model.meta["lack_of_fit"]
     assert lof["share"] > 0.05 and lof["z"] > 3 and out["sde/lack_of_fit"] == lof["share"]
     assert len(messages) == 1 and all(k in messages[0] for k in ("data.sde.degree", "data.sde.rbf_per_dim",
                                                                   "data.model: generators"))
-    _, lof, messages = results["cubic"]
-    assert lof["z"] < 3 and messages == []
+    assert source.fits_sde and source.model_record()["used"] == "sde"
+    source, _, messages = _fit_with_warnings(far, LoggedData(held_out=0.3, split_seed=1))
+    assert LoggedData().model == "auto" and not source.fits_sde
+    assert source.model_record() == {"requested": "auto", "used": "generators", "lack_of_fit": lof}
+    assert len(messages) == 1 and "regress the generators on the log instead" in messages[0]
+    source, _, messages = _fit_with_warnings(_gain_log(lambda x: 1 + 0.5 * x**2),
+                                             LoggedData(held_out=0.3, split_seed=1))
+    assert source.model.meta["lack_of_fit"]["z"] < 3 and messages == [] and source.fits_sde
+
+
+def test_auto_runs_the_regression_route_after_a_fit_that_misses_the_log() -> None:
+    """Through the pipeline: data, sde_fit, then P-F's regression stages on the log (its data stage not repeated);
+    the validation judges the regressed generators, and metrics.json records the route."""
+    from sdeoc_torch.pipelines import Reporter
+    from sdeoc_torch.pipelines.base import _run_stage
+
+    task = Task(1, 1, [-2, 2], q_matrix=[[1.0]])
+    source = LogSource(_gain_log(lambda x: 1 / (1 + 4 * x**2)), task, LoggedData(held_out=0.3, split_seed=1))
+    pipe = PFControl(basis=RBFGrid(num_per_dim=15)).use_log(source)
+    names = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for stage in pipe.stages(None, Reporter()):
+            _run_stage(stage, pipe.reporter)
+            names.append(stage.name)
+    assert names == ["data", "sde_fit", "generators", "local_lqr", "program", "validation"]
+    assert pipe.metrics["log_model"]["used"] == "generators" and "noise_calibration" not in pipe.metrics["validation"]
+    assert pipe.controller is not None
