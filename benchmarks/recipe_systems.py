@@ -188,3 +188,24 @@ class DiscountedPendulum2D(ControlAffineSDE):
         s[:, 0, 0] = 0.3
         s[:, 1, 1] = 0.4 + 0.2 * x[:, 1]
         return s
+
+
+class DiscountedPendulumHeld2D(ControlAffineSDE):
+    """x1' = x2, x2' = 1.5 sin(x1) - x2 + u; additive noise 0.3 dW1 on x1 and 0.3 dW2 on x2; q = |x|^2, r = 1,
+    discount 0.5, D = [-2, 2]^2: DiscountedPendulum2D with a gain that does not fade, so that the optimum holds the
+    state near 0 (written in session 9 to probe the fitted-SDE candidate under additive noise)."""
+
+    def __init__(self) -> None:
+        super().__init__(n=2, m=1, p=2, sigma=0.3, r=1.0, box=((-2.0, 2.0), (-2.0, 2.0)), name="disc_pendulum_held",
+                         q_matrix=torch.eye(2, dtype=torch.float64), discount=0.5)
+
+    def f(self, x: Tensor) -> Tensor:
+        return torch.stack((x[:, 1], 1.5 * torch.sin(x[:, 0]) - x[:, 1]), dim=-1)
+
+    def g(self, x: Tensor) -> Tensor:
+        gx = torch.zeros(x.shape[0], 2, 1, dtype=x.dtype, device=x.device)
+        gx[:, 1, 0] = 1.0
+        return gx
+
+    def noise(self, x: Tensor) -> Tensor:
+        return torch.eye(2, dtype=x.dtype, device=x.device).expand(x.shape[0], 2, 2)
