@@ -183,14 +183,25 @@ class Pipeline:
         return self.source if self.source is not None and not self.source.fits_sde else None
 
     def on_fitted_model(self, error: DivergenceError) -> DivergenceError:
-        """``error`` with what to change when the method ran on the SDE fitted to a log (else ``error`` itself): its
-        checks simulate the fitted model, which may be wrong where the fields are far from cubic."""
-        if self.source is None or not self.source.fits_sde or self.source.model is None:
+        """``error`` with what to change when the method ran on the SDE fitted to a log, or on the regression after
+        "auto" set that SDE aside for its lack of fit (else ``error`` itself): the checks of the first simulate the
+        fitted model, which may be wrong where the fields are far from cubic."""
+        source = self.source
+        if source is None or source.model is None:
             return error
-        return DivergenceError(f"{error} (on the SDE fitted to the log: if the plant's fields are far from cubic "
-                               "polynomials on the box, raise data.sde.degree, add data.sde.rbf_per_dim, or regress "
-                               "the generators on the log itself with data.model: generators)",
-                               diagnosis={**error.diagnosis, "on_fitted_model": True})
+        if source.fits_sde:
+            hint = ("on the SDE fitted to the log: if the plant's fields are far from cubic polynomials on the box, "
+                    "raise data.sde.degree, add data.sde.rbf_per_dim, or regress the generators on the log itself "
+                    "with data.model: generators")
+        elif source.options.model == "auto":
+            lof = source.model.meta.get("lack_of_fit", {})
+            hint = (f"on the generators regressed on the log: the SDE fitted to it was set aside, as it misses the "
+                    f"log by {100 * float(lof.get('share') or 0.0):.1f}% of a field (z = "
+                    f"{float(lof.get('z') or 0.0):.1f}); raise data.sde.degree or add data.sde.rbf_per_dim until it "
+                    "does not, or run on it anyway with data.model: sde")
+        else:
+            return error
+        return DivergenceError(f"{error} ({hint})", diagnosis={**error.diagnosis, "on_fitted_model": True})
 
     def held_out_generators(self) -> tuple[Any, Any] | None:
         """``(generators, basis)`` that the held-out validation judges (a method run on a log returns them; the

@@ -345,7 +345,10 @@ class KPIControl(Pipeline):
                 self.metrics.setdefault("notes", []).append(
                     "too few logged transitions near the origin for a local LQR: the law is not handed over past D")
             k0 = self._fallback if res.k0 in ("lqr", "local_lqr") else None
-            self.result = holder["kpi"].fit(k0, callback=self._iteration_logger(reporter))
+            try:
+                self.result = holder["kpi"].fit(k0, callback=self._iteration_logger(reporter))
+            except DivergenceError as e:
+                raise self.on_fitted_model(e) from e
             return {"kpi/iterations": float(self.result.iterations), "kpi/converged": float(self.result.converged)}
 
         yield from source.data_stages(int(basis.K))

@@ -399,3 +399,19 @@ def test_auto_runs_the_regression_route_after_a_fit_that_misses_the_log() -> Non
     assert names == ["data", "sde_fit", "generators", "local_lqr", "program", "validation"]
     assert pipe.metrics["log_model"]["used"] == "generators" and "noise_calibration" not in pipe.metrics["validation"]
     assert pipe.controller is not None
+
+
+def test_a_divergence_after_the_fallback_says_the_fitted_sde_was_set_aside() -> None:
+    from sdeoc_torch.errors import DivergenceError
+    from sdeoc_torch.pipelines import KPIControl
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        source, _, _ = _fit_with_warnings(_gain_log(lambda x: 1 / (1 + 4 * x**2)),
+                                          LoggedData(held_out=0.3, split_seed=1))
+    pipe = KPIControl().use_log(source)
+    assert pipe.regressed_log is source  # "auto" turned to the regression
+    told = pipe.on_fitted_model(DivergenceError("KPI did not reach a stabilising policy", diagnosis={}))
+    share = 100 * source.model.meta["lack_of_fit"]["share"]
+    assert "set aside" in str(told) and f"{share:.1f}%" in str(told) and "data.model: sde" in str(told)
+    assert told.diagnosis == {"on_fitted_model": True}
