@@ -185,9 +185,14 @@ class FittedSDE(ControlAffineSDE):
 def fit_rows(data: TransitionData, task: Any, scale: float) -> TransitionData:
     """The transitions whose state lies in ``scale`` times the task's box about its centre (the rows a fit uses,
     and where its fields are more than an extrapolation)."""
-    box = torch.as_tensor(task.box, dtype=torch.float64).to(data.x.device)
-    mid, half = box.mean(dim=1), 0.5 * scale * (box[:, 1] - box[:, 0])
+    mid, half = (t.to(data.x.device) for t in _fit_centre(task, scale))
     return data.subset(((data.x - mid).abs() <= half).all(dim=1))
+
+
+def _fit_centre(task: Any, scale: float) -> tuple[Tensor, Tensor]:
+    """The centre and the half-sides of ``scale`` times the task's box (the fit box of :func:`fit_rows`)."""
+    box = torch.as_tensor(task.box, dtype=torch.float64)
+    return box.mean(dim=1), 0.5 * scale * (box[:, 1] - box[:, 0])
 
 
 def _chunks(data: TransitionData, size: int) -> Iterator[tuple[Tensor, Tensor, Tensor]]:
@@ -282,22 +287,20 @@ def lack_of_fit(model: FittedSDE, data: TransitionData) -> dict[str, Any]:
     ``share`` and ``z`` (of the weighting with the largest share), ``by``, ``z_by`` (each weighting's), ``noise``
     (``sqrt MS(errors)`` on the same scale), ``cells`` and ``rows``; ``share`` None when too few rows lie in the fit
     box."""
-    rows = fit_rows(data, model._task, float(model.meta.get("scale", 1.0)))
+    scale = float(model.meta.get("scale", 1.0))
+    rows = fit_rows(data, model._task, scale)
     n = model.n
     per_dim = min(40, int((rows.N / _ROWS_PER_CELL) ** (1.0 / n)))
     if per_dim < 2:
         return {"share": None, "rows": rows.N, "cells": 0}
-    half = 0.5 * float(model.meta.get("scale", 1.0)) * (model.box[:, 1] - model.box[:, 0]).to(torch.float64)
-    mid = model.box.to(torch.float64).mean(dim=1)
+    mid, half = _fit_centre(model._task, scale)
     cell = _cells(rows.x, torch.stack([mid - half, mid + half], dim=1), per_dim)
     C = per_dim ** n
-    with torch.no_grad():
-        drift = model.drift(rows.x, rows.u)
-        r = (rows.y - rows.x) / rows.dt - drift
+    with torch.no_grad():  # the fields once: the residual and the weightings' scales both need them
+        f, g = model.f(rows.x), model.g(rows.x)
+        r = (rows.y - rows.x) / rows.dt - (f + torch.bmm(g, rows.u.unsqueeze(-1)).squeeze(-1))
     count = torch.bincount(cell, minlength=C).to(torch.float64)
     used = count >= 10
-    with torch.no_grad():
-        f, g = model.f(rows.x), model.g(rows.x)
     # each weighting against the size of the field it tests: f for the plain mean, g_j u_j for the j-th input's
     weights = {"plain": (torch.ones_like(rows.u[:, :1]), _rms(f))}
     for j in range(model.m):
@@ -307,15 +310,15 @@ def lack_of_fit(model: FittedSDE, data: TransitionData) -> dict[str, Any]:
     by, z_by, noise = {}, {}, 0.0
     c = count[used, None]
     share_of = c / c.sum()
-    for name, (w, scale) in weights.items():
+    for name, (w, size) in weights.items():
         s1 = torch.zeros(C, n, dtype=torch.float64).index_add_(0, cell, r * w)[used]
         s2 = torch.zeros(C, n, dtype=torch.float64).index_add_(0, cell, (r * w) ** 2)[used]
         mean, err2 = s1 / c, (s2 / c - (s1 / c) ** 2) / (c - 1.0)
         excess = float((share_of * (mean**2 - err2)).sum())
         # without bias each squared mean has the variance 2 err^4: the excess's standard error
         z_by[name] = excess / max(float((2.0 * (share_of**2 * err2**2).sum()).sqrt()), 1e-300)
-        by[name] = math.sqrt(max(0.0, excess)) / scale
-        noise = max(noise, math.sqrt(float((share_of * err2).sum())) / scale)
+        by[name] = math.sqrt(max(0.0, excess)) / size
+        noise = max(noise, math.sqrt(float((share_of * err2).sum())) / size)
     worst = max(by, key=lambda k: by[k])
     return {"share": by[worst], "z": z_by[worst], "by": by, "z_by": z_by, "noise": noise,
             "cells": int(used.sum()), "rows": rows.N}
