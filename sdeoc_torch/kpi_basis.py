@@ -7,9 +7,12 @@ The dictionary here holds
 
 * the monomials of degree 0..2 (``degree``): a quadratic cost ``x'Qx`` exactly (KPI must represent q), the
   constant (the generator's exact zero mode, removed from the spectrum) and the linear laws (a local LQR start);
-* Gaussian RBFs on a regular grid over the system's box D (where KPI's data lie: the centres do not reach past
-  the states), ``num_per_dim`` per dimension, widths by the library's grid rule
-  (:data:`~sdeoc_torch.basis_factories.GRID_WIDTH_FACTOR`: 0.75 spacings in 1-D, one spacing otherwise).
+* Gaussian RBFs on a regular grid over the box ``scale x D`` (where KPI's data lie: the centres do not reach
+  past the states, so the policy iteration draws its states on the same box), ``num_per_dim`` per dimension,
+  widths by the library's grid rule (:data:`~sdeoc_torch.basis_factories.GRID_WIDTH_FACTOR`: 0.75 spacings in 1-D,
+  one spacing otherwise). A box larger than D moves the edge of the fit, where the value is least determined (no
+  boundary condition holds it there), away from the states the law starts from (benchmarks/RECIPES.md, "KPI's
+  value box").
 """
 
 from __future__ import annotations
@@ -17,9 +20,9 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 
-from ._validation import check_int
+from ._validation import check_int, check_positive
 from .bases import Basis, Monomials
 from .bases.cost_feature import CostFeature
 from .bases.stacked import StackedBasis
@@ -42,19 +45,25 @@ class KPIDictionary(BasisFactory):
         num_per_dim: RBF centres per dimension (default :data:`KPI_GRID_POINTS`).
         degree: ``(lo, hi)`` of the monomials (default ``(0, 2)``).
         width_factor: RBF width in grid spacings (default the library's grid rule for the dimension).
+        scale: the grid's box is ``scale x D`` about D's centre (:meth:`box`; KPI's states are drawn there).
     """
 
     def __init__(self, num_per_dim: int = KPI_GRID_POINTS, degree: tuple[int, int] | list[int] = (0, 2),
-                 width_factor: float | None = None) -> None:
+                 width_factor: float | None = None, scale: float = 1.0) -> None:
         self.num_per_dim = check_int(num_per_dim, "basis.num_per_dim", minimum=2)
         self.degree = (int(degree[0]), int(degree[1]))
         self.width_factor = width_factor
+        self.scale = check_positive(scale, "basis.scale")
+
+    def box(self, system: Any) -> Tensor:
+        """``(n, 2)``: the box of the RBF grid and of KPI's states, ``scale x D``."""
+        return RBFGrid(scale=self.scale).basis_box(system)
 
     def build(self, system: Any, design: DataDesign | None = None) -> nn.Module:
         if int(system.n) > 2:
             raise ValidationError(f"KPIDictionary is a grid, for n <= 2 (got n = {system.n}): in higher dimensions "
                                   "use monomials (MonomialBasis) or RBFs placed by the data (RBFScattered)")
-        rbf = RBFGrid(num_per_dim=self.num_per_dim, scale=1.0, width_factor=self.width_factor).grid(system)
+        rbf = RBFGrid(num_per_dim=self.num_per_dim, scale=self.scale, width_factor=self.width_factor).grid(system)
         return StackedBasis([Monomials(int(system.n), self.degree), rbf])
 
 

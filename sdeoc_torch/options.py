@@ -47,6 +47,7 @@ __all__ = [
     "GENERATOR_SOURCES",
     "FITTED_CANDIDATES",
     "DEGREE_CANDIDATES",
+    "VALUE_SCALE_CANDIDATES",
     "BasisSelection",
     "excitation_modes",
 ]
@@ -591,6 +592,11 @@ FITTED_CANDIDATES = ("fitted",)
 #: monomial degrees of KPI's default dictionary tried by :class:`BasisSelection` in 1-D and 2-D: 0..2 (a quadratic
 #: cost, the linear laws) and 0..4 (more of a law far from linear; on some systems its moments break the iteration)
 DEGREE_CANDIDATES = ((0, 2), (0, 4))
+#: box scales (about D) of KPI's default dictionary (its RBF grid and the policy iteration's states) tried by
+#: :class:`BasisSelection` in 1-D and 2-D after the degrees: D itself and 1.8 x D. The value on a box has no
+#: boundary condition, so it is least determined at the box's edge, where judged paths start; the larger box moves
+#: that edge away, at the price of coarser RBFs on D (benchmarks/RECIPES.md, "KPI's value box")
+VALUE_SCALE_CANDIDATES = (1.0, 1.8)
 
 
 @dataclass(frozen=True)
@@ -610,6 +616,9 @@ class BasisSelection:
             scale or none).
         degrees: KPI: ``(lo, hi)`` monomial degrees of :class:`~sdeoc_torch.kpi_basis.KPIDictionary` tried. None
             (default): :data:`DEGREE_CANDIDATES` under the same conditions.
+        value_scales: KPI: the box scales of the dictionary (``KPIDictionary.scale``) tried after the degrees, the
+            first with every degree, each other one more candidate with the degree kept. None (default):
+            :data:`VALUE_SCALE_CANDIDATES` under the same conditions.
         check: the closed-loop Monte Carlo (its ``max_diverged`` and ``min_near_origin`` are not used here).
         generators: P-F: the generator sources (:data:`GENERATOR_SOURCES`) tried after the box candidates, each one
             more candidate on the box kept among them (the estimation's own source is never repeated). None
@@ -621,10 +630,13 @@ class BasisSelection:
     degrees: tuple[tuple[int, int], ...] | None = None
     check: MonteCarloCheck = MonteCarloCheck(paths=256)
     generators: tuple[str, ...] | None = None
+    value_scales: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.scales is not None:
             _set(self, scales=tuple(check_positive(s, "selection.scales") for s in self.scales))
+        if self.value_scales is not None:
+            _set(self, value_scales=tuple(check_positive(s, "selection.value_scales") for s in self.value_scales))
         if self.degrees is not None:
             degrees = tuple((check_int(lo, "selection.degrees", minimum=0), check_int(hi, "selection.degrees"))
                             for lo, hi in self.degrees)
@@ -657,3 +669,9 @@ class BasisSelection:
         if self.degrees is not None:
             return self.degrees
         return DEGREE_CANDIDATES if default_basis and simulator and n <= 2 else ()
+
+    def value_scales_for(self, n: int, default_basis: bool, simulator: bool) -> tuple[float, ...]:
+        """KPI: the dictionary's box scales to try (empty or one: no selection)."""
+        if self.value_scales is not None:
+            return self.value_scales
+        return VALUE_SCALE_CANDIDATES if default_basis and simulator and n <= 2 else ()

@@ -182,6 +182,8 @@ class KoopmanPolicyIteration:
         generators: "data" (default: the design's one-step data) or "model" (with the pointwise closed loop: the
             rows of the system's own fields ``f``, ``g``, ``s s'`` at the design's states, nothing sampled; for a
             model that is known, e.g. an SDE fitted to a log, :class:`~sdeoc_torch.fitted_sde.FittedSDE`).
+        box: ``(n, 2)`` box of the design's states (default ``system.box``): where the value is fitted. The Monte
+            Carlo check still starts from ``U(system.box)``.
 
     Attributes set by :meth:`identify` (called by :meth:`fit`): ``L0`` ``(K, K)``, ``Lg`` ``(m, K, K)``, the sample
     states ``X`` ``(N, n)`` and their Gram ``G`` ``(K, K)``.
@@ -213,6 +215,7 @@ class KoopmanPolicyIteration:
         callbacks: Sequence[InfoCallback] = (),
         device: torch.device | str | None = None,
         generators: str = "data",
+        box: Any = None,
     ) -> None:
         self._configure(system, basis, options, discount, check, policy_basis, callbacks, device)
         pointwise = self.options.closed_loop == "pointwise"
@@ -226,7 +229,7 @@ class KoopmanPolicyIteration:
                                                  pointwise), system, basis)
         self.dt = self.design.dt
         # the initial states are fixed by the design's seed: every input mode and policy sees the same ones
-        self.sampler = design_sampler(system, self.design, basis, device=self.device, dtype=self.dtype)
+        self.sampler = design_sampler(system, self.design, basis, box, device=self.device, dtype=self.dtype)
         self._origin_fixed = noise_vanishes_at_origin(system)
         self._given: tuple[Tensor, Tensor, Tensor] | None = None
         d = self.design

@@ -8,7 +8,7 @@ from dataclasses import dataclass, replace
 from typing import Any, cast
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 from ..bases import Basis
 from ..basis_factories import BasisFactory, MonomialBasis, build_basis
@@ -146,11 +146,12 @@ class KPIControl(Pipeline):
         if selection.degrees and basis is not None:
             raise ValidationError("selection.degrees choose the degrees of the default dictionary, and the config "
                                   "names its basis: remove selection.degrees or the basis")
-        self._candidates: dict[tuple[int, int], dict[str, Any]] = {}
+        self._candidates: dict[tuple[tuple[int, int], float], dict[str, Any]] = {}
         self.resolved: _Resolved | None = None
         self._value_saved = True  # False when the default value basis carries q itself
         self._k0: tuple[Any] | None = None  # the first policy, once made
         self._fallback: nn.Module | None = None  # the local LQR the law is handed over to past D
+        self._value_box: Tensor | None = None  # the box the value was fitted on (None: D)
         self.generators: Any = None
         self.basis: Basis | None = None
         self.result: Any = None
@@ -187,14 +188,25 @@ class KPIControl(Pipeline):
             basis, pbasis, _ = self._bases(system, res.basis)
             yield from self._logged_stages(system, basis, pbasis, self.regressed_log, reporter, res)
             return
-        degrees = self.selection.degrees_for(int(system.n), self.basis_spec is None, simulator=True)
-        if len(degrees) < 2:
-            spec = KPIDictionary(degree=degrees[0]) if degrees else res.basis
+        default = self.basis_spec is None
+        degrees = self.selection.degrees_for(int(system.n), default, simulator=True)
+        scales = self.selection.value_scales_for(int(system.n), default, simulator=True)
+        if len(degrees) < 2 and len(scales) < 2:
+            spec = (KPIDictionary(degree=degrees[0] if degrees else (0, 2), scale=scales[0] if scales else 1.0)
+                    if degrees or scales else res.basis)
             yield from self._designed_stages(system, spec, res, reporter, "", None)
             return
+        degrees = degrees or (KPIDictionary().degree,)
+        first, *others = scales or (1.0,)
         for i, degree in enumerate(degrees):
             prefix = "" if i == 0 else f"degree{degree[0]}-{degree[1]}_"
-            yield from self._designed_stages(system, KPIDictionary(degree=degree), res, reporter, prefix, degree)
+            yield from self._designed_stages(system, KPIDictionary(degree=degree, scale=first), res, reporter,
+                                             prefix, (degree, first))
+        # the other boxes with the degree kept so far (one more candidate per box, not one per box and degree)
+        for scale in others:
+            degree = self._best_degree()
+            yield from self._designed_stages(system, KPIDictionary(degree=degree, scale=scale), res, reporter,
+                                             f"box{scale:g}_", (degree, scale))
         yield StepStage("selection", 1, lambda _: self._select(), finish=lambda: self._finish(system, reporter))
 
     def _bases(self, system: Any, spec: Any) -> tuple[Basis, Basis | None, bool]:
@@ -211,16 +223,18 @@ class KPIControl(Pipeline):
         return basis, base if pbasis is None else pbasis, False
 
     def _designed_stages(self, system: Any, spec: Any, res: _Resolved, reporter: Reporter, prefix: str,
-                         candidate: tuple[int, int] | None) -> Iterator[Stage]:
+                         candidate: tuple[tuple[int, int], float] | None) -> Iterator[Stage]:
         """``identify`` and ``policy_iteration`` on data from the simulator (names prefixed); for a candidate of
-        the selection the law is scored instead of finished, and a DivergenceError is recorded, not raised."""
+        the selection the law is scored instead of finished, and a DivergenceError is recorded, not raised. The
+        states are drawn on the dictionary's box (:meth:`KPIDictionary.box`), D for any other basis."""
         basis, pbasis, value_saved = self._bases(system, spec)
         self._value_saved = value_saved
+        box = spec.box(system) if isinstance(spec, KPIDictionary) else torch.as_tensor(system.box)
         # a known model's fields give the pointwise rows exactly; other closed loops draw their data from it
         model = (self.estimation is not None and self.estimation.generators == "model"
                  and res.options.closed_loop == "pointwise")
         kpi = KoopmanPolicyIteration(system, basis, self.design, res.options, res.discount, res.check,
-                                     policy_basis=pbasis, generators="model" if model else "data")
+                                     policy_basis=pbasis, generators="model" if model else "data", box=box)
         log_iteration = self._iteration_logger(reporter)
 
         def identify(_: int) -> dict[str, float]:
@@ -230,12 +244,13 @@ class KPIControl(Pipeline):
 
         def iterate(_: int) -> dict[str, float]:
             self._designed_fallback(system, res, kpi.design)
+            self._value_box = box.to(torch.float64)
             try:
                 self.result = kpi.fit(self._first_policy(system, res, kpi.design), callback=log_iteration)
             except DivergenceError as e:
                 if candidate is None:
                     raise self.on_fitted_model(e) from e
-                self._candidates[candidate] = {"error": e, "K": int(basis.K)}
+                self._candidates[candidate] = {"error": e, "K": int(basis.K), "box": self._value_box}
                 return {}
             if candidate is not None:
                 self._score_candidate(system, candidate, int(basis.K), value_saved)
@@ -265,17 +280,24 @@ class KPIControl(Pipeline):
                 self._fallback = stabilising_local_lqr(system, design, res.check)[0]
 
     def _handed_over(self, system: Any, law: nn.Module) -> nn.Module:
-        """``law`` on D, the local LQR past it (:data:`HANDOVER_SHARE`); ``law`` itself when there is none."""
+        """``law`` on the box its value was fitted on (D unless the dictionary's box is larger), the local LQR
+        past it (:data:`HANDOVER_SHARE`); ``law`` itself when there is none."""
         if self._fallback is None:
             return law
-        box = torch.as_tensor(system.box, dtype=torch.float64)
+        box = torch.as_tensor(system.box, dtype=torch.float64) if self._value_box is None else self._value_box
         return CoveredController(law, self._fallback, BoxWeight(box, HANDOVER_SHARE * (box[:, 1] - box[:, 0])))
 
-    def _score_candidate(self, system: Any, degree: tuple[int, int], K: int, value_saved: bool) -> None:
+    def _score_candidate(self, system: Any, candidate: tuple[tuple[int, int], float], K: int,
+                         value_saved: bool) -> None:
         score = checked_closed_loop(system, self._handed_over(system, self.result.policy()), self.selection.check,
                                     float(self.design.dt), self.design.seed)
-        self._candidates[degree] = {"score": score, "K": K, "result": self.result, "value_saved": value_saved,
-                                    "identify": self.metrics["identify"]}
+        self._candidates[candidate] = {"score": score, "K": K, "result": self.result, "value_saved": value_saved,
+                                       "identify": self.metrics["identify"], "box": self._value_box}
+
+    def _best_degree(self) -> tuple[int, int]:
+        """The degree of the best candidate scored so far (the first one's when none was scored)."""
+        scored = {d: c["score"] for d, c in self._candidates.items() if "score" in c}
+        return (best_closed_loop(scored) if scored else next(iter(self._candidates)))[0]
 
     def _select(self) -> dict[str, float]:
         """Keep the candidate with the fewest diverged paths, then the lowest mean cost (one that raised is left
@@ -287,14 +309,16 @@ class KPIControl(Pipeline):
         best = best_closed_loop(scored)
         chosen = self._candidates[best]
         self.result, self._value_saved = chosen["result"], chosen["value_saved"]
+        self._value_box = chosen["box"]
         self.metrics["identify"] = chosen["identify"]
         self.metrics["basis_selection"] = {
             "rule": SELECTION_RULE + "; a candidate whose policy iteration raised is left out",
-            "chosen_degree": list(best), "paths": self.selection.check.paths, "T": self.selection.check.T,
-            "candidates": [{"degree": list(d), "K": c["K"], **(c["score"] if "score" in c else
-                                                               {"error": str(c["error"])})}
-                           for d, c in self._candidates.items()]}
-        return {"selection/chosen_degree_hi": float(best[1])}
+            "chosen_degree": list(best[0]), "chosen_scale": best[1], "paths": self.selection.check.paths,
+            "T": self.selection.check.T,
+            "candidates": [{"degree": list(d), "scale": sc, "K": c["K"], **(c["score"] if "score" in c else
+                                                                             {"error": str(c["error"])})}
+                           for (d, sc), c in self._candidates.items()]}
+        return {"selection/chosen_degree_hi": float(best[0][1]), "selection/chosen_scale": float(best[1])}
 
     @staticmethod
     def _iteration_logger(reporter: Reporter) -> Any:

@@ -15,7 +15,15 @@ from sdeoc_torch.control import BoxWeight, CoveredController, PolynomialPolicy
 from sdeoc_torch.control.closed_loop import best_closed_loop, check_seed, closed_loop_score
 from sdeoc_torch.errors import DivergenceError, ValidationError
 from sdeoc_torch.kpi_basis import KPIDictionary, with_cost_feature
-from sdeoc_torch.options import BasisSelection, DataDesign, EstimationOptions, MonteCarloCheck, PolicyIterationOptions
+from sdeoc_torch.control.kpi import KoopmanPolicyIteration
+from sdeoc_torch.options import (
+    VALUE_SCALE_CANDIDATES,
+    BasisSelection,
+    DataDesign,
+    EstimationOptions,
+    MonteCarloCheck,
+    PolicyIterationOptions,
+)
 from sdeoc_torch.pipelines import KPIControl
 from sdeoc_torch.pipelines.kpi import HANDOVER_SHARE
 from sdeoc_torch.systems import ScalarKPI, get_system
@@ -65,23 +73,31 @@ def test_dictionary_selection_keeps_the_degrees_whose_closed_loop_scores_best(ru
     pipe = KPIControl(design=DataDesign(states="uniform", n_states=400, n_realizations=40),
                       selection=BasisSelection(degrees=((0, 2), (0, 4)), check=check))
     names = run_method(pipe, system)
-    assert names == ["identify", "policy_iteration", "degree0-4_identify", "degree0-4_policy_iteration", "selection"]
+    assert names == ["identify", "policy_iteration", "degree0-4_identify", "degree0-4_policy_iteration",
+                     "box1.8_identify", "box1.8_policy_iteration", "selection"]
     record = pipe.metrics["basis_selection"]
-    scores = {tuple(c["degree"]): c for c in record["candidates"]}
-    assert tuple(record["chosen_degree"]) == best_closed_loop(scores)
+    scores = {(tuple(c["degree"]), c["scale"]): c for c in record["candidates"]}
+    # the larger box is tried with the degree that scored best on D
+    on_d = {k: v for k, v in scores.items() if k[1] == 1.0}
+    assert list(scores)[2] == (best_closed_loop(on_d)[0], 1.8)
+    chosen = (tuple(record["chosen_degree"]), record["chosen_scale"])
+    assert chosen == best_closed_loop(scores)
     # the kept law is the chosen candidate's: it scores the same on the same draws
     again = closed_loop_score(system, pipe.controller, 32, 5.0, float(pipe.design.dt), check_seed(pipe.design.seed))
-    assert again == {k: scores[tuple(record["chosen_degree"])][k] for k in again}
+    assert again == {k: scores[chosen][k] for k in again}
 
 
 def test_a_candidate_that_raised_is_left_out_and_all_raising_raises_the_first() -> None:
     pipe = KPIControl()
     first, second = DivergenceError("first failed"), DivergenceError("second failed")
-    pipe._candidates = {(0, 2): {"error": first, "K": 3}, (0, 4): {"error": second, "K": 5}}
+    pipe._candidates = {((0, 2), 1.0): {"error": first, "K": 3, "box": None},
+                        ((0, 4), 1.0): {"error": second, "K": 5, "box": None}}
     with pytest.raises(DivergenceError, match="first failed"):
         pipe._select()
-    pipe._candidates[(0, 4)] = {"score": {"diverged_share": 0.5, "mean_cost": 9.0}, "K": 5, "result": "law",
-                                "value_saved": True, "identify": {}}
+    assert pipe._best_degree() == (0, 2)  # none scored: the first one's
+    pipe._candidates[((0, 4), 1.0)] = {"score": {"diverged_share": 0.5, "mean_cost": 9.0}, "K": 5, "result": "law",
+                                       "value_saved": True, "identify": {}, "box": None}
+    assert pipe._best_degree() == (0, 4)
     pipe._select()
     assert pipe.result == "law" and pipe.metrics["basis_selection"]["chosen_degree"] == [0, 4]
     assert pipe.metrics["basis_selection"]["candidates"][0]["error"] == "first failed"
@@ -89,6 +105,46 @@ def test_a_candidate_that_raised_is_left_out_and_all_raising_raises_the_first() 
         KPIControl(basis=MonomialBasis((1, 4)), selection=BasisSelection(degrees=((0, 2),)))
     with pytest.raises(ValidationError, match="lo <= hi"):
         BasisSelection(degrees=((3, 2),))
+    with pytest.raises(ValidationError, match="value_scales"):
+        BasisSelection(value_scales=(1.0, -1.8))
+
+
+def test_value_scales_default_only_for_the_default_dictionary_on_a_simulator_in_one_and_two_dimensions() -> None:
+    sel = BasisSelection()
+    assert sel.value_scales_for(2, True, True) == VALUE_SCALE_CANDIDATES
+    assert sel.value_scales_for(1, True, True) == VALUE_SCALE_CANDIDATES
+    assert sel.value_scales_for(4, True, True) == sel.value_scales_for(2, False, True) == ()
+    assert sel.value_scales_for(2, True, False) == ()
+    assert BasisSelection(value_scales=(1.4,)).value_scales_for(2, False, True) == (1.4,)
+
+
+def test_a_larger_value_box_holds_the_grid_the_states_and_the_hand_over() -> None:
+    """KPIDictionary(scale=s) puts its RBF grid on s x D about D's centre; KPI draws its states on that box (they
+    reach past D), and the pipeline hands the law over past that box, not past D."""
+    system = get_system("duffing_pf")
+    box = torch.as_tensor(system.box, dtype=torch.float64)
+    mid, half = box.mean(1), 0.5 * (box[:, 1] - box[:, 0])
+    spec = KPIDictionary(scale=1.8)
+    big = spec.box(system)
+    torch.testing.assert_close(big, torch.stack([mid - 1.8 * half, mid + 1.8 * half], 1))
+    basis = spec.build(system)
+    centres = basis.parts[1].centers.detach()
+    torch.testing.assert_close(torch.stack([centres.min(0).values, centres.max(0).values], 1), big)
+    kpi = KoopmanPolicyIteration(system, basis, DataDesign(states="uniform", n_states=2000, n_realizations=2),
+                                 PolicyIterationOptions(closed_loop="pointwise"), box=big)
+    x = kpi.sampler.initial_states()
+    assert bool(((x >= big[:, 0]) & (x <= big[:, 1])).all())
+    assert bool((x.abs() > box[:, 1]).any(dim=1).float().mean() > 0.5)  # most of 1.8^2 x D lies outside D
+    with pytest.raises(ValidationError, match="scale"):
+        KPIDictionary(scale=0.0)
+    pipe = KPIControl()
+    pipe._fallback, pipe._value_box = torch.nn.Linear(2, 1).double(), big
+    weight = pipe._handed_over(system, torch.nn.Linear(2, 1).double()).weight
+    edge = torch.tensor([[float(big[0, 1]) - 1e-9, 0.0], [float(box[0, 1]) + 1e-3, 0.0]], dtype=torch.float64)
+    assert torch.equal(weight(edge), torch.ones(2, dtype=torch.float64))  # past D but inside 1.8 x D: 1
+    far = torch.tensor([[float(big[0, 1]) + 20 * HANDOVER_SHARE * float(big[0, 1] - big[0, 0]), 0.0]],
+                       dtype=torch.float64)
+    assert float(weight(far)[0]) < 1e-80  # exp(-200) past the larger box
 
 
 def test_the_law_is_handed_over_to_the_local_lqr_past_the_box(run_method) -> None:
