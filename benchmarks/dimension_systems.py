@@ -12,7 +12,15 @@ Converse-HJB construction with a quartic value ``V* = 0.5 |x|^2 + 0.25 x1^4``: w
 
 positive definite for sigma < sqrt(0.6) (r = 1). The optimal law is ``u* = -(1/2) g' w = -(x2, (1 + x1^2) x4) / 2``.
 
-Run as a script, it prints the largest HJB residual of the construction on random states (autograd).
+``LogCoupled4D`` is the same construction with a value and a cost that are not polynomials:
+``V* = 0.5 |x|^2 + 0.5 log(1 + x1^2)``, so ``w1 = x1 + x1 / (1 + x1^2)``, and the gain on x4 is
+``gamma = 1 + 0.5 sin(x1)^2`` (also in the rotation), so that
+
+    q = 0.05 x2^2 + (0.25 gamma^2 - 0.2) x4^2 + 0.3 w1^2 + 0.5 x3^2 - (sigma^2 / 2) (x1^2 + x3^2),
+
+positive definite for sigma < sqrt(0.6) (``w1^2 >= x1^2``, ``gamma >= 1``); ``u* = -(x2, gamma x4) / 2``.
+
+Run as a script, it prints the largest HJB residual of each construction on random states (autograd).
 """
 
 from __future__ import annotations
@@ -65,6 +73,55 @@ class Coupled4D(ControlAffineSDE):
         return 0.5 * (x * x).sum(1) + 0.25 * x[:, 0] ** 4
 
 
+class LogCoupled4D(ControlAffineSDE):
+    """The non-polynomial system of the module docstring, sigma = 0.5, r = 1, D = [-1.5, 1.5]^4."""
+
+    def __init__(self, sigma: float = 0.5) -> None:
+        super().__init__(n=4, m=2, p=2, sigma=sigma, r=1.0, box=[[-1.5, 1.5]] * 4, name="log_coupled4d")
+
+    @staticmethod
+    def _w1(x1: Tensor) -> Tensor:
+        return x1 + x1 / (1.0 + x1 * x1)
+
+    @staticmethod
+    def _gain(x1: Tensor) -> Tensor:
+        return 1.0 + 0.5 * torch.sin(x1) ** 2
+
+    def f(self, x: Tensor) -> Tensor:
+        x1, x2, x3, x4 = x.unbind(1)
+        w1, rot = self._w1(x1), self._gain(x1)
+        return torch.stack((x2 + 0.3 * x3 - 0.3 * w1, -w1 + 0.2 * x2, -0.3 * w1 + rot * x4 - 0.5 * x3,
+                            -rot * x3 + 0.2 * x4), dim=1)
+
+    def g(self, x: Tensor) -> Tensor:
+        out = torch.zeros(x.shape[0], 4, 2, dtype=x.dtype, device=x.device)
+        out[:, 1, 0] = 1.0
+        out[:, 3, 1] = self._gain(x[:, 0])
+        return out
+
+    def noise(self, x: Tensor) -> Tensor:
+        out = torch.zeros(x.shape[0], 4, 2, dtype=x.dtype, device=x.device)
+        out[:, 1, 0] = x[:, 0]
+        out[:, 3, 1] = x[:, 2]
+        return out
+
+    def q(self, x: Tensor) -> Tensor:
+        x1, x2, x3, x4 = x.unbind(1)
+        s2 = self.sigma**2
+        return (0.05 * x2**2 + (0.25 * self._gain(x1) ** 2 - 0.2) * x4**2 + 0.3 * self._w1(x1) ** 2 + 0.5 * x3**2
+                - 0.5 * s2 * (x1**2 + x3**2))
+
+    @property
+    def analytic_exact(self) -> bool:
+        return self.sigma**2 < 0.6
+
+    def analytic_policy(self, x: Tensor) -> Tensor:
+        return -0.5 * torch.stack((x[:, 1], self._gain(x[:, 0]) * x[:, 3]), dim=1)
+
+    def analytic_value(self, x: Tensor) -> Tensor:
+        return 0.5 * (x * x).sum(1) + 0.5 * torch.log1p(x[:, 0] ** 2)
+
+
 def hjb_residual(system: ControlAffineSDE, num: int = 2000, seed: int = 0) -> float:
     """max |q + grad V . (f + g u*) + r |u*|^2 + (1/2) tr(D D' hess V)| over ``num`` states in the box."""
     x = system.sample_box(num, generator=torch.Generator().manual_seed(seed)).requires_grad_(True)
@@ -79,6 +136,7 @@ def hjb_residual(system: ControlAffineSDE, num: int = 2000, seed: int = 0) -> fl
 
 
 if __name__ == "__main__":
-    s = Coupled4D()
-    q = s.q(s.sample_box(100_000, generator=torch.Generator().manual_seed(1)))
-    print(f"coupled4d: max HJB residual {hjb_residual(s):.2e}, min q on 1e5 states {float(q.min()):.3e}")
+    for s in (Coupled4D(), LogCoupled4D()):
+        x = s.sample_box(100_000, generator=torch.Generator().manual_seed(1))
+        ratio = s.q(x) / (x * x).sum(1)
+        print(f"{s.name}: max HJB residual {hjb_residual(s):.2e}, min q / |x|^2 on 1e5 states {float(ratio.min()):.3e}")

@@ -71,16 +71,17 @@ class KPIDictionary(BasisFactory):
 _Q_CHECK_STATES = 2000
 
 
-def with_cost_feature(basis: Basis, system: Any, seed: int = 0) -> tuple[Basis, Basis | None]:
+def with_cost_feature(basis: Basis, system: Any, seed: int = 0, tol: float = Q_REPRESENTED
+                      ) -> tuple[Basis, Basis | None]:
     """``(value basis, policy basis)``: ``(basis, None)`` when ``basis`` holds ``system.q`` (relative
-    least-squares residual at most :data:`~sdeoc_torch.control.kpi_cost.Q_REPRESENTED` on 2000 seeded states
-    uniform in the box), else ``(basis + [q], basis)``: ``q`` as one more value function
+    least-squares residual at most ``tol``, by default :data:`~sdeoc_torch.control.kpi_cost.Q_REPRESENTED`, on 2000
+    seeded states uniform in the box), else ``(basis + [q], basis)``: ``q`` as one more value function
     (:class:`~sdeoc_torch.bases.cost_feature.CostFeature`) and the law in ``basis`` (fitted by least squares), so
     that the law can be saved while the value holds the cost exactly."""
     x = system.sample_box(_Q_CHECK_STATES, generator=torch.Generator().manual_seed(seed))
     phi, q = basis(x), system.q(x)
     fit = phi @ torch.linalg.lstsq(phi, q[:, None], driver="gelsd").solution
     rel = float((fit[:, 0] - q).norm() / q.norm().clamp_min(1e-300))
-    if rel <= Q_REPRESENTED:
+    if rel <= tol:
         return basis, None
     return StackedBasis([basis, CostFeature(system)]), basis

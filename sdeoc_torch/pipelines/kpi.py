@@ -15,6 +15,7 @@ from ..basis_factories import BasisFactory, MonomialBasis, build_basis
 from ..control.closed_loop import SELECTION_RULE, best_closed_loop, checked_closed_loop
 from ..control.coverage import BoxWeight, CoveredController
 from ..control.kpi import KoopmanPolicyIteration
+from ..control.kpi_cost import Q_REPRESENTED
 from ..errors import DivergenceError, ValidationError
 from ..kpi_basis import KPIDictionary, with_cost_feature
 from ..methods import INITIAL_POLICIES, initial_policy, local_lqr_from_transitions, stabilising_local_lqr
@@ -98,8 +99,10 @@ class KPIControl(Pipeline):
     that vanishes at 0, :data:`DICTIONARY_NEAR_ORIGIN` of them near the origin); where the default basis does not hold
     q, q itself is one more value function and the law is fitted in the default basis
     (:func:`~sdeoc_torch.kpi_basis.with_cost_feature`; the value is then not saved). A config naming its basis, or
-    a log regressed directly (``data.model = "generators"``): ``k0 = "zero"`` and the option classes' defaults.
-    Every returned law is handed over past the box D to the local LQR the run fits (:data:`HANDOVER_SHARE`).
+    a log regressed directly (``data.model = "generators"``): ``k0 = "zero"`` and the option classes' defaults; a
+    named basis that does not hold q within ``policy_iteration.q_tol`` (where KPI would refuse q) gets q itself as
+    one more value function the same way (a cost that is not a polynomial: docs/BAD_INPUT.md). Every returned law
+    is handed over past the box it was fitted on to the local LQR the run fits (:data:`HANDOVER_SHARE`).
         recipe: "plant" or "paper" (:data:`~sdeoc_torch.options.RECIPES`): fills every field of ``design`` the
             config leaves out (None: the design keeps its own ``recipe``, "plant" by default).
         estimation: the estimator of the generators from a log regressed directly (:meth:`use_log`; default EDMD,
@@ -148,7 +151,7 @@ class KPIControl(Pipeline):
                                   "names its basis: remove selection.degrees or the basis")
         self._candidates: dict[tuple[tuple[int, int], float], dict[str, Any]] = {}
         self.resolved: _Resolved | None = None
-        self._value_saved = True  # False when the default value basis carries q itself
+        self._value_saved = True  # False when the value basis carries q itself
         self._k0: tuple[Any] | None = None  # the first policy, once made
         self._fallback: nn.Module | None = None  # the local LQR the law is handed over to past D
         self._value_box: Tensor | None = None  # the box the value was fitted on (None: D)
@@ -209,15 +212,18 @@ class KPIControl(Pipeline):
                                              f"box{scale:g}_", (degree, scale))
         yield StepStage("selection", 1, lambda _: self._select(), finish=lambda: self._finish(system, reporter))
 
-    def _bases(self, system: Any, spec: Any) -> tuple[Basis, Basis | None, bool]:
-        """``(value basis, policy basis, value saved)``; the default basis gets q where it does not hold q."""
+    def _bases(self, system: Any, spec: Any, q_tol: float = Q_REPRESENTED) -> tuple[Basis, Basis | None, bool]:
+        """``(value basis, policy basis, value saved)``: q joins the value basis where the basis does not hold it,
+        within rounding for the default basis and within ``q_tol`` (``policy_iteration.q_tol``, where KPI would
+        otherwise refuse q) for a basis the config names; never on a log regressed directly."""
         # build_basis guarantees an nn.Module on R^n; KoopmanPolicyIteration refuses one that is not a Basis
         basis = cast(Basis, build_basis(spec, system, design=self.design))
         pbasis = None if self.policy_basis_spec is None else cast(Basis, build_basis(
             self.policy_basis_spec, system, "policy_basis", self.design))
-        if self.basis_spec is not None or self.regressed_log is not None:
+        if self.regressed_log is not None:
             return basis, pbasis, True
-        basis, base = with_cost_feature(basis, system, self.design.seed)
+        tol = Q_REPRESENTED if self.basis_spec is None else q_tol
+        basis, base = with_cost_feature(basis, system, self.design.seed, tol)
         if base is None:
             return basis, pbasis, True
         return basis, base if pbasis is None else pbasis, False
@@ -227,7 +233,7 @@ class KPIControl(Pipeline):
         """``identify`` and ``policy_iteration`` on data from the simulator (names prefixed); for a candidate of
         the selection the law is scored instead of finished, and a DivergenceError is recorded, not raised. The
         states are drawn on the dictionary's box (:meth:`KPIDictionary.box`), D for any other basis."""
-        basis, pbasis, value_saved = self._bases(system, spec)
+        basis, pbasis, value_saved = self._bases(system, spec, res.options.q_tol)
         self._value_saved = value_saved
         box = spec.box(system) if isinstance(spec, KPIDictionary) else torch.as_tensor(system.box)
         # a known model's fields give the pointwise rows exactly; other closed loops draw their data from it

@@ -10,12 +10,13 @@ import pytest
 import torch
 
 from sdeoc_torch.bases import Monomials
+from sdeoc_torch.bases.cost_feature import CostFeature
 from sdeoc_torch.basis_factories import MonomialBasis
 from sdeoc_torch.control import BoxWeight, CoveredController, PolynomialPolicy
 from sdeoc_torch.control.closed_loop import best_closed_loop, check_seed, closed_loop_score
-from sdeoc_torch.errors import DivergenceError, ValidationError
-from sdeoc_torch.kpi_basis import KPIDictionary, with_cost_feature
 from sdeoc_torch.control.kpi import KoopmanPolicyIteration
+from sdeoc_torch.errors import ConvergenceWarning, DivergenceError, ValidationError
+from sdeoc_torch.kpi_basis import KPIDictionary, with_cost_feature
 from sdeoc_torch.options import (
     VALUE_SCALE_CANDIDATES,
     BasisSelection,
@@ -26,7 +27,8 @@ from sdeoc_torch.options import (
 )
 from sdeoc_torch.pipelines import KPIControl
 from sdeoc_torch.pipelines.kpi import HANDOVER_SHARE
-from sdeoc_torch.systems import ScalarKPI, get_system
+from sdeoc_torch.reference import solve_hjb_grid
+from sdeoc_torch.systems import ControlAffineSDE, ScalarKPI, get_system
 
 
 def test_dictionary_holds_a_quadratic_cost_and_refuses_three_dimensions() -> None:
@@ -172,3 +174,55 @@ def test_the_law_is_handed_over_to_the_local_lqr_past_the_box(run_method) -> Non
 def test_kpi_refuses_generators_fitted_with_what_to_do() -> None:
     with pytest.raises(ValidationError, match="--data"):
         KPIControl(estimation=EstimationOptions(generators="fitted"))
+
+
+class _CosineCost(ControlAffineSDE):
+    """``dx = (-0.5 x + u) dt + 0.3 x dW``, ``q = x^2 + 1 - cos(2 x)`` (not a polynomial), r = 1, D = [-1.5, 1.5]."""
+
+    def __init__(self) -> None:
+        super().__init__(n=1, m=1, p=1, sigma=0.3, r=1.0, box=[[-1.5, 1.5]], name="cosine_cost")
+
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        return -0.5 * x
+
+    def g(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.ones(x.shape[0], 1, 1, dtype=x.dtype, device=x.device)
+
+    def noise(self, x: torch.Tensor) -> torch.Tensor:
+        return x.unsqueeze(-1)
+
+    def q(self, x: torch.Tensor) -> torch.Tensor:
+        return x[:, 0] ** 2 + 1.0 - torch.cos(2.0 * x[:, 0])
+
+
+def test_a_named_basis_that_does_not_hold_q_gets_q_itself_and_the_true_cost_s_value(run_method) -> None:
+    """KPIControl with a named monomial basis that does not hold q (where KoopmanPolicyIteration alone refuses q):
+    q joins the value basis as one more function, the law stays in the named basis, and the value is that of the
+    true cost (grid HJB). With q_tol raised above the residual the user's choice, the projection, is kept."""
+    system = _CosineCost()
+    design = DataDesign(dt=0.01, n_states=2000, n_realizations=200, states="uniform", recipe="paper")
+
+    def pipe(q_tol: float) -> KPIControl:
+        return KPIControl(basis=MonomialBasis((1, 6)), k0="zero", design=design,
+                          policy_iteration=PolicyIterationOptions(closed_loop="projected", q_tol=q_tol),
+                          check=MonteCarloCheck(paths=0))
+
+    with pytest.raises(ValidationError, match="basis cannot represent q"):
+        KoopmanPolicyIteration(system, Monomials(1, (1, 6)), design,
+                               PolicyIterationOptions(closed_loop="projected")).fit()
+    carried = pipe(1e-6)
+    run_method(carried, system)
+    kpi = carried.result
+    assert kpi.meta["q_residual"] < 1e-10  # q is held exactly: it is one of the value functions
+    assert not carried._value_saved and "CostFeature" in carried.metrics["notes"][-1]
+    value = kpi.value_function()
+    assert isinstance(value.basis.parts[-1], CostFeature) and value.basis.K == 7
+    ref = solve_hjb_grid(system, num=2001)
+    lo, hi = (0.8 * float(v) for v in system.box[0])
+    x = torch.linspace(lo, hi, 25, dtype=torch.float64)[:, None]
+    v_kpi, v_ref = value(x).detach(), ref.value(x)
+    assert float((v_kpi - v_ref).abs().max() / v_ref.abs().max()) < 0.05  # measured 2.0%
+    projected = pipe(0.05)
+    with pytest.warns(ConvergenceWarning, match="projection on the value basis"):
+        run_method(projected, system)
+    assert projected._value_saved and projected.result.value_function().basis.K == 6
