@@ -1,7 +1,8 @@
 # rotor4d (n = 4, two inputs, exact optimum V* = 0.5 |x|^2 and u*), KPI from k0 = 0; judged against the exact
 # optimum (docs/JUDGING.md). Results: benchmarks/DIMENSION.md. Nothing here is tuned to the rotor:
-# * monomials of degree 1..6: KPI must represent q in its value basis (q here is of degree 6; any polynomial cost of
-#   degree <= 6 fits), and the improved law is fitted in the same basis;
+# * monomials of degree 1..6: KPI needs q in its value basis (q here is of degree 6; any polynomial cost of degree
+#   <= 6 fits; a cost they do not hold joins the value basis as one more function, the law staying in the
+#   monomials), and the improved law is fitted in the same basis;
 # * N = 20000 states (about 100 per basis function, K = 209), R = 100: the generators of K functions need N >> K;
 # * closed_loop: projected: no fresh data per iteration, so the iteration is deterministic and converges; with
 #   fresh data per iteration the noise of K = 209 coefficients keeps the iterates moving and tol is never met;

@@ -1,7 +1,8 @@
 # rotor6d (n = 6, three inputs, exact optimum V* = 0.5 |x|^2 and u*), KPI from k0 = 0; judged against the exact
 # optimum (docs/JUDGING.md). Results: benchmarks/DIMENSION.md. Nothing here is tuned to the rotor:
-# * monomials of degree 1..6: KPI must represent q in its value basis (q here is of degree 6; any polynomial cost of
-#   degree <= 6 fits), and the improved law is fitted in the same basis;
+# * monomials of degree 1..6: KPI needs q in its value basis (q here is of degree 6; any polynomial cost of degree
+#   <= 6 fits; a cost they do not hold joins the value basis as one more function, the law staying in the
+#   monomials), and the improved law is fitted in the same basis;
 # * N = 30000 states (about 30 per basis function, K = 923), R = 20: the generators of K functions need N >> K, and
 #   the data pass, whose cost grows like N R K, must fit the time budget;
 # * closed_loop: projected: no fresh data per iteration, so the iteration is deterministic and converges; with
