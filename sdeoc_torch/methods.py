@@ -5,7 +5,8 @@ copies:
 
 * :func:`local_lqr_from_data` -- the local (stochastic) LQR fitted from one-step data near the origin;
 * :func:`local_lqr_from_transitions` -- the same local LQR fitted from logged transitions near the origin;
-* :func:`pf_controller` -- the P-F convex program on given generators, blended with a local LQR;
+* :func:`pf_controller` -- the P-F convex program on given generators, its law (:func:`pf_law`) blended with a
+  local LQR;
 * :func:`pf_control` -- the whole P-F method from a simulator: generators (data, model or a fitted SDE), local LQR,
   program;
 * :func:`fitted_model` -- a control-affine SDE fitted to transitions drawn from a simulator;
@@ -59,7 +60,7 @@ __all__ = ["PFResult", "INITIAL_POLICIES", "LINEAR_TOLERANCE", "REGION_LADDER", 
            "resolve_program",
            "local_lqr_from_data",
            "local_lqr_from_transitions", "stabilising_local_lqr", "GAIN_LADDER", "K0_CHECK",
-           "pf_controller", "pf_control", "pf_generators", "fitted_model",
+           "pf_controller", "pf_law", "pf_control", "pf_generators", "fitted_model",
            "initial_policy", "kpi_controller"]
 
 #: names of the initial policies of :func:`initial_policy`
@@ -203,30 +204,41 @@ def resolve_program(program: ProgramOptions | None, basis: Any, system: Any = No
 def pf_controller(generators: Any, basis: nn.Module, system: Any, local: LocalLQR,
                   program: ProgramOptions | None = None, solver: SolverOptions | None = None,
                   blend: LocalLQROptions | None = None, *, h0: Any = None, forbidden: Any = None,
-                  forbidden_tol: float = 0.0, coverage: nn.Module | None = None) -> PFResult:
-    """Solve the P-F program (:class:`DensityOCP`) on ``generators`` and blend its law with ``local``'s on the
-    region ``{x'Px < c^2}`` (``P``: the local value matrix, ``c = blend.blend_level(P, delta, fit radius)``: by
-    default the smallest such region that contains ``|x| <= 2 delta``) with scale ``blend.blend_scale``; where
-    :func:`origin_is_the_target` is false and ``blend.blend_radius`` is left out, the program's law alone.
-    Either law is handed over to the local one by ``coverage`` (:class:`CoveredController`; a log's weight), by
-    default past the outermost bumps only (:meth:`BoxWeight.of_basis`: 1 on the centres' box): there the law is a
-    ratio of Gaussian tails, which can take any value, and noise takes some paths there (benchmarks/RECIPES.md).
+                  forbidden_tol: float = 0.0, coverage: nn.Module | None = None,
+                  blended: bool | None = None) -> PFResult:
+    """Solve the P-F program (:class:`DensityOCP`) on ``generators`` and make its law (:func:`pf_law`).
     ``h0``, ``forbidden``, ``forbidden_tol``: the program's source and state constraint (:class:`DensityOCP`).
     Raises what :meth:`DensityOCP.solve` raises (infeasible, solver failure)."""
-    blend = LocalLQROptions() if blend is None else blend
     ocp = DensityOCP(generators, basis, system, program, solver, h0=h0, forbidden=forbidden,
                      forbidden_tol=forbidden_tol)
     sol = ocp.solve()
-    law: nn.Module = sol.controller
-    if blend.blend_radius is not None or system is None or origin_is_the_target(system):
+    law = pf_law(sol, ocp, system, local, blend, coverage=coverage, blended=blended)
+    return PFResult(controller=law, solution=sol, ocp=ocp, local=local)
+
+
+def pf_law(solution: DensityOCPSolution, ocp: DensityOCP, system: Any, local: LocalLQR,
+           blend: LocalLQROptions | None = None, *, coverage: nn.Module | None = None,
+           blended: bool | None = None) -> nn.Module:
+    """The law of a solved P-F program: blended with ``local``'s on the region ``{x'Px < c^2}`` (``P``: the local
+    value matrix, ``c = blend.blend_level(P, delta, fit radius)``: by default the smallest such region that
+    contains ``|x| <= 2 delta``) with scale ``blend.blend_scale`` when ``blended`` (default: where
+    :func:`origin_is_the_target` or ``blend.blend_radius`` is given), else the program's law alone. Either law is
+    handed over to the local one by ``coverage`` (:class:`CoveredController`; a log's weight), by default past the
+    outermost bumps only (:meth:`BoxWeight.of_basis`: 1 on the centres' box): there the law is a ratio of Gaussian
+    tails, which can take any value, and noise takes some paths there (benchmarks/RECIPES.md)."""
+    blend = LocalLQROptions() if blend is None else blend
+    if blended is None:
+        blended = blend.blend_radius is not None or system is None or origin_is_the_target(system)
+    law: nn.Module = solution.controller
+    if blended:
         delta = float(ocp.program.delta or 0.0)  # the program's delta as the program applied it
         level = blend.blend_level(local.P, delta, blend.fit_radius(system, delta))
-        law = BlendedController(sol.controller, local.controller,
+        law = BlendedController(solution.controller, local.controller,
                                 LocalDensity.from_radius(local.P, level, scale=blend.blend_scale))
-    weight = coverage if coverage is not None else BoxWeight.of_basis(basis)
+    weight = coverage if coverage is not None else BoxWeight.of_basis(ocp.basis)
     if weight is not None:
         law = CoveredController(law, local.controller, weight)
-    return PFResult(controller=law, solution=sol, ocp=ocp, local=local)
+    return law
 
 
 def pf_generators(system: Any, basis: nn.Module, design: DataDesign, estimation: EstimationOptions,

@@ -616,6 +616,10 @@ class BasisSelection:
             scale or none).
         degrees: KPI: ``(lo, hi)`` monomial degrees of :class:`~sdeoc_torch.kpi_basis.KPIDictionary` tried. None
             (default): :data:`DEGREE_CANDIDATES` under the same conditions.
+        blend: P-F: where the origin is not the target (a discounted cost under noise that does not vanish at 0,
+            :func:`~sdeoc_torch.methods.origin_is_the_target`), the kept candidate's law blended with its local LQR
+            (``local.blend_level``'s rule) is one more candidate, scored without a new program. None (default): under
+            the conditions of ``scales``, unless ``local.blend_radius`` is given.
         value_scales: KPI: the box scales of the dictionary (``KPIDictionary.scale``) tried after the degrees, the
             first with every degree, each other one more candidate with the degree kept. None (default):
             :data:`VALUE_SCALE_CANDIDATES` under the same conditions.
@@ -631,10 +635,13 @@ class BasisSelection:
     check: MonteCarloCheck = MonteCarloCheck(paths=256)
     generators: tuple[str, ...] | None = None
     value_scales: tuple[float, ...] | None = None
+    blend: bool | None = None
 
     def __post_init__(self) -> None:
         if self.scales is not None:
             _set(self, scales=tuple(check_positive(s, "selection.scales") for s in self.scales))
+        if self.blend is not None and not isinstance(self.blend, bool):
+            raise ValidationError(f"selection.blend must be true, false or left out, got {self.blend!r}")
         if self.value_scales is not None:
             _set(self, value_scales=tuple(check_positive(s, "selection.value_scales") for s in self.value_scales))
         if self.degrees is not None:
@@ -663,6 +670,12 @@ class BasisSelection:
         if self.generators is not None:
             return tuple(g for g in self.generators if g != estimation)
         return FITTED_CANDIDATES if default_basis and simulator and n <= 2 and estimation == "data" else ()
+
+    def blend_for(self, n: int, default_basis: bool, simulator: bool) -> bool:
+        """P-F: whether to try the blended law where the origin is not the target (the caller checks that)."""
+        if self.blend is not None:
+            return self.blend
+        return default_basis and simulator and n <= 2
 
     def degrees_for(self, n: int, default_basis: bool, simulator: bool) -> tuple[tuple[int, int], ...]:
         """KPI: the dictionary degrees to try (empty or one: no selection)."""

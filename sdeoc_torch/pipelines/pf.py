@@ -16,7 +16,15 @@ from ..control.closed_loop import SELECTION_RULE, best_closed_loop, checked_clos
 from ..control.coverage import CoverageWeight
 from ..control.model_based import galerkin_generators
 from ..errors import ValidationError
-from ..methods import fitted_model, local_lqr_from_data, local_lqr_from_transitions, pf_controller, resolve_program
+from ..methods import (
+    fitted_model,
+    local_lqr_from_data,
+    local_lqr_from_transitions,
+    origin_is_the_target,
+    pf_controller,
+    pf_law,
+    resolve_program,
+)
 from ..operators import check_contract, design_moments, edmd, generators_from_accumulators, make_accumulators
 from ..options import BasisSelection, DataDesign, EstimationOptions, LocalLQROptions, ProgramOptions, SolverOptions
 from ..plotting import plot_density
@@ -113,7 +121,7 @@ class PFControl(Pipeline):
         # each candidate of the selection resolves the design and program afresh from what was given
         self._given = (design, program)
         self._spec: Any = basis
-        self._candidates: dict[tuple[float, str], dict[str, Any]] = {}
+        self._candidates: dict[tuple[float, str, bool], dict[str, Any]] = {}
         self.basis: nn.Module | None = None
         self.generators: Any = None
         self.result: Any = None
@@ -148,12 +156,40 @@ class PFControl(Pipeline):
             scale = best_closed_loop({k: c["score"] for k, c in self._candidates.items()})[0]
             self.estimation = replace(given, generators=source)
             yield from self._candidate(system, boxes[scale], reporter, f"{source}_", scale)
+        if (self.selection.blend_for(int(system.n), default, True) and self.local_options.blend_radius is None
+                and not origin_is_the_target(system)):
+            yield StepStage("blended_closed_loop", 1, lambda _: self._score_blended(system))
         yield StepStage("selection", 1, lambda _: self._select(), finish=lambda: self._figures(system, reporter))
 
     def _candidate(self, system: Any, spec: Any, reporter: Reporter, prefix: str, scale: float) -> Iterator[Stage]:
         """One candidate of the selection: the designed stages (names prefixed), then its closed-loop score."""
         yield from self._designed_stages(system, spec, reporter, prefix, figures=False)
-        yield StepStage(f"{prefix}closed_loop", 1, self._scorer(system, (scale, str(self.estimation.generators))))
+        yield StepStage(f"{prefix}closed_loop", 1,
+                        self._scorer(system, (scale, str(self.estimation.generators), False)))
+
+    def _score_blended(self, system: Any) -> dict[str, float]:
+        """The best candidate so far with its program's law blended with its local LQR (no new program): where the
+        origin is not the target the optimum need not hold the state at 0, and where it does the local LQR's law
+        is better than the ratio of bumps there (benchmarks/RECIPES.md)."""
+        scale, source, _ = self._restore()
+        res = self.result
+        self.result = replace(res, controller=pf_law(res.solution, res.ocp, system, res.local, self.local_options,
+                                                     blended=True))
+        self.controller = self.result.controller
+        return self._score_candidate(system, (scale, source, True))
+
+    def _restore(self) -> tuple[float, str, bool]:
+        """Restore the candidate with the fewest diverged paths, then the lowest mean cost (state and metrics);
+        its key."""
+        best = best_closed_loop({k: c["score"] for k, c in self._candidates.items()})
+        for k, v in self._candidates[best]["state"].items():
+            setattr(self, k, v)
+        for k, v in self._candidates[best]["metrics"].items():
+            if v is None:
+                self.metrics.pop(k, None)
+            else:
+                self.metrics[k] = v
+        return best
 
     def _designed_stages(self, system: Any, spec: Any, reporter: Reporter, prefix: str, figures: bool
                          ) -> Iterator[Stage]:
@@ -180,35 +216,29 @@ class PFControl(Pipeline):
                         "controller", "_fitted")
     _CANDIDATE_METRICS = ("recipe", "generators", "program", "sde_fit")
 
-    def _scorer(self, system: Any, key: tuple[float, str]) -> Callable[[int], dict[str, float]]:
+    def _scorer(self, system: Any, key: tuple[float, str, bool]) -> Callable[[int], dict[str, float]]:
         return lambda _: self._score_candidate(system, key)
 
-    def _score_candidate(self, system: Any, key: tuple[float, str]) -> dict[str, float]:
+    def _score_candidate(self, system: Any, key: tuple[float, str, bool]) -> dict[str, float]:
         assert self.controller is not None  # the candidate's program stage ran
         score = checked_closed_loop(system, self.controller, self.selection.check, float(self.design.dt),
                                     self.design.seed)
         self._candidates[key] = {"score": score, "state": {k: getattr(self, k) for k in self._CANDIDATE_STATE},
                                  "metrics": {k: self.metrics.get(k) for k in self._CANDIDATE_METRICS}}
-        label = f"box{key[0]:g}" + ("" if key[1] == "data" else f"_{key[1]}")
+        label = f"box{key[0]:g}" + ("" if key[1] == "data" else f"_{key[1]}") + ("_blended" if key[2] else "")
         return {f"selection/{label}/{k}": v for k, v in score.items() if k != "paths"}
 
     def _select(self) -> dict[str, float]:
         """Keep the candidate with the fewest diverged paths, then the lowest mean cost; report every one."""
-        best = best_closed_loop({k: c["score"] for k, c in self._candidates.items()})
-        for k, v in self._candidates[best]["state"].items():
-            setattr(self, k, v)
-        for k, v in self._candidates[best]["metrics"].items():
-            if v is None:
-                self.metrics.pop(k, None)
-            else:
-                self.metrics[k] = v
+        best = self._restore()
         self.metrics["basis_selection"] = {
-            "rule": SELECTION_RULE, "chosen_scale": best[0], "chosen_generators": best[1],
+            "rule": SELECTION_RULE, "chosen_scale": best[0], "chosen_generators": best[1], "chosen_blended": best[2],
             "paths": self.selection.check.paths, "T": self.selection.check.T,
-            "candidates": [{"scale": s, "generators": g, "K": int(c["state"]["result"].ocp.K_kept),
+            "candidates": [{"scale": s, "generators": g, "blended": b, "K": int(c["state"]["result"].ocp.K_kept),
                             "delta": c["state"]["program"].delta, **c["score"]}
-                           for (s, g), c in self._candidates.items()]}
-        return {"selection/chosen_scale": float(best[0]), "selection/fitted": float(best[1] == "fitted")}
+                           for (s, g, b), c in self._candidates.items()]}
+        return {"selection/chosen_scale": float(best[0]), "selection/fitted": float(best[1] == "fitted"),
+                "selection/blended": float(best[2])}
 
     def _build_basis(self, system: Any, spec: Any, reporter: Reporter) -> nn.Module:
         basis = build_basis(spec, system, design=self.design)

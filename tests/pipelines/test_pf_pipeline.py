@@ -9,13 +9,15 @@ import pytest
 import torch
 
 from sdeoc_torch.basis_factories import RBFGrid
+from sdeoc_torch.control.blending import BlendedController
 from sdeoc_torch.control.closed_loop import best_closed_loop, check_seed, closed_loop_score
 from sdeoc_torch.errors import ValidationError
+from sdeoc_torch.methods import origin_is_the_target, pf_law
 from sdeoc_torch.operators import estimate_generators
 from sdeoc_torch.options import BasisSelection, DataDesign, EstimationOptions, MonteCarloCheck
 from sdeoc_torch.pipelines import PFControl, Reporter
 from sdeoc_torch.pipelines.base import _run_stage
-from sdeoc_torch.systems import ScalarPF
+from sdeoc_torch.systems import ControlAffineSDE, ScalarPF
 
 
 @pytest.mark.parametrize("estimator,common", [("gedmd", False), ("edmd", True)])
@@ -111,3 +113,59 @@ def test_fitted_generators_by_default_only_next_to_designed_data(run_method):
     assert BasisSelection(generators=("fitted", "model")).generators_for(2, False, True, "model") == ("fitted",)
     with pytest.raises(ValidationError, match=r"selection\.generators"):
         BasisSelection(generators=("gedmd",))
+
+
+class _DiscountedAdditive(ControlAffineSDE):
+    """``dx = (x - x^3 + u) dt + 0.5 dW``, q = x^2, r = 1, discount 0.5, D = [-2, 2]: additive noise, so the origin is
+    not the P-F recipe's target."""
+
+    def __init__(self) -> None:
+        super().__init__(n=1, m=1, p=1, sigma=0.5, r=1.0, box=((-2.0, 2.0),), name="disc_additive",
+                         q_matrix=torch.eye(1, dtype=torch.float64), discount=0.5)
+
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        return x - x**3
+
+    def g(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.ones(x.shape[0], 1, 1, dtype=x.dtype, device=x.device)
+
+    def noise(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.ones(x.shape[0], 1, 1, dtype=x.dtype, device=x.device)
+
+
+def test_where_the_origin_is_not_the_target_the_blended_law_is_one_more_candidate(run_method):
+    """``selection.blend``: the kept candidate's law blended with its local LQR, scored without a new program; the
+    law kept is the best candidate's, and a blended one is the unblended law mixed with the local LQR's."""
+    system = _DiscountedAdditive()
+    assert not origin_is_the_target(system)
+    check = MonteCarloCheck(paths=64, T=5.0)
+    pipe = PFControl(basis=RBFGrid(31), estimation=EstimationOptions(generators="model"),
+                     selection=BasisSelection(scales=(1.8, 1.0), check=check, blend=True))
+    names = run_method(pipe, system)
+    assert names[-2:] == ["blended_closed_loop", "selection"] and names.count("program") == 1
+    record = pipe.metrics["basis_selection"]
+    keys = [(c["scale"], c["generators"], c["blended"]) for c in record["candidates"]]
+    scores = dict(zip(keys, record["candidates"], strict=True))
+    unblended = {k: v for k, v in scores.items() if not k[2]}
+    assert keys[-1] == (*best_closed_loop(unblended)[:2], True) and len(keys) == 3
+    best = best_closed_loop(scores)
+    assert (record["chosen_scale"], record["chosen_generators"], record["chosen_blended"]) == best
+    again = closed_loop_score(system, pipe.controller, 64, 5.0, float(pipe.design.dt), check_seed(pipe.design.seed))
+    assert again == {k: scores[best][k] for k in again}
+    # the blended law is the program's law and the local LQR's, weighted by the local density, inside the bumps
+    res = pipe.result
+    law = pf_law(res.solution, res.ocp, system, res.local, pipe.local_options, blended=True)
+    x = torch.linspace(-1.5, 1.5, 61, dtype=torch.float64)[:, None]
+    inner = law.inner
+    assert isinstance(inner, BlendedController)
+    w = inner.weight(x)[:, None]
+    torch.testing.assert_close(law(x), w * res.local.controller(x) + (1 - w) * res.solution.controller(x))
+    assert float(w.max()) > 0.5 and float(w.min()) < 1e-3  # the local law rules near 0 only
+    # off where the origin is the target, and when blend_radius is given
+    plain = PFControl(basis=RBFGrid(15), estimation=EstimationOptions(generators="model"),
+                      selection=BasisSelection(scales=(1.8, 1.0), check=check, blend=True))
+    assert "blended_closed_loop" not in run_method(plain, ScalarPF())
+    assert BasisSelection().blend_for(2, True, True) and not BasisSelection().blend_for(3, True, True)
+    assert not BasisSelection().blend_for(1, False, True)
+    with pytest.raises(ValidationError, match=r"selection\.blend"):
+        BasisSelection(blend="yes")  # type: ignore[arg-type]
