@@ -380,6 +380,8 @@ def test_train_py_user_sees_the_message_and_metrics_json_holds_it(tmp_path, trai
 
 
 def test_kpi_q_message_names_q_tol(tmp_path, train_module):
+    """From a config KPI carries a q its named basis does not hold (q itself joins the value basis); where it cannot,
+    on a log regressed directly (no q feature there), the refusal names the config key of q_tol."""
     text = KPI_KEYS.replace("degree: [1, 3]", "degree: [1, 1]").replace(
         "policy_iteration: {q_tol: 0.02, max_iter: 7, reg: 1.0e-9}",
         "policy_iteration: {max_iter: 3}\n    design: {n_states: 50, n_realizations: 5, states: uniform}") + \
@@ -387,8 +389,21 @@ def test_kpi_q_message_names_q_tol(tmp_path, train_module):
     assert "degree: [1, 1]" in text and "max_iter: 3" in text
     path = tmp_path / "kpi.yaml"
     path.write_text(textwrap.dedent(text))
+    train_module.main(["--config", str(path), "--out", str(tmp_path / "k"), "--evaluate", "false", "--runner", "plain"])
+    metrics = json.loads((tmp_path / "k" / "metrics.json").read_text())
+    assert any("CostFeature" in note for note in metrics["notes"])
+    # a log of the same system, regressed directly: q = x^2 against the basis {x} is refused
+    gen = torch.Generator().manual_seed(0)
+    x = 2.0 * torch.rand(2000, 1, generator=gen, dtype=torch.float64) - 1.0
+    u = 2.0 * torch.rand(2000, 1, generator=gen, dtype=torch.float64) - 1.0
+    y = x + (-(x**3) + u) * 0.01 + 0.05 * x * torch.randn(2000, 1, generator=gen, dtype=torch.float64)
+    import numpy as np
+
+    np.savez(tmp_path / "log.npz", x=x.numpy(), u=u.numpy(), y=y.numpy(), dt=np.float64(0.01))
+    logged = text.replace("    k0: lqr\n", "    k0: zero\n") + "data: {model: generators}\n"
+    (tmp_path / "kpi_log.yaml").write_text(textwrap.dedent(logged))
     with pytest.raises(ValidationError, match=r"cannot represent q.*method\.init_args\.policy_iteration\.q_tol") as ei:
-        train_module.main(["--config", str(path), "--out", str(tmp_path / "k"), "--evaluate", "false",
-                           "--runner", "plain"])
-    # q = x^2 against the basis {x} on U(D): the residual is that of the best multiple of x, far above the default
+        train_module.main(["--config", str(tmp_path / "kpi_log.yaml"), "--data", str(tmp_path / "log.npz"),
+                           "--out", str(tmp_path / "kl"), "--evaluate", "false", "--runner", "plain"])
+    # q = x^2 against the basis {x}: the residual is that of the best multiple of x, far above the default
     assert "a value basis that contains q's terms" in str(ei.value)
