@@ -34,58 +34,18 @@ from sdeoc_torch.systems import ControlAffineSDE
 class Coupled4D(ControlAffineSDE):
     """The system of the module docstring, sigma = 0.5, r = 1, D = [-1.5, 1.5]^4."""
 
-    def __init__(self, sigma: float = 0.5) -> None:
-        super().__init__(n=4, m=2, p=2, sigma=sigma, r=1.0, box=[[-1.5, 1.5]] * 4, name="coupled4d")
-
-    def f(self, x: Tensor) -> Tensor:
-        x1, x2, x3, x4 = x.unbind(1)
-        w1 = x1 + x1**3
-        rot = 1.0 + x1 * x1
-        return torch.stack((x2 + 0.3 * x3 - 0.3 * w1, -w1 + 0.2 * x2, -0.3 * w1 + rot * x4 - 0.5 * x3,
-                            -rot * x3 + 0.2 * x4), dim=1)
-
-    def g(self, x: Tensor) -> Tensor:
-        out = torch.zeros(x.shape[0], 4, 2, dtype=x.dtype, device=x.device)
-        out[:, 1, 0] = 1.0
-        out[:, 3, 1] = 1.0 + x[:, 0] ** 2
-        return out
-
-    def noise(self, x: Tensor) -> Tensor:
-        out = torch.zeros(x.shape[0], 4, 2, dtype=x.dtype, device=x.device)
-        out[:, 1, 0] = x[:, 0]
-        out[:, 3, 1] = x[:, 2]
-        return out
-
-    def q(self, x: Tensor) -> Tensor:
-        x1, x2, x3, x4 = x.unbind(1)
-        s2 = self.sigma**2
-        return (0.05 * x2**2 + (0.25 * (1.0 + x1**2) ** 2 - 0.2) * x4**2 + 0.3 * (x1 + x1**3) ** 2 + 0.5 * x3**2
-                - 0.5 * s2 * (x1**2 + x3**2))
-
-    @property
-    def analytic_exact(self) -> bool:
-        return self.sigma**2 < 0.6
-
-    def analytic_policy(self, x: Tensor) -> Tensor:
-        return -0.5 * torch.stack((x[:, 1], (1.0 + x[:, 0] ** 2) * x[:, 3]), dim=1)
-
-    def analytic_value(self, x: Tensor) -> Tensor:
-        return 0.5 * (x * x).sum(1) + 0.25 * x[:, 0] ** 4
-
-
-class LogCoupled4D(ControlAffineSDE):
-    """The non-polynomial system of the module docstring, sigma = 0.5, r = 1, D = [-1.5, 1.5]^4."""
-
-    def __init__(self, sigma: float = 0.5) -> None:
-        super().__init__(n=4, m=2, p=2, sigma=sigma, r=1.0, box=[[-1.5, 1.5]] * 4, name="log_coupled4d")
+    def __init__(self, sigma: float = 0.5, name: str = "coupled4d") -> None:
+        super().__init__(n=4, m=2, p=2, sigma=sigma, r=1.0, box=[[-1.5, 1.5]] * 4, name=name)
 
     @staticmethod
     def _w1(x1: Tensor) -> Tensor:
-        return x1 + x1 / (1.0 + x1 * x1)
+        """The first component of ``grad V*``."""
+        return x1 + x1**3
 
     @staticmethod
     def _gain(x1: Tensor) -> Tensor:
-        return 1.0 + 0.5 * torch.sin(x1) ** 2
+        """The input gain on x4, also the rotation's rate."""
+        return 1.0 + x1 * x1
 
     def f(self, x: Tensor) -> Tensor:
         x1, x2, x3, x4 = x.unbind(1)
@@ -117,6 +77,24 @@ class LogCoupled4D(ControlAffineSDE):
 
     def analytic_policy(self, x: Tensor) -> Tensor:
         return -0.5 * torch.stack((x[:, 1], self._gain(x[:, 0]) * x[:, 3]), dim=1)
+
+    def analytic_value(self, x: Tensor) -> Tensor:
+        return 0.5 * (x * x).sum(1) + 0.25 * x[:, 0] ** 4
+
+
+class LogCoupled4D(Coupled4D):
+    """The non-polynomial system of the module docstring, sigma = 0.5, r = 1, D = [-1.5, 1.5]^4."""
+
+    def __init__(self, sigma: float = 0.5) -> None:
+        super().__init__(sigma=sigma, name="log_coupled4d")
+
+    @staticmethod
+    def _w1(x1: Tensor) -> Tensor:
+        return x1 + x1 / (1.0 + x1 * x1)
+
+    @staticmethod
+    def _gain(x1: Tensor) -> Tensor:
+        return 1.0 + 0.5 * torch.sin(x1) ** 2
 
     def analytic_value(self, x: Tensor) -> Tensor:
         return 0.5 * (x * x).sum(1) + 0.5 * torch.log1p(x[:, 0] ** 2)

@@ -8,6 +8,7 @@ import math
 import textwrap
 import warnings
 
+import numpy as np
 import pytest
 import torch
 from torch import nn
@@ -397,8 +398,6 @@ def test_kpi_q_message_names_q_tol(tmp_path, train_module):
     x = 2.0 * torch.rand(2000, 1, generator=gen, dtype=torch.float64) - 1.0
     u = 2.0 * torch.rand(2000, 1, generator=gen, dtype=torch.float64) - 1.0
     y = x + (-(x**3) + u) * 0.01 + 0.05 * x * torch.randn(2000, 1, generator=gen, dtype=torch.float64)
-    import numpy as np
-
     np.savez(tmp_path / "log.npz", x=x.numpy(), u=u.numpy(), y=y.numpy(), dt=np.float64(0.01))
     logged = text.replace("    k0: lqr\n", "    k0: zero\n") + "data: {model: generators}\n"
     (tmp_path / "kpi_log.yaml").write_text(textwrap.dedent(logged))

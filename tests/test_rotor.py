@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from benchmarks import dimension_systems
 from sdeoc_torch.errors import ValidationError
 from sdeoc_torch.systems import Rotor4D, Rotor6D, RotorSystem, get_system
 from sdeoc_torch.testing import SystemContract
@@ -113,3 +114,13 @@ class TestRotor4DContract(SystemContract):
 class TestRotor6DContract(SystemContract):
     def make_system(self) -> Rotor6D:
         return Rotor6D()
+
+
+@pytest.mark.parametrize("name", ["Coupled4D", "LogCoupled4D"])
+def test_the_other_exact_4d_systems_of_the_benchmarks_solve_their_hjb(name):
+    """benchmarks/dimension_systems.py: the converse-HJB constructions (quartic and non-polynomial values) solve their
+    HJB to rounding on random states of D, with a positive definite cost."""
+    system = getattr(dimension_systems, name)()
+    assert dimension_systems.hjb_residual(system, num=2000, seed=3) < 1e-10
+    x = system.sample_box(20000, generator=torch.Generator().manual_seed(4))
+    assert float((system.q(x) / (x * x).sum(1)).min()) > 0.04  # q >= 0.05 |x|^2 by the construction
