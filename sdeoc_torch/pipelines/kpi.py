@@ -108,9 +108,10 @@ class KPIControl(Pipeline):
         estimation: the estimator of the generators from a log regressed directly (:meth:`use_log`; default EDMD,
             ``reg`` of ``policy_iteration``, no mass correction); with designed data ``generators: model`` takes
             the pointwise rows from the system's own fields, else the data's.
-        selection: the default dictionary's monomial degrees chosen by the closed loop on the simulator
-            (:class:`~sdeoc_torch.options.BasisSelection`; by default with designed data in 1-D and 2-D). Each
-            candidate runs ``identify`` and ``policy_iteration``, the later ones prefixed ``degree<lo>-<hi>_``, then
+        selection: the default dictionary's monomial degrees, then its box (``value_scales``), chosen by the
+            closed loop on the simulator (:class:`~sdeoc_torch.options.BasisSelection`; by default with designed
+            data in 1-D and 2-D). Each candidate runs ``identify`` and ``policy_iteration``, the later ones prefixed
+            ``degree<lo>-<hi>_`` (on D) and ``box<scale>_`` (the degree kept so far on ``scale x D``), then
             ``selection`` keeps the best.
 
     With a log (``data.model = "sde"``, or the default "auto" when the fit does not miss the log) the stages are

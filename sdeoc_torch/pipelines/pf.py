@@ -86,7 +86,9 @@ class PFControl(Pipeline):
             designed data). Each candidate runs the stages above, the later ones prefixed ``box<scale>_``, then
             ``box<scale>_closed_loop`` scores it (the first candidate's: ``closed_loop``); then, on the box kept so
             far, each of ``selection.generators`` (by default the SDE fitted to the simulator, ``estimation.generators
-            = "fitted"``: stages ``fitted_sde_fit``, ``fitted_generators``, ...), and ``selection`` keeps the best.
+            = "fitted"``: stages ``fitted_sde_fit``, ``fitted_generators``, ...), where the origin is not the target
+            the kept law blended with its local LQR (``selection.blend``: stage ``blended_closed_loop``, no new
+            program), and ``selection`` keeps the best.
 
     With a log (:meth:`use_log`; ``data.model = "sde"``, or the default "auto" when the fit does not miss the log)
     the stages are ``data``, ``sde_fit`` and the designed ones above, run on the SDE fitted to the log with its
