@@ -71,14 +71,19 @@ class KPIDictionary(BasisFactory):
 _Q_CHECK_STATES = 2000
 
 
-def with_cost_feature(basis: Basis, system: Any, seed: int = 0, tol: float = Q_REPRESENTED
-                      ) -> tuple[Basis, Basis | None]:
+def with_cost_feature(basis: Basis, system: Any, seed: int = 0, tol: float = Q_REPRESENTED,
+                      box: Tensor | None = None) -> tuple[Basis, Basis | None]:
     """``(value basis, policy basis)``: ``(basis, None)`` when ``basis`` holds ``system.q`` (relative
     least-squares residual at most ``tol``, by default :data:`~sdeoc_torch.control.kpi_cost.Q_REPRESENTED`, on 2000
-    seeded states uniform in the box), else ``(basis + [q], basis)``: ``q`` as one more value function
-    (:class:`~sdeoc_torch.bases.cost_feature.CostFeature`) and the law in ``basis`` (fitted by least squares), so
-    that the law can be saved while the value holds the cost exactly."""
-    x = system.sample_box(_Q_CHECK_STATES, generator=torch.Generator().manual_seed(seed))
+    seeded states uniform in ``box``, default the system's box), else ``(basis + [q], basis)``: ``q`` as one more
+    value function (:class:`~sdeoc_torch.bases.cost_feature.CostFeature`) and the law in ``basis`` (fitted by least
+    squares), so that the law can be saved while the value holds the cost exactly."""
+    gen = torch.Generator().manual_seed(seed)
+    if box is None:
+        x = system.sample_box(_Q_CHECK_STATES, generator=gen)
+    else:
+        lo, hi = box[:, 0].to(torch.float64), box[:, 1].to(torch.float64)
+        x = lo + (hi - lo) * torch.rand(_Q_CHECK_STATES, lo.shape[0], generator=gen, dtype=torch.float64)
     phi, q = basis(x), system.q(x)
     fit = phi @ torch.linalg.lstsq(phi, q[:, None], driver="gelsd").solution
     rel = float((fit[:, 0] - q).norm() / q.norm().clamp_min(1e-300))

@@ -74,9 +74,8 @@ GAIN_LADDER = (1.0, 10.0, 100.0, 1000.0)
 
 @dataclass
 class PFResult:
-    """What :func:`pf_controller` returns: the law (the program's, blended with the local LQR where
-    :func:`origin_is_the_target`, handed over to it past the bumps), the program's solution, the program, the local
-    LQR."""
+    """What :func:`pf_controller` returns: the law (:func:`pf_law`: the program's, blended with the local LQR or
+    not, handed over to it past the bumps), the program's solution, the program, the local LQR."""
 
     controller: nn.Module
     solution: DensityOCPSolution

@@ -618,8 +618,9 @@ class BasisSelection:
             (default): :data:`DEGREE_CANDIDATES` under the same conditions.
         blend: P-F: where the origin is not the target (a discounted cost under noise that does not vanish at 0,
             :func:`~sdeoc_torch.methods.origin_is_the_target`), the kept candidate's law blended with its local LQR
-            (``local.blend_level``'s rule) is one more candidate, scored without a new program. None (default): under
-            the conditions of ``scales``, unless ``local.blend_radius`` is given.
+            (``local.blend_level``'s rule) is one more candidate, scored without a new program; never when
+            ``local.blend_radius`` is given (the law is then blended already). None (default): under the
+            conditions of ``scales``.
         value_scales: KPI: the box scales of the dictionary (``KPIDictionary.scale``) tried after the degrees, the
             first with every degree, each other one more candidate with the degree kept. None (default):
             :data:`VALUE_SCALE_CANDIDATES` under the same conditions.
@@ -644,6 +645,8 @@ class BasisSelection:
             raise ValidationError(f"selection.blend must be true, false or left out, got {self.blend!r}")
         if self.value_scales is not None:
             _set(self, value_scales=tuple(check_positive(s, "selection.value_scales") for s in self.value_scales))
+            if len(set(self.value_scales)) < len(self.value_scales):
+                raise ValidationError(f"selection.value_scales has a scale twice: {self.value_scales!r}")
         if self.degrees is not None:
             degrees = tuple((check_int(lo, "selection.degrees", minimum=0), check_int(hi, "selection.degrees"))
                             for lo, hi in self.degrees)
@@ -656,8 +659,8 @@ class BasisSelection:
         if not isinstance(self.check, MonteCarloCheck):
             raise ValidationError(f"selection.check must be a MonteCarloCheck, got {type(self.check).__name__}")
         if self.check.paths < 1:
-            raise ValidationError("selection.check.paths must be >= 1 (turn the selection off with scales: [] "
-                                  "or degrees: [])")
+            raise ValidationError("selection.check.paths must be >= 1 (turn the selection off with P-F's scales: "
+                                  "[], generators: [], blend: false, or KPI's degrees: [], value_scales: [])")
 
     def scales_for(self, n: int, default_basis: bool, simulator: bool) -> tuple[float, ...]:
         """P-F: the scales to try (empty or one: no selection)."""
@@ -678,7 +681,7 @@ class BasisSelection:
         return default_basis and simulator and n <= 2
 
     def degrees_for(self, n: int, default_basis: bool, simulator: bool) -> tuple[tuple[int, int], ...]:
-        """KPI: the dictionary degrees to try (empty or one: no selection)."""
+        """KPI: the dictionary degrees to try (empty or one: no selection among degrees)."""
         if self.degrees is not None:
             return self.degrees
         return DEGREE_CANDIDATES if default_basis and simulator and n <= 2 else ()

@@ -46,9 +46,9 @@ KPI_MOVED_KEYS = {
 }
 
 
-#: past the box D the returned law is handed over to the local LQR (``control.coverage.BoxWeight`` on D, falling as a
-#: Gaussian of this share of each side): KPI's value basis is fitted on D only, and a polynomial law there can grow
-#: the wrong way outside it (benchmarks/RECIPES.md, "KPI's law past the box")
+#: past the box its value was fitted on (D, or the dictionary's larger box) the returned law is handed over to the
+#: local LQR (``control.coverage.BoxWeight`` on that box, falling as a Gaussian of this share of each side): a
+#: polynomial law can grow the wrong way outside it (benchmarks/RECIPES.md, "KPI's law past the box")
 HANDOVER_SHARE = 0.1
 
 
@@ -147,14 +147,14 @@ class KPIControl(Pipeline):
         if estimation is not None and estimation.generators == "fitted":
             raise ValidationError("KPIControl takes estimation.generators 'data' or 'model'; for KPI on an SDE fitted "
                                   "to a simulator, log it (sdeoc_torch.collect) and pass the log with --data")
-        if selection.degrees and basis is not None:
-            raise ValidationError("selection.degrees choose the degrees of the default dictionary, and the config "
-                                  "names its basis: remove selection.degrees or the basis")
+        if (selection.degrees or selection.value_scales) and basis is not None:
+            raise ValidationError("selection.degrees and selection.value_scales choose the degrees and the box of "
+                                  "the default dictionary, and the config names its basis: remove them or the basis")
         self._candidates: dict[tuple[tuple[int, int], float], dict[str, Any]] = {}
         self.resolved: _Resolved | None = None
         self._value_saved = True  # False when the value basis carries q itself
         self._k0: tuple[Any] | None = None  # the first policy, once made
-        self._fallback: nn.Module | None = None  # the local LQR the law is handed over to past D
+        self._fallback: nn.Module | None = None  # the local LQR the law is handed over to past the value box
         self._value_box: Tensor | None = None  # the box the value was fitted on (None: D)
         self.generators: Any = None
         self.basis: Basis | None = None
@@ -196,8 +196,8 @@ class KPIControl(Pipeline):
         degrees = self.selection.degrees_for(int(system.n), default, simulator=True)
         scales = self.selection.value_scales_for(int(system.n), default, simulator=True)
         if len(degrees) < 2 and len(scales) < 2:
-            spec = (KPIDictionary(degree=degrees[0] if degrees else (0, 2), scale=scales[0] if scales else 1.0)
-                    if degrees or scales else res.basis)
+            spec = (KPIDictionary(degree=degrees[0] if degrees else KPIDictionary().degree,
+                                  scale=scales[0] if scales else 1.0) if degrees or scales else res.basis)
             yield from self._designed_stages(system, spec, res, reporter, "", None)
             return
         degrees = degrees or (KPIDictionary().degree,)
@@ -213,10 +213,12 @@ class KPIControl(Pipeline):
                                              f"box{scale:g}_", (degree, scale))
         yield StepStage("selection", 1, lambda _: self._select(), finish=lambda: self._finish(system, reporter))
 
-    def _bases(self, system: Any, spec: Any, q_tol: float = Q_REPRESENTED) -> tuple[Basis, Basis | None, bool]:
-        """``(value basis, policy basis, value saved)``: q joins the value basis where the basis does not hold it,
-        within rounding for the default basis and within ``q_tol`` (``policy_iteration.q_tol``, where KPI would
-        otherwise refuse q) for a basis the config names; never on a log regressed directly."""
+    def _bases(self, system: Any, spec: Any, q_tol: float = Q_REPRESENTED, box: Tensor | None = None
+               ) -> tuple[Basis, Basis | None, bool]:
+        """``(value basis, policy basis, value saved)``: q joins the value basis where the basis does not hold it
+        (on states of ``box``, default D), within rounding for the default basis and within ``q_tol``
+        (``policy_iteration.q_tol``, where KPI would otherwise refuse q) for a basis the config names; never on a
+        log regressed directly."""
         # build_basis guarantees an nn.Module on R^n; KoopmanPolicyIteration refuses one that is not a Basis
         basis = cast(Basis, build_basis(spec, system, design=self.design))
         pbasis = None if self.policy_basis_spec is None else cast(Basis, build_basis(
@@ -224,7 +226,7 @@ class KPIControl(Pipeline):
         if self.regressed_log is not None:
             return basis, pbasis, True
         tol = Q_REPRESENTED if self.basis_spec is None else q_tol
-        basis, base = with_cost_feature(basis, system, self.design.seed, tol)
+        basis, base = with_cost_feature(basis, system, self.design.seed, tol, box)
         if base is None:
             return basis, pbasis, True
         return basis, base if pbasis is None else pbasis, False
@@ -234,9 +236,9 @@ class KPIControl(Pipeline):
         """``identify`` and ``policy_iteration`` on data from the simulator (names prefixed); for a candidate of
         the selection the law is scored instead of finished, and a DivergenceError is recorded, not raised. The
         states are drawn on the dictionary's box (:meth:`KPIDictionary.box`), D for any other basis."""
-        basis, pbasis, value_saved = self._bases(system, spec, res.options.q_tol)
+        box = spec.box(system) if isinstance(spec, KPIDictionary) else None  # None: the sampler's own box rule
+        basis, pbasis, value_saved = self._bases(system, spec, res.options.q_tol, box)
         self._value_saved = value_saved
-        box = spec.box(system) if isinstance(spec, KPIDictionary) else torch.as_tensor(system.box)
         # a known model's fields give the pointwise rows exactly; other closed loops draw their data from it
         model = (self.estimation is not None and self.estimation.generators == "model"
                  and res.options.closed_loop == "pointwise")
@@ -251,7 +253,7 @@ class KPIControl(Pipeline):
 
         def iterate(_: int) -> dict[str, float]:
             self._designed_fallback(system, res, kpi.design)
-            self._value_box = box.to(torch.float64)
+            self._value_box = None if box is None else box.to(torch.float64)
             try:
                 self.result = kpi.fit(self._first_policy(system, res, kpi.design), callback=log_iteration)
             except DivergenceError as e:
@@ -279,7 +281,8 @@ class KPIControl(Pipeline):
         return self._k0[0]
 
     def _designed_fallback(self, system: Any, res: _Resolved, design: DataDesign) -> None:
-        """The local LQR past D: the first policy when it is the gain ladder's law, else the ladder run for it."""
+        """The local LQR past the value box: the first policy when it is the gain ladder's law, else the ladder run
+        for it."""
         if self._fallback is None:
             if res.k0 == "stabilising_lqr":
                 self._fallback = self._first_policy(system, res, design)

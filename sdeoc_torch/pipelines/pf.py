@@ -145,7 +145,9 @@ class PFControl(Pipeline):
         default = self.basis_spec is None
         scales = self.selection.scales_for(int(system.n), default, simulator=True)
         sources = self.selection.generators_for(int(system.n), default, True, self.estimation.generators)
-        if len(scales) < 2 and not sources:
+        blend = (self.selection.blend_for(int(system.n), default, True) and self.local_options.blend_radius is None
+                 and not origin_is_the_target(system))
+        if len(scales) < 2 and not sources and not blend:
             yield from self._designed_stages(system, _scaled(spec, scales), reporter, "", figures=True)
             return
         boxes = {s: _scaled(spec, (s,)) for s in scales} or {float(getattr(spec, "scale", 1.0)): spec}
@@ -158,8 +160,7 @@ class PFControl(Pipeline):
             scale = best_closed_loop({k: c["score"] for k, c in self._candidates.items()})[0]
             self.estimation = replace(given, generators=source)
             yield from self._candidate(system, boxes[scale], reporter, f"{source}_", scale)
-        if (self.selection.blend_for(int(system.n), default, True) and self.local_options.blend_radius is None
-                and not origin_is_the_target(system)):
+        if blend:
             yield StepStage("blended_closed_loop", 1, lambda _: self._score_blended(system))
         yield StepStage("selection", 1, lambda _: self._select(), finish=lambda: self._figures(system, reporter))
 

@@ -77,4 +77,3 @@ def test_a_cost_the_basis_holds_gives_no_warning():
         warnings.filterwarnings("error", message="q is carried")
         kpi.identify()
     assert kpi._data_meta["q_residual"] < 1e-10
-

@@ -109,6 +109,10 @@ def test_a_candidate_that_raised_is_left_out_and_all_raising_raises_the_first() 
         BasisSelection(degrees=((3, 2),))
     with pytest.raises(ValidationError, match="value_scales"):
         BasisSelection(value_scales=(1.0, -1.8))
+    with pytest.raises(ValidationError, match="twice"):
+        BasisSelection(value_scales=(1.8, 1.8))
+    with pytest.raises(ValidationError, match="names its basis"):
+        KPIControl(basis=MonomialBasis((1, 4)), selection=BasisSelection(value_scales=(1.8,)))
 
 
 def test_value_scales_default_only_for_the_default_dictionary_on_a_simulator_in_one_and_two_dimensions() -> None:
@@ -221,7 +225,7 @@ def test_a_named_basis_that_does_not_hold_q_gets_q_itself_and_the_true_cost_s_va
     lo, hi = (0.8 * float(v) for v in system.box[0])
     x = torch.linspace(lo, hi, 25, dtype=torch.float64)[:, None]
     v_kpi, v_ref = value(x).detach(), ref.value(x)
-    assert float((v_kpi - v_ref).abs().max() / v_ref.abs().max()) < 0.05  # measured 2.0%
+    assert float((v_kpi - v_ref).abs().max() / v_ref.abs().max()) < 0.05
     projected = pipe(0.05)
     with pytest.warns(ConvergenceWarning, match="projection on the value basis"):
         run_method(projected, system)

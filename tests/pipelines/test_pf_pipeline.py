@@ -14,7 +14,7 @@ from sdeoc_torch.control.closed_loop import best_closed_loop, check_seed, closed
 from sdeoc_torch.errors import ValidationError
 from sdeoc_torch.methods import origin_is_the_target, pf_law
 from sdeoc_torch.operators import estimate_generators
-from sdeoc_torch.options import BasisSelection, DataDesign, EstimationOptions, MonteCarloCheck
+from sdeoc_torch.options import BasisSelection, DataDesign, EstimationOptions, LocalLQROptions, MonteCarloCheck
 from sdeoc_torch.pipelines import PFControl, Reporter
 from sdeoc_torch.pipelines.base import _run_stage
 from sdeoc_torch.systems import ControlAffineSDE, ScalarPF
@@ -142,7 +142,8 @@ def test_where_the_origin_is_not_the_target_the_blended_law_is_one_more_candidat
     pipe = PFControl(basis=RBFGrid(31), estimation=EstimationOptions(generators="model"),
                      selection=BasisSelection(scales=(1.8, 1.0), check=check, blend=True))
     names = run_method(pipe, system)
-    assert names[-2:] == ["blended_closed_loop", "selection"] and names.count("program") == 1
+    assert names[-2:] == ["blended_closed_loop", "selection"]
+    assert sum(name.endswith("program") for name in names) == 2  # the blended candidate solves no program
     record = pipe.metrics["basis_selection"]
     keys = [(c["scale"], c["generators"], c["blended"]) for c in record["candidates"]]
     scores = dict(zip(keys, record["candidates"], strict=True))
@@ -161,10 +162,19 @@ def test_where_the_origin_is_not_the_target_the_blended_law_is_one_more_candidat
     w = inner.weight(x)[:, None]
     torch.testing.assert_close(law(x), w * res.local.controller(x) + (1 - w) * res.solution.controller(x))
     assert float(w.max()) > 0.5 and float(w.min()) < 1e-3  # the local law rules near 0 only
-    # off where the origin is the target, and when blend_radius is given
+    # also without other candidates (one box, no other source): the law alone and the blended one
+    alone = PFControl(basis=RBFGrid(31), estimation=EstimationOptions(generators="model"),
+                      selection=BasisSelection(check=check, blend=True))
+    assert run_method(alone, system) == ["generators", "local_lqr", "program", "closed_loop", "blended_closed_loop",
+                                         "selection"]
+    # off where the origin is the target, and when blend_radius is given (the law is blended already)
     plain = PFControl(basis=RBFGrid(15), estimation=EstimationOptions(generators="model"),
                       selection=BasisSelection(scales=(1.8, 1.0), check=check, blend=True))
     assert "blended_closed_loop" not in run_method(plain, ScalarPF())
+    given = PFControl(basis=RBFGrid(31), estimation=EstimationOptions(generators="model"),
+                      local=LocalLQROptions(blend_radius=1.0), selection=BasisSelection(check=check, blend=True))
+    assert "blended_closed_loop" not in run_method(given, system)
+    assert isinstance(given.controller.inner, BlendedController)
     assert BasisSelection().blend_for(2, True, True) and not BasisSelection().blend_for(3, True, True)
     assert not BasisSelection().blend_for(1, False, True)
     with pytest.raises(ValidationError, match=r"selection\.blend"):
