@@ -209,3 +209,45 @@ class DiscountedPendulumHeld2D(ControlAffineSDE):
 
     def noise(self, x: Tensor) -> Tensor:
         return torch.eye(2, dtype=x.dtype, device=x.device).expand(x.shape[0], 2, 2)
+
+
+class QuadraticTwoInput2D(ControlAffineSDE):
+    """x1' = x1 - x1 x2 + u1, x2' = -0.5 x2 + x1^2 + (1 + 0.3 x1) u2; noise 0.2 x1 dW1 on x1 and 0.2 x2 dW2 on x2;
+    q = |x|^2, r = 1, D = [-1.5, 1.5]^2: two inputs, an unstable mode with a quadratic coupling, an input gain that
+    varies with the state (written in session 10 to probe both methods' defaults, after their changes)."""
+
+    def __init__(self) -> None:
+        super().__init__(n=2, m=2, p=2, sigma=0.2, r=1.0, box=((-1.5, 1.5), (-1.5, 1.5)), name="quadratic_two_input",
+                         q_matrix=torch.eye(2, dtype=torch.float64))
+
+    def f(self, x: Tensor) -> Tensor:
+        x1, x2 = x[:, 0], x[:, 1]
+        return torch.stack((x1 - x1 * x2, -0.5 * x2 + x1 * x1), dim=-1)
+
+    def g(self, x: Tensor) -> Tensor:
+        gx = torch.zeros(x.shape[0], 2, 2, dtype=x.dtype, device=x.device)
+        gx[:, 0, 0] = 1.0
+        gx[:, 1, 1] = 1.0 + 0.3 * x[:, 0]
+        return gx
+
+    def noise(self, x: Tensor) -> Tensor:
+        return torch.diag_embed(x)
+
+
+class DiscountedDrift1D(ControlAffineSDE):
+    """dx = (0.5 x + 0.4 sin(2 x) + u / (1 + 0.2 x^2)) dt + 0.4 dW; q = x^2, r = 0.5, discount 0.3, D = [-2.5, 2.5]:
+    additive noise, an unstable drift that is not a polynomial, a gain that fades (written in session 10 to probe
+    both methods' defaults, after their changes)."""
+
+    def __init__(self) -> None:
+        super().__init__(n=1, m=1, p=1, sigma=0.4, r=0.5, box=((-2.5, 2.5),), name="discounted_drift_1d",
+                         q_matrix=torch.eye(1, dtype=torch.float64), discount=0.3)
+
+    def f(self, x: Tensor) -> Tensor:
+        return 0.5 * x + 0.4 * torch.sin(2.0 * x)
+
+    def g(self, x: Tensor) -> Tensor:
+        return (1.0 / (1.0 + 0.2 * x * x)).unsqueeze(-1)
+
+    def noise(self, x: Tensor) -> Tensor:
+        return torch.ones(x.shape[0], 1, 1, dtype=x.dtype, device=x.device)
