@@ -69,6 +69,12 @@ class _Resolved:
     check: MonteCarloCheck
 
 
+#: the first discount of the recipe's fixed schedule retried once when no candidate passes its check (the schedule
+#: starts at 3 by default, :mod:`sdeoc_torch.control.kpi_discount`): a heavily discounted first evaluation can give a
+#: myopic first improvement that leaves the stabilising set for good (benchmarks/RECIPES.md, "Two systems written
+#: after this session's changes")
+RETRY_LAMBDA0 = 1.0
+
 #: the dictionary recipe's check of the returned law on paths (the spectrum tests nothing there): how many, and the
 #: share that must end near the origin when the noise vanishes there
 DICTIONARY_CHECK_PATHS = 256
@@ -201,17 +207,39 @@ class KPIControl(Pipeline):
             yield from self._designed_stages(system, spec, res, reporter, "", None)
             return
         degrees = degrees or (KPIDictionary().degree,)
-        first, *others = scales or (1.0,)
+        yield from self._candidate_stages(system, res, reporter, degrees, scales or (1.0,), "")
+        if self._retries_discount(res):  # no candidate passed: once more with a gentler first discount
+            res = self.resolved = replace(res, discount=replace(res.discount, lambda0=RETRY_LAMBDA0))
+            yield from self._candidate_stages(system, res, reporter, degrees, scales or (1.0,), "retry_")
+        yield StepStage("selection", 1, lambda _: self._select(), finish=lambda: self._finish(system, reporter))
+
+    def _candidate_stages(self, system: Any, res: _Resolved, reporter: Reporter, degrees: tuple[tuple[int, int], ...],
+                          scales: tuple[float, ...], tag: str) -> Iterator[Stage]:
+        """The dictionary's candidates: every degree on the first box, then each other box with the degree kept so
+        far (one more candidate per box, not one per box and degree); stage names prefixed with ``tag``."""
+        first, *others = scales
         for i, degree in enumerate(degrees):
-            prefix = "" if i == 0 else f"degree{degree[0]}-{degree[1]}_"
+            prefix = tag + ("" if i == 0 else f"degree{degree[0]}-{degree[1]}_")
             yield from self._designed_stages(system, KPIDictionary(degree=degree, scale=first), res, reporter,
                                              prefix, (degree, first))
-        # the other boxes with the degree kept so far (one more candidate per box, not one per box and degree)
         for scale in others:
             degree = self._best_degree()
             yield from self._designed_stages(system, KPIDictionary(degree=degree, scale=scale), res, reporter,
-                                             f"box{scale:g}_", (degree, scale))
-        yield StepStage("selection", 1, lambda _: self._select(), finish=lambda: self._finish(system, reporter))
+                                             f"{tag}box{scale:g}_", (degree, scale))
+
+    def _retries_discount(self, res: _Resolved) -> bool:
+        """Whether every candidate failed under the recipe's fixed schedule from its default first discount; then
+        the failures are noted and the candidates cleared for the retry."""
+        d = res.discount
+        if (self.discount is not None or d.mode != "fixed" or d.lambda0 is not None
+                or any("score" in c for c in self._candidates.values())):
+            return False
+        self.metrics.setdefault("notes", []).append(
+            f"no candidate passed with the fixed discount schedule from its default first discount; retried from "
+            f"lambda0 = {RETRY_LAMBDA0:g}. First round: " + "; ".join(
+                f"degree {list(d_)}, box {sc:g}: {c['error']}" for (d_, sc), c in self._candidates.items()))
+        self._candidates = {}
+        return True
 
     def _bases(self, system: Any, spec: Any, q_tol: float = Q_REPRESENTED, box: Tensor | None = None
                ) -> tuple[Basis, Basis | None, bool]:

@@ -5,6 +5,7 @@ loop."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -21,12 +22,13 @@ from sdeoc_torch.options import (
     VALUE_SCALE_CANDIDATES,
     BasisSelection,
     DataDesign,
+    DiscountOptions,
     EstimationOptions,
     MonteCarloCheck,
     PolicyIterationOptions,
 )
 from sdeoc_torch.pipelines import KPIControl
-from sdeoc_torch.pipelines.kpi import HANDOVER_SHARE
+from sdeoc_torch.pipelines.kpi import HANDOVER_SHARE, RETRY_LAMBDA0
 from sdeoc_torch.reference import solve_hjb_grid
 from sdeoc_torch.systems import ControlAffineSDE, ScalarKPI, get_system
 
@@ -230,3 +232,26 @@ def test_a_named_basis_that_does_not_hold_q_gets_q_itself_and_the_true_cost_s_va
     with pytest.warns(ConvergenceWarning, match="projection on the value basis"):
         run_method(projected, system)
     assert projected._value_saved and projected.result.value_function().basis.K == 6
+
+
+def test_when_no_candidate_passes_the_recipe_s_schedule_is_retried_once_from_a_smaller_first_discount() -> None:
+    """``KPIControl._retries_discount``: only with the recipe's fixed schedule from its default first discount, and
+    only when every candidate failed; the failures go to the notes and the candidates are cleared for the retry."""
+    pipe = KPIControl()
+    res = pipe.resolve(2)
+    assert (res.discount.mode, res.discount.lambda0) == ("fixed", None)
+    failed = {((0, 2), 1.0): {"error": DivergenceError("check failed"), "K": 3, "box": None}}
+    pipe._candidates = dict(failed)
+    assert pipe._retries_discount(res) and pipe._candidates == {}
+    assert "retried from lambda0 = 1" in pipe.metrics["notes"][-1] and "check failed" in pipe.metrics["notes"][-1]
+    assert RETRY_LAMBDA0 < 3.0  # gentler than the schedule's default start
+    pipe._candidates = {**failed, ((0, 4), 1.0): {"score": {"diverged_share": 0.0, "mean_cost": 1.0}, "K": 5,
+                                                   "result": "law", "value_saved": True, "identify": {},
+                                                   "box": None}}
+    assert not pipe._retries_discount(res)  # one candidate passed
+    pipe._candidates = dict(failed)
+    retried = replace(res, discount=replace(res.discount, lambda0=RETRY_LAMBDA0))
+    assert not pipe._retries_discount(retried)  # once only
+    mine = KPIControl(discount=DiscountOptions(mode="fixed"))
+    mine._candidates = dict(failed)
+    assert not mine._retries_discount(mine.resolve(2))  # a schedule the config names is the user's
