@@ -397,14 +397,16 @@ class SolverOptions:
         name: primary cvxpy solver. fallbacks: tried in order when it errors or is inaccurate.
         options: ``{solver: {keyword: value}}`` passed to ``cvxpy.Problem.solve``.
         residual_tol: accepted relative constraint residual of the returned point.
-        drop_tol: entries of the collocation matrix below it are zeroed (sparsity; Gaussians underflow).
+        drop_tol: entries of the collocation matrix below it are zeroed: the solver's factorisations carry the
+            matrix, and far from its centre a Gaussian bump adds nothing the program can see
+            (benchmarks/RECIPES.md, "P-F's program time with two inputs").
     """
 
     name: str = "CLARABEL"
     fallbacks: tuple[str, ...] = ("SCS",)
     options: dict[str, dict[str, Any]] = field(default_factory=dict)
     residual_tol: float = 1e-4
-    drop_tol: float = 1e-14
+    drop_tol: float = 1e-6
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name:
