@@ -25,6 +25,7 @@ from torch import Tensor, nn
 from ._validation import check_int, check_positive
 from .bases import Basis, Monomials
 from .bases.cost_feature import CostFeature
+from .bases.placement import sample_in_box
 from .bases.stacked import StackedBasis
 from .basis_factories import BasisFactory, RBFGrid
 from .control.kpi_cost import Q_REPRESENTED
@@ -78,12 +79,7 @@ def with_cost_feature(basis: Basis, system: Any, seed: int = 0, tol: float = Q_R
     seeded states uniform in ``box``, default the system's box), else ``(basis + [q], basis)``: ``q`` as one more
     value function (:class:`~sdeoc_torch.bases.cost_feature.CostFeature`) and the law in ``basis`` (fitted by least
     squares), so that the law can be saved while the value holds the cost exactly."""
-    gen = torch.Generator().manual_seed(seed)
-    if box is None:
-        x = system.sample_box(_Q_CHECK_STATES, generator=gen)
-    else:
-        lo, hi = box[:, 0].to(torch.float64), box[:, 1].to(torch.float64)
-        x = lo + (hi - lo) * torch.rand(_Q_CHECK_STATES, lo.shape[0], generator=gen, dtype=torch.float64)
+    x = sample_in_box(system.box if box is None else box, _Q_CHECK_STATES, seed)
     phi, q = basis(x), system.q(x)
     fit = phi @ torch.linalg.lstsq(phi, q[:, None], driver="gelsd").solution
     rel = float((fit[:, 0] - q).norm() / q.norm().clamp_min(1e-300))

@@ -60,7 +60,7 @@ __all__ = ["PFResult", "INITIAL_POLICIES", "LINEAR_TOLERANCE", "REGION_LADDER", 
            "resolve_program",
            "local_lqr_from_data",
            "local_lqr_from_transitions", "stabilising_local_lqr", "GAIN_LADDER", "K0_CHECK",
-           "pf_controller", "pf_law", "pf_control", "pf_generators", "fitted_model",
+           "pf_controller", "pf_law", "blends_by_default", "pf_control", "pf_generators", "fitted_model",
            "initial_policy", "kpi_controller"]
 
 #: names of the initial policies of :func:`initial_policy`
@@ -215,6 +215,12 @@ def pf_controller(generators: Any, basis: nn.Module, system: Any, local: LocalLQ
     return PFResult(controller=law, solution=sol, ocp=ocp, local=local)
 
 
+def blends_by_default(system: Any, blend: LocalLQROptions) -> bool:
+    """Whether :func:`pf_law` blends the local LQR in when not told: where :func:`origin_is_the_target` (or with
+    no system), or where ``blend.blend_radius`` is given."""
+    return blend.blend_radius is not None or system is None or origin_is_the_target(system)
+
+
 def pf_law(solution: DensityOCPSolution, ocp: DensityOCP, system: Any, local: LocalLQR,
            blend: LocalLQROptions | None = None, *, coverage: nn.Module | None = None,
            blended: bool | None = None) -> nn.Module:
@@ -227,7 +233,7 @@ def pf_law(solution: DensityOCPSolution, ocp: DensityOCP, system: Any, local: Lo
     tails, which can take any value, and noise takes some paths there (benchmarks/RECIPES.md)."""
     blend = LocalLQROptions() if blend is None else blend
     if blended is None:
-        blended = blend.blend_radius is not None or system is None or origin_is_the_target(system)
+        blended = blends_by_default(system, blend)
     law: nn.Module = solution.controller
     if blended:
         delta = float(ocp.program.delta or 0.0)  # the program's delta as the program applied it

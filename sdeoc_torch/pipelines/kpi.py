@@ -231,8 +231,7 @@ class KPIControl(Pipeline):
         """Whether every candidate failed under the recipe's fixed schedule from its default first discount; then
         the failures are noted and the candidates cleared for the retry."""
         d = res.discount
-        if (self.discount is not None or d.mode != "fixed" or d.lambda0 is not None
-                or any("score" in c for c in self._candidates.values())):
+        if self.discount is not None or d.mode != "fixed" or d.lambda0 is not None or self._scores():
             return False
         self.metrics.setdefault("notes", []).append(
             f"no candidate passed with the fixed discount schedule from its default first discount; retried from "
@@ -332,15 +331,19 @@ class KPIControl(Pipeline):
         self._candidates[candidate] = {"score": score, "K": K, "result": self.result, "value_saved": value_saved,
                                        "identify": self.metrics["identify"], "box": self._value_box}
 
+    def _scores(self) -> dict[tuple[tuple[int, int], float], dict[str, Any]]:
+        """The closed-loop scores of the candidates scored so far (one whose policy iteration raised has none)."""
+        return {key: c["score"] for key, c in self._candidates.items() if "score" in c}
+
     def _best_degree(self) -> tuple[int, int]:
         """The degree of the best candidate scored so far (the first one's when none was scored)."""
-        scored = {d: c["score"] for d, c in self._candidates.items() if "score" in c}
+        scored = self._scores()
         return (best_closed_loop(scored) if scored else next(iter(self._candidates)))[0]
 
     def _select(self) -> dict[str, float]:
         """Keep the candidate with the fewest diverged paths, then the lowest mean cost (one that raised is left
         out; if all raised, the first one's error); report every one."""
-        scored = {d: c["score"] for d, c in self._candidates.items() if "score" in c}
+        scored = self._scores()
         if not scored:
             first = next(iter(self._candidates.values()))["error"]
             raise self.on_fitted_model(first) from first

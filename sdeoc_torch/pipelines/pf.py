@@ -17,10 +17,10 @@ from ..control.coverage import CoverageWeight
 from ..control.model_based import galerkin_generators
 from ..errors import ValidationError
 from ..methods import (
+    blends_by_default,
     fitted_model,
     local_lqr_from_data,
     local_lqr_from_transitions,
-    origin_is_the_target,
     pf_controller,
     pf_law,
     resolve_program,
@@ -145,8 +145,9 @@ class PFControl(Pipeline):
         default = self.basis_spec is None
         scales = self.selection.scales_for(int(system.n), default, simulator=True)
         sources = self.selection.generators_for(int(system.n), default, True, self.estimation.generators)
-        blend = (self.selection.blend_for(int(system.n), default, True) and self.local_options.blend_radius is None
-                 and not origin_is_the_target(system))
+        # the blended law is a candidate where the default law is not blended already
+        blend = self.selection.blend_for(int(system.n), default, True) and not blends_by_default(system,
+                                                                                                  self.local_options)
         if len(scales) < 2 and not sources and not blend:
             yield from self._designed_stages(system, _scaled(spec, scales), reporter, "", figures=True)
             return
@@ -157,7 +158,7 @@ class PFControl(Pipeline):
         # candidate per source instead of one per source and box)
         given = self.estimation
         for source in sources:
-            scale = best_closed_loop({k: c["score"] for k, c in self._candidates.items()})[0]
+            scale = self._best_key()[0]
             self.estimation = replace(given, generators=source)
             yield from self._candidate(system, boxes[scale], reporter, f"{source}_", scale)
         if blend:
@@ -181,10 +182,13 @@ class PFControl(Pipeline):
         self.controller = self.result.controller
         return self._score_candidate(system, (scale, source, True))
 
+    def _best_key(self) -> tuple[float, str, bool]:
+        """The key of the candidate with the fewest diverged paths, then the lowest mean cost, so far."""
+        return best_closed_loop({k: c["score"] for k, c in self._candidates.items()})
+
     def _restore(self) -> tuple[float, str, bool]:
-        """Restore the candidate with the fewest diverged paths, then the lowest mean cost (state and metrics);
-        its key."""
-        best = best_closed_loop({k: c["score"] for k, c in self._candidates.items()})
+        """Restore the best candidate so far (:meth:`_best_key`: its state and metrics); its key."""
+        best = self._best_key()
         for k, v in self._candidates[best]["state"].items():
             setattr(self, k, v)
         for k, v in self._candidates[best]["metrics"].items():
